@@ -1,0 +1,146 @@
+"""Headless runs of the simulated cell: the same cell, controller and record format the server uses,
+driven from the caller's thread as fast as the CPU allows."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from controller.core import ControllerConfig
+from controller.loop import (
+    ControlLoop,
+    SetSpindle,
+    SimAttachOperator,
+    Snapshot,
+    StartDemonstration,
+    Stop,
+)
+from controller.modes import Mode
+from controller.record import COL
+from sim.cell import MujocoCell, SimConfig
+from sim.ink import InkSpec
+from sim.operators import OperatorPhase
+from sim.surfaces import SurfaceSpec, preset
+
+
+@dataclass
+class SimSession:
+    cell: MujocoCell
+    loop: ControlLoop
+    config: SimConfig
+
+    @property
+    def circle_center_wp(self) -> tuple[float, float, float]:
+        c = self.config.ink.center_m
+        return (c[0], c[1], 0.0)
+
+    def to_world(self, p_wp: np.ndarray) -> np.ndarray:
+        return np.asarray(p_wp, dtype=float) + self.cell.info.workpiece_origin_m
+
+
+def make_session(
+    surface: str | SurfaceSpec = "whiteboard",
+    seed: int = 0,
+    control_hz: float = 500.0,
+    ink: InkSpec | None = None,
+    controller: ControllerConfig | None = None,
+    sim: SimConfig | None = None,
+) -> SimSession:
+    spec = preset(surface) if isinstance(surface, str) else surface
+    base = sim or SimConfig()
+    cfg = base.model_copy(update={"surface": spec, "seed": seed, **({"ink": ink} if ink else {})})
+    cell = MujocoCell(cfg)
+    ctrl = (controller or ControllerConfig()).model_copy(update={"control_hz": control_hz})
+    loop = ControlLoop(cell, ctrl)
+    loop.run_until(lambda s: not loop.controller.tare_pending, timeout_s=2.0)
+    return SimSession(cell, loop, cfg)
+
+
+class Recorder:
+    """Drains the loop's tick buffer into memory (what the server's recorder writes to the DB)."""
+
+    def __init__(self, loop: ControlLoop) -> None:
+        self.loop = loop
+        self.cursor = loop.buffer.written
+        self.chunks: list[np.ndarray] = []
+        self.dropped = 0
+
+    def drain(self) -> None:
+        d = self.loop.buffer.drain(self.cursor)
+        self.cursor = d.cursor
+        self.dropped += d.dropped
+        if len(d.rows):
+            self.chunks.append(d.rows)
+
+    def rows(self) -> np.ndarray:
+        self.drain()
+        if not self.chunks:
+            return np.zeros((0, len(COL)))
+        return np.concatenate(self.chunks)
+
+
+def operator_done(snap: Snapshot) -> bool:
+    return snap.extras.get("operator_phase") == int(OperatorPhase.DONE)
+
+
+def run_demonstration(
+    session: SimSession,
+    operator: str,
+    cycles: int,
+    seed: int,
+    progress: Callable[[float], None] | None = None,
+    timeout_s: float = 600.0,
+) -> tuple[np.ndarray, dict[str, Any]]:
+    """A virtual operator's demonstration, headless. Returns (record rows, metadata)."""
+    loop = session.loop
+    rec = Recorder(loop)
+    t_sub = [
+        loop.submit(SimAttachOperator(operator, cycles, seed)),
+        loop.submit(StartDemonstration()),
+        loop.submit(SetSpindle(True)),
+    ]
+    loop.tick()
+    for t in t_sub:
+        t.wait(0)
+    wall0 = time.perf_counter()
+
+    def tick_progress(snap: Snapshot) -> None:
+        rec.drain()
+        if progress is not None:
+            progress(float(snap.extras.get("operator_cycles", 0.0)))
+
+    snap = loop.run_until(operator_done, timeout_s=timeout_s, progress=tick_progress)
+    loop.submit(Stop())
+    loop.submit(SetSpindle(False))
+    loop.tick()
+    wall = time.perf_counter() - wall0
+    rows = rec.rows()
+    rows = rows[rows[:, COL["mode"]] == int(Mode.DEMONSTRATION)]
+    origin = session.cell.info.workpiece_origin_m
+    contact = snap.contact_point_m
+    meta = {
+        "kind": "demonstration",
+        "surface": session.config.surface.name,
+        "surface_spec": session.config.surface.model_dump(),
+        "operator": operator,
+        "cycles": cycles,
+        "seed": seed,
+        "control_hz": loop.config.control_hz,
+        "sample_rate_hz": loop.config.control_hz,
+        "first_contact_wp_m": None if contact is None else (contact - origin).tolist(),
+        "circle_center_wp_m": list(session.circle_center_wp),
+        "circle_radius_m": session.config.ink.radius_m,
+        "circle_direction": 1,
+        "workpiece_origin_world_m": origin.tolist(),
+        "admittance": loop.config.admittance.model_dump(),
+        "payload_flange_kg": session.cell.info.payload_flange_kg,
+        "ink_removed": session.cell.ink.removed_fraction,
+        "sim_duration_s": float(rows[-1, COL["t_s"]] - rows[0, COL["t_s"]]) if len(rows) else 0.0,
+        "wall_s": wall,
+        "dropped_rows": rec.dropped,
+    }
+    return rows, meta

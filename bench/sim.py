@@ -1,0 +1,63 @@
+"""`polishcell bench sim`: headless real-time factor of the cell and a per-section tick breakdown.
+
+Workload: an expert's demonstration on the whiteboard (operator, contact, friction, ink, sensors,
+safety, recording), the heaviest thing the loop does every tick.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import mujoco
+
+from controller.loop import SetSpindle, SimAttachOperator, StartDemonstration
+
+
+def run(control_hz: float = 500.0, seconds: float = 20.0) -> dict[str, Any]:
+    from app.headless import make_session
+
+    session = make_session("whiteboard", seed=1, control_hz=control_hz)
+    loop = session.loop
+    loop.submit(SimAttachOperator("expert", 50, 1))
+    loop.submit(StartDemonstration())
+    loop.submit(SetSpindle(True))
+    loop.run_for(3.0)  # reach, touch down, start polishing
+    before = loop.section_s.copy()
+    ticks0 = loop.timing_ticks
+    t_cell0 = loop.snapshot.t_s if loop.snapshot else 0.0
+    wall0 = time.perf_counter()
+    snap = loop.run_for(seconds)
+    wall = time.perf_counter() - wall0
+    ticks = loop.timing_ticks - ticks0
+    sections = {
+        name: float(v) / ticks * 1e6
+        for name, v in zip(loop.SECTIONS, loop.section_s - before, strict=True)
+    }
+    sim_s = snap.t_s - t_cell0
+    # The bare physics step in the same state, for scale.
+    m, d = session.cell.model, session.cell.data
+    n = 2000
+    t0 = time.perf_counter()
+    for _ in range(n):
+        mujoco.mj_step(m, d)
+    step_us = (time.perf_counter() - t0) / n * 1e6
+    rtf = sim_s / wall
+    tick_us = wall / ticks * 1e6
+    lines = [
+        f"headless demonstration, {control_hz:g} Hz control, 1 ms physics, {sim_s:.1f} s simulated",
+        f"real-time factor: {rtf:.1f}x   (target >= 20x)",
+        f"tick: {tick_us:.1f} us mean over {ticks} ticks; physics step alone {step_us:.1f} us",
+        "per-section (us/tick): " + ", ".join(f"{k} {v:.1f}" for k, v in sections.items()),
+        f"in contact at end: {snap.in_contact}, ink removed {snap.ink_removed * 100:.1f} %",
+    ]
+    return {
+        "control_hz": control_hz,
+        "sim_s": sim_s,
+        "wall_s": wall,
+        "rtf": rtf,
+        "tick_us": tick_us,
+        "physics_step_us": step_us,
+        "sections_us": sections,
+        "text": "\n".join(lines),
+    }

@@ -1,0 +1,77 @@
+"""The `Cell` protocol: what the control loop needs from a robot cell, simulated or real.
+
+The loop reads, computes, sends, then lets one control period pass (`step`). `send` returns what
+was actually applied after the cell's own clamping.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, NamedTuple, Protocol, runtime_checkable
+
+import numpy as np
+
+
+class SensorSample(NamedTuple):
+    """One raw 6-axis reading in the sensor's own frame: (fx, fy, fz, tx, ty, tz)."""
+
+    wrench: np.ndarray  # (6,) N, N·m — raw, bias included
+    seq: int  # increases by one per new sample; unchanged means stale
+    t_s: float  # cell time of the sample
+
+
+class CellReading(NamedTuple):
+    """Everything the loop reads from the cell in one tick (arrays are copies)."""
+
+    t_s: float
+    tcp_pos_m: np.ndarray  # (3,) tool centre point (pad face centre), world frame
+    tcp_vel_m_s: np.ndarray  # (3,) world frame
+    sensor_rot: np.ndarray  # (3, 3) world-from-sensor rotation (both sensors share the tool frame)
+    handle: SensorSample  # F_h sensor, handle ↔ polisher
+    flange: SensorSample  # F_int sensor, polisher ↔ flange
+    spindle_on: bool
+    extras: dict[str, Any]  # backend-specific readouts (sim truth); empty on hardware
+
+
+class CellCommand(NamedTuple):
+    """A Cartesian velocity for the tool centre point, world frame, tool kept pointing down."""
+
+    vel_m_s: np.ndarray  # (3,)
+
+
+@dataclass(frozen=True)
+class CellInfo:
+    """Static facts about a cell the controller needs."""
+
+    backend: str
+    simulated: bool
+    workpiece_origin_m: np.ndarray  # (3,) world position of the workpiece frame's origin (top)
+    payload_flange_kg: float  # mass beyond the flange sensor (polisher, pad, handle)
+    payload_handle_kg: float  # mass beyond the handle sensor
+    max_tcp_speed_m_s: float
+    handle_rate_hz: float
+    flange_rate_hz: float
+
+
+@runtime_checkable
+class Cell(Protocol):
+    """A robot cell. Only the control loop calls these methods."""
+
+    @property
+    def info(self) -> CellInfo: ...
+
+    def connect(self, control_period_s: float) -> None: ...
+
+    def read(self) -> CellReading: ...
+
+    def send(self, command: CellCommand) -> CellCommand: ...
+
+    def step(self) -> None:
+        """Let one control period pass: a simulator integrates it, hardware returns at once."""
+
+    def set_spindle(self, on: bool) -> bool: ...
+
+    def stop_motion(self) -> None:
+        """Bring the tool to rest now (a protective stop)."""
+
+    def close(self) -> None: ...

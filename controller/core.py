@@ -1,0 +1,370 @@
+"""The control law for one tick, apart from all plumbing: reading in, velocity command out.
+
+    wrench processing → mode / autonomous phase → F_ref → F_Δ = F_ref + F_int → admittance
+    → safety (limits, clamps, back-off) → command
+
+Pure computation on data: no cell, no threads, no I/O.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from controller.admittance import Admittance, AdmittanceParams, validate_params
+from controller.cell import CellInfo, CellReading
+from controller.errors import ConfigError, ModeError
+from controller.modes import Mode, ModeMachine, Phase
+from controller.reference import ForceReferenceSource, ReferenceInput
+from controller.safety import SafetyEvent, SafetyLimits, SafetyMonitor, TripReason
+from controller.wrench import Wrench, WrenchConfig, WrenchProcessor
+
+
+class ControllerConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    control_hz: float = Field(default=500.0, ge=125.0, le=1000.0)
+    admittance: AdmittanceParams = AdmittanceParams()
+    wrench: WrenchConfig = WrenchConfig()
+    safety: SafetyLimits = SafetyLimits()
+    contact_stiffness_n_per_m: float = Field(
+        default=2e4, gt=0.0, description="stiffest surface the cell will touch (for validation)"
+    )
+    tare_ticks: int = Field(default=50, ge=1, le=10000)
+
+    @property
+    def period_s(self) -> float:
+        return 1.0 / self.control_hz
+
+
+class AutonomousPlan(BaseModel):
+    """Where and how an autonomous run polishes (world frame)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, arbitrary_types_allowed=True)
+
+    start_point_m: tuple[float, float, float]  # on the surface: the demonstrations' first contact
+    circle_center_m: tuple[float, float, float]
+    radius_m: float = Field(gt=0.0, le=0.5)
+    direction: int = Field(default=1, description="+1 counter-clockwise seen from above, −1 not")
+    cycles: float = Field(default=5.0, gt=0.0, le=1000.0)
+    approach_height_m: float = Field(default=0.02, gt=0.0, le=0.2)
+    approach_speed_m_s: float = Field(default=0.05, gt=0.0, le=0.2)
+    descent_speed_m_s: float = Field(default=0.02, gt=0.0, le=0.025)
+    touch_force_n: float = Field(default=5.0, gt=0.0, le=30.0)
+    touchdown_s: float = Field(default=0.05, ge=0.0, le=5.0)
+    ramp_s: float = Field(default=0.3, ge=0.0, le=10.0)
+    retract_height_m: float = Field(default=0.02, gt=0.0, le=0.2)
+    retract_speed_m_s: float = Field(default=0.02, gt=0.0, le=0.1)
+
+
+class TickOutput(NamedTuple):
+    v_cmd: np.ndarray  # (3,) velocity sent to the cell
+    f_ref: np.ndarray  # (3,)
+    f_delta: np.ndarray  # (3,)
+    wrench: Wrench
+    mode: Mode
+    phase: Phase
+    cycles: float
+    event: SafetyEvent | None
+    stop_motion: bool  # the cell should brake now (a trip without back-off)
+    run_finished: bool  # an autonomous run reached its end this tick
+
+
+class Controller:
+    def __init__(self, config: ControllerConfig, info: CellInfo) -> None:
+        self.config = config
+        self.info = info
+        period = config.period_s
+        validate_params(
+            config.admittance,
+            payload_kg=info.payload_flange_kg,
+            contact_stiffness_n_per_m=config.contact_stiffness_n_per_m,
+            period_s=period,
+        )
+        self.period_s = period
+        self.admittance = Admittance(config.admittance, period)
+        self.wrench = WrenchProcessor(
+            config.wrench, period, info.payload_handle_kg, info.payload_flange_kg
+        )
+        self.safety = SafetyMonitor(config.safety, info.handle_rate_hz, info.flange_rate_hz)
+        self.modes = ModeMachine()
+        self.phase = Phase.NONE
+        self.contact_point: np.ndarray | None = None
+        self.cycles = 0.0
+        self.plan: AutonomousPlan | None = None
+        self.source: ForceReferenceSource | None = None
+        self._phase_t0 = 0.0
+        self._theta_prev = 0.0
+        self._theta_unwrapped = 0.0
+        self._f_ref = np.zeros(3)
+        self._f_ramp_from = np.zeros(3)
+        self._approach_descending = False
+        self._backoff_from_z: float | None = None
+        self._brake_pending = False
+        self._tare_acc: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        self._tare_pending = False
+        self._tare_last_seq: tuple[int, int] = (-1, -1)
+        self._last_wrench: Wrench | None = None
+        self._t = 0.0
+
+    # --- commands (called by the loop between ticks) ---------------------------------------------
+    @property
+    def mode(self) -> Mode:
+        return self.modes.mode
+
+    def set_admittance(self, params: AdmittanceParams) -> None:
+        validate_params(
+            params,
+            payload_kg=self.info.payload_flange_kg,
+            contact_stiffness_n_per_m=self.config.contact_stiffness_n_per_m,
+            period_s=self.period_s,
+        )
+        self.admittance.set_params(params)
+
+    def set_safety_limits(self, limits: SafetyLimits) -> None:
+        self.safety.set_limits(limits)
+
+    def start_demonstration(self) -> None:
+        self._require_tared()
+        self.modes.transition(Mode.DEMONSTRATION)
+        self.phase = Phase.NONE
+        self.contact_point = None
+        self.cycles = 0.0
+        self.admittance.reset()
+
+    def start_autonomous(self, plan: AutonomousPlan, source: ForceReferenceSource) -> None:
+        self._require_tared()
+        if plan.direction not in (1, -1):
+            raise ConfigError(f"direction must be +1 or -1, got {plan.direction}")
+        self.modes.transition(Mode.AUTONOMOUS)
+        self.plan = plan
+        self.source = source
+        source.reset()
+        self.phase = Phase.APPROACH
+        self._approach_descending = False
+        self.contact_point = None
+        self.cycles = 0.0
+        self._f_ref = np.zeros(3)
+        self._phase_t0 = self._t
+        self.admittance.reset()
+
+    def stop(self) -> None:
+        """End a demonstration or an autonomous run; the robot holds still."""
+        if self.mode in (Mode.DEMONSTRATION, Mode.AUTONOMOUS):
+            self.modes.transition(Mode.IDLE)
+        elif self.mode is Mode.FAULT:
+            raise ModeError("the cell is in fault; reset it first")
+        self._to_idle()
+
+    def estop(self) -> SafetyEvent:
+        event = self.safety.trip(self._t, TripReason.ESTOP, "e-stop pressed")
+        self._brake_pending = True
+        self.modes.fault()
+        self.phase = Phase.NONE
+        self._backoff_from_z = None
+        return event
+
+    def cell_fault(self, detail: str) -> SafetyEvent:
+        """The cell refused a command: trip, brake and hold."""
+        event = self.safety.trip(self._t, TripReason.CELL, detail)
+        self._brake_pending = True
+        self.modes.fault()
+        self.phase = Phase.NONE
+        self._backoff_from_z = None
+        return event
+
+    def reset(self) -> None:
+        if self.mode is not Mode.FAULT:
+            raise ModeError(f"nothing to reset: the cell is {self.mode.name.lower()}")
+        self.safety.reset()
+        self.wrench.restart_filters()
+        self.modes.reset()
+        self._to_idle()
+
+    def request_tare(self) -> None:
+        if self._last_wrench is not None and self._last_wrench.in_contact:
+            raise ModeError("cannot tare in contact: lift the tool off the workpiece first")
+        if self.mode in (Mode.DEMONSTRATION, Mode.AUTONOMOUS):
+            raise ModeError(f"cannot tare during {self.mode.name.lower()}; stop the run first")
+        self._tare_acc = []
+        self._tare_pending = True
+
+    @property
+    def tare_pending(self) -> bool:
+        return self._tare_pending
+
+    def _require_tared(self) -> None:
+        if not self.wrench.tared or self._tare_pending:
+            raise ModeError("sensors are not tared yet")
+
+    def _to_idle(self) -> None:
+        self.phase = Phase.NONE
+        self.plan = None
+        self.source = None
+        self._backoff_from_z = None
+        self.admittance.reset()
+
+    # --- the tick ---
+    def update(self, r: CellReading) -> TickOutput:
+        self._t = r.t_s
+        event = self.safety.check_reading(r) if not self.safety.latched else None
+        if self._tare_pending:
+            self._collect_tare(r)
+        w = self.wrench.update(r.handle.wrench, r.flange.wrench, r.sensor_rot, r.tcp_vel_m_s)
+        self._last_wrench = w
+        if event is None and not self.safety.latched and self.wrench.tared:
+            event = self.safety.check_forces(r.t_s, w.max_force_n, w.max_force_label)
+            if event is None and self.mode is not Mode.IDLE:
+                cz = None if self.contact_point is None else float(self.contact_point[2])
+                event = self.safety.check_travel(r.t_s, float(r.tcp_pos_m[2]), cz)
+        if event is not None and self.mode is not Mode.FAULT:
+            self._brake_pending = True
+            self.modes.fault()
+            self.phase = Phase.BACKOFF if event.backoff else Phase.NONE
+            self._backoff_from_z = float(r.tcp_pos_m[2]) if event.backoff else None
+            self.admittance.reset()
+
+        mode = self.mode
+        f_ref = np.zeros(3)
+        finished = False
+        stop_motion = False
+        if mode is Mode.FAULT:
+            v = self._fault_motion(r)
+            # Brake once, when the motion of the fault ends; then the robot holds where it is.
+            stop_motion = self._brake_pending and not v.any()
+            if stop_motion:
+                self._brake_pending = False
+            f_delta = np.zeros(3)
+        elif mode is Mode.IDLE:
+            v = np.zeros(3)
+            f_delta = np.zeros(3)
+        elif mode is Mode.DEMONSTRATION:
+            if w.in_contact and self.contact_point is None:
+                self.contact_point = r.tcp_pos_m.copy()
+            f_delta = w.f_int
+            v = self.admittance.update(f_delta)
+        else:
+            v, f_ref, finished = self._autonomous(r, w)
+            f_delta = f_ref + w.f_int
+        v_cmd = self.safety.clamp_velocity(v, r.tcp_pos_m)
+        return TickOutput(
+            v_cmd,
+            f_ref,
+            f_delta,
+            w,
+            self.mode,
+            self.phase,
+            self.cycles,
+            event,
+            stop_motion,
+            finished,
+        )
+
+    def _collect_tare(self, r: CellReading) -> None:
+        # Only fresh samples count: a register read twice, or before the first sample, is not data.
+        seqs = (r.handle.seq, r.flange.seq)
+        if seqs == self._tare_last_seq:
+            return
+        self._tare_last_seq = seqs
+        self._tare_acc.append((r.handle.wrench, r.flange.wrench, r.sensor_rot))
+        if len(self._tare_acc) >= self.config.tare_ticks:
+            h = np.mean([a[0] for a in self._tare_acc], axis=0)
+            f = np.mean([a[1] for a in self._tare_acc], axis=0)
+            rot = self._tare_acc[-1][2]
+            self.wrench.tare(h, f, rot)
+            self._tare_acc = []
+            self._tare_pending = False
+
+    def _fault_motion(self, r: CellReading) -> np.ndarray:
+        lim = self.safety.limits
+        if self._backoff_from_z is not None:
+            if float(r.tcp_pos_m[2]) < self._backoff_from_z + lim.backoff_m:
+                return np.array([0.0, 0.0, lim.backoff_speed_m_s])
+            self._backoff_from_z = None
+            self.phase = Phase.NONE
+        return np.zeros(3)
+
+    def _angle(self, pos: np.ndarray) -> float:
+        assert self.plan is not None
+        c = self.plan.circle_center_m
+        return math.atan2(float(pos[1]) - c[1], float(pos[0]) - c[0])
+
+    def _autonomous(self, r: CellReading, w: Wrench) -> tuple[np.ndarray, np.ndarray, bool]:
+        plan = self.plan
+        source = self.source
+        if plan is None or source is None:
+            raise ModeError("autonomous mode without a plan")
+        b_z = self.admittance.params.damping_n_s_per_m[2]
+        t = r.t_s
+        pos = r.tcp_pos_m
+        if self.phase is Phase.APPROACH:
+            if not self._approach_descending:
+                above = np.array(plan.start_point_m) + np.array([0.0, 0.0, plan.approach_height_m])
+                err = above - pos
+                dist = float(np.linalg.norm(err))
+                if dist < 0.001 and float(np.linalg.norm(r.tcp_vel_m_s)) < 0.003:
+                    self._approach_descending = True
+                    self.admittance.reset(r.tcp_vel_m_s * 0.0)
+                else:
+                    v = err * 3.0
+                    n = float(np.linalg.norm(v))
+                    if n > plan.approach_speed_m_s:
+                        v *= plan.approach_speed_m_s / n
+                    return v, np.zeros(3), False
+            f_ref = np.array([0.0, 0.0, -b_z * plan.descent_speed_m_s])
+            if w.in_contact:
+                self.contact_point = pos.copy()
+                self.phase = Phase.TOUCHDOWN
+                self._phase_t0 = t
+                self._theta_prev = self._angle(pos)
+                self._theta_unwrapped = 0.0
+                f_ref = np.array([0.0, 0.0, -min(plan.touch_force_n, b_z * plan.descent_speed_m_s)])
+                self._f_ref = f_ref
+            return self.admittance.update(f_ref + w.f_int), f_ref, False
+
+        # In contact phases: track the angle about the circle's centre for phase and cycles.
+        theta = self._angle(pos)
+        d = theta - self._theta_prev
+        if d > math.pi:
+            d -= 2 * math.pi
+        elif d < -math.pi:
+            d += 2 * math.pi
+        self._theta_prev = theta
+        self._theta_unwrapped += d * plan.direction
+        self.cycles = max(self._theta_unwrapped, 0.0) / (2 * math.pi)
+        finished = False
+        if self.phase is Phase.TOUCHDOWN:
+            f_ref = self._f_ref
+            if t - self._phase_t0 >= plan.touchdown_s:
+                self.phase = Phase.POLISH
+                self._phase_t0 = t
+                self._f_ramp_from = f_ref.copy()
+        if self.phase is Phase.POLISH:
+            assert self.contact_point is not None
+            x = ReferenceInput(
+                t, pos - self.contact_point, r.tcp_vel_m_s, w.f_env, w.mu, self._theta_unwrapped
+            )
+            target = np.asarray(source.reference(x), dtype=float)
+            k = 1.0 if plan.ramp_s <= 0 else min((t - self._phase_t0) / plan.ramp_s, 1.0)
+            f_ref = self._f_ramp_from + k * (target - self._f_ramp_from)
+            self._f_ref = f_ref
+            if self.cycles >= plan.cycles:
+                self.phase = Phase.RETRACT
+                self._phase_t0 = t
+                self._f_ramp_from = f_ref.copy()
+        if self.phase is Phase.RETRACT:
+            assert self.contact_point is not None
+            elapsed = t - self._phase_t0
+            k = 1.0 if plan.ramp_s <= 0 else min(elapsed / plan.ramp_s, 1.0)
+            f_ref = (1 - k) * self._f_ramp_from
+            if k >= 1.0:
+                f_ref = np.array([0.0, 0.0, b_z * plan.retract_speed_m_s])
+            if float(pos[2]) >= float(self.contact_point[2]) + plan.retract_height_m:
+                finished = True
+                self.modes.transition(Mode.IDLE)
+                self._to_idle()
+                return np.zeros(3), np.zeros(3), True
+        return self.admittance.update(f_ref + w.f_int), f_ref, finished

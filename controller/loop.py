@@ -1,0 +1,586 @@
+"""`ControlLoop`: the only code that touches the cell.
+
+Each tick: take queued commands (never blocking), read the cell, run the controller, send the
+velocity, let the period pass, record the tick, publish an immutable snapshot. Pacing is `live`
+(simulated time tracks the wall clock; a simulated plant may catch up in small batches) or
+`headless` (as fast as the CPU allows, driven from the caller's thread).
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import queue
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, NamedTuple, Protocol, runtime_checkable
+
+import numpy as np
+
+from controller.admittance import AdmittanceParams
+from controller.cell import Cell, CellCommand
+from controller.core import AutonomousPlan, Controller, ControllerConfig, TickOutput
+from controller.errors import CellError, ControllerError, ModeError
+from controller.modes import Mode, Phase
+from controller.record import N_COLUMNS, TickBuffer
+from controller.reference import ForceReferenceSource
+from controller.safety import SafetyEvent, SafetyLimits
+
+
+# --- commands: plain data ---
+@dataclass(frozen=True)
+class StartDemonstration:
+    pass
+
+
+@dataclass(frozen=True)
+class StartAutonomous:
+    plan: AutonomousPlan
+    source: ForceReferenceSource
+
+
+@dataclass(frozen=True)
+class Stop:
+    pass
+
+
+@dataclass(frozen=True)
+class EStop:
+    pass
+
+
+@dataclass(frozen=True)
+class Reset:
+    pass
+
+
+@dataclass(frozen=True)
+class Tare:
+    pass
+
+
+@dataclass(frozen=True)
+class SetAdmittance:
+    params: AdmittanceParams
+
+
+@dataclass(frozen=True)
+class SetSafetyLimits:
+    limits: SafetyLimits
+
+
+@dataclass(frozen=True)
+class SetSpindle:
+    on: bool
+
+
+@dataclass(frozen=True)
+class SimAttachOperator:
+    kind: str
+    cycles: int
+    seed: int
+
+
+@dataclass(frozen=True)
+class SimPush:
+    force_n: tuple[float, float, float]
+    duration_s: float
+    sector_deg: tuple[float, float] | None = None
+
+
+@dataclass(frozen=True)
+class SimSetWorkpiece:
+    surface: Any  # sim.surfaces.SurfaceSpec (the loop does not import sim)
+    ink: Any = None  # sim.ink.InkSpec | None
+
+
+@dataclass(frozen=True)
+class SimSensorFault:
+    which: str  # "handle" | "flange"
+    fault: str  # "none" | "freeze" | "nan"
+
+
+Command = (
+    StartDemonstration
+    | StartAutonomous
+    | Stop
+    | EStop
+    | Reset
+    | Tare
+    | SetAdmittance
+    | SetSafetyLimits
+    | SetSpindle
+    | SimAttachOperator
+    | SimPush
+    | SimSetWorkpiece
+    | SimSensorFault
+)
+
+
+@runtime_checkable
+class SimControls(Protocol):
+    """What a simulated cell offers beyond `Cell`."""
+
+    def attach_operator(self, kind: str, cycles: int, seed: int) -> Any: ...
+
+    def push(
+        self, force_n: np.ndarray, duration_s: float, sector_deg: tuple[float, float] | None = None
+    ) -> Any: ...
+
+    def set_workpiece(self, surface: Any, ink: Any = None) -> None: ...
+
+    def sensor_fault(self, which: str, fault: str) -> None: ...
+
+
+class Ticket:
+    """The result of a queued command, available once the loop has taken it."""
+
+    def __init__(self, command: Command) -> None:
+        self.command = command
+        self._done = threading.Event()
+        self._result: Any = None
+        self._error: BaseException | None = None
+
+    def _finish(self, result: Any = None, error: BaseException | None = None) -> None:
+        self._result, self._error = result, error
+        self._done.set()
+
+    @property
+    def done(self) -> bool:
+        return self._done.is_set()
+
+    def wait(self, timeout_s: float | None = 5.0) -> Any:
+        if not self._done.wait(timeout_s):
+            raise TimeoutError(
+                f"the control loop did not take {type(self.command).__name__} in time"
+            )
+        if self._error is not None:
+            raise self._error
+        return self._result
+
+
+# --- snapshot ---
+class LoopTiming(NamedTuple):
+    ticks: int
+    tick_compute_us_last: float
+    tick_compute_us_mean: float
+    achieved_hz: float
+    lag_ms: float  # wall time ahead of cell time (live), 0 headless
+    late_ticks: int
+    rtf: float  # cell time / wall time since start
+
+
+class Snapshot(NamedTuple):
+    """The loop's state after one tick. Arrays are read-only views of a private copy of the tick's
+    record row (see `controller.record.COLUMNS`), so holding a snapshot never races the loop."""
+
+    seq: int
+    t_s: float
+    mode: Mode
+    phase: Phase
+    row: np.ndarray  # (N_COLUMNS,) read-only
+    origin_m: np.ndarray  # (3,) workpiece frame origin in the world
+    in_contact: bool
+    contact_point_m: np.ndarray | None
+    spindle_on: bool
+    tripped: SafetyEvent | None
+    timing: LoopTiming
+    extras: dict[str, Any]
+
+    @property
+    def pos_wp_m(self) -> np.ndarray:
+        return self.row[1:4]
+
+    @property
+    def pos_m(self) -> np.ndarray:
+        return self.row[1:4] + self.origin_m
+
+    @property
+    def vel_m_s(self) -> np.ndarray:
+        return self.row[7:10]
+
+    @property
+    def f_h(self) -> np.ndarray:
+        return self.row[10:13]
+
+    @property
+    def f_int(self) -> np.ndarray:
+        return self.row[13:16]
+
+    @property
+    def f_env(self) -> np.ndarray:
+        return self.row[16:19]
+
+    @property
+    def f_env_n(self) -> float:
+        return -float(self.row[18])
+
+    @property
+    def mu(self) -> float:
+        return float(self.row[19])
+
+    @property
+    def ink_removed(self) -> float:
+        return float(self.row[23])
+
+    @property
+    def f_ref(self) -> np.ndarray:
+        return self.row[24:27]
+
+    @property
+    def f_delta(self) -> np.ndarray:
+        return self.row[27:30]
+
+    @property
+    def v_cmd(self) -> np.ndarray:
+        return self.row[30:33]
+
+    @property
+    def cycles(self) -> float:
+        return float(self.row[33])
+
+
+class Pacing(enum.Enum):
+    LIVE = "live"
+    HEADLESS = "headless"
+
+
+class ControlLoop:
+    def __init__(
+        self,
+        cell: Cell,
+        config: ControllerConfig | None = None,
+        buffer_capacity: int = 1 << 17,
+        auto_tare: bool = True,
+    ) -> None:
+        self.config = config or ControllerConfig()
+        self.cell = cell
+        self.period_s = self.config.period_s
+        cell.connect(self.period_s)
+        self.controller = Controller(self.config, cell.info)
+        self.buffer = TickBuffer(buffer_capacity)
+        self._queue: queue.SimpleQueue[Ticket] = queue.SimpleQueue()
+        self._seq = 0
+        self._snapshot: Snapshot | None = None
+        self._origin = np.array(cell.info.workpiece_origin_m, dtype=float)
+        self._origin.flags.writeable = False
+        self._origin_list = self._origin.tolist()
+        self._row = np.zeros(N_COLUMNS)
+        self._thread: threading.Thread | None = None
+        self._running = threading.Event()
+        self._compute_sum_s = 0.0
+        self._timing: LoopTiming | None = None
+        self.section_s = np.zeros(len(self.SECTIONS))
+        self._compute_last_s = 0.0
+        self._late = 0
+        self._wall0: float | None = None
+        self._cell_t0 = 0.0
+        self._lag_s = 0.0
+        self._listeners: list[Callable[[SafetyEvent], None]] = []
+        self._spindle_wanted = False
+        self.events: list[SafetyEvent] = []
+        if auto_tare:
+            self.controller.request_tare()
+
+    # --- commands ---
+    def submit(self, command: Command) -> Ticket:
+        """Queue a command for the next tick; never blocks."""
+        ticket = Ticket(command)
+        self._queue.put(ticket)
+        return ticket
+
+    def on_safety_event(self, fn: Callable[[SafetyEvent], None]) -> None:
+        self._listeners.append(fn)
+
+    def _apply(self, cmd: Command) -> Any:
+        c = self.controller
+        match cmd:
+            case StartDemonstration():
+                c.start_demonstration()
+                return c.mode
+            case StartAutonomous(plan=plan, source=source):
+                c.start_autonomous(plan, source)
+                return c.mode
+            case Stop():
+                c.stop()
+                return c.mode
+            case EStop():
+                event = c.estop()
+                self._on_event(event)
+                return event
+            case Reset():
+                c.reset()
+                return c.mode
+            case Tare():
+                c.request_tare()
+                return None
+            case SetAdmittance(params=params):
+                c.set_admittance(params)
+                return params
+            case SetSafetyLimits(limits=limits):
+                c.set_safety_limits(limits)
+                return limits
+            case SetSpindle(on=on):
+                if on and c.mode is Mode.FAULT:
+                    raise ModeError("cannot start the spindle in fault")
+                self._spindle_wanted = bool(on)
+                return self.cell.set_spindle(on)
+            case SimAttachOperator() | SimPush() | SimSetWorkpiece() | SimSensorFault():
+                return self._apply_sim(cmd)
+        raise ControllerError(f"unknown command {cmd!r}")
+
+    def _apply_sim(self, cmd: Command) -> Any:
+        cell = self.cell
+        if not (cell.info.simulated and isinstance(cell, SimControls)):
+            raise CellError(
+                f"{type(cmd).__name__} needs a simulated cell; this is {cell.info.backend}"
+            )
+        match cmd:
+            case SimAttachOperator(kind=kind, cycles=cycles, seed=seed):
+                return cell.attach_operator(kind, cycles, seed)
+            case SimPush(force_n=f, duration_s=dur, sector_deg=sector):
+                return cell.push(np.asarray(f, dtype=float), dur, sector)
+            case SimSetWorkpiece(surface=surface, ink=ink):
+                if self.controller.mode in (Mode.DEMONSTRATION, Mode.AUTONOMOUS):
+                    raise ModeError("cannot change the workpiece during a run")
+                cell.set_workpiece(surface, ink)
+                return None
+            case SimSensorFault(which=which, fault=fault):
+                cell.sensor_fault(which, fault)
+                return None
+        raise ControllerError(f"unknown simulation command {cmd!r}")
+
+    def _drain_commands(self) -> None:
+        while True:
+            try:
+                ticket = self._queue.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                ticket._finish(self._apply(ticket.command))
+            except (ControllerError, ValueError, KeyError) as exc:
+                ticket._finish(error=exc)
+
+    # --- the tick ---
+    SECTIONS = ("commands", "read", "control", "send", "step", "publish")
+
+    def tick(self) -> Snapshot:
+        pc = time.perf_counter
+        t0 = pc()
+        if not self._queue.empty():
+            self._drain_commands()
+        cell = self.cell
+        t1 = pc()
+        reading = cell.read()
+        t2 = pc()
+        out = self.controller.update(reading)
+        if out.event is not None:
+            self._on_event(out.event)
+        if out.mode is Mode.FAULT and reading.spindle_on:
+            cell.set_spindle(False)
+            self._spindle_wanted = False
+        t3 = pc()
+        try:
+            v_applied = cell.send(CellCommand(out.v_cmd)).vel_m_s
+        except CellError as exc:
+            self._on_event(self.controller.cell_fault(str(exc)))
+            v_applied = np.zeros(3)
+        if out.stop_motion:
+            cell.stop_motion()
+        t4 = pc()
+        cell.step()
+        t5 = pc()
+        snap = self._publish(reading, out, v_applied)
+        t6 = pc()
+        sec = self.section_s
+        sec[0] += t1 - t0
+        sec[1] += t2 - t1
+        sec[2] += t3 - t2
+        sec[3] += t4 - t3
+        sec[4] += t5 - t4
+        sec[5] += t6 - t5
+        self._compute_last_s = t6 - t0
+        self._compute_sum_s += t6 - t0
+        return snap
+
+    @property
+    def timing_ticks(self) -> int:
+        """Ticks run since the loop was built."""
+        return self._seq
+
+    def section_breakdown_us(self) -> dict[str, float]:
+        """Mean time per tick of each section since the loop was built (µs)."""
+        n = max(self._seq, 1)
+        return {
+            name: float(v) / n * 1e6 for name, v in zip(self.SECTIONS, self.section_s, strict=True)
+        }
+
+    def _on_event(self, event: SafetyEvent) -> None:
+        self.events.append(event)
+        for fn in self._listeners:
+            fn(event)
+
+    def _publish(self, reading: Any, out: TickOutput, v_applied: np.ndarray) -> Snapshot:
+        w = out.wrench
+        c = self.controller
+        pos = reading.tcp_pos_m
+        px, py, pz = pos.tolist()
+        ox, oy, oz = self._origin_list
+        cp = c.contact_point
+        if cp is not None:
+            cx, cy, cz = cp.tolist()
+            rel = [px - cx, py - cy, pz - cz]
+        else:
+            rel = [math.nan, math.nan, math.nan]
+        ex = reading.extras
+        hand = ex.get("hand_force")
+        contact = ex.get("contact")
+        values = [reading.t_s, px - ox, py - oy, pz - oz, *rel]
+        values += reading.tcp_vel_m_s.tolist()
+        values += w.f_h.tolist()
+        values += w.f_int.tolist()
+        values += w.f_env.tolist()
+        values += [
+            w.mu,
+            1.0 if w.in_contact else 0.0,
+            float(out.mode),
+            float(out.phase),
+            ex.get("ink_removed", math.nan),
+        ]
+        values += out.f_ref.tolist()
+        values += out.f_delta.tolist()
+        values += v_applied.tolist()
+        values += [out.cycles, 1.0 if reading.spindle_on else 0.0]
+        values += hand.tolist() if hand is not None else [math.nan] * 3
+        if contact is not None:
+            values += contact.force_n.tolist()
+            values.append(contact.mu)
+        else:
+            values += [math.nan] * 4
+        row = np.array(values)
+        self.buffer.append(row)
+        self._seq += 1
+        ticks = self._seq
+        wall = time.perf_counter()
+        if self._wall0 is None:
+            self._wall0 = wall
+            self._cell_t0 = reading.t_s
+        if ticks % 16 == 1 or self._timing is None:
+            self._timing = self._make_timing(ticks, reading.t_s, wall)
+        timing = self._timing
+        frozen_row = row
+        frozen_row.flags.writeable = False
+        snap = Snapshot(
+            seq=ticks,
+            t_s=reading.t_s,
+            mode=out.mode,
+            phase=out.phase,
+            row=frozen_row,
+            origin_m=self._origin,
+            in_contact=w.in_contact,
+            contact_point_m=None if cp is None else cp.copy(),
+            spindle_on=reading.spindle_on,
+            tripped=c.safety.tripped,
+            timing=timing,
+            extras=ex,
+        )
+        self._snapshot = snap
+        return snap
+
+    def _make_timing(self, ticks: int, t_s: float, wall: float) -> LoopTiming:
+        elapsed = wall - (self._wall0 or wall)
+        cell_elapsed = t_s - self._cell_t0
+        return LoopTiming(
+            ticks=ticks,
+            tick_compute_us_last=self._compute_last_s * 1e6,
+            tick_compute_us_mean=self._compute_sum_s / ticks * 1e6,
+            achieved_hz=ticks / elapsed if elapsed > 0 else 0.0,
+            lag_ms=self._lag_s * 1e3,
+            late_ticks=self._late,
+            rtf=cell_elapsed / elapsed if elapsed > 0 else 0.0,
+        )
+
+    # --- pacing ---
+    @property
+    def snapshot(self) -> Snapshot | None:
+        return self._snapshot
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def run_for(self, duration_s: float) -> Snapshot:
+        """Headless: run ticks for duration_s of cell time as fast as possible."""
+        self._require_not_live()
+        n = max(1, int(round(duration_s / self.period_s)))
+        snap = self.tick()
+        for _ in range(n - 1):
+            snap = self.tick()
+        return snap
+
+    def run_until(
+        self,
+        predicate: Callable[[Snapshot], bool],
+        timeout_s: float,
+        progress: Callable[[Snapshot], None] | None = None,
+    ) -> Snapshot:
+        """Headless: tick until predicate(snapshot) holds or timeout_s of cell time has passed."""
+        self._require_not_live()
+        n = max(1, int(round(timeout_s / self.period_s)))
+        snap = self.tick()
+        for i in range(n):
+            if predicate(snap):
+                return snap
+            snap = self.tick()
+            if progress is not None and i % 250 == 0:
+                progress(snap)
+        raise TimeoutError(f"condition not reached within {timeout_s:g} s of cell time")
+
+    def _require_not_live(self) -> None:
+        if self.running:
+            raise ModeError("the loop is running live; headless runs need it stopped")
+
+    def start_live(self, wake_s: float = 0.005) -> None:
+        """Run in a thread paced to the wall clock."""
+        if self.running:
+            return
+        self._running.set()
+        self._thread = threading.Thread(
+            target=self._live, args=(wake_s,), name="control-loop", daemon=True
+        )
+        self._thread.start()
+
+    def stop_live(self, timeout_s: float = 2.0) -> None:
+        self._running.clear()
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+            self._thread = None
+
+    def _live(self, wake_s: float) -> None:
+        wall0 = time.perf_counter()
+        sim_start = self._snapshot.t_s if self._snapshot is not None else 0.0
+        ticks = 0
+        simulated = self.cell.info.simulated
+        max_batch = max(1, int(0.05 / self.period_s))  # never try to catch up more than 50 ms
+        while self._running.is_set():
+            now = time.perf_counter() - wall0
+            due = int(now / self.period_s) - ticks
+            if due > max_batch:
+                self._late += due - max_batch
+                ticks += due - max_batch
+                due = max_batch
+            for _ in range(due):
+                self.tick()
+                ticks += 1
+            snap = self._snapshot
+            if snap is not None:
+                self._lag_s = (time.perf_counter() - wall0) - (snap.t_s - sim_start)
+            if simulated:
+                time.sleep(wake_s)
+            else:
+                next_deadline = wall0 + (ticks + 1) * self.period_s
+                delay = next_deadline - time.perf_counter()
+                if delay > 0:
+                    time.sleep(delay)

@@ -1,0 +1,461 @@
+"""`MujocoCell`: the simulated polishing cell behind the `Cell` protocol.
+
+The only module that steps MuJoCo. Each control period it applies the hand's force to the handle,
+sets the local friction of the pad's pair, runs the physics steps, feeds both F/T sensors every step
+and removes ink under the pad. Readouts are copies.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import mujoco
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from controller.cell import CellCommand, CellInfo, CellReading, SensorSample
+from controller.errors import CellError
+from sim import scene
+from sim.ink import InkMap, InkSpec
+from sim.operators import OPERATORS, Circle, HumanPush, OperatorPhase, ToolState, VirtualOperator
+from sim.sensors import FTSensor, FTSensorSpec
+from sim.surfaces import WHITEBOARD, FrictionField, SurfaceSpec
+
+_HOME_SEED_Q = np.array([3.1, -1.4, 2.1, -2.25, -1.5708, -1.6])
+
+
+class SimConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    surface: SurfaceSpec = WHITEBOARD
+    ink: InkSpec = InkSpec()
+    handle_sensor: FTSensorSpec = FTSensorSpec()
+    flange_sensor: FTSensorSpec = FTSensorSpec()
+    seed: int = 0
+    orbit_speed_m_s: float = Field(default=2.0, ge=0.0, le=10.0, description="pad's own motion")
+    home_height_m: float = Field(default=0.04, gt=0.005, le=0.3)
+    max_tcp_speed_m_s: float = Field(default=0.25, gt=0.0, le=1.0)
+    servo_bandwidth_rad_s: float = Field(default=200.0, ge=20.0, le=1000.0)
+    servo_damping_ratio: float = Field(default=1.0, ge=0.3, le=10.0)
+    servo_feedforward: bool = Field(default=True, description="velocity feed-forward in the servo")
+    sensor_tick_average: bool = Field(
+        default=True, description="a sample averages the whole control period, not only its own"
+    )
+    interpolate_from_steps: int = Field(
+        default=1000,
+        ge=2,
+        le=1000,
+        description="interpolate commands over periods of this many steps (measured: worse)",
+    )
+    ink_update_period_s: float = Field(default=0.02, gt=0.0, le=0.05)
+
+
+class ContactTruth(NamedTuple):
+    """MuJoCo's own contact force on the workpiece (world frame) and the pair's μ."""
+
+    force_n: np.ndarray  # (3,) force the pad applies to the workpiece
+    mu: float
+    n_contacts: int
+
+
+class MujocoCell:
+    """A UR5 polishing cell simulated in MuJoCo."""
+
+    def __init__(self, config: SimConfig | None = None) -> None:
+        self.config = config or SimConfig()
+        self.model = scene.build_model()
+        self.data = mujoco.MjData(self.model)
+        m = self.model
+        self._tcp = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "tcp")
+        self._ft_site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "ft_flange")
+        self._handle_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "handle")
+        self._polisher_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "polisher")
+        self._pair = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_PAIR, "pad_workpiece")
+        self._pad_geom = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "pad")
+        self.workpiece_origin = np.array(scene.WORKPIECE_CENTER_M, dtype=float)
+        self.circle_center_world = self.workpiece_origin + np.array(
+            [self.config.ink.center_m[0], self.config.ink.center_m[1], 0.0]
+        )
+        start = self.circle_center_world + np.array([self.config.ink.radius_m, 0.0, 0.0])
+        self.home_tcp = start + np.array([0.0, 0.0, self.config.home_height_m])
+        self.home_q = _wrap(scene.solve_home_pose_seeded(m, self.home_tcp, _HOME_SEED_Q))
+        self.effective_mass_kg = _effective_mass(m, self.home_q, self._polisher_body)
+        _tune_servo(
+            m,
+            self.home_q,
+            self.config.servo_bandwidth_rad_s,
+            self.config.servo_damping_ratio,
+            self.config.servo_feedforward,
+        )
+        self._jac = np.zeros((6, m.nv))
+        self._jinv: np.ndarray = np.eye(6)
+        self._jinv_age = 0
+        self._qdot_cmd = np.zeros(6)
+        self._qdot_prev = np.zeros(6)
+        self._steps_per_sample = (1, 1)
+        self._jinv_refresh = 4
+        self._orient_gain = 5.0
+        self._sensor_sum = np.zeros(12)
+        self._vel6 = np.zeros(6)
+        self._zero3 = np.zeros(3)
+        self._vel_read = np.zeros(6)
+        self._hand_age = 0
+        self._mu = 1.0
+        self._hand_every = 1
+        self._period = 0.002
+        self._nsub = 2
+        self._spindle = False
+        self._pushes: list[HumanPush] = []
+        self.operator: VirtualOperator | None = None
+        self._hand_force = np.zeros(3)
+        self._ink_dt = 0.0
+        self._truth = ContactTruth(np.zeros(3), 0.0, 0)
+        self._rng = np.random.default_rng(self.config.seed)
+        self._info = CellInfo(
+            backend="mujoco",
+            simulated=True,
+            workpiece_origin_m=self.workpiece_origin.copy(),
+            payload_flange_kg=scene.HOUSING_MASS_KG + scene.PAD_MASS_KG + scene.HANDLE_MASS_KG,
+            payload_handle_kg=scene.HANDLE_MASS_KG,
+            max_tcp_speed_m_s=self.config.max_tcp_speed_m_s,
+            handle_rate_hz=self.config.handle_sensor.rate_hz,
+            flange_rate_hz=self.config.flange_sensor.rate_hz,
+        )
+        self.handle_sensor = FTSensor(self.config.handle_sensor, self._rng)
+        self.flange_sensor = FTSensor(self.config.flange_sensor, self._rng)
+        self.set_workpiece(self.config.surface, self.config.ink)
+        self._reset_state()
+
+    # --- Cell protocol ---------------------------------------------------------------------------
+    @property
+    def info(self) -> CellInfo:
+        return self._info
+
+    def connect(self, control_period_s: float) -> None:
+        nsub = control_period_s / self.model.opt.timestep
+        if nsub < 1 - 1e-9 or abs(nsub - round(nsub)) > 1e-6:
+            raise CellError(
+                f"control period must be a whole number of {self.model.opt.timestep * 1e3:g} ms "
+                f"physics steps, got {control_period_s * 1e3:g} ms"
+            )
+        self._period = control_period_s
+        self._nsub = int(round(nsub))
+        dt = self.model.opt.timestep
+        self._steps_per_sample = (
+            max(1, int(round(1.0 / (self.config.handle_sensor.rate_hz * dt)))),
+            max(1, int(round(1.0 / (self.config.flange_sensor.rate_hz * dt)))),
+        )
+        # The hand is updated at about 125 Hz whatever the control rate (a hand is far slower).
+        self._hand_every = max(1, int(round(0.008 / control_period_s)))
+
+    def read(self) -> CellReading:
+        d = self.data
+        vel = self._vel_read
+        mujoco.mj_objectVelocity(self.model, d, mujoco.mjtObj.mjOBJ_SITE, self._tcp, vel, 0)
+        hs, fs = self.handle_sensor, self.flange_sensor
+        # Sensor values and the hand force are replaced by new arrays, never written in place,
+        # so handing them out without a copy is safe.
+        return CellReading(
+            t_s=float(d.time),
+            tcp_pos_m=d.site_xpos[self._tcp].copy(),
+            tcp_vel_m_s=vel[3:].copy(),
+            sensor_rot=d.site_xmat[self._ft_site].reshape(3, 3).copy(),
+            handle=SensorSample(hs.value, hs.seq, hs.t_sample_s),
+            flange=SensorSample(fs.value, fs.seq, fs.t_sample_s),
+            spindle_on=self._spindle,
+            extras={
+                "ink_removed": self.ink.removed_fraction,
+                "operator_phase": (int(self.operator.phase) if self.operator is not None else -1),
+                "operator_cycles": (
+                    self.operator.cycles_done if self.operator is not None else 0.0
+                ),
+                "hand_force": self._hand_force,
+                "contact": self._truth,
+            },
+        )
+
+    def send(self, command: CellCommand) -> CellCommand:
+        """Resolve a TCP velocity into joint velocities for the arm's servo (tool kept down).
+
+        The Jacobian's inverse is refreshed every few ticks: over 8 ms the arm's configuration
+        changes by well under 0.1 %, and a 6×6 solve costs more than the rest of the command.
+        """
+        v = command.vel_m_s
+        vx, vy, vz = v.tolist()
+        if not (math.isfinite(vx) and math.isfinite(vy) and math.isfinite(vz)) or v.shape != (3,):
+            self.stop_motion()
+            raise CellError(f"velocity command must be 3 finite numbers, got {v!r}")
+        speed = math.sqrt(vx * vx + vy * vy + vz * vz)
+        vmax = self._info.max_tcp_speed_m_s
+        k = vmax / speed if speed > vmax else 1.0
+        d = self.data
+        if self._jinv_age <= 0:
+            jac = self._jac
+            mujoco.mj_jacSite(self.model, d, jac[:3], jac[3:], self._tcp)
+            try:
+                self._jinv = np.linalg.inv(jac[:, :6])
+            except np.linalg.LinAlgError:
+                j = jac[:, :6]
+                self._jinv = np.linalg.solve(j.T @ j + 1e-4 * np.eye(6), j.T)
+            self._jinv_age = self._jinv_refresh
+        self._jinv_age -= 1
+        ex, ey, ez = scene.tool_down_error(d.site_xmat[self._tcp])
+        g = self._orient_gain
+        qdot = self._jinv @ np.array((vx * k, vy * k, vz * k, g * ex, g * ey, g * ez))
+        limit = float(np.abs(qdot).max()) * (1.0 / math.pi)
+        if limit > 1.0:
+            qdot *= 1.0 / limit
+            k /= limit
+        self._qdot_prev = self._qdot_cmd
+        self._qdot_cmd = qdot
+        return CellCommand(vel_m_s=v * k if k != 1.0 else v)
+
+    def step(self) -> None:
+        m, d = self.model, self.data
+        hand = self._hand_force
+        self._hand_age -= 1
+        if self._hand_age <= 0 or self._pushes:
+            # A hand's force changes slowly: it is recomputed at the hand rate, not every tick.
+            self._hand_age = self._hand_every
+            tool = self._tool_state()
+            hand = self.operator.force(tool) if self.operator is not None else self._zero3
+            hand = self._add_pushes(hand, tool)
+            self._hand_force = hand
+            d.xfrc_applied[self._handle_body, :3] = hand
+            # Local friction under the pad: it varies over centimetres, the pad moves < 1 mm here.
+            rel = tool.pos_m - self.workpiece_origin
+            self._mu = self.friction.at(float(rel[0]), float(rel[1]))
+            m.pair_friction[self._pair, :2] = self._mu
+        mu = self._mu
+        acc = self._sensor_sum
+        acc[:] = 0.0
+        sd = d.sensordata
+        # Each sensor's sample averages the physics steps of its own sample period (a DAQ's
+        # anti-alias average), so a fast sensor read by a slower loop gives its latest sample.
+        if self.config.sensor_tick_average:
+            k_h = k_f = self._nsub
+        else:
+            k_h = min(self._steps_per_sample[0], self._nsub)
+            k_f = min(self._steps_per_sample[1], self._nsub)
+        first = self._nsub - max(k_h, k_f)
+        same = k_h == k_f
+        # The robot's controller interpolates the velocity command over the period (as a UR's
+        # does between speedL set-points), so a slow control rate does not jerk the joints.
+        q0, q1 = self._qdot_prev, self._qdot_cmd
+        nsub = self._nsub
+        ctrl = d.ctrl
+        interpolate = nsub >= self.config.interpolate_from_steps
+        for j in range(1, nsub + 1):
+            q = q0 + (q1 - q0) * (j / nsub) if interpolate and j < nsub else q1
+            ctrl[:6] = q
+            ctrl[6:12] = q
+            mujoco.mj_step(m, d)
+            if j > first:
+                if same:
+                    acc += sd
+                else:
+                    if j > nsub - k_h:
+                        acc[0:6] += sd[0:6]
+                    if j > nsub - k_f:
+                        acc[6:12] += sd[6:12]
+        self._qdot_prev = q1
+        t = float(d.time)
+        self.handle_sensor.accumulate(acc[0:6], k_h, t)
+        self.flange_sensor.accumulate(acc[6:12], k_f, t)
+        # The pad's external force is its contact force (the hand pushes on the handle body).
+        self._truth = ContactTruth(-d.cfrc_ext[self._polisher_body, 3:6], mu, int(d.ncon))
+        self._ink_dt += self._period
+        if self._ink_dt >= self.config.ink_update_period_s:
+            self._remove_ink(self._ink_dt)
+            self._ink_dt = 0.0
+
+    def _add_pushes(self, hand: np.ndarray, tool: ToolState) -> np.ndarray:
+        if not self._pushes:
+            return hand
+        angle = self.pad_angle_deg(tool.pos_m)
+        for push in self._pushes:
+            f = push.force_at(tool.t_s, angle)
+            if f is not None:
+                hand = hand + f
+        self._pushes = [p for p in self._pushes if not p.expired(tool.t_s)]
+        return hand
+
+    def set_spindle(self, on: bool) -> bool:
+        self._spindle = bool(on)
+        return self._spindle
+
+    def stop_motion(self) -> None:
+        self._qdot_cmd = np.zeros(6)
+        self._qdot_prev = np.zeros(6)
+        self.data.ctrl[:12] = 0.0
+        self.data.act[:6] = self.data.qpos[:6]
+
+    def close(self) -> None:
+        self.operator = None
+        self._pushes.clear()
+
+    # --- simulation controls (only a simulated cell has these) -----------------------------------
+    def attach_operator(self, kind: str, cycles: int, seed: int) -> VirtualOperator:
+        try:
+            profile = OPERATORS[kind]
+        except KeyError:
+            raise CellError(
+                f"unknown virtual operator {kind!r}; expected one of {sorted(OPERATORS)}"
+            ) from None
+        scale = WHITEBOARD.ink_removal_per_pa / self.surface.ink_removal_per_pa
+        circle = Circle(center_m=self.circle_center_world.copy(), radius_m=self.config.ink.radius_m)
+        self.operator = VirtualOperator(
+            profile,
+            circle,
+            cycles=cycles,
+            seed=seed,
+            surface_scale=scale,
+            friction_hint=self.surface.friction_mean,
+        )
+        return self.operator
+
+    def detach_operator(self) -> None:
+        self.operator = None
+
+    def push(
+        self, force_n: np.ndarray, duration_s: float, sector_deg: tuple[float, float] | None = None
+    ) -> HumanPush:
+        f = np.asarray(force_n, dtype=float)
+        if f.shape != (3,) or not np.all(np.isfinite(f)):
+            raise CellError(f"push force must be 3 finite numbers, got {force_n!r}")
+        if not (0.0 < duration_s <= 3600.0):
+            raise CellError(f"push duration must be in (0, 3600] s, got {duration_s}")
+        p = HumanPush(f.copy(), float(self.data.time), float(duration_s), sector_deg)
+        self._pushes.append(p)
+        return p
+
+    def set_workpiece(self, surface: SurfaceSpec, ink: InkSpec | None = None) -> None:
+        self.surface = surface
+        placement = tuple(np.random.default_rng(self.config.seed).uniform(-0.1, 0.1, 2).tolist())
+        self.friction = FrictionField(
+            surface, scene.WORKPIECE_HALF_M, placement_m=(placement[0], placement[1])
+        )
+        self.ink = InkMap(ink or self.config.ink, scene.WORKPIECE_HALF_M)
+        self.recipe = scene.contact_recipe(
+            surface.contact_stiffness_n_per_m, self.effective_mass_kg, n_contacts=4
+        )
+        self.model.pair_solref[self._pair] = self.recipe.solref
+
+    def sensor_fault(self, which: str, fault: str) -> None:
+        """Fault injection: "freeze" (a sensor stops sending), "nan" (it sends garbage), "none"."""
+        sensors = {"handle": self.handle_sensor, "flange": self.flange_sensor}
+        if which not in sensors or fault not in ("none", "freeze", "nan"):
+            raise CellError(
+                f"sensor fault must name handle|flange and none|freeze|nan, "
+                f"got {which!r}, {fault!r}"
+            )
+        sensors[which].fault = fault
+
+    @property
+    def contact(self) -> ContactTruth:
+        return self._truth
+
+    def pad_angle_deg(self, tcp_pos_m: np.ndarray) -> float:
+        rel = tcp_pos_m - self.circle_center_world
+        return math.degrees(math.atan2(float(rel[1]), float(rel[0]))) % 360.0
+
+    @property
+    def operator_finished(self) -> bool:
+        return self.operator is not None and self.operator.phase is OperatorPhase.DONE
+
+    # --- internals ---
+    def _reset_state(self) -> None:
+        d = self.data
+        mujoco.mj_resetData(self.model, d)
+        d.qpos[:6] = self.home_q
+        d.act[:6] = self.home_q
+        mujoco.mj_forward(self.model, d)
+        # Let the servo settle the tool's weight so sensors start at rest.
+        for _ in range(300):
+            mujoco.mj_step(self.model, d)
+        d.time = 0.0
+        self.handle_sensor.restart(0.0)
+        self.flange_sensor.restart(0.0)
+        # A first sample, so the very first read is a measurement rather than an empty register.
+        self.handle_sensor.accumulate(d.sensordata[0:6].copy(), 1, 0.0)
+        self.flange_sensor.accumulate(d.sensordata[6:12].copy(), 1, 0.0)
+
+    def _tool_state(self) -> ToolState:
+        d = self.data
+        vel = np.zeros(6)
+        mujoco.mj_objectVelocity(self.model, d, mujoco.mjtObj.mjOBJ_SITE, self._tcp, vel, 0)
+        pos = d.site_xpos[self._tcp].copy()
+        return ToolState(
+            t_s=float(d.time),
+            pos_m=pos,
+            vel_m_s=vel[3:].copy(),
+            pad_height_m=float(pos[2] - self.workpiece_origin[2]),
+            contact_normal_n=-float(self._truth.force_n[2]),
+        )
+
+    def _remove_ink(self, dt_s: float) -> None:
+        fn = -float(self._truth.force_n[2])
+        if fn <= 0.0:
+            return
+        d = self.data
+        pos = d.site_xpos[self._tcp]
+        vel = self._vel6
+        mujoco.mj_objectVelocity(self.model, d, mujoco.mjtObj.mjOBJ_SITE, self._tcp, vel, 0)
+        v_t = math.hypot(vel[3], vel[4])
+        orbit = self.config.orbit_speed_m_s if self._spindle else 0.0
+        slide = math.sqrt(orbit * orbit + v_t * v_t)
+        area = math.pi * scene.PAD_RADIUS_M**2
+        rel_x = float(pos[0] - self.workpiece_origin[0])
+        rel_y = float(pos[1] - self.workpiece_origin[1])
+        self.ink.apply(
+            rel_x,
+            rel_y,
+            scene.PAD_RADIUS_M,
+            fn / area,
+            slide,
+            dt_s,
+            self.surface.ink_removal_per_pa,
+        )
+
+
+def _effective_mass(model: mujoco.MjModel, q: np.ndarray, body: int) -> float:
+    """1 / MuJoCo's translational inverse weight of a body, evaluated at pose q (not qpos0)."""
+    d = mujoco.MjData(model)
+    d.qpos[:6] = q
+    mujoco.mj_forward(model, d)
+    jp = np.zeros((3, model.nv))
+    mujoco.mj_jacBodyCom(model, d, jp, None, body)
+    x = np.zeros((3, model.nv))
+    mujoco.mj_solveM(model, d, x, jp)
+    a = jp @ x.T
+    return 1.0 / (float(np.trace(a)) / 3.0)
+
+
+def _tune_servo(
+    model: mujoco.MjModel,
+    q: np.ndarray,
+    bandwidth_rad_s: float,
+    damping_ratio: float,
+    feedforward: bool,
+) -> None:
+    """Set each joint servo's stiffness and damping from the joint's inertia at pose q."""
+    d = mujoco.MjData(model)
+    d.qpos[:6] = q
+    mujoco.mj_forward(model, d)
+    full = np.zeros((model.nv, model.nv))
+    mujoco.mj_fullM(model, d, full)
+    for i in range(6):
+        inertia = float(full[i, i])
+        kp = bandwidth_rad_s**2 * inertia
+        kv = 2.0 * damping_ratio * bandwidth_rad_s * inertia
+        model.actuator_gainprm[i, 0] = kp
+        model.actuator_biasprm[i, 1] = -kp
+        # With feed-forward the damping acts on the velocity error, else on the velocity itself.
+        model.actuator_biasprm[i, 2] = 0.0 if feedforward else -kv
+        model.actuator_gainprm[6 + i, 0] = kv if feedforward else 0.0
+        model.actuator_biasprm[6 + i, 2] = -kv if feedforward else 0.0
+
+
+def _wrap(q: np.ndarray) -> np.ndarray:
+    return (q + np.pi) % (2 * np.pi) - np.pi

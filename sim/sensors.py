@@ -1,0 +1,96 @@
+"""A 6-axis force/torque sensor as a real one is read: raw, sensor frame, noise, bias, own rate.
+
+Between its samples the sensor averages the physics steps (the anti-alias filter a real DAQ has);
+each sample carries a sequence number and a timestamp so the controller's watchdog can tell a stale
+sensor from a live one.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class FTSensorSpec(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    rate_hz: float = Field(default=1000.0, ge=10.0, le=10000.0)
+    force_noise_n: float = Field(default=0.05, ge=0.0, le=5.0)
+    torque_noise_nm: float = Field(default=0.002, ge=0.0, le=1.0)
+    bias_scale_n: float = Field(default=2.0, ge=0.0, le=50.0)
+    spike_probability: float = Field(default=2e-4, ge=0.0, le=0.1)
+    spike_n: float = Field(default=8.0, ge=0.0, le=200.0)
+
+
+class FTSensor:
+    def __init__(self, spec: FTSensorSpec, rng: np.random.Generator) -> None:
+        self.spec = spec
+        self._rng = rng
+        self.bias = np.concatenate(
+            [
+                rng.uniform(-1, 1, 3) * spec.bias_scale_n,
+                rng.uniform(-1, 1, 3) * 0.05 * spec.bias_scale_n,
+            ]
+        )
+        self._period = 1.0 / spec.rate_hz
+        self._acc = np.zeros(6)
+        self._n_acc = 0
+        self._next_t = 0.0
+        self.value = self.bias.copy()
+        self.seq = 0
+        self.t_sample_s = 0.0
+        self.fault = "none"  # fault injection: "freeze" (no new samples) or "nan" (garbage)
+        self._noise = np.zeros((0, 6))
+        self._noise_i = 0
+
+    def _next_noise(self) -> np.ndarray:
+        # Drawn in blocks: one generator call per sample costs more than the rest of the sample.
+        if self._noise_i >= len(self._noise):
+            block = self._rng.standard_normal((1024, 6))
+            block[:, :3] *= self.spec.force_noise_n
+            block[:, 3:] *= self.spec.torque_noise_nm
+            spikes = self._rng.random(1024) < self.spec.spike_probability
+            axes = self._rng.integers(0, 3, size=1024)
+            signs = np.where(self._rng.random(1024) < 0.5, 1.0, -1.0)
+            block[np.flatnonzero(spikes), axes[spikes]] += self.spec.spike_n * signs[spikes]
+            block += self.bias  # the bias rides on every sample
+            self._noise = block
+            self._noise_i = 0
+        row = self._noise[self._noise_i]
+        self._noise_i += 1
+        return row
+
+    def restart(self, t_s: float) -> None:
+        """Start sampling afresh at cell time t_s (after a reset of the simulation)."""
+        self._acc[:] = 0.0
+        self._n_acc = 0
+        self._next_t = t_s
+
+    def accumulate(self, raw_sum: np.ndarray, n_steps: int, t_s: float) -> None:
+        """Feed the sum (6,) of n_steps physics steps' true readings; emit a sample when due.
+
+        A sample is the mean of the steps since the previous one (a DAQ's anti-alias average);
+        several samples due within one control period appear as one, with the sequence number
+        advanced by the count.
+        """
+        if t_s + 1e-12 < self._next_t or self.fault == "freeze":
+            self._acc += raw_sum
+            self._n_acc += n_steps
+            return
+        due = 1 + int((t_s + 1e-12 - self._next_t) / self._period)
+        if self._n_acc:
+            self._acc += raw_sum
+            sample = self._acc * (1.0 / (self._n_acc + n_steps))
+        else:
+            sample = raw_sum * (1.0 / n_steps)
+        sample += self._next_noise()
+        if self.fault == "nan":
+            sample[:] = np.nan
+        self.value = sample
+        self.seq += due
+        self.t_sample_s = t_s
+        self._acc[:] = 0.0
+        self._n_acc = 0
+        self._next_t += due * self._period
+        if self._next_t < t_s:  # never owe a burst of samples after a pause
+            self._next_t = t_s + self._period
