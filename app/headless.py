@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from controller.admittance import defaults_for_rate
 from controller.core import ControllerConfig
 from controller.loop import (
     ControlLoop,
@@ -54,7 +55,9 @@ def make_session(
     base = sim or SimConfig()
     cfg = base.model_copy(update={"surface": spec, "seed": seed, **({"ink": ink} if ink else {})})
     cell = MujocoCell(cfg)
-    ctrl = (controller or ControllerConfig()).model_copy(update={"control_hz": control_hz})
+    if controller is None:
+        controller = ControllerConfig(admittance=defaults_for_rate(control_hz))
+    ctrl = controller.model_copy(update={"control_hz": control_hz})
     loop = ControlLoop(cell, ctrl)
     loop.run_until(lambda s: not loop.controller.tare_pending, timeout_s=2.0)
     return SimSession(cell, loop, cfg)

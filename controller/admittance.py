@@ -34,6 +34,21 @@ class AdmittanceParams(BaseModel):
 STICK_DAMPING_N_S_PER_M = 750.0
 
 
+def defaults_for_rate(control_hz: float) -> AdmittanceParams:
+    """Default parameters that hold in contact at a control rate.
+
+    At 500 Hz and above: x, y m = 3 kg, b = 30 N·s/m; z m = 10 kg, b = 400 N·s/m. Slower loops need
+    heavier tangential axes and more normal damping; these grow linearly with the period up to the
+    set measured to settle a 10 N touchdown at 125 Hz (x, y 20 kg / 150 N·s/m, z 10 kg / 1000).
+    """
+    period = 1.0 / control_hz
+    k = min(max((period - 0.002) / 0.006, 0.0), 1.0)
+    m_t = 3.0 + 17.0 * k
+    b_t = 30.0 + 120.0 * k
+    b_z = 400.0 + 600.0 * k
+    return AdmittanceParams(mass_kg=(m_t, m_t, 10.0), damping_n_s_per_m=(b_t, b_t, b_z))
+
+
 class StabilityLimits(NamedTuple):
     min_mass_kg: float
     min_tangential_mass_kg: float

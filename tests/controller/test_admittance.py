@@ -89,3 +89,13 @@ def test_validator_refuses_non_positive_or_nan(m: float, b: float) -> None:
 def test_params_reject_unknown_keys() -> None:
     with pytest.raises(ValueError, match="extra"):
         AdmittanceParams.model_validate({"mass_kg": (3, 3, 10), "stiffness": 5})
+
+
+@pytest.mark.parametrize("hz", [125, 200, 250, 500, 1000])
+def test_rate_defaults_pass_the_validator_at_their_rate(hz: int) -> None:
+    from controller.admittance import defaults_for_rate
+
+    params = defaults_for_rate(hz)
+    validate_params(params, payload_kg=PAYLOAD, contact_stiffness_n_per_m=2e4, period_s=1 / hz)
+    if hz >= 500:
+        assert params == AdmittanceParams()

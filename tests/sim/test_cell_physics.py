@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from app.headless import Recorder
-from controller.admittance import AdmittanceParams
+from controller.admittance import AdmittanceParams, defaults_for_rate
 from controller.core import AutonomousPlan, ControllerConfig
 from controller.loop import SetSafetyLimits, StartAutonomous, StartDemonstration
 from controller.record import COL
@@ -126,12 +126,7 @@ def test_straight_slide_f_env_and_mu_match_the_physics() -> None:
     assert float(np.mean(col(w, "mu"))) == pytest.approx(UNIFORM.friction_mean, rel=0.05)
 
 
-TOUCHDOWN_PARAMS = {
-    # control rate: admittance the validator accepts there (slow rates need heavier settings)
-    125: AdmittanceParams(mass_kg=(20.0, 20.0, 10.0), damping_n_s_per_m=(150.0, 150.0, 1000.0)),
-    500: AdmittanceParams(),
-    1000: AdmittanceParams(),
-}
+TOUCHDOWN_PARAMS = {hz: defaults_for_rate(hz) for hz in (125, 500, 1000)}
 
 
 @pytest.mark.parametrize("hz", [125, 500, 1000])

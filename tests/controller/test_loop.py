@@ -1,0 +1,154 @@
+"""The control loop on the simulated cell: commands, snapshots, recording, autonomous phases."""
+
+import math
+import time
+
+import numpy as np
+import pytest
+
+from app.headless import Recorder, make_session, run_demonstration
+from app.runfile import to_columns
+from controller.core import AutonomousPlan
+from controller.errors import CellError, ModeError
+from controller.loop import (
+    ControlLoop,
+    SetSpindle,
+    SimPush,
+    StartAutonomous,
+    StartDemonstration,
+    Stop,
+    Tare,
+)
+from controller.modes import Mode, Phase
+from controller.record import COL, TickBuffer
+from controller.reference import ConstantSource, ReplaySource
+from models.cycles import unwrapped_angle
+from tests.helpers import press_down, session
+
+
+def test_submit_never_blocks_and_the_ticket_carries_the_result_or_error() -> None:
+    s = session()
+    t0 = time.perf_counter()
+    ticket = s.loop.submit(StartDemonstration())
+    assert time.perf_counter() - t0 < 0.01 and not ticket.done
+    s.loop.tick()
+    assert ticket.wait(0) is Mode.DEMONSTRATION
+    bad = s.loop.submit(StartAutonomous(_plan(s), ConstantSource((0, 0, -5))))
+    s.loop.tick()
+    with pytest.raises(ModeError, match="cannot go from demonstration to autonomous"):
+        bad.wait(0)
+
+
+def test_snapshot_is_immutable_and_numbered() -> None:
+    s = session()
+    a = s.loop.tick()
+    b = s.loop.tick()
+    assert b.seq == a.seq + 1 and b.t_s > a.t_s
+    with pytest.raises(ValueError):
+        a.f_h[0] = 1.0
+    assert a.timing.ticks >= 1
+
+
+def test_tick_buffer_keeps_order_and_reports_what_a_slow_reader_lost() -> None:
+    buf = TickBuffer(capacity=8)
+    for i in range(20):
+        row = np.zeros(len(COL))
+        row[0] = i
+        buf.append(row)
+    d = buf.drain(0)
+    assert d.dropped == 12 and list(d.rows[:, 0]) == list(range(12, 20))
+    assert buf.drain(d.cursor).rows.shape[0] == 0
+
+
+def test_tare_is_refused_in_contact() -> None:
+    s = session()
+    press_down(s, 8.0)
+    s.loop.submit(Stop())
+    t = s.loop.submit(Tare())
+    s.loop.tick()
+    with pytest.raises(ModeError, match="in contact"):
+        t.wait(0)
+
+
+def test_a_simulation_command_on_a_cell_without_simulation_is_refused() -> None:
+    s = session()
+    object.__setattr__(
+        s.cell, "_info", s.cell.info.__class__(**{**s.cell.info.__dict__, "simulated": False})
+    )
+    t = s.loop.submit(SimPush((0, 0, 1), 1.0))
+    s.loop.tick()
+    with pytest.raises(CellError, match="needs a simulated cell"):
+        t.wait(0)
+
+
+def _plan(s, cycles: float = 1.5, ramp_s: float = 0.3) -> AutonomousPlan:
+    origin = s.cell.workpiece_origin
+    start = s.cell.home_tcp
+    return AutonomousPlan(
+        start_point_m=(float(start[0]), float(start[1]), float(origin[2])),
+        circle_center_m=tuple(float(v) for v in s.cell.circle_center_world),
+        radius_m=0.1,
+        cycles=cycles,
+        ramp_s=ramp_s,
+    )
+
+
+def test_autonomous_replay_run_goes_through_every_phase_and_counts_cycles() -> None:
+    demo_session = make_session("whiteboard", seed=2)
+    rows, _ = run_demonstration(demo_session, "expert", 3, seed=2)
+    cols = to_columns(rows)
+    contact = cols["in_contact"]
+    phase = unwrapped_angle(cols["pos_x"][contact], cols["pos_y"][contact], (0.0, 0.0))
+    f_h = np.stack([cols["fh_x"], cols["fh_y"], cols["fh_z"]], axis=1)[contact]
+    source = ReplaySource(phase, f_h)
+
+    s = make_session("whiteboard", seed=3)
+    rec = Recorder(s.loop)
+    s.loop.submit(StartAutonomous(_plan(s, cycles=1.5), source))
+    s.loop.submit(SetSpindle(True))
+    s.loop.run_until(lambda snap: snap.mode is Mode.IDLE and snap.seq > 10, timeout_s=60.0)
+    out = rec.rows()
+    phases = [Phase(int(p)) for p in out[:, COL["phase"]]]
+    seen = [p for i, p in enumerate(phases) if i == 0 or p != phases[i - 1]]
+    assert seen[:5] == [Phase.APPROACH, Phase.TOUCHDOWN, Phase.POLISH, Phase.RETRACT, Phase.NONE]
+    assert not s.loop.events
+    polish = out[out[:, COL["phase"]] == int(Phase.POLISH)]
+    assert float(polish[-1, COL["cycles"]]) == pytest.approx(1.5, abs=0.02)
+    # Touchdown never faster than 25 mm/s; pressing while polishing; retract lifts clear.
+    approach = out[out[:, COL["phase"]] == int(Phase.APPROACH)]
+    descent = approach[approach[:, COL["pos_z"]] < 0.019]  # below the 20 mm approach height
+    assert len(descent) > 100
+    assert float(np.min(descent[:, COL["vel_z"]])) >= -0.0255
+    assert float(np.mean(-polish[:, COL["contact_fz"]])) > 3.0
+    assert float(out[-1, COL["pos_z"]]) > 0.015
+    assert 0.0 < float(out[-1, COL["ink_removed"]]) < 1.0
+
+
+def test_constant_source_presses_with_its_force_and_stop_ends_the_run() -> None:
+    s = make_session("whiteboard", seed=0)
+    rec = Recorder(s.loop)
+    s.loop.submit(StartAutonomous(_plan(s, cycles=100), ConstantSource((0.0, 0.0, -12.0))))
+    s.loop.run_until(lambda snap: snap.phase is Phase.POLISH, timeout_s=10.0)
+    s.loop.run_for(1.0)
+    w = rec.rows()[-200:]
+    assert float(np.mean(-w[:, COL["fenv_z"]])) == pytest.approx(12.0, abs=0.3)
+    assert float(np.mean(w[:, COL["fdelta_z"]])) == pytest.approx(0.0, abs=0.1)
+    s.loop.submit(Stop())
+    s.loop.tick()
+    assert s.loop.snapshot.mode is Mode.IDLE
+
+
+def test_live_pacing_tracks_wall_time() -> None:
+    s = session()
+    loop: ControlLoop = s.loop
+    t_cell0 = loop.snapshot.t_s
+    wall0 = time.perf_counter()
+    loop.start_live()
+    with pytest.raises(ModeError, match="running live"):
+        loop.run_for(0.1)
+    time.sleep(1.0)
+    loop.stop_live()
+    wall = time.perf_counter() - wall0
+    sim = loop.snapshot.t_s - t_cell0
+    assert sim == pytest.approx(wall, abs=0.1)
+    assert not math.isnan(loop.snapshot.timing.rtf)
