@@ -59,11 +59,19 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "sim":
         from bench.sim import run as bench_sim
 
-        report = bench_sim(control_hz=args.control_hz, seconds=args.seconds)
+        report = bench_sim(control_hz=args.control_hz, seconds=args.seconds, repeats=args.repeats)
         print(json.dumps(report, indent=2) if args.json else report["text"])
         return 0
     print(f"error: unknown benchmark {args.what!r}", file=sys.stderr)
     return 2
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    from app.server import Settings, serve
+
+    overrides = {k: v for k, v in (("host", args.host), ("port", args.port)) if v is not None}
+    serve(Settings(**overrides))
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -79,10 +87,16 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--out", required=True, help="run file, .parquet or .csv")
     demo.set_defaults(fn=_cmd_demo)
 
+    srv = sub.add_parser("serve", help="start the server with the simulated cell, live")
+    srv.add_argument("--host", default=None)
+    srv.add_argument("--port", type=int, default=None)
+    srv.set_defaults(fn=_cmd_serve)
+
     bench = sub.add_parser("bench", help="benchmarks that print figures")
     bench.add_argument("what", choices=["sim"])
     bench.add_argument("--control-hz", type=_control_hz, default=500.0)
     bench.add_argument("--seconds", type=float, default=20.0, help="simulated seconds")
+    bench.add_argument("--repeats", type=_positive_int, default=3)
     bench.add_argument("--json", action="store_true")
     bench.set_defaults(fn=_cmd_bench)
     return p

@@ -14,7 +14,26 @@ import mujoco
 from controller.loop import SetSpindle, SimAttachOperator, StartDemonstration
 
 
-def run(control_hz: float = 500.0, seconds: float = 20.0) -> dict[str, Any]:
+def run(control_hz: float = 500.0, seconds: float = 20.0, repeats: int = 3) -> dict[str, Any]:
+    """Median and best of `repeats` runs: a shared machine's speed drifts between runs."""
+    runs = [_run_once(control_hz, seconds) for _ in range(max(1, repeats))]
+    runs.sort(key=lambda r: r["rtf"])
+    median = runs[len(runs) // 2]
+    best = runs[-1]
+    lines = [
+        median["text"],
+        f"real-time factor over {len(runs)} runs: median {median['rtf']:.1f}x, "
+        f"best {best['rtf']:.1f}x, worst {runs[0]['rtf']:.1f}x",
+    ]
+    return {
+        **median,
+        "rtf_best": best["rtf"],
+        "rtf_all": [r["rtf"] for r in runs],
+        "text": "\n".join(lines),
+    }
+
+
+def _run_once(control_hz: float, seconds: float) -> dict[str, Any]:
     from app.headless import make_session
 
     session = make_session("whiteboard", seed=1, control_hz=control_hz)
@@ -46,7 +65,7 @@ def run(control_hz: float = 500.0, seconds: float = 20.0) -> dict[str, Any]:
     tick_us = wall / ticks * 1e6
     lines = [
         f"headless demonstration, {control_hz:g} Hz control, 1 ms physics, {sim_s:.1f} s simulated",
-        f"real-time factor: {rtf:.1f}x   (target >= 20x)",
+        f"real-time factor: {rtf:.1f}x   (target >= 20x; median run shown)",
         f"tick: {tick_us:.1f} us mean over {ticks} ticks; physics step alone {step_us:.1f} us",
         "per-section (us/tick): " + ", ".join(f"{k} {v:.1f}" for k, v in sections.items()),
         f"in contact at end: {snap.in_contact}, ink removed {snap.ink_removed * 100:.1f} %",
