@@ -55,11 +55,107 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _load_runs(paths: list[str]) -> tuple[list, list]:
+    from app.runfile import read_run
+    from models.learn import load_trials, run_id_of
+
+    runs = []
+    for p in paths:
+        cols, meta = read_run(p)
+        runs.append((run_id_of(p), cols, meta))
+    return load_trials(runs)
+
+
+def _epoch_bar(total_epochs: int, desc: str):
+    bar = tqdm(total=total_epochs, unit="epoch", desc=desc)
+
+    def progress(epoch: int, epochs: int, train: object, val: object) -> None:
+        bar.n = epoch
+        bar.refresh()
+
+    return bar, progress
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from app.runfile import RunFileError
+    from models.artifact import save
+    from models.errors import ModelError
+    from models.features import FeatureSet
+    from models.learn import train_artifact
+    from models.train import TrainSettings
+
+    out = Path(args.out)
+    if out.suffix != ".npz":
+        print(f"error: --out must end in .npz, got {out.name!r}", file=sys.stderr)
+        return 2
+    try:
+        trials, metas = _load_runs(args.runs)
+        settings = TrainSettings(epochs=args.epochs, seed=args.seed)
+        bar, progress = _epoch_bar(settings.epochs, f"train {args.features}")
+        art = train_artifact(trials, metas, FeatureSet(args.features), settings, progress)
+        bar.close()
+        save(art, out)
+    except (RunFileError, ModelError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    m = art.metrics
+    print(
+        f"wrote {out}: {args.features} features, trained on {len(trials)} runs "
+        f"(validation {m['val_run']}, best epoch {m['best_epoch']}); validation RMSE x/y/z "
+        f"{'/'.join(f'{v:.2f}' for v in m['val_rmse'])} N; alpha {art.alpha:.2f}, "
+        f"beta {art.beta:.1f} N s/m"
+    )
+    return 0
+
+
+def _cmd_cv(args: argparse.Namespace) -> int:
+    from app.runfile import RunFileError
+    from models.cv import cross_validate
+    from models.errors import ModelError
+    from models.features import FeatureSet
+    from models.train import TrainSettings
+
+    out = Path(args.out)
+    if out.suffix != ".json":
+        print(f"error: --out must end in .json, got {out.name!r}", file=sys.stderr)
+        return 2
+    try:
+        trials, _ = _load_runs(args.runs)
+        settings = TrainSettings(epochs=args.epochs, seed=args.seed)
+        bar, progress = _epoch_bar(settings.epochs, f"cv {args.features} ({len(trials)} folds)")
+        res = cross_validate(trials, FeatureSet(args.features), settings, progress)
+        bar.close()
+    except (RunFileError, ModelError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(res, indent=2))
+    for surface, row in res["per_surface"].items():
+        cells = ", ".join(
+            f"{name} {row[name]['z'][0]:.2f} ± {row[name]['z'][1]:.2f}" for name in row
+        )
+        print(f"{surface}: RMSE z {cells} N")
+    print(f"wrote {out}")
+    return 0
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "sim":
         from bench.sim import run as bench_sim
 
         report = bench_sim(control_hz=args.control_hz, seconds=args.seconds, repeats=args.repeats)
+        print(json.dumps(report, indent=2) if args.json else report["text"])
+        return 0
+    if args.what == "train":
+        from bench.train import run as bench_train
+
+        report = bench_train()
+        print(json.dumps(report, indent=2) if args.json else report["text"])
+        return 0
+    if args.what == "inference":
+        from bench.inference import run as bench_inference
+
+        report = bench_inference()
         print(json.dumps(report, indent=2) if args.json else report["text"])
         return 0
     print(f"error: unknown benchmark {args.what!r}", file=sys.stderr)
@@ -87,13 +183,25 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--out", required=True, help="run file, .parquet or .csv")
     demo.set_defaults(fn=_cmd_demo)
 
+    for name, helptext in (
+        ("train", "train a force model on demonstration runs"),
+        ("cv", "leave-one-trial-out cross-validation with both baselines"),
+    ):
+        cmd = sub.add_parser(name, help=helptext)
+        cmd.add_argument("runs", nargs="+", help="run files written by `polishcell demo`")
+        cmd.add_argument("--features", choices=["thesis", "nocopy"], default="thesis")
+        cmd.add_argument("--epochs", type=_epochs, default=200)
+        cmd.add_argument("--seed", type=int, default=0)
+        cmd.add_argument("--out", required=True)
+        cmd.set_defaults(fn=_cmd_train if name == "train" else _cmd_cv)
+
     srv = sub.add_parser("serve", help="start the server with the simulated cell, live")
     srv.add_argument("--host", default=None)
     srv.add_argument("--port", type=int, default=None)
     srv.set_defaults(fn=_cmd_serve)
 
     bench = sub.add_parser("bench", help="benchmarks that print figures")
-    bench.add_argument("what", choices=["sim"])
+    bench.add_argument("what", choices=["sim", "train", "inference"])
     bench.add_argument("--control-hz", type=_control_hz, default=500.0)
     bench.add_argument("--seconds", type=float, default=20.0, help="simulated seconds")
     bench.add_argument("--repeats", type=_positive_int, default=3)
@@ -109,6 +217,16 @@ def _positive_int(text: str) -> int:
         raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
     if v < 1 or v > 100:
         raise argparse.ArgumentTypeError(f"expected 1 to 100, got {v}")
+    return v
+
+
+def _epochs(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if not 1 <= v <= 10000:
+        raise argparse.ArgumentTypeError(f"expected 1 to 10000 epochs, got {v}")
     return v
 
 

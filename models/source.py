@@ -1,0 +1,62 @@
+"""The learned model as the force reference of autonomous mode.
+
+Features are built from the live state with the same definitions as in training; the output is
+clamped to the range of forces the model was trained on, and inputs outside the training range are
+counted and flagged.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from controller.reference import ReferenceInput
+from models.artifact import ModelArtifact
+from models.errors import DataError
+from models.features import live_features
+
+
+class LearnedSource:
+    """F_ref = F̂_h(features of the current state), clamped to the training range."""
+
+    def __init__(self, artifact: ModelArtifact, surface: str) -> None:
+        if (
+            artifact.surfaces
+            and artifact.features.value == "nocopy"
+            and surface not in artifact.surfaces
+        ):
+            raise DataError(
+                f"the model knows surfaces {artifact.surfaces}; it cannot polish {surface!r}"
+            )
+        self.artifact = artifact
+        self.name = f"model:{artifact.features.value}"
+        self._onehot = [1.0 if s == surface else 0.0 for s in artifact.surfaces]
+        self._in_lo = np.asarray(artifact.input_range[0])
+        self._in_hi = np.asarray(artifact.input_range[1])
+        margin = 0.05 * (self._in_hi - self._in_lo)
+        self._in_lo_m = (self._in_lo - margin).tolist()
+        self._in_hi_m = (self._in_hi + margin).tolist()
+        self._out_lo = np.asarray(artifact.output_range[0])
+        self._out_hi = np.asarray(artifact.output_range[1])
+        self.out_of_range_ticks = 0
+        self.out_of_range = False  # the last tick's inputs were outside the training range
+        self.last_flagged: list[str] = []
+        self._names = artifact.feature_names
+
+    def reset(self) -> None:
+        self.out_of_range_ticks = 0
+        self.out_of_range = False
+        self.last_flagged = []
+
+    def reference(self, x: ReferenceInput) -> np.ndarray:
+        feats = live_features(
+            self.artifact.features, x.pos_rel_m, x.vel_m_s, x.f_env, x.mu, x.phase_rad, self._onehot
+        )
+        lo, hi = self._in_lo_m, self._in_hi_m
+        outside = [i for i, v in enumerate(feats) if v < lo[i] or v > hi[i]]
+        self.out_of_range = bool(outside)
+        if outside:
+            self.out_of_range_ticks += 1
+            self.last_flagged = [self._names[i] for i in outside]
+        f = self.artifact.model.predict_one(np.asarray(feats))
+        out: np.ndarray = np.clip(f, self._out_lo, self._out_hi)
+        return out
