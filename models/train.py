@@ -17,7 +17,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from models.errors import DataError
-from models.mlp import ForceModel, MinMax, MLPWeights, forward_scaled, init_weights
+from models.mlp import ForceModel, MinMax, MLPWeights, init_weights
 
 
 class TrainSettings(BaseModel):
@@ -114,6 +114,8 @@ def _train_batch(
     ys = [ysc.forward(j.y_train).astype(f) for ysc, j in zip(y_scales, jobs, strict=True)]
     xv = [xsc.forward(j.x_val) for xsc, j in zip(x_scales, jobs, strict=True)]
     yv = [ysc.forward(j.y_val) for ysc, j in zip(y_scales, jobs, strict=True)]
+    xv_aug = [np.hstack([v, np.ones((len(v), 1))]).astype(f) for v in xv]
+    yv32 = [v.astype(f) for v in yv]
     inits = [init_weights(n_in, r) for r in rngs]
     h1n, h2n = inits[0].w1.shape[1], inits[0].w2.shape[1]
     # Augmented weights: the last row is the bias, activations carry a trailing column of ones.
@@ -181,15 +183,17 @@ def _train_batch(
             w1 -= g1
         train_mse = loss_sum / ((steps - tail) * bs * 3)
         for i in range(k):
-            cur = _unaugment(w1[i], w2[i], w3[i])
-            e = forward_scaled(cur, xv[i]) - yv[i]
+            # Validation in float32 on the augmented weights; a copy is made only for a new best.
+            hv = np.maximum(xv_aug[i] @ w1[i], 0.0)
+            hv = np.maximum(hv @ w2[i, :-1] + w2[i, -1], 0.0)
+            e = hv @ w3[i, :-1] + w3[i, -1] - yv32[i]
             val = float(np.mean(e * e))
             hist_train[i].append(float(train_mse[i]))
             hist_val[i].append(val)
             if val < best[i]:
                 best[i] = val
                 best_epoch[i] = epoch + 1
-                best_w[i] = cur
+                best_w[i] = _unaugment(w1[i], w2[i], w3[i])
         if progress is not None:
             progress(epoch + 1, settings.epochs, train_mse, np.asarray([h[-1] for h in hist_val]))
     out = []

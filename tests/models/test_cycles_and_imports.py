@@ -1,0 +1,42 @@
+import math
+import subprocess
+import sys
+
+import numpy as np
+
+from models.cycles import cycle_stats
+
+
+def test_cycle_segmentation_by_angle_and_per_cycle_maxima() -> None:
+    n = 5000
+    turns = 3.5
+    ang = np.linspace(0, 2 * math.pi * turns, n)
+    cycle = np.floor(ang / (2 * math.pi))
+    cols = {
+        "in_contact": np.ones(n, dtype=bool),
+        "pos_x": 0.1 * np.cos(ang),
+        "pos_y": 0.1 * np.sin(ang),
+        "fh_x": np.zeros(n),
+        "fh_y": np.full(n, 2.0),
+        "fh_z": -(5.0 + cycle + 0.5 * np.sin(ang)),  # cycle c peaks at 5.5 + c
+        "fenv_x": np.zeros(n),
+        "fenv_y": np.ones(n),
+        "vel_x": np.zeros(n),
+        "vel_y": np.full(n, 0.1),
+        "mu": 0.2 + 0.1 * cycle,
+    }
+    st = cycle_stats(cols, (0.0, 0.0))
+    assert len(st.max_fh_n) == 3  # the last half turn is not a cycle
+    np.testing.assert_allclose(st.max_fh_n, [5.5, 6.5, 7.5], atol=1e-3)
+    np.testing.assert_allclose(st.max_mu, [0.2, 0.3, 0.4])
+    np.testing.assert_allclose(st.max_fh_t, 2.0)
+    np.testing.assert_allclose(st.max_speed, 0.1)
+
+
+def test_the_control_loop_and_the_learned_source_do_not_import_torch() -> None:
+    code = (
+        "import sys, controller.loop, models.source, models.artifact, sim.cell, app.headless;"
+        "assert 'torch' not in sys.modules, 'torch was imported'"
+    )
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
