@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from controller.reference import ReplaySource
 from models.errors import DataError
 from models.features import FeatureSet, trial_features
 from models.mlp import ForceModel
@@ -56,32 +57,18 @@ class ConstantBaseline:
 
 
 class ReplayBaseline:
-    """Record-and-play: the training cycles' mean F_h by phase along the circle."""
+    """Record-and-play: the training cycles' mean F_h by phase along the circle (the same table
+    the replay force reference drives the robot with)."""
 
     def __init__(self, trials: list[Trial], bins: int = REPLAY_BINS) -> None:
         phase = np.concatenate([t.phase_rad for t in trials])
         f = np.concatenate([t.f_h_n for t in trials])
-        idx = self._bin(phase, bins)
-        counts = np.bincount(idx, minlength=bins)
-        table = np.stack(
-            [np.bincount(idx, weights=f[:, a], minlength=bins) for a in range(3)], 1
-        ).astype(float)
-        filled = counts > 0
-        table[filled] /= counts[filled, None]
-        if not filled.all():  # a bin never visited takes its nearest visited neighbour's value
-            centres = np.flatnonzero(filled)
-            for b in np.flatnonzero(~filled):
-                dist = np.minimum(np.abs(centres - b), bins - np.abs(centres - b))
-                table[b] = table[centres[int(np.argmin(dist))]]
-        self.table = table
-        self.bins = bins
-
-    @staticmethod
-    def _bin(phase: np.ndarray, bins: int) -> np.ndarray:
-        return ((np.mod(phase, 2 * math.pi) / (2 * math.pi)) * bins).astype(int) % bins
+        self._source = ReplaySource(phase, f, bins)
 
     def predict(self, trial: Trial) -> np.ndarray:
-        return self.table[self._bin(trial.phase_rad, self.bins)]
+        src = self._source
+        idx = ((np.mod(trial.phase_rad, 2 * math.pi) / (2 * math.pi)) * src.bins).astype(int)
+        return src.table[idx % src.bins]
 
 
 def surfaces_of(trials: list[Trial]) -> tuple[str, ...]:
