@@ -90,10 +90,16 @@ def _cmd_train(args: argparse.Namespace) -> int:
         return 2
     try:
         trials, metas = _load_runs(args.runs)
+        if len(trials) < 2:
+            raise ModelError(
+                f"training needs at least 2 runs (one for validation), got {len(trials)}"
+            )
         settings = TrainSettings(epochs=args.epochs, seed=args.seed)
         bar, progress = _epoch_bar(settings.epochs, f"train {args.features}")
-        art = train_artifact(trials, metas, FeatureSet(args.features), settings, progress)
-        bar.close()
+        try:
+            art = train_artifact(trials, metas, FeatureSet(args.features), settings, progress)
+        finally:
+            bar.close()
         save(art, out)
     except (RunFileError, ModelError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -121,10 +127,14 @@ def _cmd_cv(args: argparse.Namespace) -> int:
         return 2
     try:
         trials, _ = _load_runs(args.runs)
+        if len(trials) < 3:
+            raise ModelError(f"leave-one-trial-out needs at least 3 runs, got {len(trials)}")
         settings = TrainSettings(epochs=args.epochs, seed=args.seed)
         bar, progress = _epoch_bar(settings.epochs, f"cv {args.features} ({len(trials)} folds)")
-        res = cross_validate(trials, FeatureSet(args.features), settings, progress)
-        bar.close()
+        try:
+            res = cross_validate(trials, FeatureSet(args.features), settings, progress)
+        finally:
+            bar.close()
     except (RunFileError, ModelError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -100,11 +100,12 @@ def trial_from_columns(
     if src_rate <= 0:
         raise DataError(f"run {run_id}: metadata has no sample rate")
     step = src_rate / rate_hz
-    if step < 1 or abs(step - round(step)) > 1e-6:
+    if step < 1 - 1e-9:
         raise DataError(
-            f"run {run_id}: cannot resample {src_rate:g} Hz to {rate_hz:g} Hz (needs a whole ratio)"
+            f"run {run_id}: recorded at {src_rate:g} Hz, below the training rate {rate_hz:g} Hz"
         )
-    step_i = int(round(step))
+    whole = abs(step - round(step)) <= 1e-6
+    step_i = max(1, int(round(step)))
     contact = np.asarray(cols["in_contact"], dtype=bool)
     idx = np.flatnonzero(contact)
     if idx.size < 10 * step_i:
@@ -126,19 +127,34 @@ def trial_from_columns(
     )
     ang = np.unwrap(np.arctan2(pos[:, 1] - center[1], pos[:, 0] - center[0]))
     phase = direction * (ang - ang[0])
-    pick = slice(0, None, step_i)
     t = np.asarray(cols["t_s"][sl], dtype=float)
+    if whole:
+        pick = slice(0, None, step_i)
+
+        def at(a: np.ndarray) -> np.ndarray:
+            return a[pick]
+
+        t_out = t[pick]
+    else:
+        # A rate that is not a whole multiple: sample every series on the training grid.
+        t_out = np.arange(t[0], t[-1] + 1e-9, 1.0 / rate_hz)
+
+        def at(a: np.ndarray) -> np.ndarray:
+            if a.ndim == 1:
+                return np.interp(t_out, t, a)
+            return np.stack([np.interp(t_out, t, a[:, i]) for i in range(a.shape[1])], axis=1)
+
     return Trial(
         run_id=run_id,
         surface=str(meta.get("surface", "unknown")),
         rate_hz=rate_hz,
-        t_s=t[pick],
-        pos_rel_m=rel[pick],
-        vel_m_s=vel[pick],
-        f_env_n=fenv[pick],
-        mu=mu[pick],
-        phase_rad=phase[pick],
-        f_h_n=fh[pick],
+        t_s=t_out,
+        pos_rel_m=at(rel),
+        vel_m_s=at(vel),
+        f_env_n=at(fenv),
+        mu=at(mu),
+        phase_rad=at(phase),
+        f_h_n=at(fh),
         first_contact_wp_m=(float(first[0]), float(first[1]), float(first[2])),
         circle_center_wp_m=(center[0], center[1], center[2]),
         radius_m=float(meta.get("circle_radius_m", 0.1)),

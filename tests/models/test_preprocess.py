@@ -36,5 +36,9 @@ def test_trial_is_the_contact_interval_at_the_training_rate(expert_runs) -> None
     np.testing.assert_allclose(trial.pos_rel_m[0], 0.0, atol=1e-12)  # relative to first contact
     assert trial.phase_rad[-1] == pytest.approx(2 * np.pi * 3, abs=0.3)  # three cycles
     assert trial.f_h_n[:, 2].mean() < 0 and trial.f_env_n[:, 2].mean() < 0
-    with pytest.raises(DataError, match="whole ratio"):
-        trial_from_columns(cols, meta, run_id, rate_hz=300.0)
+    with pytest.raises(DataError, match="below the training rate"):
+        trial_from_columns(cols, meta, run_id, rate_hz=1000.0)
+    # A rate that is not a whole fraction of the recording is interpolated onto its grid.
+    odd = trial_from_columns(cols, meta, run_id, rate_hz=150.0)
+    np.testing.assert_allclose(np.diff(odd.t_s), 1 / 150.0, atol=1e-9)
+    assert odd.f_h_n.shape == (len(odd), 3)
