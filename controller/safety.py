@@ -117,6 +117,14 @@ class SafetyMonitor:
         return None
 
     def _watchdog(self, t: float, seq_h: int, seq_f: int) -> SafetyEvent | None:
+        if seq_h != self._seq_h and seq_f != self._seq_f:
+            # Both sensors sent something new (the common case): both are fresh now.
+            self._last_seq["handle"], self._last_seq["flange"] = seq_h, seq_f
+            self._last_new_t["handle"] = self._last_new_t["flange"] = t
+            self._seq_h, self._seq_f = seq_h, seq_f
+            w = self.limits.watchdog_periods
+            self._stale_after = t + w / max(self._rates["handle"], self._rates["flange"])
+            return None
         for name, seq in (("handle", seq_h), ("flange", seq_f)):
             if seq != self._last_seq[name]:
                 self._last_seq[name] = seq
@@ -172,18 +180,21 @@ class SafetyMonitor:
 
     def clamp_velocity(self, v: np.ndarray, pos_m: np.ndarray) -> np.ndarray:
         """Limit the command's speed and stop motion that would leave the workspace box."""
-        speed = math.sqrt(float(v @ v))
+        out = v.tolist()
+        speed = math.sqrt(out[0] * out[0] + out[1] * out[1] + out[2] * out[2])
         vmax = self.limits.max_speed_m_s
-        out = v * (vmax / speed) if speed > vmax else v.copy()
+        if speed > vmax:
+            k = vmax / speed
+            out = [out[0] * k, out[1] * k, out[2] * k]
         margin = 0.002
         lo, hi = self.limits.workspace_min_m, self.limits.workspace_max_m
+        p = pos_m.tolist()
         for i in range(3):
-            p = float(pos_m[i])
-            if p <= lo[i] + margin and out[i] < 0:
+            if p[i] <= lo[i] + margin and out[i] < 0:
                 out[i] = 0.0
-            if p >= hi[i] - margin and out[i] > 0:
+            if p[i] >= hi[i] - margin and out[i] > 0:
                 out[i] = 0.0
-        return out
+        return np.array(out)
 
 
 def _nan_detail(reading: CellReading) -> str:

@@ -85,15 +85,7 @@ class LowPass:
 
     def update_list(self, x: list[float]) -> list[float]:
         """The same filter on a list of floats (state shape must match len(x))."""
-        if not self._primed:
-            self.reset(np.array(x).reshape(self._z1.shape))
-            self._lz1 = self._z1.ravel().tolist()
-            self._lz2 = self._z2.ravel().tolist()
-        b0, b1, b2, a1, a2 = self.b0, self.b1, self.b2, self.a1, self.a2
-        z1, z2 = self._lz1, self._lz2
-        y = [b0 * xi + z for xi, z in zip(x, z1, strict=True)]
-        self._lz1 = [b1 * xi - a1 * yi + z for xi, yi, z in zip(x, y, z2, strict=True)]
-        self._lz2 = [b2 * xi - a2 * yi for xi, yi in zip(x, y, strict=True)]
+        y: list[float] = self.update(np.array(x)).tolist()
         return y
 
     def update(self, x: np.ndarray) -> np.ndarray:

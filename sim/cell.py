@@ -246,10 +246,14 @@ class MujocoCell:
         nsub = self._nsub
         ctrl = d.ctrl
         interpolate = nsub >= self.config.interpolate_from_steps
+        if not interpolate:
+            ctrl[:6] = q1
+            ctrl[6:12] = q1
         for j in range(1, nsub + 1):
-            q = q0 + (q1 - q0) * (j / nsub) if interpolate and j < nsub else q1
-            ctrl[:6] = q
-            ctrl[6:12] = q
+            if interpolate:
+                q = q0 + (q1 - q0) * (j / nsub) if j < nsub else q1
+                ctrl[:6] = q
+                ctrl[6:12] = q
             mujoco.mj_step(m, d)
             if j > first:
                 if same:

@@ -81,16 +81,21 @@ class FTSensor:
         if self._n_acc:
             self._acc += raw_sum
             sample = self._acc * (1.0 / (self._n_acc + n_steps))
+            self._acc[:] = 0.0
+            self._n_acc = 0
         else:
             sample = raw_sum * (1.0 / n_steps)
-        sample += self._next_noise()
+        i = self._noise_i
+        if i >= len(self._noise):
+            self._next_noise()  # refills the block and returns its first row
+            i = 0
+        sample += self._noise[i]
+        self._noise_i = i + 1
         if self.fault == "nan":
             sample[:] = np.nan
         self.value = sample
         self.seq += due
         self.t_sample_s = t_s
-        self._acc[:] = 0.0
-        self._n_acc = 0
         self._next_t += due * self._period
         if self._next_t < t_s:  # never owe a burst of samples after a pause
             self._next_t = t_s + self._period
