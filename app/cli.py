@@ -11,6 +11,15 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from sim.surfaces import SurfaceSpec
+
+
+def _surface_arg(text: str) -> str | SurfaceSpec:
+    """A preset name, or a JSON file with a user-defined surface (SurfaceSpec fields)."""
+    if text.endswith(".json"):
+        return SurfaceSpec.model_validate_json(Path(text).read_text())
+    return text
+
 
 def _cmd_demo(args: argparse.Namespace) -> int:
     from app.headless import make_session, run_demonstration
@@ -22,13 +31,16 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         print(f"error: --out must end in .parquet or .csv, got {out.name!r}", file=sys.stderr)
         return 2
     try:
-        session = make_session(args.surface, seed=args.seed, control_hz=args.control_hz)
+        surface = _surface_arg(args.surface)
+        session = make_session(surface, seed=args.seed, control_hz=args.control_hz)
     except UnknownSurfaceError as exc:
         print(f"error: {exc.args[0]}", file=sys.stderr)
         return 2
-    bar = tqdm(
-        total=args.cycles, unit="cycle", desc=f"{args.operator} on {args.surface}", leave=True
-    )
+    except (OSError, ValueError) as exc:
+        print(f"error: cannot use surface file {args.surface!r}: {exc}", file=sys.stderr)
+        return 2
+    name = session.config.surface.name
+    bar = tqdm(total=args.cycles, unit="cycle", desc=f"{args.operator} on {name}", leave=True)
 
     last = [0.0]
 
@@ -185,7 +197,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     demo = sub.add_parser("demo", help="run a demonstration headless and write every tick")
-    demo.add_argument("--surface", default="whiteboard")
+    demo.add_argument(
+        "--surface", default="whiteboard", help="whiteboard, chipboard, or a surface .json file"
+    )
     demo.add_argument("--operator", choices=["expert", "naive"], default="expert")
     demo.add_argument("--cycles", type=_positive_int, default=5)
     demo.add_argument("--seed", type=int, default=1)

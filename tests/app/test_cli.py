@@ -89,3 +89,25 @@ def test_reading_a_file_without_metadata_is_a_clear_error(tmp_path: Path) -> Non
     bad.write_text("t_s\n0.0\n")
     with pytest.raises(RunFileError, match="no metadata"):
         read_run(bad)
+
+
+def test_demo_on_a_user_defined_surface_from_a_json_file(tmp_path: Path) -> None:
+    spec = {
+        "name": "glass",
+        "friction_mean": 0.3,
+        "friction_std": 0.02,
+        "contact_stiffness_n_per_m": 2e4,
+        "ink_removal_per_pa": 1e-10,
+    }
+    (tmp_path / "glass.json").write_text(json.dumps(spec))
+    out = tmp_path / "g.csv"
+    p = _run("demo", "--surface", str(tmp_path / "glass.json"), "--cycles", "1", "--out", str(out))
+    assert p.returncode == 0, p.stderr
+    cols, meta = read_run(out)
+    assert meta["surface"] == "glass"
+    contact = cols["in_contact"].astype(bool) & (np.hypot(cols["vel_x"], cols["vel_y"]) > 0.05)
+    assert float(np.median(cols["mu"][contact])) == pytest.approx(0.3, abs=0.05)
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({**spec, "friction_mean": -1}))
+    p = _run("demo", "--surface", str(bad), "--out", str(tmp_path / "b.csv"))
+    assert p.returncode == 2 and "cannot use surface file" in p.stderr
