@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 run: install
-	$(VENV)/bin/polishcell serve
+	$(VENV)/bin/polishcell serve --dev-admin-key
 
 test: install
 	$(VENV)/bin/ruff check app controller models sim tests

@@ -185,10 +185,35 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:
-    from app.server import Settings, serve
+    from app.server import serve
+    from app.settings import Settings
 
     overrides = {k: v for k, v in (("host", args.host), ("port", args.port)) if v is not None}
-    serve(Settings(**overrides))
+    settings = Settings(**overrides)
+    if args.dev_admin_key:
+        from app.auth import create_key
+        from app.db import make_engine, upgrade
+        from app.tables import Role
+
+        settings.data_dir.mkdir(parents=True, exist_ok=True)
+        upgrade(settings.db_url())
+        key = create_key(make_engine(settings.db_url()), Role.ADMIN, "dev")
+        print(f"development admin key (shown once): {key}")
+    serve(settings)
+    return 0
+
+
+def _cmd_keys(args: argparse.Namespace) -> int:
+    from app.auth import create_key
+    from app.db import make_engine, upgrade
+    from app.settings import Settings
+    from app.tables import Role
+
+    settings = Settings()
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    upgrade(settings.db_url())
+    key = create_key(make_engine(settings.db_url()), Role[args.role.upper()], args.name)
+    print(key)
     return 0
 
 
@@ -222,7 +247,17 @@ def build_parser() -> argparse.ArgumentParser:
     srv = sub.add_parser("serve", help="start the server with the simulated cell, live")
     srv.add_argument("--host", default=None)
     srv.add_argument("--port", type=int, default=None)
+    srv.add_argument(
+        "--dev-admin-key", action="store_true", help="create an admin key and print it once"
+    )
     srv.set_defaults(fn=_cmd_serve)
+
+    keys = sub.add_parser("keys", help="API keys")
+    keys_sub = keys.add_subparsers(dest="keys_command", required=True)
+    kc = keys_sub.add_parser("create", help="create a key and print it once")
+    kc.add_argument("--role", choices=["viewer", "operator", "engineer", "admin"], required=True)
+    kc.add_argument("--name", default="")
+    kc.set_defaults(fn=_cmd_keys)
 
     bench = sub.add_parser("bench", help="benchmarks that print figures")
     bench.add_argument("what", choices=["sim", "train", "inference"])

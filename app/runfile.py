@@ -121,3 +121,17 @@ def read_run(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         else:
             out[name] = np.asarray([float(v) if v else math.nan for v in values])
     return out, meta
+
+
+def write_run_bytes(rows: np.ndarray, metadata: dict[str, Any], fmt: str) -> tuple[bytes, str]:
+    """A run file in memory: (content, media type) for `csv` or `parquet`."""
+    import tempfile
+
+    suffix = {"csv": ".csv", "parquet": ".parquet"}.get(fmt)
+    if suffix is None:
+        raise RunFileError(f"format must be csv or parquet, got {fmt!r}")
+    with tempfile.TemporaryDirectory() as tmp:
+        path = write_run(Path(tmp) / f"run{suffix}", rows, metadata)
+        data = path.read_bytes()
+    media = "text/csv" if fmt == "csv" else "application/vnd.apache.parquet"
+    return data, media

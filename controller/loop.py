@@ -84,6 +84,11 @@ class SimAttachOperator:
 
 
 @dataclass(frozen=True)
+class SimDetachOperator:
+    """The virtual operator lets go of the handle."""
+
+
+@dataclass(frozen=True)
 class SimPush:
     force_n: tuple[float, float, float]
     duration_s: float
@@ -113,6 +118,7 @@ Command = (
     | SetSafetyLimits
     | SetSpindle
     | SimAttachOperator
+    | SimDetachOperator
     | SimPush
     | SimSetWorkpiece
     | SimSensorFault
@@ -124,6 +130,8 @@ class SimControls(Protocol):
     """What a simulated cell offers beyond `Cell`."""
 
     def attach_operator(self, kind: str, cycles: int, seed: int) -> Any: ...
+
+    def detach_operator(self) -> None: ...
 
     def push(
         self, force_n: np.ndarray, duration_s: float, sector_deg: tuple[float, float] | None = None
@@ -327,7 +335,13 @@ class ControlLoop:
                     raise ModeError("cannot start the spindle in fault")
                 self._spindle_wanted = bool(on)
                 return self.cell.set_spindle(on)
-            case SimAttachOperator() | SimPush() | SimSetWorkpiece() | SimSensorFault():
+            case (
+                SimAttachOperator()
+                | SimDetachOperator()
+                | SimPush()
+                | SimSetWorkpiece()
+                | SimSensorFault()
+            ):
                 return self._apply_sim(cmd)
         raise ControllerError(f"unknown command {cmd!r}")
 
@@ -340,6 +354,9 @@ class ControlLoop:
         match cmd:
             case SimAttachOperator(kind=kind, cycles=cycles, seed=seed):
                 return cell.attach_operator(kind, cycles, seed)
+            case SimDetachOperator():
+                cell.detach_operator()
+                return None
             case SimPush(force_n=f, duration_s=dur, sector_deg=sector):
                 return cell.push(np.asarray(f, dtype=float), dur, sector)
             case SimSetWorkpiece(surface=surface, ink=ink):
@@ -551,6 +568,38 @@ class ControlLoop:
             target=self._live, args=(wake_s,), name="control-loop", daemon=True
         )
         self._thread.start()
+
+    def start_headless(self, idle_sleep_s: float = 0.002, batch: int = 50) -> None:
+        """Run in a thread as fast as the CPU allows while anything happens; sleep when idle.
+
+        "Anything" is a run, a fault's motion, a pending tare, a queued command, or a person's push
+        still acting on a simulated cell; otherwise the cell is at rest and cell time stands still.
+        """
+        if self.running:
+            return
+        self._running.set()
+        self._thread = threading.Thread(
+            target=self._headless, args=(idle_sleep_s, batch), name="control-loop", daemon=True
+        )
+        self._thread.start()
+
+    def _busy(self) -> bool:
+        c = self.controller
+        extras = self._snapshot.extras if self._snapshot is not None else {}
+        return (
+            c.mode is not Mode.IDLE
+            or c.tare_pending
+            or not self._queue.empty()
+            or bool(extras.get("pushing", False))
+        )
+
+    def _headless(self, idle_sleep_s: float, batch: int) -> None:
+        while self._running.is_set():
+            if self._busy():
+                for _ in range(batch):
+                    self.tick()
+            else:
+                time.sleep(idle_sleep_s)
 
     def stop_live(self, timeout_s: float = 2.0) -> None:
         self._running.clear()

@@ -171,6 +171,7 @@ class MujocoCell:
                     self.operator.cycles_done if self.operator is not None else 0.0
                 ),
                 "hand_force": self._hand_force,
+                "pushing": bool(self._pushes),
                 "contact": self._truth,
             },
         )

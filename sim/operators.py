@@ -155,8 +155,13 @@ class VirtualOperator:
         )
         return base * (1 + self.profile.press_ripple * rip)
 
+    MAX_HAND_FORCE_N = 60.0  # what a hand on a handle can put in
+
     def force(self, tool: ToolState) -> np.ndarray:
-        """The hand's force on the handle (3,), world frame."""
+        """The hand's force on the handle (3,), world frame, at most a hand's strength."""
+        return _clip_norm(self._force(tool), self.MAX_HAND_FORCE_N)
+
+    def _force(self, tool: ToolState) -> np.ndarray:
         dt = 0.0 if self._t_last is None else max(tool.t_s - self._t_last, 0.0)
         self._t_last = tool.t_s
         p = self.profile

@@ -1,22 +1,202 @@
-"""The server owns a live control loop of the simulated cell and reports its state."""
+"""The server on the simulated cell (headless pacing) with a real SQLite file."""
 
+from __future__ import annotations
+
+import io
 import time
+from collections.abc import Iterator
+from pathlib import Path
 
+import pyarrow.parquet as pq
+import pytest
 from fastapi.testclient import TestClient
+from sqlmodel import Session
 
-from app.server import Settings, create_app
+from app.auth import create_key
+from app.db import make_engine, upgrade
+from app.server import create_app
+from app.services import seed_surfaces
+from app.settings import Settings
+from app.tables import Role, Run, RunStatus
 
 
-def test_health_cell_state_and_first_page() -> None:
-    app = create_app(Settings(control_hz=500.0))
-    with TestClient(app) as client:
-        assert client.get("/api/v1/health").json() == {"status": "ok"}
-        first = client.get("/api/v1/cell").json()
-        time.sleep(0.5)
-        later = client.get("/api/v1/cell").json()
-        assert first["backend"] == "mujoco" and first["simulated"] is True
-        assert first["mode"] == "idle" and first["tripped"] is None
-        assert later["t_s"] > first["t_s"] + 0.2  # the loop runs live, paced to the wall clock
-        page = client.get("/")
-        assert page.status_code == 200 and "/api/v1/cell" in page.text
-        assert client.get("/openapi.json").status_code == 200
+@pytest.fixture()
+def server(tmp_path: Path) -> Iterator[tuple[TestClient, dict[str, dict[str, str]], Settings]]:
+    settings = Settings(data_dir=tmp_path, pacing="headless")
+    upgrade(settings.db_url())
+    engine = make_engine(settings.db_url())
+    keys = {r.name.lower(): {"X-API-Key": create_key(engine, r)} for r in Role}
+    engine.dispose()
+    with TestClient(create_app(settings)) as client:
+        yield client, keys, settings
+
+
+def _wait_status(client: TestClient, run_id: int, headers: dict[str, str], timeout_s: float = 60):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        run = client.get(f"/api/v1/runs/{run_id}", headers=headers).json()
+        if run["status"] != "recording":
+            return run
+        time.sleep(0.1)
+    raise AssertionError(f"run {run_id} still recording after {timeout_s} s")
+
+
+def test_health_needs_no_key_and_everything_else_does(server) -> None:
+    client, keys, _ = server
+    assert client.get("/api/v1/health").json() == {"status": "ok"}
+    r = client.get("/api/v1/cell")
+    assert r.status_code == 401 and "API key" in r.json()["detail"]
+    assert client.get("/api/v1/cell", headers={"X-API-Key": "pc_nonsense"}).status_code == 401
+    cell = client.get("/api/v1/cell", headers=keys["viewer"]).json()
+    assert (
+        cell["backend"] == "mujoco" and cell["mode"] == "idle" and cell["surface"] == "whiteboard"
+    )
+    bearer = {"Authorization": "Bearer " + keys["viewer"]["X-API-Key"]}
+    assert client.get("/api/v1/cell", headers=bearer).status_code == 200
+
+
+def test_roles_gate_what_moves_the_robot_and_what_changes_the_controller(server) -> None:
+    client, keys, _ = server
+    body = {"surface": "whiteboard", "virtual_operator": "expert", "cycles": 1}
+    r = client.post("/api/v1/demonstrations", json=body, headers=keys["viewer"])
+    assert r.status_code == 403 and "operator" in r.json()["detail"]
+    params = {"mass_kg": [3, 3, 10], "damping_n_s_per_m": [30, 30, 400]}
+    assert (
+        client.patch("/api/v1/controller/params", json=params, headers=keys["operator"]).status_code
+        == 403
+    )
+    assert (
+        client.patch("/api/v1/controller/params", json=params, headers=keys["engineer"]).status_code
+        == 200
+    )
+
+
+def test_a_browser_signs_in_with_an_http_only_cookie(server) -> None:
+    client, keys, _ = server
+    r = client.post("/api/v1/session", json={"api_key": keys["operator"]["X-API-Key"]})
+    assert r.status_code == 200
+    cookie = r.headers["set-cookie"]
+    assert "HttpOnly" in cookie and "polishcell_session=" in cookie
+    assert client.get("/api/v1/cell").status_code == 200  # the client keeps the cookie
+    assert client.post("/api/v1/session", json={"api_key": "wrong"}).status_code == 401
+
+
+def test_surfaces_crud_with_clear_errors(server) -> None:
+    client, keys, _ = server
+    eng = keys["engineer"]
+    names = [s["name"] for s in client.get("/api/v1/surfaces", headers=keys["viewer"]).json()]
+    assert {"whiteboard", "chipboard"} <= set(names)
+    new = {"name": "glass", "friction_mean": 0.3, "ink_removal_per_pa": 1e-10}
+    r = client.post("/api/v1/surfaces", json=new, headers=eng)
+    assert r.status_code == 201
+    sid = r.json()["id"]
+    assert client.post("/api/v1/surfaces", json=new, headers=eng).status_code == 409
+    bad = client.post(
+        "/api/v1/surfaces", json={**new, "name": "x", "friction_mean": -1}, headers=eng
+    )
+    assert bad.status_code == 422 and "friction_mean" in str(bad.json())
+    extra = client.post("/api/v1/surfaces", json={**new, "name": "y", "colour": "red"}, headers=eng)
+    assert extra.status_code == 422
+    r = client.patch(f"/api/v1/surfaces/{sid}", json={"label": "float glass"}, headers=eng)
+    assert r.json()["label"] == "float glass"
+    assert client.delete(f"/api/v1/surfaces/{sid}", headers=eng).status_code == 204
+    assert client.delete(f"/api/v1/surfaces/{sid}", headers=eng).status_code == 404
+
+
+def test_demonstration_records_samples_and_stats_and_exports(server) -> None:
+    client, keys, _ = server
+    op = keys["operator"]
+    body = {"surface": "whiteboard", "virtual_operator": "expert", "cycles": 1, "seed": 2,
+            "operator_label": "virtual expert"}  # fmt: skip
+    r = client.post("/api/v1/demonstrations", json=body, headers=op)
+    assert r.status_code == 201, r.text
+    run = r.json()
+    assert run["status"] == "recording" and run["kind"] == "demonstration"
+    busy = client.post("/api/v1/demonstrations", json=body, headers=op)
+    assert busy.status_code == 409 and "busy" in busy.json()["detail"]
+    assert client.delete(f"/api/v1/runs/{run['id']}", headers=op).status_code == 409
+    done = _wait_status(client, run["id"], op)
+    assert done["status"] == "completed"
+    assert done["n_samples"] > 1000
+    assert len(done["cycle_stats"]["max_fh_n"]) == 1
+    assert 0.2 <= done["meta"]["ink_removed"] <= 0.6
+    js = client.get(f"/api/v1/runs/{run['id']}/samples", params={"every": 10}, headers=op).json()
+    assert js["columns"][:4] == ["t_s", "pos_x", "pos_y", "pos_z"]
+    assert abs(len(js["rows"]) - done["n_samples"] / 10) <= 1
+    csv = client.get(
+        f"/api/v1/runs/{run['id']}/samples",
+        params={"format": "csv", "t0": 1.0, "t1": 2.0},
+        headers=op,
+    )
+    assert csv.status_code == 200 and csv.text.startswith("t_s,pos_x")
+    pqt = client.get(f"/api/v1/runs/{run['id']}/samples", params={"format": "parquet"}, headers=op)
+    table = pq.read_table(io.BytesIO(pqt.content))
+    assert table.num_rows == done["n_samples"]
+    listed = client.get("/api/v1/runs", params={"operator": "virtual expert"}, headers=op).json()
+    assert [x["id"] for x in listed] == [run["id"]]
+    relabel = client.patch(f"/api/v1/runs/{run['id']}", json={"operator_label": "E1"}, headers=op)
+    assert relabel.json()["operator_label"] == "E1"
+    assert client.delete(f"/api/v1/runs/{run['id']}", headers=op).status_code == 204
+    assert client.get(f"/api/v1/runs/{run['id']}", headers=op).status_code == 404
+
+
+def test_stop_estop_reset_and_safety_events(server) -> None:
+    client, keys, _ = server
+    op = keys["operator"]
+    body = {"surface": "chipboard", "virtual_operator": "expert", "cycles": 5}
+    run = client.post("/api/v1/demonstrations", json=body, headers=op).json()
+    time.sleep(0.5)
+    stopped = client.post(f"/api/v1/runs/{run['id']}/stop", headers=op).json()
+    assert stopped["status"] == "stopped"
+    assert client.post(f"/api/v1/runs/{run['id']}/stop", headers=op).status_code == 409
+    assert client.post("/api/v1/safety/estop", headers=keys["viewer"]).status_code == 200
+    time.sleep(0.2)
+    assert client.get("/api/v1/cell", headers=op).json()["mode"] == "fault"
+    r = client.post("/api/v1/demonstrations", json=body, headers=op)
+    assert r.status_code == 409
+    assert client.post("/api/v1/safety/reset", headers=op).status_code == 200
+    time.sleep(0.2)
+    cell = client.get("/api/v1/cell", headers=op).json()
+    assert cell["mode"] == "idle", (cell["tripped"], cell["t_s"])
+    events = client.get("/api/v1/safety/events", headers=op).json()
+    assert events and events[0]["reason"] == "estop"
+
+
+def test_controller_params_are_validated_with_the_reason(server) -> None:
+    client, keys, _ = server
+    bad = {"mass_kg": [0.5, 3, 10], "damping_n_s_per_m": [30, 30, 400]}
+    r = client.patch("/api/v1/controller/params", json=bad, headers=keys["engineer"])
+    assert r.status_code == 422 and "below 1.5×" in r.json()["detail"]
+    r = client.post(
+        "/api/v1/sim/human-force",
+        json={"force": [0, 0, -5], "duration_s": 0.5},
+        headers=keys["operator"],
+    )
+    assert r.status_code == 200
+    r = client.post(
+        "/api/v1/sim/human-force",
+        json={"force": [0, 0, 1e9], "duration_s": 0.5},
+        headers=keys["operator"],
+    )
+    assert r.status_code == 422
+
+
+def test_runs_left_recording_by_a_crash_are_marked_interrupted(tmp_path: Path) -> None:
+    settings = Settings(data_dir=tmp_path, pacing="headless")
+    upgrade(settings.db_url())
+    engine = make_engine(settings.db_url())
+    seed_surfaces(engine)
+    with Session(engine) as s:
+        s.add(
+            Run(
+                kind="demonstration",
+                surface_id=1,
+                status=RunStatus.RECORDING.value,
+                sample_rate_hz=500,
+            )
+        )
+        s.commit()
+    key = {"X-API-Key": create_key(engine, Role.VIEWER)}
+    with TestClient(create_app(settings)) as client:
+        runs = client.get("/api/v1/runs", headers=key).json()
+    assert [r["status"] for r in runs] == ["interrupted"]

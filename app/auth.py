@@ -1,0 +1,79 @@
+"""API keys with roles (viewer < operator < engineer < admin), stored hashed.
+
+Keys are random 32-byte tokens, so a SHA-256 digest is a sufficient hash. A request authenticates by
+`X-API-Key`, `Authorization: Bearer`, or the HttpOnly session cookie a browser gets from
+`POST /api/v1/session`; websockets also accept a short-lived ticket in the query string.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import secrets
+import threading
+import time
+from dataclasses import dataclass
+
+from sqlalchemy import Engine
+from sqlmodel import Session, select
+
+from app.tables import ApiKey, Role
+
+KEY_PREFIX = "pc_"
+
+
+def hash_key(key: str) -> str:
+    return hashlib.sha256(key.encode()).hexdigest()
+
+
+def create_key(engine: Engine, role: Role, name: str = "") -> str:
+    """Store a new key's hash; return the key itself (shown once)."""
+    key = KEY_PREFIX + secrets.token_urlsafe(32)
+    with Session(engine) as s:
+        s.add(ApiKey(name=name, prefix=key[:10], key_hash=hash_key(key), role=int(role)))
+        s.commit()
+    return key
+
+
+def role_of_key(engine: Engine, key: str) -> Role | None:
+    if not key or len(key) > 200:
+        return None
+    with Session(engine) as s:
+        row = s.exec(select(ApiKey).where(ApiKey.key_hash == hash_key(key))).first()
+        if row is None or row.revoked:
+            return None
+        return Role(row.role)
+
+
+@dataclass
+class _Grant:
+    role: Role
+    expires: float
+
+
+class TokenStore:
+    """Session cookies and websocket tickets: opaque tokens in memory with an expiry."""
+
+    def __init__(self) -> None:
+        self._grants: dict[str, _Grant] = {}
+        self._lock = threading.Lock()
+
+    def issue(self, role: Role, ttl_s: float) -> str:
+        token = secrets.token_urlsafe(32)
+        with self._lock:
+            now = time.monotonic()
+            self._grants = {k: g for k, g in self._grants.items() if g.expires > now}
+            self._grants[token] = _Grant(role, now + ttl_s)
+        return token
+
+    def role(self, token: str, consume: bool = False) -> Role | None:
+        with self._lock:
+            g = self._grants.get(token)
+            if g is None or g.expires <= time.monotonic():
+                return None
+            if consume:
+                del self._grants[token]
+            return g.role
+
+    def revoke(self, token: str) -> None:
+        with self._lock:
+            self._grants.pop(token, None)

@@ -1,0 +1,46 @@
+"""The server's one settings object (built in the lifespan, never at import)."""
+
+from __future__ import annotations
+
+import enum
+from pathlib import Path
+
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class PacingSetting(enum.StrEnum):
+    LIVE = "live"
+    HEADLESS = "headless"
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="POLISHCELL_", extra="forbid")
+
+    host: str = "127.0.0.1"
+    port: int = Field(default=8000, ge=1, le=65535)
+    data_dir: Path = Path("data")
+    database_url: str | None = Field(
+        default=None, description="SQLAlchemy URL; default a SQLite file in data_dir"
+    )
+    pacing: PacingSetting = PacingSetting.LIVE
+    control_hz: float = Field(default=500.0, ge=125.0, le=1000.0)
+    surface: str = "whiteboard"
+    seed: int = 0
+    chunk_s: float = Field(default=0.25, gt=0.0, le=5.0, description="sample chunk length")
+    session_ttl_s: float = Field(default=12 * 3600, gt=0)
+    auth: bool = Field(default=True, description="off only for a local demo without keys")
+
+    @field_validator("control_hz")
+    @classmethod
+    def _whole_steps(cls, v: float) -> float:
+        if abs(1000.0 / v - round(1000.0 / v)) > 1e-9:
+            raise ValueError(
+                f"control rate must give a whole number of 1 ms physics steps per tick, got {v}"
+            )
+        return v
+
+    def db_url(self) -> str:
+        if self.database_url:
+            return self.database_url
+        return f"sqlite:///{(self.data_dir / 'polishcell.db').resolve()}"

@@ -1,0 +1,99 @@
+"""SQLModel tables. Schema changes go through the migrations in `app/migrations`."""
+
+from __future__ import annotations
+
+import enum
+from datetime import UTC, datetime
+from typing import Any
+
+from sqlalchemy import JSON, Column, LargeBinary
+from sqlmodel import Field, SQLModel
+
+
+def utcnow() -> datetime:
+    return datetime.now(UTC)
+
+
+class RunKind(enum.StrEnum):
+    DEMONSTRATION = "demonstration"
+    AUTONOMOUS = "autonomous"
+
+
+class RunStatus(enum.StrEnum):
+    RECORDING = "recording"
+    COMPLETED = "completed"
+    STOPPED = "stopped"
+    FAULTED = "faulted"
+    INTERRUPTED = "interrupted"  # the server stopped (crashed) while it was recording
+
+
+class Role(enum.IntEnum):
+    VIEWER = 1
+    OPERATOR = 2
+    ENGINEER = 3
+    ADMIN = 4
+
+
+class Surface(SQLModel, table=True):
+    id: int | None = Field(default=None, primary_key=True)
+    name: str = Field(index=True, unique=True, max_length=64)
+    label: str = Field(default="", max_length=200)
+    friction_mean: float
+    friction_std: float
+    friction_scale_m: float = 0.03
+    friction_seed: int = 0
+    contact_stiffness_n_per_m: float
+    ink_removal_per_pa: float
+    created_at: datetime = Field(default_factory=utcnow)
+
+
+class Run(SQLModel, table=True):
+    id: int | None = Field(default=None, primary_key=True)
+    kind: str = Field(index=True)
+    surface_id: int = Field(foreign_key="surface.id", index=True)
+    operator_label: str = Field(default="", index=True, max_length=100)
+    virtual_operator: str | None = None
+    status: str = Field(index=True)
+    started_at: datetime = Field(default_factory=utcnow)
+    ended_at: datetime | None = None
+    sample_rate_hz: float
+    n_samples: int = 0
+    meta: dict[str, Any] = Field(default_factory=dict, sa_column=Column(JSON))
+    cycle_stats: dict[str, Any] = Field(default_factory=dict, sa_column=Column(JSON))
+
+
+class SampleChunk(SQLModel, table=True):
+    """A few hundred ms of a run's rows, float64 little-endian, columns as `controller.record`."""
+
+    id: int | None = Field(default=None, primary_key=True)
+    run_id: int = Field(foreign_key="run.id", index=True)
+    seq: int
+    t0_s: float
+    t1_s: float
+    n_rows: int
+    n_cols: int
+    data: bytes = Field(sa_column=Column(LargeBinary, nullable=False))
+
+
+class SafetyEventRow(SQLModel, table=True):
+    __tablename__ = "safety_event"
+
+    id: int | None = Field(default=None, primary_key=True)
+    at: datetime = Field(default_factory=utcnow, index=True)
+    cell_t_s: float
+    reason: str = Field(index=True)
+    detail: str
+    backoff: bool = False
+    run_id: int | None = Field(default=None, foreign_key="run.id")
+
+
+class ApiKey(SQLModel, table=True):
+    __tablename__ = "api_key"
+
+    id: int | None = Field(default=None, primary_key=True)
+    name: str = Field(default="", max_length=100)
+    prefix: str = Field(index=True, max_length=16)
+    key_hash: str = Field(unique=True, max_length=128)
+    role: int
+    created_at: datetime = Field(default_factory=utcnow)
+    revoked: bool = False
