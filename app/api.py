@@ -523,6 +523,18 @@ async def safety_events(
     return [SafetyEventPublic.model_validate(r.model_dump()) for r in rows]
 
 
+class Ticket(BaseModel):
+    ticket: str
+    expires_in_s: float
+
+
+@router.post("/ws-ticket", response_model=Ticket, responses=ERRORS)
+async def ws_ticket(request: Request, role: Viewer) -> Ticket:
+    """A single-use ticket for a websocket (`?ticket=…`), valid for 30 s."""
+    tokens: TokenStore = request.app.state.tokens
+    return Ticket(ticket=tokens.issue(role, 30.0), expires_in_s=30.0)
+
+
 class SessionCreate(BaseModel):
     model_config = ConfigDict(extra="forbid")
 

@@ -20,6 +20,8 @@ from app.auth import TokenStore
 from app.db import make_engine, upgrade
 from app.services import CellService, mark_interrupted, seed_surfaces
 from app.settings import Settings
+from app.telemetry import TelemetryHub
+from app.ws import router as ws_router
 
 FRONTEND = Path(__file__).resolve().parent.parent / "frontend"
 
@@ -40,9 +42,13 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     app.state.service = service
     app.state.tokens = TokenStore()
     service.start()
+    hub = TelemetryHub(service.loop)
+    app.state.hub = hub
+    hub.start()
     try:
         yield
     finally:
+        await hub.stop()
         service.close()
         engine.dispose()
 
@@ -51,6 +57,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app = FastAPI(title="polishcell", version="0.1.0", lifespan=lifespan)
     app.state.settings = settings or Settings()
     app.include_router(router)
+    app.include_router(ws_router)
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:

@@ -7,6 +7,7 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import numpy as np
 import pyarrow.parquet as pq
 import pytest
 from fastapi.testclient import TestClient
@@ -200,3 +201,60 @@ def test_runs_left_recording_by_a_crash_are_marked_interrupted(tmp_path: Path) -
     with TestClient(create_app(settings)) as client:
         runs = client.get("/api/v1/runs", headers=key).json()
     assert [r["status"] for r in runs] == ["interrupted"]
+
+
+def test_telemetry_frames_carry_every_tick_and_events_report_modes(server) -> None:
+    from app.telemetry import unpack_frame
+
+    client, keys, _ = server
+    op = keys["operator"]
+    from starlette.websockets import WebSocketDisconnect
+
+    with pytest.raises(WebSocketDisconnect), client.websocket_connect("/ws/telemetry"):
+        pass  # no credentials: closed at once
+    ticket = client.post("/api/v1/ws-ticket", headers=keys["viewer"]).json()["ticket"]
+    ev_ticket = client.post("/api/v1/ws-ticket", headers=keys["viewer"]).json()["ticket"]
+    with (
+        client.websocket_connect(f"/ws/telemetry?ticket={ticket}") as ws,
+        client.websocket_connect(f"/ws/events?ticket={ev_ticket}") as evs,
+    ):
+        body = {"surface": "whiteboard", "virtual_operator": "expert", "cycles": 1}
+        assert client.post("/api/v1/demonstrations", json=body, headers=op).status_code == 201
+        t_all = []
+        for _ in range(10):
+            msg, rows = unpack_frame(ws.receive_bytes())
+            assert msg["columns"][0] == "t_s" and rows.shape[1] == len(msg["columns"])
+            t_all.append(rows[:, 0])
+        t = np.concatenate(t_all).astype(float)
+        dt = np.diff(t)
+        np.testing.assert_allclose(dt, 0.002, atol=1e-4)  # every tick, at the control rate
+        import msgpack
+
+        modes = [msgpack.unpackb(evs.receive_bytes()) for _ in range(2)]
+        assert any(m.get("mode") == "demonstration" for m in modes), modes
+    # A ticket is single-use.
+    with (
+        pytest.raises(WebSocketDisconnect),
+        client.websocket_connect(f"/ws/telemetry?ticket={ticket}") as ws2,
+    ):
+        ws2.receive_bytes()
+
+
+def test_a_slow_client_loses_its_oldest_frames_only() -> None:
+    import asyncio
+
+    from app.telemetry import QUEUE_FRAMES, Client
+
+    async def scenario() -> None:
+        slow, fast = Client(), Client()
+        for i in range(QUEUE_FRAMES * 3):
+            frame = bytes([i])
+            slow.offer(frame)
+            fast.offer(frame)
+            await fast.queue.get()  # the fast client keeps up
+        assert slow.queue.qsize() == QUEUE_FRAMES and slow.dropped == QUEUE_FRAMES * 2
+        first = await slow.queue.get()
+        assert first == bytes([QUEUE_FRAMES * 2])  # the newest frames survive
+        assert fast.dropped == 0
+
+    asyncio.run(scenario())

@@ -1,0 +1,125 @@
+"""Telemetry and event fan-out to websocket clients.
+
+Every ~33 ms the hub drains the loop's tick buffer (its own cursor) and sends each telemetry client
+one binary msgpack frame holding every tick since the last frame, all channels, as a float32 block
+(not decimated). Each client has a small bounded queue; when a client is slow its oldest frames are
+dropped, so it never slows another client or the loop.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+from dataclasses import dataclass, field
+from typing import Any
+
+import msgpack
+import numpy as np
+
+from controller.loop import ControlLoop
+from controller.record import COLUMNS
+from controller.safety import SafetyEvent
+
+FRAME_PERIOD_S = 1 / 30
+QUEUE_FRAMES = 8
+
+
+@dataclass(eq=False)
+class Client:
+    queue: asyncio.Queue[bytes] = field(default_factory=lambda: asyncio.Queue(QUEUE_FRAMES))
+    dropped: int = 0
+
+    def offer(self, frame: bytes) -> None:
+        while True:
+            try:
+                self.queue.put_nowait(frame)
+                return
+            except asyncio.QueueFull:
+                with contextlib.suppress(asyncio.QueueEmpty):
+                    self.queue.get_nowait()
+                    self.dropped += 1
+
+
+def pack_frame(seq: int, rows: np.ndarray, dropped_ticks: int = 0) -> bytes:
+    block = np.ascontiguousarray(rows, dtype="<f4")
+    packed: bytes = msgpack.packb(
+        {
+            "type": "telemetry",
+            "seq": seq,
+            "n": int(block.shape[0]),
+            "columns": list(COLUMNS),
+            "dtype": "<f4",
+            "dropped_ticks": dropped_ticks,
+            "data": block.tobytes(),
+        }
+    )
+    return packed
+
+
+def unpack_frame(frame: bytes) -> tuple[dict[str, Any], np.ndarray]:
+    msg = msgpack.unpackb(frame)
+    rows = np.frombuffer(bytes(msg["data"]), dtype=msg["dtype"]).reshape(
+        msg["n"], len(msg["columns"])
+    )
+    return msg, rows
+
+
+class TelemetryHub:
+    def __init__(self, loop: ControlLoop) -> None:
+        self.loop = loop
+        self.telemetry: set[Client] = set()
+        self.events: set[Client] = set()
+        self._cursor = loop.buffer.written
+        self._seq = 0
+        self._task: asyncio.Task[None] | None = None
+        self._aio: asyncio.AbstractEventLoop | None = None
+        self._last_mode: str | None = None
+        self._last_phase: str | None = None
+
+    def start(self) -> None:
+        self._aio = asyncio.get_running_loop()
+        self._task = asyncio.create_task(self._run())
+        # The control thread hands safety events over without ever waiting on asyncio.
+        self.loop.on_safety_event(self._from_loop_thread)
+
+    async def stop(self) -> None:
+        if self._task is not None:
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._task
+
+    def _from_loop_thread(self, event: SafetyEvent) -> None:
+        aio = self._aio
+        if aio is not None and not aio.is_closed():
+            msg = {
+                "type": "safety",
+                "reason": event.reason.value,
+                "detail": event.detail,
+                "t_s": event.t_s,
+            }
+            aio.call_soon_threadsafe(self.publish_event, msg)
+
+    def publish_event(self, msg: dict[str, Any]) -> None:
+        data: bytes = msgpack.packb(msg)
+        for c in list(self.events):
+            c.offer(data)
+
+    async def _run(self) -> None:
+        while True:
+            await asyncio.sleep(FRAME_PERIOD_S)
+            self.tick()
+
+    def tick(self) -> None:
+        d = self.loop.buffer.drain(self._cursor)
+        self._cursor = d.cursor
+        if len(d.rows) and self.telemetry:
+            frame = pack_frame(self._seq, d.rows, d.dropped)
+            self._seq += 1
+            for c in list(self.telemetry):
+                c.offer(frame)
+        snap = self.loop.snapshot
+        if snap is not None:
+            mode, phase = snap.mode.name.lower(), snap.phase.name.lower()
+            if (mode, phase) != (self._last_mode, self._last_phase):
+                self._last_mode, self._last_phase = mode, phase
+                self.publish_event({"type": "mode", "mode": mode, "phase": phase, "t_s": snap.t_s})
