@@ -16,11 +16,13 @@ from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 
 from app.api import router
+from app.api_learning import router as learning_router
 from app.auth import TokenStore
 from app.db import make_engine, upgrade
 from app.services import CellService, mark_interrupted, seed_surfaces
 from app.settings import Settings
 from app.telemetry import TelemetryHub
+from app.training import TrainingManager
 from app.ws import router as ws_router
 
 FRONTEND = Path(__file__).resolve().parent.parent / "frontend"
@@ -38,6 +40,9 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     if interrupted:
         print(f"marked {interrupted} run(s) interrupted by the last shutdown")
     service = CellService(settings, engine)
+    training = TrainingManager(engine, url)
+    service.training = training
+    app.state.training = training
     app.state.engine = engine
     app.state.service = service
     app.state.tokens = TokenStore()
@@ -49,6 +54,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         yield
     finally:
         await hub.stop()
+        training.close()
         service.close()
         engine.dispose()
 
@@ -57,6 +63,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app = FastAPI(title="polishcell", version="0.1.0", lifespan=lifespan)
     app.state.settings = settings or Settings()
     app.include_router(router)
+    app.include_router(learning_router)
     app.include_router(ws_router)
 
     @app.exception_handler(RequestValidationError)

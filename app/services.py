@@ -108,6 +108,7 @@ class CellService:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._events: list[SafetyEvent] = []
+        self.training: Any = None  # app.training.TrainingManager, set by the lifespan
         self.loop.on_safety_event(self._events.append)
 
     # --- lifecycle -------------------------------------------------------------------------------
@@ -182,6 +183,65 @@ class CellService:
             self._chunk_seq = 0
             return run
 
+    async def start_autonomous(
+        self, surface: Surface, model_id: int, artifact: Any, cycles: float
+    ) -> Run:
+        from controller.core import AutonomousPlan
+        from controller.loop import StartAutonomous
+        from models.source import LearnedSource
+
+        with self._lock:
+            snap = self.loop.snapshot
+            if self.active_run is not None or (snap is not None and snap.mode is not Mode.IDLE):
+                mode = snap.mode.name.lower() if snap is not None else "starting"
+                raise Conflict(f"the cell is busy ({mode}); stop the current run first")
+            if surface.id != self.surface_id:
+                await await_ticket(self.submit(SimSetWorkpiece(surface_spec(surface))))
+                self.surface_id = surface.id
+            g = artifact.geometry
+            origin = self.session.cell.info.workpiece_origin_m
+            first = g.get("first_contact_wp_m") or [0.1, 0.0, 0.0]
+            centre = g.get("circle_center_wp_m") or [0.0, 0.0, 0.0]
+            sp = (np.asarray(first, dtype=float) + origin).tolist()
+            cp = (np.asarray(centre, dtype=float) + origin).tolist()
+            plan = AutonomousPlan(
+                start_point_m=(sp[0], sp[1], sp[2]),
+                circle_center_m=(cp[0], cp[1], cp[2]),
+                radius_m=float(g.get("circle_radius_m") or 0.1),
+                direction=int(g.get("circle_direction") or 1),
+                cycles=cycles,
+            )
+            source = LearnedSource(artifact, surface.name)
+            await await_ticket(self.submit(StartAutonomous(plan, source)))
+            await await_ticket(self.submit(SetSpindle(True)))
+            run = Run(
+                kind=RunKind.AUTONOMOUS.value,
+                surface_id=int(surface.id or 0),
+                operator_label=f"model {model_id}",
+                status=RunStatus.RECORDING.value,
+                sample_rate_hz=self.loop.config.control_hz,
+                meta={
+                    "kind": "autonomous",
+                    "surface": surface.name,
+                    "model_id": model_id,
+                    "features": artifact.features.value,
+                    "alpha": artifact.alpha,
+                    "cycles": cycles,
+                    "control_hz": self.loop.config.control_hz,
+                    "sample_rate_hz": self.loop.config.control_hz,
+                    "circle_center_wp_m": list(centre),
+                    "circle_radius_m": plan.radius_m,
+                    "circle_direction": plan.direction,
+                },
+            )
+            with Session(self.engine) as s:
+                s.add(run)
+                s.commit()
+                s.refresh(run)
+            self.active_run = run.id
+            self._chunk_seq = 0
+            return run
+
     async def stop_run(self, run_id: int) -> None:
         if self.active_run != run_id:
             raise Conflict(f"run {run_id} is not running")
@@ -197,6 +257,8 @@ class CellService:
         while not self._stop.wait(period):
             try:
                 self._flush()
+                if self.training is not None:
+                    self.training.reap()
             except Exception as exc:  # keep recording whatever one chunk did; say so
                 print(f"recorder: {exc!r}")
 

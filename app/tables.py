@@ -45,6 +45,7 @@ class Surface(SQLModel, table=True):
     contact_stiffness_n_per_m: float
     ink_removal_per_pa: float
     created_at: datetime = Field(default_factory=utcnow)
+    active_model_id: int | None = Field(default=None, foreign_key="model.id")
 
 
 class Run(SQLModel, table=True):
@@ -97,3 +98,37 @@ class ApiKey(SQLModel, table=True):
     role: int
     created_at: datetime = Field(default_factory=utcnow)
     revoked: bool = False
+
+
+class TrainingStatus(enum.StrEnum):
+    QUEUED = "queued"
+    RUNNING = "running"
+    COMPLETED = "completed"
+    FAILED = "failed"
+    CANCELLED = "cancelled"
+
+
+class TrainingRun(SQLModel, table=True):
+    __tablename__ = "training_run"
+
+    id: int | None = Field(default=None, primary_key=True)
+    status: str = Field(index=True)
+    features: str
+    settings: dict[str, Any] = Field(default_factory=dict, sa_column=Column(JSON))
+    run_ids: list[int] = Field(default_factory=list, sa_column=Column(JSON))
+    progress: dict[str, Any] = Field(default_factory=dict, sa_column=Column(JSON))
+    cv: dict[str, Any] = Field(default_factory=dict, sa_column=Column(JSON))
+    error: str = ""
+    model_id: int | None = Field(default=None, foreign_key="model.id")
+    created_at: datetime = Field(default_factory=utcnow)
+    ended_at: datetime | None = None
+
+
+class ModelRow(SQLModel, table=True):
+    __tablename__ = "model"
+
+    id: int | None = Field(default=None, primary_key=True)
+    features: str
+    meta: dict[str, Any] = Field(default_factory=dict, sa_column=Column(JSON))
+    artifact: bytes = Field(sa_column=Column(LargeBinary, nullable=False))
+    created_at: datetime = Field(default_factory=utcnow)

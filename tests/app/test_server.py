@@ -258,3 +258,61 @@ def test_a_slow_client_loses_its_oldest_frames_only() -> None:
         assert fast.dropped == 0
 
     asyncio.run(scenario())
+
+
+def test_end_to_end_demonstrate_train_in_a_child_process_and_check_activation(server) -> None:
+    client, keys, _ = server
+    op, eng = keys["operator"], keys["engineer"]
+    run_ids = []
+    for seed in (1, 2, 3):
+        body = {"surface": "whiteboard", "virtual_operator": "expert", "cycles": 2, "seed": seed}
+        r = client.post("/api/v1/demonstrations", json=body, headers=op)
+        assert r.status_code == 201, r.text
+        done = _wait_status(client, r.json()["id"], op)
+        assert done["status"] == "completed"
+        run_ids.append(done["id"])
+    body = {"run_ids": run_ids, "features": "thesis", "epochs": 15}
+    assert client.post("/api/v1/training-runs", json=body, headers=op).status_code == 403
+    r = client.post("/api/v1/training-runs", json=body, headers=eng)
+    assert r.status_code == 202, r.text
+    tr_id = r.json()["id"]
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        tr = client.get(f"/api/v1/training-runs/{tr_id}", headers=op).json()
+        if tr["status"] in ("completed", "failed", "cancelled"):
+            break
+        time.sleep(0.3)
+    assert tr["status"] == "completed", tr
+    assert len(tr["progress"]["fold_rmse"]) == 3
+    model_id = tr["model_id"]
+    model = client.get(f"/api/v1/models/{model_id}", headers=op).json()
+    assert model["lineage"] == [f"run{i}" for i in run_ids]
+    assert 0.0 < model["alpha"] <= 1.2  # the thesis features follow the reaction
+    blob = client.get(f"/api/v1/models/{model_id}/download", headers=op)
+    assert blob.status_code == 200 and blob.content[:2] == b"PK"
+    r = client.post("/api/v1/autonomous", json={"surface": "whiteboard"}, headers=op)
+    assert r.status_code == 409 and "no active model" in r.json()["detail"]
+    # Activation follows the loop-gain rules (b_t = 30 N·s/m here), with the reason when refused.
+    r = client.post(
+        f"/api/v1/models/{model_id}/activate", json={"surface": "whiteboard"}, headers=eng
+    )
+    refuse = model["alpha"] >= 0.9 or model["beta"] >= 0.8 * 30
+    if refuse:
+        assert r.status_code == 409 and "activation refused" in r.json()["detail"]
+        auto = {"surface": "whiteboard", "model_id": model_id}
+        r = client.post("/api/v1/autonomous", json=auto, headers=op)
+        assert r.status_code == 409 and "may not drive the robot" in r.json()["detail"]
+    else:
+        assert r.status_code == 200, r.text
+        assert bool(r.json()["warnings"]) == (model["alpha"] > 0.5)
+        r = client.post(
+            "/api/v1/autonomous", json={"surface": "whiteboard", "cycles": 1}, headers=op
+        )
+        assert r.status_code == 201, r.text
+        client.post(f"/api/v1/runs/{r.json()['id']}/stop", headers=op)
+    bad = client.post("/api/v1/training-runs", json={"run_ids": [999]}, headers=eng)
+    assert bad.status_code == 404
+    both = client.post(
+        "/api/v1/training-runs", json={"run_ids": run_ids, "surfaces": ["whiteboard"]}, headers=eng
+    )
+    assert both.status_code == 422

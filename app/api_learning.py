@@ -1,0 +1,255 @@
+"""Routes for training runs, models and autonomous runs."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any, Literal
+
+from fastapi import APIRouter, HTTPException, Request, Response
+from pydantic import BaseModel, ConfigDict, Field
+from sqlmodel import col, select
+
+from app.api import (
+    ERRORS,
+    Db,
+    Engineer,
+    Operator,
+    RunPublic,
+    Service,
+    Viewer,
+    _run_public,
+    _surface_by_name,
+)
+from app.services import Conflict
+from app.tables import ModelRow, Run, RunKind, RunStatus, Surface, TrainingRun, TrainingStatus
+from app.training import TrainingManager, artifact_from_blob
+from controller.errors import ControllerError
+from models.loop_gain import check_activation
+
+router = APIRouter(prefix="/api/v1")
+
+
+class TrainingCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    surfaces: list[str] | None = Field(default=None, max_length=20)
+    run_ids: list[int] | None = Field(default=None, max_length=200)
+    features: Literal["thesis", "nocopy"] = "thesis"
+    epochs: int = Field(default=200, ge=1, le=10000)
+    learning_rate: float = Field(default=0.05, gt=0.0, le=10.0)
+    seed: int = Field(default=0, ge=0, le=2**31 - 1)
+
+
+class TrainingPublic(BaseModel):
+    id: int
+    status: str
+    features: str
+    settings: dict[str, Any]
+    run_ids: list[int]
+    progress: dict[str, Any]
+    cv: dict[str, Any]
+    error: str
+    model_id: int | None
+    created_at: datetime
+    ended_at: datetime | None
+
+
+class ModelPublic(BaseModel):
+    id: int
+    features: str
+    created_at: datetime
+    alpha: float
+    beta: float
+    lineage: list[str]
+    metrics: dict[str, Any]
+    active_for: list[str]
+
+
+class Activate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    surface: str = Field(min_length=1, max_length=64)
+
+
+class ActivationPublic(BaseModel):
+    model_id: int
+    surface: str
+    warnings: list[str]
+
+
+class AutonomousCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    surface: str = Field(min_length=1, max_length=64)
+    model_id: int | None = None
+    cycles: float = Field(default=5.0, gt=0.0, le=100.0)
+
+
+def _tr_public(tr: TrainingRun) -> TrainingPublic:
+    return TrainingPublic.model_validate(tr.model_dump())
+
+
+def _model_public(db: Db, m: ModelRow) -> ModelPublic:
+    active = db.exec(select(Surface).where(Surface.active_model_id == m.id)).all()
+    meta = m.meta or {}
+    return ModelPublic(
+        id=int(m.id or 0),
+        features=m.features,
+        created_at=m.created_at,
+        alpha=float(meta.get("alpha", 0.0)),
+        beta=float(meta.get("beta", 0.0)),
+        lineage=list(meta.get("lineage", [])),
+        metrics=dict(meta.get("metrics", {})),
+        active_for=[s.name for s in active],
+    )
+
+
+def _manager(request: Request) -> TrainingManager:
+    mgr: TrainingManager = request.app.state.training
+    return mgr
+
+
+@router.post("/training-runs", response_model=TrainingPublic, status_code=202, responses=ERRORS)
+async def start_training(
+    body: TrainingCreate, request: Request, db: Db, _: Engineer
+) -> TrainingPublic:
+    if (body.surfaces is None) == (body.run_ids is None):
+        raise HTTPException(422, "give either surfaces or run_ids")
+    if body.run_ids is not None:
+        runs = [db.get(Run, i) for i in body.run_ids]
+        missing = [i for i, r in zip(body.run_ids, runs, strict=True) if r is None]
+        if missing:
+            raise HTTPException(404, f"no runs {missing}")
+    else:
+        ids = [_surface_by_name(db, n).id for n in body.surfaces or []]
+        runs = list(
+            db.exec(
+                select(Run)
+                .where(col(Run.surface_id).in_(ids))
+                .where(Run.kind == RunKind.DEMONSTRATION.value)
+                .where(Run.status == RunStatus.COMPLETED.value)
+                .order_by(col(Run.id))
+            ).all()
+        )
+    usable = [r for r in runs if r is not None and r.kind == RunKind.DEMONSTRATION.value]
+    if len(usable) < 2:
+        raise HTTPException(
+            409, f"training needs at least 2 completed demonstrations, found {len(usable)}"
+        )
+    if any(r.status == RunStatus.RECORDING.value for r in usable):
+        raise HTTPException(409, "a run is still recording")
+    tr = TrainingRun(
+        status=TrainingStatus.QUEUED.value,
+        features=body.features,
+        settings={"epochs": body.epochs, "learning_rate": body.learning_rate, "seed": body.seed},
+        run_ids=[int(r.id or 0) for r in usable],
+    )
+    db.add(tr)
+    db.commit()
+    db.refresh(tr)
+    _manager(request).start(int(tr.id or 0))
+    return _tr_public(tr)
+
+
+@router.get("/training-runs", response_model=list[TrainingPublic], responses=ERRORS)
+async def list_training(db: Db, _: Viewer) -> list[TrainingPublic]:
+    return [_tr_public(t) for t in db.exec(select(TrainingRun).order_by(col(TrainingRun.id))).all()]
+
+
+@router.get("/training-runs/{tr_id}", response_model=TrainingPublic, responses=ERRORS)
+async def get_training(tr_id: int, db: Db, _: Viewer) -> TrainingPublic:
+    tr = db.get(TrainingRun, tr_id)
+    if tr is None:
+        raise HTTPException(404, f"no training run {tr_id}")
+    return _tr_public(tr)
+
+
+@router.post("/training-runs/{tr_id}/cancel", response_model=TrainingPublic, responses=ERRORS)
+async def cancel_training(tr_id: int, request: Request, db: Db, _: Engineer) -> TrainingPublic:
+    tr = db.get(TrainingRun, tr_id)
+    if tr is None:
+        raise HTTPException(404, f"no training run {tr_id}")
+    if not _manager(request).cancel(tr_id):
+        raise HTTPException(409, f"training run {tr_id} is {tr.status}, not running")
+    db.refresh(tr)
+    return _tr_public(tr)
+
+
+@router.get("/models", response_model=list[ModelPublic], responses=ERRORS)
+async def list_models(db: Db, _: Viewer) -> list[ModelPublic]:
+    return [
+        _model_public(db, m) for m in db.exec(select(ModelRow).order_by(col(ModelRow.id))).all()
+    ]
+
+
+def _get_model(db: Db, model_id: int) -> ModelRow:
+    m = db.get(ModelRow, model_id)
+    if m is None:
+        raise HTTPException(404, f"no model {model_id}")
+    return m
+
+
+@router.get("/models/{model_id}", response_model=ModelPublic, responses=ERRORS)
+async def get_model(model_id: int, db: Db, _: Viewer) -> ModelPublic:
+    return _model_public(db, _get_model(db, model_id))
+
+
+@router.get(
+    "/models/{model_id}/download",
+    responses={**ERRORS, 200: {"content": {"application/octet-stream": {}}}},
+)
+async def download_model(model_id: int, db: Db, _: Viewer) -> Response:
+    m = _get_model(db, model_id)
+    return Response(
+        content=m.artifact,
+        media_type="application/octet-stream",
+        headers={"Content-Disposition": f'attachment; filename="model-{model_id}.npz"'},
+    )
+
+
+def _activation(svc: Service, artifact: Any) -> Any:
+    params = svc.loop.controller.admittance.params
+    return check_activation(
+        alpha=artifact.alpha,
+        beta=artifact.beta,
+        trained_controller=artifact.controller,
+        trained_payload_kg=artifact.payload_flange_kg,
+        controller=params.model_dump(mode="json"),
+        payload_kg=svc.loop.cell.info.payload_flange_kg,
+    )
+
+
+@router.post("/models/{model_id}/activate", response_model=ActivationPublic, responses=ERRORS)
+async def activate_model(
+    model_id: int, body: Activate, db: Db, svc: Service, _: Engineer
+) -> ActivationPublic:
+    m = _get_model(db, model_id)
+    surface = _surface_by_name(db, body.surface)
+    artifact = artifact_from_blob(m.artifact)
+    if artifact.features.value == "nocopy" and surface.name not in artifact.surfaces:
+        raise HTTPException(409, f"the model was not trained on {surface.name!r}")
+    verdict = _activation(svc, artifact)
+    if not verdict.allowed:
+        raise HTTPException(409, f"activation refused: {verdict.reason}")
+    surface.active_model_id = m.id
+    db.add(surface)
+    db.commit()
+    return ActivationPublic(model_id=model_id, surface=surface.name, warnings=verdict.warnings)
+
+
+@router.post("/autonomous", response_model=RunPublic, status_code=201, responses=ERRORS)
+async def start_autonomous(body: AutonomousCreate, db: Db, svc: Service, _: Operator) -> RunPublic:
+    surface = _surface_by_name(db, body.surface)
+    model_id = body.model_id if body.model_id is not None else surface.active_model_id
+    if model_id is None:
+        raise HTTPException(409, f"surface {surface.name!r} has no active model; give model_id")
+    m = _get_model(db, model_id)
+    artifact = artifact_from_blob(m.artifact)
+    verdict = _activation(svc, artifact)
+    if not verdict.allowed:
+        raise HTTPException(409, f"the model may not drive the robot: {verdict.reason}")
+    try:
+        run = await svc.start_autonomous(surface, model_id, artifact, body.cycles)
+    except (Conflict, ControllerError, ValueError) as exc:
+        raise HTTPException(409, str(exc)) from None
+    return _run_public(db, run)

@@ -1,0 +1,188 @@
+"""Training runs in a child process: it never stalls the control loop.
+
+The child opens the database itself, loads the runs' samples, cross-validates and fits the model,
+stores the artifact and reports progress in its training-run row. It runs at a lower priority with
+one thread. If it dies, the parent marks the training run failed.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import tempfile
+import threading
+import traceback
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from sqlmodel import Session
+
+from app.tables import ModelRow, Run, TrainingRun, TrainingStatus
+
+
+def _set_progress(engine: Any, tr_id: int, **values: Any) -> None:
+    with Session(engine) as s:
+        tr = s.get(TrainingRun, tr_id)
+        if tr is None:
+            return
+        tr.progress = {**(tr.progress or {}), **values}
+        s.add(tr)
+        s.commit()
+
+
+def child_main(db_url: str, tr_id: int) -> None:
+    """Entry point of the training process."""
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    try:
+        os.nice(10)
+    except OSError:
+        pass
+    from app.db import make_engine
+    from app.runfile import to_columns
+    from app.services import load_rows
+    from models.artifact import save
+    from models.cv import cross_validate
+    from models.features import FeatureSet
+    from models.learn import load_trials, train_artifact
+    from models.train import TrainSettings
+
+    engine = make_engine(db_url)
+    try:
+        with Session(engine) as s:
+            tr = s.get(TrainingRun, tr_id)
+            if tr is None:
+                return
+            tr.status = TrainingStatus.RUNNING.value
+            s.add(tr)
+            s.commit()
+            settings = TrainSettings(**tr.settings)
+            fs = FeatureSet(tr.features)
+            runs = []
+            for rid in tr.run_ids:
+                run = s.get(Run, rid)
+                if run is None:
+                    raise ValueError(f"run {rid} no longer exists")
+                rows = load_rows(s, rid)
+                runs.append((f"run{rid}", to_columns(rows), dict(run.meta or {})))
+        trials, metas = load_trials(runs)
+
+        def progress(stage: str) -> Any:
+            def report(epoch: int, epochs: int, train: Any, val: Any) -> None:
+                if epoch % 5 == 0 or epoch == epochs:
+                    _set_progress(
+                        engine,
+                        tr_id,
+                        stage=stage,
+                        epoch=epoch,
+                        epochs=epochs,
+                        train_loss=[float(v) for v in train],
+                        val_loss=[float(v) for v in val],
+                    )
+
+            return report
+
+        cv: dict[str, Any] = {}
+        if len(trials) >= 3:
+            cv = cross_validate(trials, fs, settings, progress("cross-validation"))
+            _set_progress(engine, tr_id, fold_rmse=[f["rmse"] for f in cv["folds"]])
+        art = train_artifact(trials, metas, fs, settings, progress("final fit"))
+        art.metrics["cv"] = cv.get("per_surface", {})
+        with tempfile.TemporaryDirectory() as tmp:
+            path = save(art, Path(tmp) / "model.npz")
+            blob = path.read_bytes()
+        with Session(engine) as s:
+            model = ModelRow(features=fs.value, meta=art.metadata(), artifact=blob)
+            s.add(model)
+            s.commit()
+            s.refresh(model)
+            tr2 = s.get(TrainingRun, tr_id)
+            if tr2 is not None:
+                tr2.status = TrainingStatus.COMPLETED.value
+                tr2.model_id = model.id
+                tr2.cv = cv
+                tr2.ended_at = datetime.now(UTC)
+                s.add(tr2)
+                s.commit()
+    except Exception as exc:
+        with Session(engine) as s:
+            tr3 = s.get(TrainingRun, tr_id)
+            if tr3 is not None:
+                tr3.status = TrainingStatus.FAILED.value
+                tr3.error = f"{type(exc).__name__}: {exc}"
+                tr3.ended_at = datetime.now(UTC)
+                s.add(tr3)
+                s.commit()
+        traceback.print_exc()
+    finally:
+        engine.dispose()
+
+
+class TrainingManager:
+    """Starts, watches and cancels training processes."""
+
+    def __init__(self, engine: Any, db_url: str) -> None:
+        self.engine = engine
+        self.db_url = db_url
+        self._procs: dict[int, Any] = {}
+        self._lock = threading.Lock()
+        self._ctx = mp.get_context("spawn")
+
+    def start(self, tr_id: int) -> None:
+        proc = self._ctx.Process(target=child_main, args=(self.db_url, tr_id), daemon=True)
+        proc.start()
+        with self._lock:
+            self._procs[tr_id] = proc
+
+    def cancel(self, tr_id: int) -> bool:
+        with self._lock:
+            proc = self._procs.pop(tr_id, None)
+        if proc is None or not proc.is_alive():
+            return False
+        proc.terminate()
+        proc.join(5)
+        with Session(self.engine) as s:
+            tr = s.get(TrainingRun, tr_id)
+            if tr is not None:
+                tr.status = TrainingStatus.CANCELLED.value
+                tr.ended_at = datetime.now(UTC)
+                s.add(tr)
+                s.commit()
+        return True
+
+    def reap(self) -> None:
+        """A child that exited without finishing its row has failed (a crash, a kill)."""
+        with self._lock:
+            done = [(i, p) for i, p in self._procs.items() if not p.is_alive()]
+            for i, _ in done:
+                del self._procs[i]
+        for tr_id, proc in done:
+            with Session(self.engine) as s:
+                tr = s.get(TrainingRun, tr_id)
+                if tr is not None and tr.status in (
+                    TrainingStatus.QUEUED.value,
+                    TrainingStatus.RUNNING.value,
+                ):
+                    tr.status = TrainingStatus.FAILED.value
+                    tr.error = f"the training process exited with code {proc.exitcode}"
+                    tr.ended_at = datetime.now(UTC)
+                    s.add(tr)
+                    s.commit()
+
+    def close(self) -> None:
+        with self._lock:
+            procs = list(self._procs.values())
+            self._procs.clear()
+        for p in procs:
+            if p.is_alive():
+                p.terminate()
+                p.join(2)
+
+
+def artifact_from_blob(blob: bytes) -> Any:
+    from models.artifact import load
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "model.npz"
+        path.write_bytes(blob)
+        return load(path)
