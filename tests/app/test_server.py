@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import io
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -19,17 +18,6 @@ from app.server import create_app
 from app.services import seed_surfaces
 from app.settings import Settings
 from app.tables import Role, Run, RunStatus
-
-
-@pytest.fixture()
-def server(tmp_path: Path) -> Iterator[tuple[TestClient, dict[str, dict[str, str]], Settings]]:
-    settings = Settings(data_dir=tmp_path, pacing="headless")
-    upgrade(settings.db_url())
-    engine = make_engine(settings.db_url())
-    keys = {r.name.lower(): {"X-API-Key": create_key(engine, r)} for r in Role}
-    engine.dispose()
-    with TestClient(create_app(settings)) as client:
-        yield client, keys, settings
 
 
 def _wait_status(client: TestClient, run_id: int, headers: dict[str, str], timeout_s: float = 60):

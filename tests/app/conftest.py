@@ -1,0 +1,46 @@
+"""The server fixture: the simulated cell with headless pacing and a real SQLite file."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+
+from app.auth import create_key
+from app.db import make_engine, upgrade
+from app.server import create_app
+from app.settings import Settings
+from app.tables import Role
+
+PG_ADMIN_URL = "postgresql://postgres@127.0.0.1:5432/postgres"
+
+
+def _postgres_url(name: str) -> str:
+    """A fresh database on the local PostgreSQL, or a skip with the reason."""
+    try:
+        import psycopg
+
+        with psycopg.connect(PG_ADMIN_URL, autocommit=True, connect_timeout=3) as conn:
+            conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+            conn.execute(f'CREATE DATABASE "{name}"')
+    except Exception as exc:  # no server, no rights: the suite still runs on a laptop
+        pytest.skip(f"PostgreSQL at 127.0.0.1:5432 is not usable here: {exc}")
+    return f"postgresql+psycopg://postgres@127.0.0.1:5432/{name}"
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def server(
+    request: pytest.FixtureRequest, tmp_path: Path
+) -> Iterator[tuple[TestClient, dict[str, dict[str, str]], Settings]]:
+    url = None
+    if request.param == "postgresql":
+        url = _postgres_url(f"polishcell_test_{abs(hash(request.node.nodeid)) % 10**8}")
+    settings = Settings(data_dir=tmp_path, pacing="headless", database_url=url)
+    upgrade(settings.db_url())
+    engine = make_engine(settings.db_url())
+    keys = {r.name.lower(): {"X-API-Key": create_key(engine, r)} for r in Role}
+    engine.dispose()
+    with TestClient(create_app(settings)) as client:
+        yield client, keys, settings

@@ -1,0 +1,72 @@
+"""Every route × every role: who may call what (and that the table covers every route)."""
+
+from __future__ import annotations
+
+import re
+
+import pytest
+
+from app.tables import Role
+
+PUBLIC = {("GET", "/api/v1/health"), ("POST", "/api/v1/session")}
+V, OP, E = Role.VIEWER, Role.OPERATOR, Role.ENGINEER
+REQUIRED: dict[tuple[str, str], Role] = {
+    ("GET", "/api/v1/cell"): V,
+    ("GET", "/api/v1/surfaces"): V,
+    ("POST", "/api/v1/surfaces"): E,
+    ("PATCH", "/api/v1/surfaces/{surface_id}"): E,
+    ("DELETE", "/api/v1/surfaces/{surface_id}"): E,
+    ("POST", "/api/v1/demonstrations"): OP,
+    ("GET", "/api/v1/runs"): V,
+    ("GET", "/api/v1/runs/{run_id}"): V,
+    ("PATCH", "/api/v1/runs/{run_id}"): OP,
+    ("DELETE", "/api/v1/runs/{run_id}"): OP,
+    ("POST", "/api/v1/runs/{run_id}/stop"): OP,
+    ("GET", "/api/v1/runs/{run_id}/samples"): V,
+    ("POST", "/api/v1/sim/human-force"): OP,
+    ("POST", "/api/v1/sim/workpiece"): OP,
+    ("GET", "/api/v1/controller/params"): V,
+    ("PATCH", "/api/v1/controller/params"): E,
+    ("POST", "/api/v1/sensors/tare"): OP,
+    ("POST", "/api/v1/safety/estop"): V,  # anyone who can see the cell may stop it
+    ("POST", "/api/v1/safety/reset"): OP,
+    ("GET", "/api/v1/safety/events"): V,
+    ("POST", "/api/v1/ws-ticket"): V,
+    ("GET", "/api/v1/training-runs"): V,
+    ("POST", "/api/v1/training-runs"): E,
+    ("GET", "/api/v1/training-runs/{tr_id}"): V,
+    ("POST", "/api/v1/training-runs/{tr_id}/cancel"): E,
+    ("GET", "/api/v1/models"): V,
+    ("GET", "/api/v1/models/{model_id}"): V,
+    ("GET", "/api/v1/models/{model_id}/download"): V,
+    ("POST", "/api/v1/models/{model_id}/activate"): E,
+    ("POST", "/api/v1/autonomous"): OP,
+}
+
+
+def test_the_table_covers_every_route(server) -> None:
+    client, _, _ = server
+    spec = client.get("/openapi.json").json()
+    routes = {(m.upper(), p) for p, ops in spec["paths"].items() for m in ops}
+    assert routes == set(REQUIRED) | PUBLIC
+
+
+@pytest.mark.parametrize("who", ["nobody", "viewer", "operator", "engineer", "admin"])
+def test_every_route_for_every_role(server, who: str) -> None:
+    client, keys, _ = server
+    headers = keys.get(who, {})
+    have = Role[who.upper()] if who != "nobody" else None
+    for (method, path), need in REQUIRED.items():
+        url = re.sub(r"\{[^}]+\}", "999999", path)
+        r = client.request(method, url, headers=headers, json={})
+        if have is None:
+            assert r.status_code == 401, (method, path, r.status_code)
+        elif have < need:
+            assert r.status_code == 403, (method, path, who, r.status_code)
+        else:
+            # Allowed through: whatever the answer, it is not an auth refusal and not a crash.
+            assert r.status_code not in (401, 403), (method, path, who, r.status_code, r.text)
+            assert r.status_code < 500, (method, path, who, r.status_code, r.text)
+    for method, path in PUBLIC:
+        r = client.request(method, path, headers=headers, json={})
+        assert r.status_code not in (401, 403) or path.endswith("/session")
