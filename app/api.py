@@ -8,6 +8,7 @@ from datetime import datetime
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Depends, HTTPException, Query, Request, Response
+from fastapi import Path as FastPath
 from pydantic import BaseModel, ConfigDict, Field
 from sqlmodel import Session, col, select
 
@@ -65,6 +66,8 @@ def require(role: Role) -> Callable[..., Role]:
 
 
 Service = Annotated[CellService, Depends(get_service)]
+Id = Annotated[int, FastPath(ge=1, le=2**31 - 1)]
+DbId = Annotated[int, Field(ge=1, le=2**31 - 1)]
 Db = Annotated[Session, Depends(get_db)]
 Viewer = Annotated[Role, Depends(require(Role.VIEWER))]
 Operator = Annotated[Role, Depends(require(Role.OPERATOR))]
@@ -87,6 +90,11 @@ def _conflict(exc: Exception) -> HTTPException:
 
 
 # --- schemas -------------------------------------------------------------------------------------
+HandForce = Annotated[float, Field(ge=-200.0, le=200.0, allow_inf_nan=False)]
+Degrees = Annotated[float, Field(ge=-360.0, le=720.0, allow_inf_nan=False)]
+Positive = Annotated[float, Field(gt=0.0, le=1e5, allow_inf_nan=False)]
+
+
 class Health(BaseModel):
     status: str
 
@@ -159,23 +167,25 @@ class Samples(BaseModel):
 class HumanForce(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    force: tuple[float, float, float] = Field(description="N, world frame; −z presses down")
+    force: list[HandForce] = Field(
+        min_length=3, max_length=3, description="N, world frame; −z presses down"
+    )
     duration_s: float = Field(gt=0.0, le=600.0)
-    sector_deg: tuple[float, float] | None = None
+    sector_deg: list[Degrees] | None = Field(default=None, min_length=2, max_length=2)
 
 
 class Workpiece(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     surface: str = Field(min_length=1, max_length=64)
-    dense_arc_deg: tuple[float, float] | None = None
+    dense_arc_deg: list[Degrees] | None = Field(default=None, min_length=2, max_length=2)
 
 
 class ControllerParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    mass_kg: tuple[float, float, float]
-    damping_n_s_per_m: tuple[float, float, float]
+    mass_kg: list[Positive] = Field(min_length=3, max_length=3)
+    damping_n_s_per_m: list[Positive] = Field(min_length=3, max_length=3)
 
 
 class SafetyEventPublic(BaseModel):
@@ -298,9 +308,7 @@ async def create_surface(body: SurfaceBase, db: Db, _: Engineer) -> SurfacePubli
 
 
 @router.patch("/surfaces/{surface_id}", response_model=SurfacePublic, responses=ERRORS)
-async def update_surface(
-    surface_id: int, body: SurfaceUpdate, db: Db, _: Engineer
-) -> SurfacePublic:
+async def update_surface(surface_id: Id, body: SurfaceUpdate, db: Db, _: Engineer) -> SurfacePublic:
     row = db.get(Surface, surface_id)
     if row is None:
         raise HTTPException(404, f"no surface {surface_id}")
@@ -317,7 +325,7 @@ async def update_surface(
 
 
 @router.delete("/surfaces/{surface_id}", status_code=204, responses=ERRORS)
-async def delete_surface(surface_id: int, db: Db, svc: Service, _: Engineer) -> Response:
+async def delete_surface(surface_id: Id, db: Db, svc: Service, _: Engineer) -> Response:
     row = db.get(Surface, surface_id)
     if row is None:
         raise HTTPException(404, f"no surface {surface_id}")
@@ -369,12 +377,12 @@ def _get_run(db: Session, run_id: int) -> Run:
 
 
 @router.get("/runs/{run_id}", response_model=RunPublic, responses=ERRORS)
-async def get_run(run_id: int, db: Db, _: Viewer) -> RunPublic:
+async def get_run(run_id: Id, db: Db, _: Viewer) -> RunPublic:
     return _run_public(db, _get_run(db, run_id))
 
 
 @router.post("/runs/{run_id}/stop", response_model=RunPublic, responses=ERRORS)
-async def stop_run(run_id: int, db: Db, svc: Service, _: Operator) -> RunPublic:
+async def stop_run(run_id: Id, db: Db, svc: Service, _: Operator) -> RunPublic:
     _get_run(db, run_id)
     try:
         await svc.stop_run(run_id)
@@ -385,7 +393,7 @@ async def stop_run(run_id: int, db: Db, svc: Service, _: Operator) -> RunPublic:
 
 
 @router.patch("/runs/{run_id}", response_model=RunPublic, responses=ERRORS)
-async def relabel_run(run_id: int, body: RunUpdate, db: Db, _: Operator) -> RunPublic:
+async def relabel_run(run_id: Id, body: RunUpdate, db: Db, _: Operator) -> RunPublic:
     run = _get_run(db, run_id)
     run.operator_label = body.operator_label
     db.add(run)
@@ -395,7 +403,7 @@ async def relabel_run(run_id: int, body: RunUpdate, db: Db, _: Operator) -> RunP
 
 
 @router.delete("/runs/{run_id}", status_code=204, responses=ERRORS)
-async def delete_run(run_id: int, db: Db, _: Operator) -> Response:
+async def delete_run(run_id: Id, db: Db, _: Operator) -> Response:
     from app.tables import SampleChunk
 
     run = _get_run(db, run_id)
@@ -420,7 +428,7 @@ async def delete_run(run_id: int, db: Db, _: Operator) -> Response:
     },
 )
 async def run_samples(
-    run_id: int,
+    run_id: Id,
     db: Db,
     _: Viewer,
     format: Literal["json", "csv", "parquet"] = "json",
@@ -446,10 +454,10 @@ async def run_samples(
 
 @router.post("/sim/human-force", response_model=Message, responses=ERRORS)
 async def human_force(body: HumanForce, svc: Service, _: Operator) -> Message:
-    if not all(math.isfinite(v) and abs(v) <= 200 for v in body.force):
-        raise HTTPException(422, "force must be 3 finite numbers within ±200 N")
+    f = (body.force[0], body.force[1], body.force[2])
+    sector = None if body.sector_deg is None else (body.sector_deg[0], body.sector_deg[1])
     try:
-        await await_ticket(svc.submit(SimPush(body.force, body.duration_s, body.sector_deg)))
+        await await_ticket(svc.submit(SimPush(f, body.duration_s, sector)))
     except ControllerError as exc:
         raise _conflict(exc) from None
     return Message(detail=f"pushing {list(body.force)} N for {body.duration_s:g} s")
@@ -460,7 +468,8 @@ async def set_workpiece(body: Workpiece, db: Db, svc: Service, _: Operator) -> M
     from app.services import surface_spec
 
     row = _surface_by_name(db, body.surface)
-    ink = InkSpec(dense_arc_deg=body.dense_arc_deg)
+    arc = None if body.dense_arc_deg is None else (body.dense_arc_deg[0], body.dense_arc_deg[1])
+    ink = InkSpec(dense_arc_deg=arc)
     try:
         await await_ticket(svc.submit(SimSetWorkpiece(surface_spec(row), ink)))
     except ControllerError as exc:
@@ -472,19 +481,18 @@ async def set_workpiece(body: Workpiece, db: Db, svc: Service, _: Operator) -> M
 @router.get("/controller/params", response_model=ControllerParams, responses=ERRORS)
 async def get_params(svc: Service, _: Viewer) -> ControllerParams:
     p = svc.loop.controller.admittance.params
-    return ControllerParams(mass_kg=p.mass_kg, damping_n_s_per_m=p.damping_n_s_per_m)
+    return ControllerParams(mass_kg=list(p.mass_kg), damping_n_s_per_m=list(p.damping_n_s_per_m))
 
 
 @router.patch("/controller/params", response_model=ControllerParams, responses=ERRORS)
 async def set_params(body: ControllerParams, svc: Service, _: Engineer) -> ControllerParams:
-    values = [*body.mass_kg, *body.damping_n_s_per_m]
-    if not all(math.isfinite(v) for v in values):
-        raise HTTPException(422, "parameters must be finite")
-    params = AdmittanceParams(mass_kg=body.mass_kg, damping_n_s_per_m=body.damping_n_s_per_m)
+    m, b = body.mass_kg, body.damping_n_s_per_m
+    params = AdmittanceParams(mass_kg=(m[0], m[1], m[2]), damping_n_s_per_m=(b[0], b[1], b[2]))
     try:
         await await_ticket(svc.submit(SetAdmittance(params)))
-    except ValueError as exc:  # ConfigError: the validator's reason
-        raise HTTPException(422, str(exc)) from None
+    except ValueError as exc:
+        # The validator's reason: these values cannot be stable with this cell's payload and rate.
+        raise HTTPException(409, str(exc)) from None
     return body
 
 

@@ -12,7 +12,9 @@ from sqlmodel import col, select
 from app.api import (
     ERRORS,
     Db,
+    DbId,
     Engineer,
+    Id,
     Operator,
     RunPublic,
     Service,
@@ -33,7 +35,7 @@ class TrainingCreate(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     surfaces: list[str] | None = Field(default=None, max_length=20)
-    run_ids: list[int] | None = Field(default=None, max_length=200)
+    run_ids: list[DbId] | None = Field(default=None, max_length=200)
     features: Literal["thesis", "nocopy"] = "thesis"
     epochs: int = Field(default=200, ge=1, le=10000)
     learning_rate: float = Field(default=0.05, gt=0.0, le=10.0)
@@ -81,7 +83,7 @@ class AutonomousCreate(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     surface: str = Field(min_length=1, max_length=64)
-    model_id: int | None = None
+    model_id: DbId | None = None
     cycles: float = Field(default=5.0, gt=0.0, le=100.0)
 
 
@@ -113,24 +115,27 @@ def _manager(request: Request) -> TrainingManager:
 async def start_training(
     body: TrainingCreate, request: Request, db: Db, _: Engineer
 ) -> TrainingPublic:
-    if (body.surfaces is None) == (body.run_ids is None):
-        raise HTTPException(422, "give either surfaces or run_ids")
-    if body.run_ids is not None:
+    # The selection: the runs named, plus every completed demonstration on the surfaces named.
+    runs: list[Run | None] = []
+    if body.run_ids:
         runs = [db.get(Run, i) for i in body.run_ids]
         missing = [i for i, r in zip(body.run_ids, runs, strict=True) if r is None]
         if missing:
             raise HTTPException(404, f"no runs {missing}")
-    else:
-        ids = [_surface_by_name(db, n).id for n in body.surfaces or []]
-        runs = list(
-            db.exec(
+    if body.surfaces:
+        ids = [_surface_by_name(db, n).id for n in body.surfaces]
+        known = {r.id for r in runs if r is not None}
+        runs += [
+            r
+            for r in db.exec(
                 select(Run)
                 .where(col(Run.surface_id).in_(ids))
                 .where(Run.kind == RunKind.DEMONSTRATION.value)
                 .where(Run.status == RunStatus.COMPLETED.value)
                 .order_by(col(Run.id))
             ).all()
-        )
+            if r.id not in known
+        ]
     usable = [r for r in runs if r is not None and r.kind == RunKind.DEMONSTRATION.value]
     if len(usable) < 2:
         raise HTTPException(
@@ -157,7 +162,7 @@ async def list_training(db: Db, _: Viewer) -> list[TrainingPublic]:
 
 
 @router.get("/training-runs/{tr_id}", response_model=TrainingPublic, responses=ERRORS)
-async def get_training(tr_id: int, db: Db, _: Viewer) -> TrainingPublic:
+async def get_training(tr_id: Id, db: Db, _: Viewer) -> TrainingPublic:
     tr = db.get(TrainingRun, tr_id)
     if tr is None:
         raise HTTPException(404, f"no training run {tr_id}")
@@ -165,7 +170,7 @@ async def get_training(tr_id: int, db: Db, _: Viewer) -> TrainingPublic:
 
 
 @router.post("/training-runs/{tr_id}/cancel", response_model=TrainingPublic, responses=ERRORS)
-async def cancel_training(tr_id: int, request: Request, db: Db, _: Engineer) -> TrainingPublic:
+async def cancel_training(tr_id: Id, request: Request, db: Db, _: Engineer) -> TrainingPublic:
     tr = db.get(TrainingRun, tr_id)
     if tr is None:
         raise HTTPException(404, f"no training run {tr_id}")
@@ -190,7 +195,7 @@ def _get_model(db: Db, model_id: int) -> ModelRow:
 
 
 @router.get("/models/{model_id}", response_model=ModelPublic, responses=ERRORS)
-async def get_model(model_id: int, db: Db, _: Viewer) -> ModelPublic:
+async def get_model(model_id: Id, db: Db, _: Viewer) -> ModelPublic:
     return _model_public(db, _get_model(db, model_id))
 
 
@@ -198,7 +203,7 @@ async def get_model(model_id: int, db: Db, _: Viewer) -> ModelPublic:
     "/models/{model_id}/download",
     responses={**ERRORS, 200: {"content": {"application/octet-stream": {}}}},
 )
-async def download_model(model_id: int, db: Db, _: Viewer) -> Response:
+async def download_model(model_id: Id, db: Db, _: Viewer) -> Response:
     m = _get_model(db, model_id)
     return Response(
         content=m.artifact,
@@ -221,7 +226,7 @@ def _activation(svc: Service, artifact: Any) -> Any:
 
 @router.post("/models/{model_id}/activate", response_model=ActivationPublic, responses=ERRORS)
 async def activate_model(
-    model_id: int, body: Activate, db: Db, svc: Service, _: Engineer
+    model_id: Id, body: Activate, db: Db, svc: Service, _: Engineer
 ) -> ActivationPublic:
     m = _get_model(db, model_id)
     surface = _surface_by_name(db, body.surface)

@@ -155,7 +155,7 @@ def test_controller_params_are_validated_with_the_reason(server) -> None:
     client, keys, _ = server
     bad = {"mass_kg": [0.5, 3, 10], "damping_n_s_per_m": [30, 30, 400]}
     r = client.patch("/api/v1/controller/params", json=bad, headers=keys["engineer"])
-    assert r.status_code == 422 and "below 1.5×" in r.json()["detail"]
+    assert r.status_code == 409 and "below 1.5×" in r.json()["detail"]
     r = client.post(
         "/api/v1/sim/human-force",
         json={"force": [0, 0, -5], "duration_s": 0.5},
@@ -303,4 +303,4 @@ def test_end_to_end_demonstrate_train_in_a_child_process_and_check_activation(se
     both = client.post(
         "/api/v1/training-runs", json={"run_ids": run_ids, "surfaces": ["whiteboard"]}, headers=eng
     )
-    assert both.status_code == 422
+    assert both.status_code == 202  # named runs and a surface's runs, together
