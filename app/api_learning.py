@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
-from datetime import datetime
-from typing import Any, Literal
+from datetime import UTC, datetime
+from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, HTTPException, Request, Response
+from fastapi import Path as FastPath
 from pydantic import BaseModel, ConfigDict, Field
 from sqlmodel import col, select
 
@@ -23,12 +24,23 @@ from app.api import (
     _surface_by_name,
 )
 from app.services import Conflict
-from app.tables import ModelRow, Run, RunKind, RunStatus, Surface, TrainingRun, TrainingStatus
+from app.tables import (
+    ModelRow,
+    OrderState,
+    Run,
+    RunKind,
+    RunStatus,
+    Surface,
+    TrainingRun,
+    TrainingStatus,
+    WorkOrder,
+)
 from app.training import TrainingManager, artifact_from_blob
 from controller.errors import ControllerError
 from models.loop_gain import check_activation
 
 router = APIRouter(prefix="/api/v1")
+OrderId = Annotated[str, FastPath(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9_.:-]+$")]
 
 
 class TrainingCreate(BaseModel):
@@ -212,7 +224,7 @@ async def download_model(model_id: Id, db: Db, _: Viewer) -> Response:
     )
 
 
-def _activation(svc: Service, artifact: Any) -> Any:
+def activation(svc: Any, artifact: Any) -> Any:
     params = svc.loop.controller.admittance.params
     return check_activation(
         alpha=artifact.alpha,
@@ -233,7 +245,7 @@ async def activate_model(
     artifact = artifact_from_blob(m.artifact)
     if artifact.features.value == "nocopy" and surface.name not in artifact.surfaces:
         raise HTTPException(409, f"the model was not trained on {surface.name!r}")
-    verdict = _activation(svc, artifact)
+    verdict = activation(svc, artifact)
     if not verdict.allowed:
         raise HTTPException(409, f"activation refused: {verdict.reason}")
     surface.active_model_id = m.id
@@ -250,7 +262,7 @@ async def start_autonomous(body: AutonomousCreate, db: Db, svc: Service, _: Oper
         raise HTTPException(409, f"surface {surface.name!r} has no active model; give model_id")
     m = _get_model(db, model_id)
     artifact = artifact_from_blob(m.artifact)
-    verdict = _activation(svc, artifact)
+    verdict = activation(svc, artifact)
     if not verdict.allowed:
         raise HTTPException(409, f"the model may not drive the robot: {verdict.reason}")
     try:
@@ -258,3 +270,109 @@ async def start_autonomous(body: AutonomousCreate, db: Db, svc: Service, _: Oper
     except (Conflict, ControllerError, ValueError) as exc:
         raise HTTPException(409, str(exc)) from None
     return _run_public(db, run)
+
+
+class WorkOrderCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    order_id: str = Field(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9_.:/-]+$")
+    surface: str = Field(min_length=1, max_length=64)
+    cycles: float = Field(default=5.0, gt=0.0, le=100.0)
+
+
+class WorkOrderPublic(BaseModel):
+    order_id: str
+    surface: str
+    cycles: float
+    state: str
+    run_id: int | None
+    model_id: int | None
+    result: dict[str, Any]
+    error: str
+    created_at: datetime
+    started_at: datetime | None
+    ended_at: datetime | None
+
+
+def _order_public(db: Db, o: WorkOrder) -> WorkOrderPublic:
+    surface = db.get(Surface, o.surface_id)
+    return WorkOrderPublic(
+        order_id=o.order_id,
+        surface=surface.name if surface else "",
+        cycles=o.cycles,
+        state=o.state,
+        run_id=o.run_id,
+        model_id=o.model_id,
+        result=dict(o.result or {}),
+        error=o.error,
+        created_at=o.created_at,
+        started_at=o.started_at,
+        ended_at=o.ended_at,
+    )
+
+
+def _get_order(db: Db, order_id: str) -> WorkOrder:
+    o = db.exec(select(WorkOrder).where(WorkOrder.order_id == order_id)).first()
+    if o is None:
+        raise HTTPException(404, f"no work order {order_id!r}")
+    return o
+
+
+@router.post(
+    "/work-orders",
+    response_model=WorkOrderPublic,
+    status_code=201,
+    responses={**ERRORS, 200: {"model": WorkOrderPublic, "description": "already queued"}},
+)
+async def create_work_order(
+    body: WorkOrderCreate, db: Db, response: Response, _: Operator
+) -> WorkOrderPublic:
+    surface = _surface_by_name(db, body.surface)
+    existing = db.exec(select(WorkOrder).where(WorkOrder.order_id == body.order_id)).first()
+    if existing is not None:
+        if existing.surface_id != surface.id or existing.cycles != body.cycles:
+            raise HTTPException(409, f"work order {body.order_id!r} exists with other parameters")
+        response.status_code = 200  # the same order posted again is the same job
+        return _order_public(db, existing)
+    order = WorkOrder(
+        order_id=body.order_id,
+        surface_id=int(surface.id or 0),
+        cycles=body.cycles,
+        state=OrderState.WAITING.value,
+    )
+    db.add(order)
+    db.commit()
+    db.refresh(order)
+    return _order_public(db, order)
+
+
+@router.get("/work-orders", response_model=list[WorkOrderPublic], responses=ERRORS)
+async def list_work_orders(db: Db, _: Viewer) -> list[WorkOrderPublic]:
+    rows = db.exec(select(WorkOrder).order_by(col(WorkOrder.id))).all()
+    return [_order_public(db, o) for o in rows]
+
+
+@router.get("/work-orders/{order_id}", response_model=WorkOrderPublic, responses=ERRORS)
+async def get_work_order(order_id: OrderId, db: Db, _: Viewer) -> WorkOrderPublic:
+    return _order_public(db, _get_order(db, order_id))
+
+
+@router.post("/work-orders/{order_id}/cancel", response_model=WorkOrderPublic, responses=ERRORS)
+async def cancel_work_order(
+    order_id: OrderId, db: Db, svc: Service, _: Operator
+) -> WorkOrderPublic:
+    o = _get_order(db, order_id)
+    if o.state == OrderState.WAITING.value:
+        o.state = OrderState.ABORTED.value
+        o.ended_at = datetime.now(UTC)
+        db.add(o)
+        db.commit()
+    elif o.state == OrderState.RUNNING.value and o.run_id is not None:
+        try:
+            await svc.stop_run(o.run_id)
+        except Conflict as exc:
+            raise HTTPException(409, str(exc)) from None
+    else:
+        raise HTTPException(409, f"work order {order_id!r} is {o.state}")
+    db.refresh(o)
+    return _order_public(db, o)

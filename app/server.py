@@ -16,9 +16,11 @@ from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 
 from app.api import router
+from app.api_learning import activation
 from app.api_learning import router as learning_router
 from app.auth import TokenStore
 from app.db import make_engine, upgrade
+from app.orders import Dispatcher
 from app.services import CellService, mark_interrupted, seed_surfaces
 from app.settings import Settings
 from app.telemetry import TelemetryHub
@@ -50,9 +52,12 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     hub = TelemetryHub(service.loop)
     app.state.hub = hub
     hub.start()
+    dispatcher = Dispatcher(service, activation)
+    dispatcher.start()
     try:
         yield
     finally:
+        await dispatcher.stop()
         await hub.stop()
         training.close()
         service.close()

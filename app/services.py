@@ -333,6 +333,12 @@ class CellService:
                     meta["first_contact_wp_m"] = contact[0, 1:4].tolist()
                 if len(rows):
                     meta["ink_removed"] = float(rows[-1, COL["ink_removed"]])
+                    meta["duration_s"] = float(rows[-1, 0] - rows[0, 0])
+                    meta["cycles_done"] = float(rows[-1, COL["cycles"]])
+                if len(contact):
+                    fn = -contact[:, COL["fenv_z"]]
+                    meta["mean_fenv_n"] = float(fn.mean())
+                    meta["max_fenv_n"] = float(fn.max())
                 run.meta = meta
                 s.add(run)
                 s.commit()

@@ -132,3 +132,30 @@ class ModelRow(SQLModel, table=True):
     meta: dict[str, Any] = Field(default_factory=dict, sa_column=Column(JSON))
     artifact: bytes = Field(sa_column=Column(LargeBinary, nullable=False))
     created_at: datetime = Field(default_factory=utcnow)
+
+
+class OrderState(enum.StrEnum):
+    """Job-order states in ISA-95's vocabulary (B2MML JobOrder dispatch status)."""
+
+    WAITING = "waiting"
+    RUNNING = "running"
+    COMPLETED = "completed"
+    ABORTED = "aborted"  # cancelled by the MES
+    FAILED = "failed"
+
+
+class WorkOrder(SQLModel, table=True):
+    __tablename__ = "work_order"
+
+    id: int | None = Field(default=None, primary_key=True)
+    order_id: str = Field(unique=True, index=True, max_length=100)
+    surface_id: int = Field(foreign_key="surface.id")
+    cycles: float
+    state: str = Field(index=True)
+    run_id: int | None = Field(default=None, foreign_key="run.id")
+    model_id: int | None = Field(default=None, foreign_key="model.id")
+    result: dict[str, Any] = Field(default_factory=dict, sa_column=Column(JSON))
+    error: str = ""
+    created_at: datetime = Field(default_factory=utcnow)
+    started_at: datetime | None = None
+    ended_at: datetime | None = None

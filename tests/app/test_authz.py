@@ -41,6 +41,10 @@ REQUIRED: dict[tuple[str, str], Role] = {
     ("GET", "/api/v1/models/{model_id}/download"): V,
     ("POST", "/api/v1/models/{model_id}/activate"): E,
     ("POST", "/api/v1/autonomous"): OP,
+    ("POST", "/api/v1/work-orders"): OP,
+    ("GET", "/api/v1/work-orders"): V,
+    ("GET", "/api/v1/work-orders/{order_id}"): V,
+    ("POST", "/api/v1/work-orders/{order_id}/cancel"): OP,
 }
 
 

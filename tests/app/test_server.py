@@ -304,3 +304,28 @@ def test_end_to_end_demonstrate_train_in_a_child_process_and_check_activation(se
         "/api/v1/training-runs", json={"run_ids": run_ids, "surfaces": ["whiteboard"]}, headers=eng
     )
     assert both.status_code == 202  # named runs and a surface's runs, together
+
+
+def test_work_orders_are_idempotent_queued_and_fail_without_a_model(server) -> None:
+    client, keys, _ = server
+    op = keys["operator"]
+    body = {"order_id": "WO-1001", "surface": "whiteboard", "cycles": 2}
+    r = client.post("/api/v1/work-orders", json=body, headers=op)
+    assert r.status_code == 201 and r.json()["state"] in ("waiting", "failed")
+    again = client.post("/api/v1/work-orders", json=body, headers=op)
+    assert again.status_code == 200 and again.json()["order_id"] == "WO-1001"
+    other = client.post("/api/v1/work-orders", json={**body, "cycles": 3}, headers=op)
+    assert other.status_code == 409
+    assert len(client.get("/api/v1/work-orders", headers=op).json()) == 1
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:
+        o = client.get("/api/v1/work-orders/WO-1001", headers=op).json()
+        if o["state"] != "waiting":
+            break
+        time.sleep(0.1)
+    assert o["state"] == "failed" and "no active model" in o["error"]
+    r = client.post("/api/v1/work-orders", json={**body, "order_id": "WO-1002"}, headers=op)
+    time.sleep(0.05)
+    c = client.post("/api/v1/work-orders/WO-1002/cancel", headers=op)
+    assert c.status_code in (200, 409)
+    assert client.get("/api/v1/work-orders/WO-404", headers=op).status_code == 404
