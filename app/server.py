@@ -52,6 +52,8 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     hub = TelemetryHub(service.loop)
     app.state.hub = hub
     hub.start()
+    service.listeners.append(hub.publish_threadsafe)
+    training.listeners.append(hub.publish_threadsafe)
     dispatcher = Dispatcher(service, activation)
     dispatcher.start()
     try:

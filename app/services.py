@@ -109,7 +109,12 @@ class CellService:
         self._thread: threading.Thread | None = None
         self._events: list[SafetyEvent] = []
         self.training: Any = None  # app.training.TrainingManager, set by the lifespan
+        self.listeners: list[Any] = []  # called with event dicts, from any thread
         self.loop.on_safety_event(self._events.append)
+
+    def _emit(self, msg: dict[str, Any]) -> None:
+        for fn in list(self.listeners):
+            fn(msg)
 
     # --- lifecycle -------------------------------------------------------------------------------
     def start(self) -> None:
@@ -181,6 +186,7 @@ class CellService:
             self.active_run = run.id
             self._active_started_cell_t = snap.t_s if snap is not None else 0.0
             self._chunk_seq = 0
+            self._emit({"type": "run", "run_id": run.id, "kind": run.kind, "status": run.status})
             return run
 
     async def start_autonomous(
@@ -240,6 +246,7 @@ class CellService:
                 s.refresh(run)
             self.active_run = run.id
             self._chunk_seq = 0
+            self._emit({"type": "run", "run_id": run.id, "kind": run.kind, "status": run.status})
             return run
 
     async def stop_run(self, run_id: int) -> None:
@@ -259,6 +266,7 @@ class CellService:
                 self._flush()
                 if self.training is not None:
                     self.training.reap()
+                    self.training.report()
             except Exception as exc:  # keep recording whatever one chunk did; say so
                 print(f"recorder: {exc!r}")
 
@@ -342,6 +350,16 @@ class CellService:
                 run.meta = meta
                 s.add(run)
                 s.commit()
+                self._emit(
+                    {
+                        "type": "run",
+                        "run_id": run_id,
+                        "kind": run.kind,
+                        "status": run.status,
+                        "n_samples": run.n_samples,
+                        "ink_removed": meta.get("ink_removed"),
+                    }
+                )
 
     def _persist_events(self) -> None:
         if not self._events:

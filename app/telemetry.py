@@ -76,6 +76,12 @@ class TelemetryHub:
         self._last_mode: str | None = None
         self._last_phase: str | None = None
 
+    def publish_threadsafe(self, msg: dict[str, Any]) -> None:
+        """For callers on other threads (the recorder): hand over without waiting."""
+        aio = self._aio
+        if aio is not None and not aio.is_closed():
+            aio.call_soon_threadsafe(self.publish_event, msg)
+
     def start(self) -> None:
         self._aio = asyncio.get_running_loop()
         self._task = asyncio.create_task(self._run())

@@ -127,12 +127,15 @@ class TrainingManager:
         self._procs: dict[int, Any] = {}
         self._lock = threading.Lock()
         self._ctx = mp.get_context("spawn")
+        self.listeners: list[Any] = []
+        self._last_seen: dict[int, tuple[str, int]] = {}
 
     def start(self, tr_id: int) -> None:
         proc = self._ctx.Process(target=child_main, args=(self.db_url, tr_id), daemon=True)
         proc.start()
         with self._lock:
             self._procs[tr_id] = proc
+            self._last_seen[tr_id] = ("", -1)
 
     def cancel(self, tr_id: int) -> bool:
         with self._lock:
@@ -149,6 +152,36 @@ class TrainingManager:
                 s.add(tr)
                 s.commit()
         return True
+
+    def report(self) -> None:
+        """Announce progress and state changes of the training runs being watched."""
+        with self._lock:
+            ids = list(self._procs) + [i for i in self._last_seen if i not in self._procs]
+        if not ids or not self.listeners:
+            return
+        with Session(self.engine) as s:
+            for tr_id in ids:
+                tr = s.get(TrainingRun, tr_id)
+                if tr is None:
+                    continue
+                epoch = int((tr.progress or {}).get("epoch", 0))
+                key = (tr.status, epoch)
+                if self._last_seen.get(tr_id) == key:
+                    continue
+                self._last_seen[tr_id] = key
+                msg = {
+                    "type": "training",
+                    "training_run_id": tr_id,
+                    "status": tr.status,
+                    "stage": (tr.progress or {}).get("stage"),
+                    "epoch": epoch,
+                    "epochs": (tr.progress or {}).get("epochs"),
+                    "model_id": tr.model_id,
+                }
+                for fn in list(self.listeners):
+                    fn(msg)
+                if tr.status not in (TrainingStatus.QUEUED.value, TrainingStatus.RUNNING.value):
+                    self._last_seen.pop(tr_id, None)
 
     def reap(self) -> None:
         """A child that exited without finishing its row has failed (a crash, a kill)."""

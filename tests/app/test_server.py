@@ -329,3 +329,26 @@ def test_work_orders_are_idempotent_queued_and_fail_without_a_model(server) -> N
     c = client.post("/api/v1/work-orders/WO-1002/cancel", headers=op)
     assert c.status_code in (200, 409)
     assert client.get("/api/v1/work-orders/WO-404", headers=op).status_code == 404
+
+
+def test_events_report_run_start_and_end(server) -> None:
+    import msgpack
+
+    client, keys, _ = server
+    op = keys["operator"]
+    ticket = client.post("/api/v1/ws-ticket", headers=keys["viewer"]).json()["ticket"]
+    with client.websocket_connect(f"/ws/events?ticket={ticket}") as evs:
+        body = {"surface": "whiteboard", "virtual_operator": "expert", "cycles": 1}
+        run_id = client.post("/api/v1/demonstrations", json=body, headers=op).json()["id"]
+        seen = []
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            msg = msgpack.unpackb(evs.receive_bytes())
+            seen.append(msg)
+            if msg.get("type") == "run" and msg.get("status") == "completed":
+                break
+    runs = [m for m in seen if m.get("type") == "run" and m.get("run_id") == run_id]
+    assert [m["status"] for m in runs][:1] == ["recording"] and runs[-1]["status"] == "completed"
+    assert runs[-1]["n_samples"] > 1000
+    modes = [m["mode"] for m in seen if m.get("type") == "mode"]
+    assert "demonstration" in modes and modes[-1] == "idle"
