@@ -22,12 +22,17 @@ from controller.safety import SafetyEvent
 
 FRAME_PERIOD_S = 1 / 30
 QUEUE_FRAMES = 8
+QUEUE_EVENTS = 256  # events are few and small: a client keeps many before losing any
 
 
 @dataclass(eq=False)
 class Client:
-    queue: asyncio.Queue[bytes] = field(default_factory=lambda: asyncio.Queue(QUEUE_FRAMES))
+    size: int = QUEUE_FRAMES
+    queue: asyncio.Queue[bytes] = field(init=False)
     dropped: int = 0
+
+    def __post_init__(self) -> None:
+        self.queue = asyncio.Queue(self.size)
 
     def offer(self, frame: bytes) -> None:
         while True:

@@ -11,7 +11,7 @@ from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from app.api import SESSION_COOKIE
 from app.auth import TokenStore, role_of_key
 from app.tables import Role
-from app.telemetry import Client, TelemetryHub
+from app.telemetry import QUEUE_EVENTS, QUEUE_FRAMES, Client, TelemetryHub
 
 router = APIRouter()
 
@@ -33,12 +33,12 @@ def _ws_role(ws: WebSocket) -> Role | None:
     return None
 
 
-async def _serve(ws: WebSocket, clients: set[Client]) -> None:
+async def _serve(ws: WebSocket, clients: set[Client], queue_size: int) -> None:
     if _ws_role(ws) is None:
         await ws.close(code=4401, reason="a ticket, session cookie or API key is required")
         return
     await ws.accept()
-    client = Client()
+    client = Client(queue_size)
     clients.add(client)
 
     async def drain_incoming() -> None:
@@ -63,10 +63,10 @@ async def _serve(ws: WebSocket, clients: set[Client]) -> None:
 @router.websocket("/ws/telemetry")
 async def telemetry(ws: WebSocket) -> None:
     hub: TelemetryHub = ws.app.state.hub
-    await _serve(ws, hub.telemetry)
+    await _serve(ws, hub.telemetry, QUEUE_FRAMES)
 
 
 @router.websocket("/ws/events")
 async def events(ws: WebSocket) -> None:
     hub: TelemetryHub = ws.app.state.hub
-    await _serve(ws, hub.events)
+    await _serve(ws, hub.events, QUEUE_EVENTS)

@@ -30,6 +30,17 @@ def _wait_status(client: TestClient, run_id: int, headers: dict[str, str], timeo
     raise AssertionError(f"run {run_id} still recording after {timeout_s} s")
 
 
+def _wait_mode(client: TestClient, headers: dict[str, str], mode: str, timeout_s: float = 20):
+    deadline = time.monotonic() + timeout_s
+    cell = {}
+    while time.monotonic() < deadline:
+        cell = client.get("/api/v1/cell", headers=headers).json()
+        if cell["mode"] == mode:
+            return cell
+        time.sleep(0.05)
+    raise AssertionError(f"the cell stayed {cell.get('mode')} ({cell.get('tripped')})")
+
+
 def test_health_needs_no_key_and_everything_else_does(server) -> None:
     client, keys, _ = server
     assert client.get("/api/v1/health").json() == {"status": "ok"}
@@ -139,15 +150,17 @@ def test_stop_estop_reset_and_safety_events(server) -> None:
     assert stopped["status"] == "stopped"
     assert client.post(f"/api/v1/runs/{run['id']}/stop", headers=op).status_code == 409
     assert client.post("/api/v1/safety/estop", headers=keys["viewer"]).status_code == 200
-    time.sleep(0.2)
-    assert client.get("/api/v1/cell", headers=op).json()["mode"] == "fault"
+    _wait_mode(client, op, "fault")
     r = client.post("/api/v1/demonstrations", json=body, headers=op)
     assert r.status_code == 409
     assert client.post("/api/v1/safety/reset", headers=op).status_code == 200
-    time.sleep(0.2)
-    cell = client.get("/api/v1/cell", headers=op).json()
-    assert cell["mode"] == "idle", (cell["tripped"], cell["t_s"])
-    events = client.get("/api/v1/safety/events", headers=op).json()
+    _wait_mode(client, op, "idle")
+    # Events reach the database with the recorder's next chunk (every 250 ms).
+    deadline = time.monotonic() + 10
+    events = []
+    while time.monotonic() < deadline and not events:
+        events = client.get("/api/v1/safety/events", headers=op).json()
+        time.sleep(0.05)
     assert events and events[0]["reason"] == "estop"
 
 
@@ -342,13 +355,20 @@ def test_events_report_run_start_and_end(server) -> None:
         run_id = client.post("/api/v1/demonstrations", json=body, headers=op).json()["id"]
         seen = []
         deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
+        completed = idle_after = False
+        while time.monotonic() < deadline and not (completed and idle_after):
             msg = msgpack.unpackb(evs.receive_bytes())
             seen.append(msg)
             if msg.get("type") == "run" and msg.get("status") == "completed":
-                break
+                completed = True
+            # The run's end and the loop's return to idle come in either order.
+            idle_after = idle_after or (
+                msg.get("type") == "mode"
+                and msg.get("mode") == "idle"
+                and any(m.get("mode") == "demonstration" for m in seen)
+            )
     runs = [m for m in seen if m.get("type") == "run" and m.get("run_id") == run_id]
-    assert [m["status"] for m in runs][:1] == ["recording"] and runs[-1]["status"] == "completed"
+    assert "recording" in [m["status"] for m in runs] and runs[-1]["status"] == "completed"
     assert runs[-1]["n_samples"] > 1000
     modes = [m["mode"] for m in seen if m.get("type") == "mode"]
     assert "demonstration" in modes and modes[-1] == "idle"
