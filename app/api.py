@@ -218,6 +218,8 @@ class CellState(BaseModel):
     loop_hz: float
     rtf: float
     lag_ms: float
+    lag_p99_ms: float
+    late_ticks: int
 
 
 class Message(BaseModel):
@@ -287,6 +289,8 @@ async def cell(svc: Service, db: Db, _: Viewer) -> CellState:
         loop_hz=snap.timing.achieved_hz,
         rtf=snap.timing.rtf,
         lag_ms=snap.timing.lag_ms,
+        lag_p99_ms=snap.timing.lag_p99_ms,
+        late_ticks=snap.timing.late_ticks,
     )
 
 

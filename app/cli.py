@@ -174,6 +174,12 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         report = bench_train()
         print(json.dumps(report, indent=2) if args.json else report["text"])
         return 0
+    if args.what == "server":
+        from bench.server import run as bench_server
+
+        report = bench_server(seconds=args.seconds)
+        print(json.dumps(report, indent=2) if args.json else report["text"])
+        return 0
     if args.what == "inference":
         from bench.inference import run as bench_inference
 
@@ -260,7 +266,7 @@ def build_parser() -> argparse.ArgumentParser:
     kc.set_defaults(fn=_cmd_keys)
 
     bench = sub.add_parser("bench", help="benchmarks that print figures")
-    bench.add_argument("what", choices=["sim", "train", "inference"])
+    bench.add_argument("what", choices=["sim", "train", "inference", "server"])
     bench.add_argument("--control-hz", type=_control_hz, default=500.0)
     bench.add_argument("--seconds", type=float, default=20.0, help="simulated seconds")
     bench.add_argument("--repeats", type=_positive_int, default=3)

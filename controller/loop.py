@@ -8,6 +8,7 @@ velocity, let the period pass, record the tick, publish an immutable snapshot. P
 
 from __future__ import annotations
 
+import collections
 import enum
 import math
 import queue
@@ -176,6 +177,7 @@ class LoopTiming(NamedTuple):
     tick_compute_us_mean: float
     achieved_hz: float
     lag_ms: float  # wall time ahead of cell time (live), 0 headless
+    lag_p99_ms: float  # 99th percentile of the lag over the last ~10 s (live)
     late_ticks: int
     rtf: float  # cell time / wall time since start
 
@@ -280,6 +282,7 @@ class ControlLoop:
         self._running = threading.Event()
         self._compute_sum_s = 0.0
         self._timing: LoopTiming | None = None
+        self._lags: collections.deque[float] = collections.deque(maxlen=2000)
         self.section_s = np.zeros(len(self.SECTIONS))
         self._compute_last_s = 0.0
         self._late = 0
@@ -515,6 +518,7 @@ class ControlLoop:
             tick_compute_us_mean=self._compute_sum_s / ticks * 1e6,
             achieved_hz=ticks / elapsed if elapsed > 0 else 0.0,
             lag_ms=self._lag_s * 1e3,
+            lag_p99_ms=float(np.percentile(self._lags, 99)) * 1e3 if self._lags else 0.0,
             late_ticks=self._late,
             rtf=cell_elapsed / elapsed if elapsed > 0 else 0.0,
         )
@@ -626,6 +630,7 @@ class ControlLoop:
             snap = self._snapshot
             if snap is not None:
                 self._lag_s = (time.perf_counter() - wall0) - (snap.t_s - sim_start)
+                self._lags.append(self._lag_s)
             if simulated:
                 time.sleep(wake_s)
             else:

@@ -1,0 +1,160 @@
+"""`polishcell bench server`: REST latency and telemetry frame rate under load, with the loop live.
+
+The server runs in its own process (`polishcell serve`, live pacing, a fresh SQLite file) while
+this process plays the clients: 50 REST requests a second (GET /api/v1/cell) and 10 websocket
+telemetry clients, for `seconds`. The loop's own figures (achieved rate, lag, late ticks, real-time
+factor) are read from the server at the end of the same run.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from typing import Any
+
+import numpy as np
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+async def _load(base: str, key: str, seconds: float, rps: float, n_ws: int) -> dict[str, Any]:
+    import httpx
+    import websockets
+
+    headers = {"X-API-Key": key}
+    latencies: list[float] = []
+    errors = 0
+    frames = [0] * n_ws
+    ticks = [0] * n_ws
+    stop = asyncio.Event()
+
+    async with httpx.AsyncClient(base_url=base, headers=headers, timeout=10) as client:
+
+        async def ws_client(i: int) -> None:
+            from app.telemetry import unpack_frame
+
+            ticket = (await client.post("/api/v1/ws-ticket")).json()["ticket"]
+            url = base.replace("http", "ws") + f"/ws/telemetry?ticket={ticket}"
+            async with websockets.connect(url, max_size=2**24) as ws:
+                while not stop.is_set():
+                    try:
+                        data = await asyncio.wait_for(ws.recv(), timeout=1.0)
+                    except TimeoutError:
+                        continue
+                    msg, rows = unpack_frame(data)  # type: ignore[arg-type]
+                    frames[i] += 1
+                    ticks[i] += rows.shape[0]
+
+        async def rest() -> None:
+            nonlocal errors
+            period = 1.0 / rps
+            next_t = time.perf_counter()
+            pending: set[asyncio.Task[None]] = set()
+
+            async def one() -> None:
+                nonlocal errors
+                t0 = time.perf_counter()
+                r = await client.get("/api/v1/cell")
+                latencies.append(time.perf_counter() - t0)
+                if r.status_code != 200:
+                    errors += 1
+
+            while not stop.is_set():
+                task = asyncio.create_task(one())
+                pending.add(task)
+                task.add_done_callback(pending.discard)
+                next_t += period
+                await asyncio.sleep(max(0.0, next_t - time.perf_counter()))
+            await asyncio.gather(*pending, return_exceptions=True)
+
+        # A demonstration keeps the cell busy (contact, friction, ink) during the measurement.
+        await client.post(
+            "/api/v1/demonstrations",
+            json={"surface": "whiteboard", "virtual_operator": "expert", "cycles": 20},
+        )
+        before = (await client.get("/api/v1/cell")).json()
+        wall0 = time.perf_counter()
+        tasks = [asyncio.create_task(ws_client(i)) for i in range(n_ws)]
+        tasks.append(asyncio.create_task(rest()))
+        await asyncio.sleep(seconds)
+        stop.set()
+        await asyncio.gather(*tasks, return_exceptions=True)
+        wall = time.perf_counter() - wall0
+        after = (await client.get("/api/v1/cell")).json()
+    lat = np.asarray(latencies) * 1e3
+    sim = after["t_s"] - before["t_s"]
+    return {
+        "seconds": wall,
+        "rest_requests": len(latencies),
+        "rest_errors": errors,
+        "rest_p50_ms": float(np.percentile(lat, 50)) if lat.size else float("nan"),
+        "rest_p99_ms": float(np.percentile(lat, 99)) if lat.size else float("nan"),
+        "ws_fps": [f / wall for f in frames],
+        "ws_ticks_per_s": [t / wall for t in ticks],
+        "sim_over_wall": sim / wall,
+        "loop_hz": after["loop_hz"],
+        "lag_ms": after["lag_ms"],
+        "lag_p99_ms": after["lag_p99_ms"],
+        "late_ticks": after["late_ticks"] - before["late_ticks"],
+        "rtf": after["rtf"],
+    }
+
+
+def run(seconds: float = 20.0, rps: float = 50.0, n_ws: int = 10) -> dict[str, Any]:
+    port = _free_port()
+    with tempfile.TemporaryDirectory() as tmp:
+        env = {**os.environ, "POLISHCELL_DATA_DIR": tmp, "POLISHCELL_PORT": str(port)}
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "app.cli", "serve", "--dev-admin-key"],
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.DEVNULL,
+            text=True,
+        )
+        try:
+            key = ""
+            assert proc.stdout is not None
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline and not key:
+                line = proc.stdout.readline()
+                if "admin key" in line:
+                    key = line.rsplit(":", 1)[1].strip()
+            base = f"http://127.0.0.1:{port}"
+            import httpx
+
+            while time.monotonic() < deadline:
+                try:
+                    if httpx.get(f"{base}/api/v1/health", timeout=1).status_code == 200:
+                        break
+                except httpx.HTTPError:
+                    time.sleep(0.2)
+            res = asyncio.run(_load(base, key, seconds, rps, n_ws))
+        finally:
+            proc.terminate()
+            proc.wait(10)
+    fps = res["ws_fps"]
+    res["text"] = "\n".join(
+        [
+            f"server live at 500 Hz, a demonstration running; {n_ws} telemetry clients, "
+            f"{rps:g} REST requests/s, {res['seconds']:.0f} s",
+            f"REST GET /api/v1/cell: p50 {res['rest_p50_ms']:.1f} ms, "
+            f"p99 {res['rest_p99_ms']:.1f} ms (target p99 <= 50 ms), "
+            f"{res['rest_errors']} errors of {res['rest_requests']}",
+            f"telemetry: {min(fps):.1f}-{max(fps):.1f} frames/s per client, "
+            f"{np.mean(res['ws_ticks_per_s']):.0f} ticks/s delivered per client",
+            f"loop: {res['loop_hz']:.0f} Hz achieved (target 500), "
+            f"sim/wall {res['sim_over_wall']:.3f} (target within 1 %), "
+            f"lag p99 {res['lag_p99_ms']:.1f} ms (target <= 20 ms), "
+            f"{res['late_ticks']} ticks skipped, real-time factor {res['rtf']:.3f}",
+        ]
+    )
+    return res
