@@ -220,10 +220,19 @@ class CellState(BaseModel):
     lag_ms: float
     lag_p99_ms: float
     late_ticks: int
+    viewer_url: str | None
 
 
 class Message(BaseModel):
     detail: str
+
+
+def _viewer_url(request: Request) -> str | None:
+    viewer = getattr(request.app.state, "viewer", None)
+    if viewer is None:
+        return None
+    host = request.app.state.settings.viewer_host
+    return f"http://{host}:{viewer.port}/"
 
 
 def _finite(values: Any) -> list[float]:
@@ -262,7 +271,7 @@ async def health() -> Health:
 
 
 @router.get("/cell", response_model=CellState, responses=ERRORS)
-async def cell(svc: Service, db: Db, _: Viewer) -> CellState:
+async def cell(svc: Service, db: Db, request: Request, _: Viewer) -> CellState:
     snap = svc.loop.snapshot
     if snap is None:
         raise HTTPException(409, "the control loop has not started")
@@ -291,6 +300,7 @@ async def cell(svc: Service, db: Db, _: Viewer) -> CellState:
         lag_ms=snap.timing.lag_ms,
         lag_p99_ms=snap.timing.lag_p99_ms,
         late_ticks=snap.timing.late_ticks,
+        viewer_url=_viewer_url(request),
     )
 
 

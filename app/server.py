@@ -56,9 +56,18 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     training.listeners.append(hub.publish_threadsafe)
     dispatcher = Dispatcher(service, activation)
     dispatcher.start()
+    viewer = None
+    if settings.viewer:
+        from app.viewer import Viewer
+
+        viewer = Viewer(service.loop, settings.viewer_host, settings.viewer_port)
+        viewer.start()
+    app.state.viewer = viewer
     try:
         yield
     finally:
+        if viewer is not None:
+            viewer.stop()
         await dispatcher.stop()
         await hub.stop()
         training.close()

@@ -30,6 +30,9 @@ class Settings(BaseSettings):
     chunk_s: float = Field(default=0.25, gt=0.0, le=5.0, description="sample chunk length")
     session_ttl_s: float = Field(default=12 * 3600, gt=0)
     auth: bool = Field(default=True, description="off only for a local demo without keys")
+    viewer: bool = Field(default=True, description="serve the viser 3D view")
+    viewer_host: str = "127.0.0.1"
+    viewer_port: int = Field(default=8080, ge=1, le=65535)
 
     @field_validator("control_hz")
     @classmethod

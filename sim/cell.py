@@ -59,6 +59,18 @@ class ContactTruth(NamedTuple):
     n_contacts: int
 
 
+class SceneView(NamedTuple):
+    """What a 3D view needs of the simulated cell (arrays are copies or never written again)."""
+
+    t_s: float
+    body_names: tuple[str, ...]
+    xpos: np.ndarray  # (nbody, 3) world
+    xquat: np.ndarray  # (nbody, 4) w, x, y, z
+    ink_xy: np.ndarray  # (n, 2) ring cells, workpiece frame
+    ink_left: np.ndarray  # (n,) fraction of each cell's ink left
+    workpiece_origin: np.ndarray  # (3,)
+
+
 class MujocoCell:
     """A UR5 polishing cell simulated in MuJoCo."""
 
@@ -100,6 +112,10 @@ class MujocoCell:
         self._vel6 = np.zeros(6)
         self._zero3 = np.zeros(3)
         self._vel_read = np.zeros(6)
+        self._view: SceneView | None = None
+        self._body_names = tuple(
+            mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, i) or f"body{i}" for i in range(m.nbody)
+        )
         self._hand_age = 0
         self._mu = 1.0
         self._hand_every = 1
@@ -172,6 +188,7 @@ class MujocoCell:
                 ),
                 "hand_force": self._hand_force,
                 "pushing": bool(self._pushes),
+                "scene": self._scene_view(),
                 "contact": self._truth,
             },
         )
@@ -274,6 +291,23 @@ class MujocoCell:
         if self._ink_dt >= self.config.ink_update_period_s:
             self._remove_ink(self._ink_dt)
             self._ink_dt = 0.0
+
+    def _scene_view(self) -> SceneView:
+        """Body poses and the ink left, refreshed at about 30 Hz of cell time (for 3D views)."""
+        d = self.data
+        t = float(d.time)
+        if self._view is None or t - self._view.t_s >= 1 / 30:
+            ink = self.ink
+            self._view = SceneView(
+                t_s=t,
+                body_names=self._body_names,
+                xpos=d.xpos.copy(),
+                xquat=d.xquat.copy(),
+                ink_xy=ink.ring_xy,
+                ink_left=ink.left_fraction(),
+                workpiece_origin=self.workpiece_origin,
+            )
+        return self._view
 
     def _add_pushes(self, hand: np.ndarray, tool: ToolState) -> np.ndarray:
         if not self._pushes:

@@ -78,6 +78,7 @@ class InkMap:
         self._h = h0.copy()
         self._total0 = float(h0.sum())
         self._removed_cached = 0.0
+        self._ring_xy: np.ndarray | None = None
 
     # --- removal ------------------------------------------------------------------------------
     def apply(
@@ -127,7 +128,20 @@ class InkMap:
             ]
         return [slice(int(np.searchsorted(ang, lo)), int(np.searchsorted(ang, hi)))]
 
-    # --- readouts -----------------------------------------------------------------------------
+    # --- readouts ---
+    @property
+    def ring_xy(self) -> np.ndarray:
+        """Centres (n, 2) of the marked cells, workpiece frame (read-only)."""
+        if self._ring_xy is None:
+            self._ring_xy = np.stack([self._x, self._y], axis=1)
+            self._ring_xy.flags.writeable = False
+        return self._ring_xy
+
+    def left_fraction(self) -> np.ndarray:
+        """Fraction (n,) of each marked cell's initial ink still there (a copy)."""
+        out: np.ndarray = self._h / self._h0
+        return out
+
     @property
     def removed_fraction(self) -> float:
         """Fraction of the circle's initial ink removed so far."""

@@ -37,7 +37,7 @@ def server(
     url = None
     if request.param == "postgresql":
         url = _postgres_url(f"polishcell_test_{abs(hash(request.node.nodeid)) % 10**8}")
-    settings = Settings(data_dir=tmp_path, pacing="headless", database_url=url)
+    settings = Settings(data_dir=tmp_path, pacing="headless", database_url=url, viewer=False)
     upgrade(settings.db_url())
     engine = make_engine(settings.db_url())
     keys = {r.name.lower(): {"X-API-Key": create_key(engine, r)} for r in Role}

@@ -30,7 +30,7 @@ def _free_port() -> int:
 def live_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, str]]:
     data = Path(tmp_path_factory.mktemp("fuzz"))
     port = _free_port()
-    cfg = Settings(data_dir=data, pacing="headless", port=port)
+    cfg = Settings(data_dir=data, pacing="headless", port=port, viewer=False)
     upgrade(cfg.db_url())
     key = create_key(make_engine(cfg.db_url()), Role.ADMIN, "fuzz")
     server = uvicorn.Server(

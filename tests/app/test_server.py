@@ -184,7 +184,7 @@ def test_controller_params_are_validated_with_the_reason(server) -> None:
 
 
 def test_runs_left_recording_by_a_crash_are_marked_interrupted(tmp_path: Path) -> None:
-    settings = Settings(data_dir=tmp_path, pacing="headless")
+    settings = Settings(data_dir=tmp_path, pacing="headless", viewer=False)
     upgrade(settings.db_url())
     engine = make_engine(settings.db_url())
     seed_surfaces(engine)

@@ -1,0 +1,41 @@
+"""The viser view: its own port on localhost, a scene built once and moved from snapshots."""
+
+from __future__ import annotations
+
+import socket
+import urllib.request
+
+import numpy as np
+
+from app.viewer import Viewer
+from controller.loop import SimPush, StartDemonstration
+from tests.helpers import session
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_view_serves_on_localhost_and_follows_the_tool() -> None:
+    s = session()
+    viewer = Viewer(s.loop, "127.0.0.1", _free_port())
+    try:
+        page = urllib.request.urlopen(f"http://127.0.0.1:{viewer.port}/", timeout=10).read()
+        assert b"<html" in page.lower()
+        s.loop.run_for(0.1)
+        assert viewer.update()
+        names_before = set(viewer._frames)
+        flange_before = np.array(viewer._frames["polisher"].position)
+        s.loop.submit(StartDemonstration())
+        s.loop.submit(SimPush((0.0, 0.0, 10.0), 0.5))
+        s.loop.run_for(0.5)
+        assert viewer.update()
+        assert set(viewer._frames) == names_before  # moved, never re-added
+        moved = np.array(viewer._frames["polisher"].position) - flange_before
+        assert moved[2] > 0.005  # the tool rose with the push, and so did its frame
+        assert "demonstration" in viewer._label.text
+        assert viewer.updates == 2
+    finally:
+        viewer.stop()
