@@ -113,6 +113,7 @@ class MujocoCell:
         self._zero3 = np.zeros(3)
         self._vel_read = np.zeros(6)
         self._view: SceneView | None = None
+        self._view_count = 0
         self._body_names = tuple(
             mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, i) or f"body{i}" for i in range(m.nbody)
         )
@@ -292,11 +293,15 @@ class MujocoCell:
             self._remove_ink(self._ink_dt)
             self._ink_dt = 0.0
 
-    def _scene_view(self) -> SceneView:
+    def _scene_view(self) -> SceneView | None:
         """Body poses and the ink left, refreshed at about 30 Hz of cell time (for 3D views)."""
+        self._view_count -= 1
+        if self._view_count > 0 and self._view is not None:
+            return self._view
+        self._view_count = max(1, int(1 / (30 * self._period)))
         d = self.data
         t = float(d.time)
-        if self._view is None or t - self._view.t_s >= 1 / 30:
+        if self._view is None or t >= self._view.t_s:
             ink = self.ink
             self._view = SceneView(
                 t_s=t,

@@ -241,7 +241,8 @@ class VirtualOperator:
 
 
 def _clip_norm(v: np.ndarray, limit: float) -> np.ndarray:
-    n = float(np.linalg.norm(v))
+    x, y, z = v.tolist()
+    n = math.sqrt(x * x + y * y + z * z)
     return v if n <= limit else v * (limit / n)
 
 
