@@ -136,6 +136,17 @@ class CellService:
         return self.loop.submit(cmd)
 
     # --- runs ------------------------------------------------------------------------------------
+    async def _prepare(self, surface: Surface) -> Any:
+        """Refuse when the cell is busy; put the run's workpiece in. Returns the snapshot."""
+        snap = self.loop.snapshot
+        if self.active_run is not None or (snap is not None and snap.mode is not Mode.IDLE):
+            mode = snap.mode.name.lower() if snap is not None else "starting"
+            raise Conflict(f"the cell is busy ({mode}); stop the current run first")
+        if surface.id != self.surface_id:
+            await await_ticket(self.submit(SimSetWorkpiece(surface_spec(surface))))
+            self.surface_id = surface.id
+        return snap
+
     async def start_demonstration(
         self,
         surface: Surface,
@@ -145,13 +156,7 @@ class CellService:
         seed: int,
     ) -> Run:
         with self._lock:
-            snap = self.loop.snapshot
-            if self.active_run is not None or (snap is not None and snap.mode is not Mode.IDLE):
-                mode = snap.mode.name.lower() if snap is not None else "starting"
-                raise Conflict(f"the cell is busy ({mode}); stop the current run first")
-            if surface.id != self.surface_id:
-                await await_ticket(self.submit(SimSetWorkpiece(surface_spec(surface))))
-                self.surface_id = surface.id
+            snap = await self._prepare(surface)
             if virtual_operator is not None:
                 await await_ticket(self.submit(SimAttachOperator(virtual_operator, cycles, seed)))
             await await_ticket(self.submit(StartDemonstration()))
@@ -197,13 +202,7 @@ class CellService:
         from models.source import LearnedSource
 
         with self._lock:
-            snap = self.loop.snapshot
-            if self.active_run is not None or (snap is not None and snap.mode is not Mode.IDLE):
-                mode = snap.mode.name.lower() if snap is not None else "starting"
-                raise Conflict(f"the cell is busy ({mode}); stop the current run first")
-            if surface.id != self.surface_id:
-                await await_ticket(self.submit(SimSetWorkpiece(surface_spec(surface))))
-                self.surface_id = surface.id
+            await self._prepare(surface)
             g = artifact.geometry
             origin = self.session.cell.info.workpiece_origin_m
             first = g.get("first_contact_wp_m") or [0.1, 0.0, 0.0]
