@@ -307,7 +307,7 @@ class Controller:
                 dist = float(np.linalg.norm(err))
                 if dist < 0.001 and float(np.linalg.norm(r.tcp_vel_m_s)) < 0.003:
                     self._approach_descending = True
-                    self.admittance.reset(r.tcp_vel_m_s * 0.0)
+                    self.admittance.reset()
                 else:
                     v = err * 3.0
                     n = float(np.linalg.norm(v))

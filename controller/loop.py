@@ -25,7 +25,7 @@ from controller.cell import Cell, CellCommand
 from controller.core import AutonomousPlan, Controller, ControllerConfig, TickOutput
 from controller.errors import CellError, ControllerError, ModeError
 from controller.modes import Mode, Phase
-from controller.record import N_COLUMNS, TickBuffer
+from controller.record import TickBuffer
 from controller.reference import ForceReferenceSource
 from controller.safety import SafetyEvent, SafetyLimits
 
@@ -277,7 +277,6 @@ class ControlLoop:
         self._origin = np.array(cell.info.workpiece_origin_m, dtype=float)
         self._origin.flags.writeable = False
         self._origin_list = self._origin.tolist()
-        self._row = np.zeros(N_COLUMNS)
         self._thread: threading.Thread | None = None
         self._running = threading.Event()
         self._compute_sum_s = 0.0
@@ -290,7 +289,6 @@ class ControlLoop:
         self._cell_t0 = 0.0
         self._lag_s = 0.0
         self._listeners: list[Callable[[SafetyEvent], None]] = []
-        self._spindle_wanted = False
         self.events: list[SafetyEvent] = []
         if auto_tare:
             self.controller.request_tare()
@@ -336,7 +334,6 @@ class ControlLoop:
             case SetSpindle(on=on):
                 if on and c.mode is Mode.FAULT:
                     raise ModeError("cannot start the spindle in fault")
-                self._spindle_wanted = bool(on)
                 return self.cell.set_spindle(on)
             case (
                 SimAttachOperator()
@@ -400,7 +397,6 @@ class ControlLoop:
             self._on_event(out.event)
         if out.mode is Mode.FAULT and reading.spindle_on:
             cell.set_spindle(False)
-            self._spindle_wanted = False
         t3 = pc()
         try:
             v_applied = cell.send(CellCommand(out.v_cmd)).vel_m_s

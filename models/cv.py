@@ -9,7 +9,6 @@ trial is on that surface.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -160,6 +159,3 @@ def fit_final(
         "train_rmse": rmse_xyz(tr.model.predict(job.x_train), job.y_train),
     }
     return tr.model, metrics
-
-
-ProgressFn = Callable[[int, int, np.ndarray, np.ndarray], None]

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from models.artifact import ModelArtifact
-from models.cv import cross_validate, fit_final, surfaces_of
+from models.cv import fit_final, surfaces_of
 from models.errors import DataError
 from models.features import FeatureSet, feature_names, trial_features
 from models.loop_gain import alpha_beta
@@ -46,12 +46,9 @@ def train_artifact(
     fs: FeatureSet,
     settings: TrainSettings,
     progress: Progress | None = None,
-    with_cv: bool = False,
 ) -> ModelArtifact:
     surfaces = surfaces_of(trials)
     model, metrics = fit_final(trials, fs, settings, progress)
-    if with_cv:
-        metrics["cv"] = cross_validate(trials, fs, settings)
     x = np.concatenate([trial_features(t, fs, surfaces) for t in trials])
     y = np.concatenate([t.f_h_n for t in trials])
     alpha, beta = alpha_beta(model.jacobian(x), x, fs)
