@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from datetime import datetime
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, TypeVar
 
 from fastapi import APIRouter, Depends, HTTPException, Query, Request, Response
 from fastapi import Path as FastPath
@@ -87,6 +87,24 @@ ERRORS: dict[int | str, dict[str, Any]] = {
 
 def _conflict(exc: Exception) -> HTTPException:
     return HTTPException(409, str(exc))
+
+
+T = TypeVar("T")
+
+
+def get_or_404(db: Session, table: type[T], key: int, what: str) -> T:
+    row = db.get(table, key)
+    if row is None:
+        raise HTTPException(404, f"no {what} {key}")
+    return row
+
+
+async def command(svc: CellService, cmd: Any) -> Any:
+    """Queue a command for the loop and wait for it; a refusal by the cell's state is a 409."""
+    try:
+        return await await_ticket(svc.submit(cmd))
+    except ControllerError as exc:
+        raise _conflict(exc) from None
 
 
 # --- schemas -------------------------------------------------------------------------------------
@@ -323,9 +341,7 @@ async def create_surface(body: SurfaceBase, db: Db, _: Engineer) -> SurfacePubli
 
 @router.patch("/surfaces/{surface_id}", response_model=SurfacePublic, responses=ERRORS)
 async def update_surface(surface_id: Id, body: SurfaceUpdate, db: Db, _: Engineer) -> SurfacePublic:
-    row = db.get(Surface, surface_id)
-    if row is None:
-        raise HTTPException(404, f"no surface {surface_id}")
+    row = get_or_404(db, Surface, surface_id, "surface")
     if body.name is not None and body.name != row.name:
         if db.exec(select(Surface).where(Surface.name == body.name)).first() is not None:
             raise HTTPException(409, f"a surface named {body.name!r} exists")
@@ -340,9 +356,7 @@ async def update_surface(surface_id: Id, body: SurfaceUpdate, db: Db, _: Enginee
 
 @router.delete("/surfaces/{surface_id}", status_code=204, responses=ERRORS)
 async def delete_surface(surface_id: Id, db: Db, svc: Service, _: Engineer) -> Response:
-    row = db.get(Surface, surface_id)
-    if row is None:
-        raise HTTPException(404, f"no surface {surface_id}")
+    row = get_or_404(db, Surface, surface_id, "surface")
     used = db.exec(select(Run).where(Run.surface_id == surface_id)).first()
     if used is not None or svc.surface_id == surface_id:
         raise HTTPException(409, f"surface {row.name!r} is in use (runs or the cell's workpiece)")
@@ -384,10 +398,7 @@ async def list_runs(
 
 
 def _get_run(db: Session, run_id: int) -> Run:
-    run = db.get(Run, run_id)
-    if run is None:
-        raise HTTPException(404, f"no run {run_id}")
-    return run
+    return get_or_404(db, Run, run_id, "run")
 
 
 @router.get("/runs/{run_id}", response_model=RunPublic, responses=ERRORS)
@@ -470,10 +481,7 @@ async def run_samples(
 async def human_force(body: HumanForce, svc: Service, _: Operator) -> Message:
     f = (body.force[0], body.force[1], body.force[2])
     sector = None if body.sector_deg is None else (body.sector_deg[0], body.sector_deg[1])
-    try:
-        await await_ticket(svc.submit(SimPush(f, body.duration_s, sector)))
-    except ControllerError as exc:
-        raise _conflict(exc) from None
+    await command(svc, SimPush(f, body.duration_s, sector))
     return Message(detail=f"pushing {list(body.force)} N for {body.duration_s:g} s")
 
 
@@ -484,10 +492,7 @@ async def set_workpiece(body: Workpiece, db: Db, svc: Service, _: Operator) -> M
     row = _surface_by_name(db, body.surface)
     arc = None if body.dense_arc_deg is None else (body.dense_arc_deg[0], body.dense_arc_deg[1])
     ink = InkSpec(dense_arc_deg=arc)
-    try:
-        await await_ticket(svc.submit(SimSetWorkpiece(surface_spec(row), ink)))
-    except ControllerError as exc:
-        raise _conflict(exc) from None
+    await command(svc, SimSetWorkpiece(surface_spec(row), ink))
     svc.surface_id = row.id
     return Message(detail=f"workpiece: {row.name}, freshly marked")
 
@@ -512,26 +517,20 @@ async def set_params(body: ControllerParams, svc: Service, _: Engineer) -> Contr
 
 @router.post("/sensors/tare", response_model=Message, responses=ERRORS)
 async def tare(svc: Service, _: Operator) -> Message:
-    try:
-        await await_ticket(svc.submit(Tare()))
-    except ControllerError as exc:
-        raise _conflict(exc) from None
+    await command(svc, Tare())
     return Message(detail="taring: hands off for a moment")
 
 
 @router.post("/safety/estop", response_model=Message, responses=ERRORS)
 async def estop(svc: Service, _: Viewer) -> Message:
     # Anyone who can see the cell may stop it.
-    await await_ticket(svc.submit(EStop()))
+    await command(svc, EStop())
     return Message(detail="e-stop latched; reset to continue")
 
 
 @router.post("/safety/reset", response_model=Message, responses=ERRORS)
 async def reset(svc: Service, _: Operator) -> Message:
-    try:
-        await await_ticket(svc.submit(Reset()))
-    except ControllerError as exc:
-        raise _conflict(exc) from None
+    await command(svc, Reset())
     return Message(detail="reset: the cell is idle")
 
 

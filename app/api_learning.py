@@ -22,6 +22,7 @@ from app.api import (
     Viewer,
     _run_public,
     _surface_by_name,
+    get_or_404,
 )
 from app.services import Conflict
 from app.tables import (
@@ -175,17 +176,13 @@ async def list_training(db: Db, _: Viewer) -> list[TrainingPublic]:
 
 @router.get("/training-runs/{tr_id}", response_model=TrainingPublic, responses=ERRORS)
 async def get_training(tr_id: Id, db: Db, _: Viewer) -> TrainingPublic:
-    tr = db.get(TrainingRun, tr_id)
-    if tr is None:
-        raise HTTPException(404, f"no training run {tr_id}")
+    tr = get_or_404(db, TrainingRun, tr_id, "training run")
     return _tr_public(tr)
 
 
 @router.post("/training-runs/{tr_id}/cancel", response_model=TrainingPublic, responses=ERRORS)
 async def cancel_training(tr_id: Id, request: Request, db: Db, _: Engineer) -> TrainingPublic:
-    tr = db.get(TrainingRun, tr_id)
-    if tr is None:
-        raise HTTPException(404, f"no training run {tr_id}")
+    tr = get_or_404(db, TrainingRun, tr_id, "training run")
     if not _manager(request).cancel(tr_id):
         raise HTTPException(409, f"training run {tr_id} is {tr.status}, not running")
     db.refresh(tr)
@@ -200,10 +197,7 @@ async def list_models(db: Db, _: Viewer) -> list[ModelPublic]:
 
 
 def _get_model(db: Db, model_id: int) -> ModelRow:
-    m = db.get(ModelRow, model_id)
-    if m is None:
-        raise HTTPException(404, f"no model {model_id}")
-    return m
+    return get_or_404(db, ModelRow, model_id, "model")
 
 
 @router.get("/models/{model_id}", response_model=ModelPublic, responses=ERRORS)

@@ -42,6 +42,27 @@ class SimSession:
     def to_world(self, p_wp: np.ndarray) -> np.ndarray:
         return np.asarray(p_wp, dtype=float) + self.cell.info.workpiece_origin_m
 
+    def demonstration_meta(self, operator: str, cycles: int, seed: int) -> dict[str, Any]:
+        """A demonstration's metadata, as run files and the database both store it for training."""
+        loop = self.loop
+        surface, ink = self.cell.surface, self.cell.ink.spec  # the workpiece now in the cell
+        return {
+            "kind": "demonstration",
+            "surface": surface.name,
+            "surface_spec": surface.model_dump(),
+            "operator": operator,
+            "cycles": cycles,
+            "seed": seed,
+            "control_hz": loop.config.control_hz,
+            "sample_rate_hz": loop.config.control_hz,
+            "circle_center_wp_m": [ink.center_m[0], ink.center_m[1], 0.0],
+            "circle_radius_m": ink.radius_m,
+            "circle_direction": 1,
+            "workpiece_origin_world_m": self.cell.info.workpiece_origin_m.tolist(),
+            "admittance": loop.config.admittance.model_dump(),
+            "payload_flange_kg": self.cell.info.payload_flange_kg,
+        }
+
 
 def make_session(
     surface: str | SurfaceSpec = "whiteboard",
@@ -126,21 +147,8 @@ def run_demonstration(
     origin = session.cell.info.workpiece_origin_m
     contact = snap.contact_point_m
     meta = {
-        "kind": "demonstration",
-        "surface": session.config.surface.name,
-        "surface_spec": session.config.surface.model_dump(),
-        "operator": operator,
-        "cycles": cycles,
-        "seed": seed,
-        "control_hz": loop.config.control_hz,
-        "sample_rate_hz": loop.config.control_hz,
+        **session.demonstration_meta(operator, cycles, seed),
         "first_contact_wp_m": None if contact is None else (contact - origin).tolist(),
-        "circle_center_wp_m": list(session.circle_center_wp),
-        "circle_radius_m": session.config.ink.radius_m,
-        "circle_direction": 1,
-        "workpiece_origin_world_m": origin.tolist(),
-        "admittance": loop.config.admittance.model_dump(),
-        "payload_flange_kg": session.cell.info.payload_flange_kg,
         "ink_removed": session.cell.ink.removed_fraction,
         "sim_duration_s": float(rows[-1, COL["t_s"]] - rows[0, COL["t_s"]]) if len(rows) else 0.0,
         "wall_s": wall,

@@ -161,7 +161,6 @@ class CellService:
                 await await_ticket(self.submit(SimAttachOperator(virtual_operator, cycles, seed)))
             await await_ticket(self.submit(StartDemonstration()))
             await await_ticket(self.submit(SetSpindle(True)))
-            cfg = self.session.config
             run = Run(
                 kind=RunKind.DEMONSTRATION.value,
                 surface_id=int(surface.id or 0),
@@ -169,20 +168,9 @@ class CellService:
                 virtual_operator=virtual_operator,
                 status=RunStatus.RECORDING.value,
                 sample_rate_hz=self.loop.config.control_hz,
-                meta={
-                    "kind": "demonstration",
-                    "surface": surface.name,
-                    "operator": virtual_operator or operator_label,
-                    "cycles": cycles,
-                    "seed": seed,
-                    "control_hz": self.loop.config.control_hz,
-                    "sample_rate_hz": self.loop.config.control_hz,
-                    "circle_center_wp_m": [cfg.ink.center_m[0], cfg.ink.center_m[1], 0.0],
-                    "circle_radius_m": cfg.ink.radius_m,
-                    "circle_direction": 1,
-                    "admittance": self.loop.config.admittance.model_dump(),
-                    "payload_flange_kg": self.session.cell.info.payload_flange_kg,
-                },
+                meta=self.session.demonstration_meta(
+                    virtual_operator or operator_label, cycles, seed
+                ),
             )
             with Session(self.engine) as s:
                 s.add(run)

@@ -57,21 +57,23 @@ class Wrench(NamedTuple):
     max_force_label: str
 
 
+def butterworth2(cutoff_hz: float, period_s: float) -> tuple[float, float, float, float, float]:
+    """Coefficients (b0, b1, b2, a1, a2) of a second-order Butterworth low-pass (bilinear)."""
+    nyq = 0.5 / period_s
+    if not 0 < cutoff_hz < nyq:
+        raise ConfigError(f"filter cutoff {cutoff_hz} Hz must be in (0, {nyq:g}) Hz (Nyquist)")
+    k = math.tan(math.pi * cutoff_hz * period_s)
+    q = 1 / math.sqrt(2)
+    norm = 1 / (1 + k / q + k * k)
+    b0 = k * k * norm
+    return b0, 2 * b0, b0, 2 * (k * k - 1) * norm, (1 - k / q + k * k) * norm
+
+
 class LowPass:
     """Second-order Butterworth low-pass, causal (direct form II transposed), any state shape."""
 
     def __init__(self, cutoff_hz: float, period_s: float, shape: tuple[int, ...] = (3,)) -> None:
-        nyq = 0.5 / period_s
-        if not 0 < cutoff_hz < nyq:
-            raise ConfigError(f"filter cutoff {cutoff_hz} Hz must be in (0, {nyq:g}) Hz (Nyquist)")
-        k = math.tan(math.pi * cutoff_hz * period_s)
-        q = 1 / math.sqrt(2)
-        norm = 1 / (1 + k / q + k * k)
-        self.b0 = k * k * norm
-        self.b1 = 2 * self.b0
-        self.b2 = self.b0
-        self.a1 = 2 * (k * k - 1) * norm
-        self.a2 = (1 - k / q + k * k) * norm
+        self.b0, self.b1, self.b2, self.a1, self.a2 = butterworth2(cutoff_hz, period_s)
         self._z1 = np.zeros(shape)
         self._z2 = np.zeros(shape)
         self._primed = False

@@ -9,11 +9,13 @@ regression has no use for the samples between) and low-passes the targets before
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
+from controller.errors import ConfigError
+from controller.wrench import butterworth2
+from models.cycles import unwrapped_angle
 from models.errors import DataError
 
 
@@ -36,15 +38,10 @@ def hampel(x: np.ndarray, half_window: int = 5, n_sigmas: float = 4.0) -> np.nda
 
 def butter2_zero_phase(x: np.ndarray, cutoff_hz: float, rate_hz: float) -> np.ndarray:
     """Second-order Butterworth forward and backward (zero phase), edges padded by reflection."""
-    if not 0 < cutoff_hz < rate_hz / 2:
-        raise DataError(f"cutoff {cutoff_hz} Hz must be below Nyquist {rate_hz / 2:g} Hz")
-    k = math.tan(math.pi * cutoff_hz / rate_hz)
-    q = 1 / math.sqrt(2)
-    norm = 1 / (1 + k / q + k * k)
-    b0 = k * k * norm
-    b1, b2 = 2 * b0, b0
-    a1 = 2 * (k * k - 1) * norm
-    a2 = (1 - k / q + k * k) * norm
+    try:
+        b0, b1, b2, a1, a2 = butterworth2(cutoff_hz, 1.0 / rate_hz)  # the loop's own filter design
+    except ConfigError as exc:
+        raise DataError(str(exc)) from None
 
     def run(v: np.ndarray) -> np.ndarray:
         y = np.empty_like(v)
@@ -125,8 +122,7 @@ def trial_from_columns(
     fh = np.stack(
         [butter2_zero_phase(hampel(fh[:, i]), cutoff, src_rate) for i in range(3)], axis=1
     )
-    ang = np.unwrap(np.arctan2(pos[:, 1] - center[1], pos[:, 0] - center[0]))
-    phase = direction * (ang - ang[0])
+    phase = direction * unwrapped_angle(pos[:, 0], pos[:, 1], (center[0], center[1]))
     t = np.asarray(cols["t_s"][sl], dtype=float)
     if whole:
         pick = slice(0, None, step_i)
