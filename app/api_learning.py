@@ -38,6 +38,7 @@ from app.tables import (
 )
 from app.training import TrainingManager, artifact_from_blob
 from controller.errors import ControllerError
+from models.features import DEFAULT_FEATURES
 from models.loop_gain import check_activation
 
 router = APIRouter(prefix="/api/v1")
@@ -49,7 +50,7 @@ class TrainingCreate(BaseModel):
 
     surfaces: list[str] | None = Field(default=None, max_length=20)
     run_ids: list[DbId] | None = Field(default=None, max_length=200)
-    features: Literal["thesis", "nocopy"] = "thesis"
+    features: Literal["thesis", "nocopy"] = DEFAULT_FEATURES.value
     epochs: int = Field(default=200, ge=1, le=10000)
     learning_rate: float = Field(default=0.05, gt=0.0, le=10.0)
     seed: int = Field(default=0, ge=0, le=2**31 - 1)

@@ -190,6 +190,44 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 2
 
 
+def _cmd_usecases(args: argparse.Namespace) -> int:
+    from app.report import write_report
+    from app.usecases import UsecaseConfig, plan_steps
+
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        print(f"error: --out must be a directory, {out} is a file", file=sys.stderr)
+        return 2
+    cfg = UsecaseConfig(quick=args.quick, seed=args.seed, control_hz=args.control_hz)
+    bar = tqdm(total=plan_steps(cfg) + 1, unit="step", desc="use-cases")
+    steps = 0
+
+    def progress(step: str) -> None:
+        nonlocal steps
+        bar.set_postfix_str(step[:60])
+        bar.n = steps
+        bar.refresh()
+        steps += 1
+
+    try:
+        report = write_report(out, cfg, progress)
+    except OSError as exc:
+        print(f"error: cannot write the report: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        bar.n = steps
+        bar.close()
+    failed = [c for c in report["checks"] if not c["passed"]]
+    print(
+        f"wrote {out / 'report.json'}, report.html, report.md and {len(report['figures'])} "
+        f"figures in {report['meta']['duration_s']:.0f} s; "
+        f"{len(report['checks']) - len(failed)} of {len(report['checks'])} checks hold"
+    )
+    for c in failed:
+        print(f"  does not hold: {c['name']} ({c['detail']})")
+    return 0
+
+
 def _cmd_serve(args: argparse.Namespace) -> int:
     from app.server import serve
     from app.settings import Settings
@@ -244,11 +282,22 @@ def build_parser() -> argparse.ArgumentParser:
     ):
         cmd = sub.add_parser(name, help=helptext)
         cmd.add_argument("runs", nargs="+", help="run files written by `polishcell demo`")
-        cmd.add_argument("--features", choices=["thesis", "nocopy"], default="thesis")
+        cmd.add_argument("--features", choices=["thesis", "nocopy"], default="nocopy")
         cmd.add_argument("--epochs", type=_epochs, default=200)
         cmd.add_argument("--seed", type=int, default=0)
         cmd.add_argument("--out", required=True)
         cmd.set_defaults(fn=_cmd_train if name == "train" else _cmd_cv)
+
+    uc = sub.add_parser(
+        "usecases", help="run the thesis's three use-cases headless and write a report"
+    )
+    uc.add_argument("--out", required=True, help="directory for report.json, .html, .md, PNGs")
+    uc.add_argument(
+        "--quick", action="store_true", help="fewer training epochs; every trial and run kept"
+    )
+    uc.add_argument("--seed", type=int, default=0)
+    uc.add_argument("--control-hz", type=_control_hz, default=500.0)
+    uc.set_defaults(fn=_cmd_usecases)
 
     srv = sub.add_parser("serve", help="start the server with the simulated cell, live")
     srv.add_argument("--host", default=None)

@@ -25,7 +25,7 @@ class AdmittanceParams(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     mass_kg: tuple[float, float, float] = Field(default=(3.0, 3.0, 10.0))
-    damping_n_s_per_m: tuple[float, float, float] = Field(default=(30.0, 30.0, 400.0))
+    damping_n_s_per_m: tuple[float, float, float] = Field(default=(100.0, 100.0, 400.0))
 
 
 # A pad stuck on the surface by friction acts on the tangential axes like a damper of about this
@@ -37,14 +37,14 @@ STICK_DAMPING_N_S_PER_M = 750.0
 def defaults_for_rate(control_hz: float) -> AdmittanceParams:
     """Default parameters that hold in contact at a control rate.
 
-    At 500 Hz and above: x, y m = 3 kg, b = 30 N·s/m; z m = 10 kg, b = 400 N·s/m. Slower loops need
+    At 500 Hz and above: x, y m = 3 kg, b = 100 N·s/m; z m = 10 kg, b = 400 N·s/m. Slower loops need
     heavier tangential axes and more normal damping; these grow linearly with the period up to the
     set measured to settle a 10 N touchdown at 125 Hz (x, y 20 kg / 150 N·s/m, z 10 kg / 1000).
     """
     period = 1.0 / control_hz
     k = min(max((period - 0.002) / 0.006, 0.0), 1.0)
     m_t = 3.0 + 17.0 * k
-    b_t = 30.0 + 120.0 * k
+    b_t = 100.0 + 50.0 * k
     b_z = 400.0 + 600.0 * k
     return AdmittanceParams(mass_kg=(m_t, m_t, 10.0), damping_n_s_per_m=(b_t, b_t, b_z))
 

@@ -24,6 +24,8 @@ def alpha_beta(
 ) -> tuple[float, float]:
     """α and β from the input Jacobian (n, 3, n_in) at the training inputs x (n, n_in)."""
     j = model_jacobian
+    if fs is not FeatureSet.THESIS:
+        return 0.0, 0.0  # neither F_env, μ nor the velocity among the inputs: nothing to copy
     # β: along the direction of motion in the surface plane.
     v = x[:, 3:5]
     speed = np.hypot(v[:, 0], v[:, 1])
@@ -35,8 +37,6 @@ def alpha_beta(
         beta = float(np.percentile(beta_s, percentile))
     else:
         beta = 0.0
-    if fs is not FeatureSet.THESIS:
-        return 0.0, beta  # no F_env or μ among the inputs: nothing to copy
     # α: F̂_h,n = −F̂_h,z and F_env,n = −F_env,z, so ∂F̂_h,n/∂F_env,n = ∂F̂_h,z/∂F_env,z, plus the
     # path through μ = |F_env,t| / F_env,n (∂μ/∂F_env,n = −μ/F_env,n).
     fn = -x[:, 8]

@@ -33,7 +33,7 @@ class OperatorProfile(BaseModel):
     grip_stiffness_n_per_m: float = Field(default=400.0, gt=0)
     grip_damping_n_s_per_m: float = Field(default=40.0, gt=0)
     grip_integral_n_per_m_s: float = Field(default=800.0, ge=0)
-    damping_feel_n_s_per_m: float = Field(default=30.0, ge=0, description="felt robot damping")
+    damping_feel_n_s_per_m: float = Field(default=100.0, ge=0, description="felt robot damping")
 
 
 EXPERT = OperatorProfile(
