@@ -16,7 +16,9 @@ from controller.loop import (
     ControlLoop,
     SetSpindle,
     SimAttachOperator,
+    SimPush,
     Snapshot,
+    StartAutonomous,
     StartDemonstration,
     Stop,
 )
@@ -153,5 +155,82 @@ def run_demonstration(
         "sim_duration_s": float(rows[-1, COL["t_s"]] - rows[0, COL["t_s"]]) if len(rows) else 0.0,
         "wall_s": wall,
         "dropped_rows": rec.dropped,
+    }
+    return rows, meta
+
+
+@dataclass(frozen=True)
+class Push:
+    """A person's push on the handle during an autonomous run (sim): force, duration, where."""
+
+    force_n: tuple[float, float, float]
+    duration_s: float
+    sector_deg: tuple[float, float] | None = None
+
+
+def run_autonomous(
+    session: SimSession,
+    artifact: Any,
+    cycles: float,
+    push: Push | None = None,
+    progress: Callable[[float], None] | None = None,
+    timeout_s: float = 600.0,
+) -> tuple[np.ndarray, dict[str, Any]]:
+    """An autonomous run with a learned model, headless, as the server starts one.
+
+    Returns (record rows of the run, metadata incl. safety events and the ink removed)."""
+    from models.source import LearnedSource, autonomous_plan
+
+    loop = session.loop
+    rec = Recorder(loop)
+    plan = autonomous_plan(artifact, session.cell.info.workpiece_origin_m, cycles)
+    source = LearnedSource(artifact, session.cell.surface.name)
+    events0 = len(loop.controller.safety.events)
+    t_sub = [loop.submit(StartAutonomous(plan, source)), loop.submit(SetSpindle(True))]
+    if push is not None:
+        t_sub.append(loop.submit(SimPush(push.force_n, push.duration_s, push.sector_deg)))
+    loop.tick()
+    for t in t_sub:
+        t.wait(0)
+    wall0 = time.perf_counter()
+
+    def done(snap: Snapshot) -> bool:
+        return snap.mode is not Mode.AUTONOMOUS
+
+    def tick_progress(snap: Snapshot) -> None:
+        rec.drain()
+        if progress is not None:
+            progress(float(loop.controller.cycles))
+
+    try:
+        loop.run_until(done, timeout_s=timeout_s, progress=tick_progress)
+        timed_out = False
+    except TimeoutError:  # stalled or too slow: stop it like an operator would, and say so
+        timed_out = True
+        loop.submit(Stop())
+    loop.submit(SetSpindle(False))
+    loop.tick()
+    rows = rec.rows()
+    rows = rows[rows[:, COL["mode"]] == int(Mode.AUTONOMOUS)]
+    events = loop.controller.safety.events[events0:]
+    meta = {
+        "kind": "autonomous",
+        "surface": session.cell.surface.name,
+        "features": artifact.features.value,
+        "alpha": artifact.alpha,
+        "cycles_planned": cycles,
+        "cycles": float(loop.controller.cycles),
+        "control_hz": loop.config.control_hz,
+        "circle_center_wp_m": (
+            np.asarray(plan.circle_center_m) - session.cell.info.workpiece_origin_m
+        ).tolist(),
+        "circle_radius_m": plan.radius_m,
+        "ink_removed": session.cell.ink.removed_fraction,
+        "safety_events": [
+            {"t_s": e.t_s, "reason": e.reason.value, "detail": e.detail} for e in events
+        ],
+        "out_of_range_ticks": source.out_of_range_ticks,
+        "timed_out": timed_out,
+        "wall_s": time.perf_counter() - wall0,
     }
     return rows, meta

@@ -18,9 +18,11 @@ from fastapi.staticfiles import StaticFiles
 from app.api import router
 from app.api_learning import activation
 from app.api_learning import router as learning_router
+from app.api_reports import router as reports_router
 from app.auth import TokenStore
 from app.db import make_engine, upgrade
 from app.orders import Dispatcher
+from app.report_jobs import ReportManager
 from app.services import CellService, mark_interrupted, seed_surfaces
 from app.settings import Settings
 from app.telemetry import TelemetryHub
@@ -45,6 +47,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     training = TrainingManager(engine, url)
     service.training = training
     app.state.training = training
+    app.state.reports = ReportManager(settings.data_dir / "reports")
     app.state.engine = engine
     app.state.service = service
     app.state.tokens = TokenStore()
@@ -71,6 +74,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         await dispatcher.stop()
         await hub.stop()
         training.close()
+        app.state.reports.close()
         service.close()
         engine.dispose()
 
@@ -80,6 +84,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings or Settings()
     app.include_router(router)
     app.include_router(learning_router)
+    app.include_router(reports_router)
     app.include_router(ws_router)
 
     @app.exception_handler(RequestValidationError)

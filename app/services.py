@@ -185,25 +185,14 @@ class CellService:
     async def start_autonomous(
         self, surface: Surface, model_id: int, artifact: Any, cycles: float
     ) -> Run:
-        from controller.core import AutonomousPlan
         from controller.loop import StartAutonomous
-        from models.source import LearnedSource
+        from models.source import LearnedSource, autonomous_plan
 
         with self._lock:
             await self._prepare(surface)
-            g = artifact.geometry
             origin = self.session.cell.info.workpiece_origin_m
-            first = g.get("first_contact_wp_m") or [0.1, 0.0, 0.0]
-            centre = g.get("circle_center_wp_m") or [0.0, 0.0, 0.0]
-            sp = (np.asarray(first, dtype=float) + origin).tolist()
-            cp = (np.asarray(centre, dtype=float) + origin).tolist()
-            plan = AutonomousPlan(
-                start_point_m=(sp[0], sp[1], sp[2]),
-                circle_center_m=(cp[0], cp[1], cp[2]),
-                radius_m=float(g.get("circle_radius_m") or 0.1),
-                direction=int(g.get("circle_direction") or 1),
-                cycles=cycles,
-            )
+            plan = autonomous_plan(artifact, origin, cycles)
+            centre_wp = (np.asarray(plan.circle_center_m) - origin).tolist()
             source = LearnedSource(artifact, surface.name)
             await await_ticket(self.submit(StartAutonomous(plan, source)))
             await await_ticket(self.submit(SetSpindle(True)))
@@ -222,7 +211,7 @@ class CellService:
                     "cycles": cycles,
                     "control_hz": self.loop.config.control_hz,
                     "sample_rate_hz": self.loop.config.control_hz,
-                    "circle_center_wp_m": list(centre),
+                    "circle_center_wp_m": centre_wp,
                     "circle_radius_m": plan.radius_m,
                     "circle_direction": plan.direction,
                 },

@@ -91,8 +91,11 @@ def cross_validate(
     fs: FeatureSet,
     settings: TrainSettings,
     progress: Progress | None = None,
+    predictions: list[tuple[str, np.ndarray, np.ndarray]] | None = None,
 ) -> dict[str, Any]:
-    """Per-fold RMSEs of the MLP and both baselines, and their per-surface mean ± std."""
+    """Per-fold RMSEs of the MLP and both baselines, and their per-surface mean ± std.
+
+    With a `predictions` list, each fold appends (test run id, measured F_h, predicted F_h)."""
     surfaces = surfaces_of(trials)
     fl = folds(len(trials))
     jobs = [make_job(trials, f, fs, surfaces) for f in fl]
@@ -102,6 +105,9 @@ def cross_validate(
         test = trials[f.test]
         x_test = trial_features(test, fs, surfaces)
         train_trials = [trials[i] for i in f.train] + [trials[f.val]]
+        predicted = tr.model.predict(x_test)
+        if predictions is not None:
+            predictions.append((test.run_id, test.f_h_n, predicted))
         per_fold.append(
             {
                 "test_run": test.run_id,
@@ -110,7 +116,7 @@ def cross_validate(
                 "train_runs": [trials[i].run_id for i in f.train],
                 "best_epoch": tr.best_epoch,
                 "rmse": {
-                    "mlp": rmse_xyz(tr.model.predict(x_test), test.f_h_n),
+                    "mlp": rmse_xyz(predicted, test.f_h_n),
                     "constant": rmse_xyz(ConstantBaseline(train_trials).predict(test), test.f_h_n),
                     "replay": rmse_xyz(ReplayBaseline(train_trials).predict(test), test.f_h_n),
                 },

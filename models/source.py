@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from controller.core import AutonomousPlan
 from controller.reference import ReferenceInput
 from models.artifact import ModelArtifact
 from models.errors import DataError
@@ -60,3 +61,22 @@ class LearnedSource:
         f = self.artifact.model.predict_one(np.asarray(feats))
         out: np.ndarray = np.clip(f, self._out_lo, self._out_hi)
         return out
+
+
+def autonomous_plan(
+    artifact: ModelArtifact, workpiece_origin_m: np.ndarray, cycles: float
+) -> AutonomousPlan:
+    """Where the model polishes: its demonstrations' first contact and circle (world frame)."""
+    g = artifact.geometry
+    origin = np.asarray(workpiece_origin_m, dtype=float)
+    first = g.get("first_contact_wp_m") or [0.1, 0.0, 0.0]
+    centre = g.get("circle_center_wp_m") or [0.0, 0.0, 0.0]
+    sp = (np.asarray(first, dtype=float) + origin).tolist()
+    cp = (np.asarray(centre, dtype=float) + origin).tolist()
+    return AutonomousPlan(
+        start_point_m=(sp[0], sp[1], sp[2]),
+        circle_center_m=(cp[0], cp[1], cp[2]),
+        radius_m=float(g.get("circle_radius_m") or 0.1),
+        direction=int(g.get("circle_direction") or 1),
+        cycles=cycles,
+    )

@@ -45,6 +45,11 @@ REQUIRED: dict[tuple[str, str], Role] = {
     ("GET", "/api/v1/work-orders"): V,
     ("GET", "/api/v1/work-orders/{order_id}"): V,
     ("POST", "/api/v1/work-orders/{order_id}/cancel"): OP,
+    ("POST", "/api/v1/usecase-reports"): E,
+    ("GET", "/api/v1/usecase-reports"): V,
+    ("GET", "/api/v1/usecase-reports/{job_id}"): V,
+    ("POST", "/api/v1/usecase-reports/{job_id}/cancel"): E,
+    ("GET", "/api/v1/usecase-reports/{job_id}/files/{name}"): V,
 }
 
 

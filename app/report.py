@@ -1,0 +1,422 @@
+"""The use-case report on disk: report.json, report.html, report.md and PNG figures.
+
+Figures follow the thesis: 3.2a (normal force along the path, naive and expert), 3.2b (max
+forces per cycle), 3.3 (an expert trial's signals), 4.1 (two surfaces), 4.2 (predicted and
+measured F_h,n on a held-out trial), 4.3 (normal forces in autonomous polishing with and without a
+push); plus the ink map before and after each autonomous run.
+"""
+
+from __future__ import annotations
+
+import html
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from app.usecases import AutoRun, Demo, Progress, Traces, UsecaseConfig, run_usecases
+
+FIGURES = ("fig3_2a", "fig3_2b", "fig3_3", "fig4_1", "fig4_2", "fig4_3")
+
+
+def _plt() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig: Any, path: Path) -> None:
+    fig.savefig(path, dpi=90, bbox_inches="tight")
+    _plt().close(fig)
+
+
+def _contact(cols: dict[str, np.ndarray]) -> np.ndarray:
+    return np.asarray(cols["in_contact"]) > 0.5
+
+
+def fig_3_2a(naive: Demo, expert: Demo, path: Path) -> None:
+    plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4.6), sharex=True, sharey=True)
+    vmax = max(float(np.max(-d.cols["fh_z"][_contact(d.cols)])) for d in (naive, expert))
+    for ax, d, title in ((axes[0], naive, "naive"), (axes[1], expert, "expert")):
+        c = _contact(d.cols)
+        x, y = d.cols["pos_x"][c] * 1e3, d.cols["pos_y"][c] * 1e3
+        sc = ax.scatter(x, y, c=-d.cols["fh_z"][c], s=2, cmap="viridis", vmin=0, vmax=vmax)
+        ax.plot(x[0], y[0], "o", color="purple", ms=8, label="start")
+        ax.plot(x[-1], y[-1], "o", color="red", ms=8, label="end")
+        ax.set_title(f"{title} ({d.name})")
+        ax.set_xlabel("x (mm)")
+        ax.set_aspect("equal")
+    axes[0].set_ylabel("y (mm)")
+    axes[1].legend(loc="lower right")
+    fig.suptitle("normal human force along the path, whiteboard")
+    fig.colorbar(sc, ax=axes, label="F_h,n (N)")
+    _save(fig, path)
+
+
+def _bars(
+    ax: Any, groups: list[str], series: dict[str, list[list[float] | None]], unit: str
+) -> None:
+    width = 0.8 / max(len(series), 1)
+    for i, (label, vals) in enumerate(series.items()):
+        m = [v[0] if v else math.nan for v in vals]
+        s = [v[1] if v else 0.0 for v in vals]
+        xs = np.arange(len(groups)) + (i - (len(series) - 1) / 2) * width
+        ax.bar(xs, m, width, yerr=s, capsize=4, label=label)
+    ax.set_xticks(np.arange(len(groups)), groups)
+    ax.set_ylabel(unit)
+
+
+def fig_3_2b(report: dict[str, Any], path: Path) -> None:
+    plt = _plt()
+    uc1 = report["uc1"]
+    fig, ax = plt.subplots(figsize=(6, 4))
+    _bars(
+        ax,
+        ["max tangential F_h,t", "max normal F_h,n"],
+        {who: [uc1[who]["max_fh_t"], uc1[who]["max_fh_n"]] for who in ("naive", "expert")},
+        "force (N)",
+    )
+    ax.set_title("per-cycle max human force, whiteboard (mean ± std, all cycles of 3 trials)")
+    ax.legend()
+    _save(fig, path)
+
+
+def fig_3_3(d: Demo, path: Path) -> None:
+    from models.cycles import cycle_index, unwrapped_angle
+
+    plt = _plt()
+    cols = d.cols
+    c = _contact(cols)
+    idx = np.flatnonzero(c)
+    sl = slice(idx[0], idx[-1] + 1)
+    t = cols["t_s"][sl] - cols["t_s"][sl][0]
+    fig, axes = plt.subplots(5, 1, figsize=(9, 11), sharex=True)
+    rows = [
+        ("position (m)", "pos"),
+        ("velocity (m/s)", "vel"),
+        ("F_env (N)", "fenv"),
+        ("F_h (N)", "fh"),
+    ]
+    for ax, (label, key) in zip(axes, rows, strict=False):
+        for axis in "xyz":
+            ax.plot(t, cols[f"{key}_{axis}"][sl], lw=0.8, label=axis)
+        ax.set_ylabel(label)
+        ax.legend(loc="upper right", ncol=3, fontsize=8)
+    axes[4].plot(t, cols["mu"][sl], lw=0.8, color="k")
+    axes[4].set_ylabel("μ")
+    axes[4].set_xlabel("time from first contact (s)")
+    center = d.meta["circle_center_wp_m"]
+    cyc = cycle_index(unwrapped_angle(cols["pos_x"][sl], cols["pos_y"][sl], (center[0], center[1])))
+    edges = t[np.flatnonzero(np.diff(cyc)) + 1]
+    for ax in axes:
+        for e in [t[0], *edges, t[-1]]:
+            ax.axvline(e, ls="--", color="grey", lw=0.7)
+    axes[0].set_title(f"expert on whiteboard ({d.name}); dashed: cycle boundaries")
+    _save(fig, path)
+
+
+def fig_4_1(report: dict[str, Any], path: Path) -> None:
+    plt = _plt()
+    uc2 = report["uc2"]
+    fig, axes = plt.subplots(1, 4, figsize=(13, 3.8))
+    panels = [
+        ("max_fh_n", "max F_h,n (N)"),
+        ("max_fenv_t", "max F_env,t (N)"),
+        ("max_speed", "max tangential speed (m/s)"),
+        ("max_mu", "max μ"),
+    ]
+    for ax, (key, label) in zip(axes, panels, strict=True):
+        _bars(
+            ax,
+            ["whiteboard", "chipboard"],
+            {"expert": [uc2["whiteboard"][key], uc2["chipboard"][key]]},
+            label,
+        )
+    fig.suptitle("expert, per-cycle maxima (mean ± std, all cycles of 3 trials per surface)")
+    _save(fig, path)
+
+
+def fig_4_2(tr: Traces, demos: list[Demo], path: Path, features: str) -> None:
+    plt = _plt()
+    preds = tr.cv_predictions.get(features, [])
+    surface_of = {d.name: d.surface for d in demos}
+    picked = []
+    for s in ("whiteboard", "chipboard"):
+        for run_id, meas, pred in preds:
+            if surface_of.get(run_id) == s:
+                picked.append((s, run_id, meas, pred))
+                break
+    fig, axes = plt.subplots(len(picked), 1, figsize=(9, 3.2 * max(len(picked), 1)), squeeze=False)
+    for ax, (s, run_id, meas, pred) in zip(axes[:, 0], picked, strict=True):
+        t = np.arange(len(meas)) / 125.0
+        ax.plot(t, -meas[:, 2], lw=0.9, label="measured F_h,n")
+        ax.plot(t, -pred[:, 2], lw=0.9, label=f"predicted F̂_h,n ({features})")
+        ax.set_title(f"{s}: held-out trial {run_id}")
+        ax.set_ylabel("N")
+        ax.legend(loc="upper right", fontsize=8)
+    axes[-1, 0].set_xlabel("time in contact (s)")
+    _save(fig, path)
+
+
+def fig_4_3(alone: AutoRun, pushed: AutoRun, path: Path) -> None:
+    plt = _plt()
+    fig, axes = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
+    for run, color, label in ((alone, "tab:blue", "alone"), (pushed, "tab:red", "with push")):
+        cols = run.cols
+        t = cols["t_s"] - cols["t_s"][0]
+        for ax, key, name in (
+            (axes[0], "fh_z", "F_h,n (person)"),
+            (axes[1], "fenv_z", "F_env,n"),
+            (axes[2], "fdelta_z", "F_Δ,n (admittance input)"),
+        ):
+            ax.plot(t, -cols[key], lw=0.7, color=color, label=label)
+            ax.set_ylabel(f"{name} (N)")
+    axes[0].legend(loc="upper right")
+    axes[2].set_xlabel("time in autonomous mode (s)")
+    axes[0].set_title(f"autonomous polishing of a whiteboard with a dense arc ({alone.features})")
+    _save(fig, path)
+
+
+def fig_ink(run: AutoRun, path: Path) -> None:
+    plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(9, 4.4))
+    vmax = float(run.ink_before.max()) or 1.0
+    n = run.ink_before.shape[0]
+    half = n / 2.0  # mm, 1 mm cells
+    for ax, grid, title in ((axes[0], run.ink_before, "before"), (axes[1], run.ink_after, "after")):
+        im = ax.imshow(
+            grid, origin="lower", cmap="Greys", vmin=0, vmax=vmax, extent=(-half, half, -half, half)
+        )
+        ax.set_xlim(-130, 130)
+        ax.set_ylim(-130, 130)
+        ax.set_title(f"{title}")
+        ax.set_xlabel("x (mm)")
+    fig.colorbar(im, ax=axes, label="ink (µm)")
+    removed = run.meta["ink_removed"] * 100
+    fig.suptitle(f"{run.name}: {removed:.1f} % of the ink removed")
+    _save(fig, path)
+
+
+def write_figures(report: dict[str, Any], tr: Traces, out: Path) -> list[str]:
+    out.mkdir(parents=True, exist_ok=True)
+    by = {d.name: d for d in tr.demos}
+    fig_3_2a(by["naive-whiteboard-1"], by["expert-whiteboard-1"], out / "fig3_2a.png")
+    fig_3_2b(report, out / "fig3_2b.png")
+    fig_3_3(by["expert-whiteboard-1"], out / "fig3_3.png")
+    fig_4_1(report, out / "fig4_1.png")
+    experts = [d for d in tr.demos if d.operator == "expert"]
+    fig_4_2(tr, experts, out / "fig4_2.png", "thesis")
+    fig_4_2(tr, experts, out / "fig4_2_nocopy.png", "nocopy")
+    autos = {a.name: a for a in tr.autos}
+    default = report["uc2"]["default_features"]
+    fig_4_3(autos[f"uc3-alone-{default}"], autos[f"uc3-push-{default}"], out / "fig4_3.png")
+    other = "thesis" if default == "nocopy" else "nocopy"
+    fig_4_3(autos[f"uc3-alone-{other}"], autos[f"uc3-push-{other}"], out / f"fig4_3_{other}.png")
+    names = [
+        "fig3_2a",
+        "fig3_2b",
+        "fig3_3",
+        "fig4_1",
+        "fig4_2",
+        "fig4_2_nocopy",
+        "fig4_3",
+        f"fig4_3_{other}",
+    ]
+    for a in tr.autos:
+        fig_ink(a, out / f"ink_{a.name}.png")
+        names.append(f"ink_{a.name}")
+    return [f"{n}.png" for n in names]
+
+
+# --- text ----------------------------------------------------------------------------------------
+def _ms(v: Any, unit: str = "", digits: int = 2) -> str:
+    if v is None:
+        return "—"
+    if isinstance(v, list):
+        return f"{v[0]:.{digits}f} ± {v[1]:.{digits}f}{unit}"
+    if isinstance(v, float):
+        return f"{v:.{digits}f}{unit}" if math.isfinite(v) else "—"
+    return f"{v}{unit}"
+
+
+def _tables(report: dict[str, Any]) -> list[tuple[str, list[str], list[list[str]]]]:
+    uc1, uc2, uc3 = report["uc1"], report["uc2"], report["uc3"]
+    t1 = (
+        "UC1 — expert vs naive, whiteboard (3 trials, per-cycle maxima)",
+        ["operator", "max F_h,n", "max F_h,t", "ink removed", "ink per N·s", "ink left CV"],
+        [
+            [
+                who,
+                _ms(b["max_fh_n"], " N"),
+                _ms(b["max_fh_t"], " N"),
+                _ms(b["ink_removed"] * 100, " %", 1),
+                f"{b['ink_per_impulse']:.2e}",
+                _ms(b["ink_uniformity"]),
+            ]
+            for who, b in uc1.items()
+        ],
+    )
+    t2 = (
+        "UC2 — the expert on two surfaces (per-cycle maxima)",
+        ["surface", "max F_h,n", "max F_env,t", "max speed", "max μ"],
+        [
+            [
+                s,
+                _ms(uc2[s]["max_fh_n"], " N"),
+                _ms(uc2[s]["max_fenv_t"], " N"),
+                _ms(uc2[s]["max_speed"], " m/s", 3),
+                _ms(uc2[s]["max_mu"]),
+            ]
+            for s in ("whiteboard", "chipboard")
+        ],
+    )
+    t3 = (
+        "UC2 — leave-one-trial-out RMSE of F_h along z (N)",
+        ["surface", "MLP thesis", "MLP nocopy", "constant", "record-and-play"],
+        [
+            [s] + [_ms(uc2[s]["rmse_z"][k]) for k in ("thesis", "nocopy", "constant", "replay")]
+            for s in ("whiteboard", "chipboard")
+        ],
+    )
+    t4 = (
+        "UC2 — autonomous polishing by the pooled model, fresh surface",
+        [
+            "surface",
+            "features",
+            "ink removed",
+            "contact",
+            "F_env,n",
+            "expert F_env,n",
+            "F_Δ,n",
+            "α",
+            "path error",
+            "cycles",
+            "trips",
+        ],
+        [
+            [
+                s,
+                fs,
+                _ms(a["ink_removed"] * 100, " %", 1),
+                _ms(a["contact_fraction"] * 100, " %", 1),
+                _ms(a["fenv_n"], " N"),
+                _ms(a["expert_fenv_n"], " N"),
+                _ms(a["fdelta_n"], " N", 3),
+                _ms(a["alpha"]),
+                _ms((a["path_error_m"] or math.nan) * 1e3, " mm", 1),
+                str(a["cycles"]),
+                str(a["safety_trips"]),
+            ]
+            for s in ("whiteboard", "chipboard")
+            for fs, a in uc2[s]["auto"].items()
+        ],
+    )
+    t5 = (
+        "UC3 — dense arc, alone and with a person's push",
+        ["features", "dense ink left alone", "with push", "push amplification", "trips"],
+        [
+            [
+                fs,
+                _ms(
+                    None if u["dense_ink_left_alone"] is None else u["dense_ink_left_alone"] * 100,
+                    " %",
+                    1,
+                ),
+                _ms(
+                    None
+                    if u["dense_ink_left_with_intervention"] is None
+                    else u["dense_ink_left_with_intervention"] * 100,
+                    " %",
+                    1,
+                ),
+                _ms(u["push_amplification"]),
+                str(u["safety_trips"]),
+            ]
+            for fs, u in uc3.items()
+        ],
+    )
+    checks = (
+        "What must come out",
+        ["check", "kind", "result", "measured"],
+        [
+            [c["name"], c["kind"], "pass" if c["passed"] else "FAIL", c["detail"]]
+            for c in report["checks"]
+        ],
+    )
+    return [t1, t2, t3, t4, t5, checks]
+
+
+def _intro(report: dict[str, Any]) -> list[str]:
+    m = report["meta"]
+    lines = [
+        f"polishcell {m['version']}; seed {m['seed']}; control {m['control_hz']:g} Hz; "
+        f"{m['trials']} trials × {m['cycles']} cycles; {m['epochs']} training epochs; "
+        f"took {m['duration_s']:.0f} s.",
+        f"Default feature set: {report['uc2']['default_features']}. Model α/β: "
+        + "; ".join(
+            f"{k} α = {v['alpha']:.2f}, β = {v['beta']:.1f} N·s/m" for k, v in m["models"].items()
+        )
+        + ".",
+    ]
+    if m["quick"]:
+        lines.append(f"Quick run — cut: {m['cut']}.")
+    return lines
+
+
+def write_markdown(report: dict[str, Any], figures: list[str], path: Path) -> None:
+    out = ["# polishcell use-case report", ""] + _intro(report) + [""]
+    for title, head, rows in _tables(report):
+        out += [f"## {title}", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        out += ["| " + " | ".join(r) + " |" for r in rows]
+        out.append("")
+    out += ["## Figures", ""] + [f"![{f}]({f})" for f in figures]
+    path.write_text("\n".join(out) + "\n")
+
+
+def write_html(report: dict[str, Any], figures: list[str], path: Path) -> None:
+    e = html.escape
+    parts = [
+        "<!doctype html><html lang='en'><head><meta charset='utf-8'>",
+        "<title>polishcell use-case report</title><style>",
+        "body{font-family:system-ui,sans-serif;max-width:1100px;margin:2em auto;padding:0 1em}",
+        "table{border-collapse:collapse;margin:0.5em 0 1.5em}td,th{border:1px solid #ccc;",
+        "padding:3px 8px;text-align:left}th{background:#f3f3f3}.FAIL{color:#b00;font-weight:bold}",
+        "img{max-width:100%;margin:0.5em 0}</style></head><body>",
+        "<h1>polishcell use-case report</h1>",
+    ]
+    parts += [f"<p>{e(line)}</p>" for line in _intro(report)]
+    for title, head, rows in _tables(report):
+        parts.append(f"<h2>{e(title)}</h2><table><tr>")
+        parts += [f"<th>{e(h)}</th>" for h in head]
+        parts.append("</tr>")
+        for r in rows:
+            parts.append("<tr>" + "".join(f"<td class='{e(c)}'>{e(c)}</td>" for c in r) + "</tr>")
+        parts.append("</table>")
+    parts.append("<h2>Figures</h2>")
+    parts += [
+        f"<figure><img src='{e(f)}' alt='{e(f)}'><figcaption>{e(f)}</figcaption></figure>"
+        for f in figures
+    ]
+    parts.append("</body></html>")
+    path.write_text("\n".join(parts))
+
+
+def write_report(out: Path, cfg: UsecaseConfig, progress: Progress | None = None) -> dict[str, Any]:
+    """Run every use-case and write the report into `out` (created). Returns report.json's data."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    report, traces = run_usecases(cfg, progress)
+    if progress is not None:
+        progress("figures and report")
+    figures = write_figures(report, traces, out)
+    report["figures"] = figures
+    (out / "report.json").write_text(json.dumps(report, indent=2, allow_nan=False))
+    write_markdown(report, figures, out / "report.md")
+    write_html(report, figures, out / "report.html")
+    return report

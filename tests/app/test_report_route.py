@@ -1,0 +1,68 @@
+"""The use-case report started from the server, in a child process, and served by it."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+pytestmark = pytest.mark.timeout(600)
+
+
+def _wait(client, headers, job_id: int, timeout_s: float = 400.0) -> dict:
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout_s:
+        st = client.get(f"/api/v1/usecase-reports/{job_id}", headers=headers).json()
+        if st["status"] not in ("queued", "running"):
+            return st
+        time.sleep(1.0)
+    raise AssertionError(f"report {job_id} still {st['status']} after {timeout_s} s")
+
+
+@pytest.mark.parametrize("server", ["sqlite"], indirect=True)
+def test_an_engineer_runs_the_report_in_the_background_and_anyone_reads_it(server) -> None:
+    client, keys, settings = server
+    eng, viewer = keys["engineer"], keys["viewer"]
+    r = client.post("/api/v1/usecase-reports", headers=eng, json={"quick": True})
+    assert r.status_code == 202, r.text
+    job = r.json()
+    assert job["status"] in ("queued", "running") and job["quick"] is True
+    # One at a time.
+    again = client.post("/api/v1/usecase-reports", headers=eng, json={})
+    assert again.status_code == 409 and "still running" in again.json()["detail"]
+    # Files are not there before it completes.
+    early = client.get(f"/api/v1/usecase-reports/{job['id']}/files/report.json", headers=viewer)
+    assert early.status_code == 409
+    # The cell stays usable meanwhile: the control loop is not the report's.
+    assert client.get("/api/v1/cell", headers=viewer).status_code == 200
+    st = _wait(client, viewer, job["id"])
+    assert st["status"] == "completed", st
+    assert st["checks_total"] and st["checks_passed"] == st["checks_total"], st
+    assert st["steps_done"] == st["steps_total"] > 0
+    base = f"/api/v1/usecase-reports/{job['id']}/files"
+    rep = client.get(f"{base}/report.json", headers=viewer)
+    assert rep.status_code == 200 and rep.json()["uc1"]["expert"]["ink_removed"] > 0.5
+    page = client.get(f"{base}/report.html", headers=viewer)
+    assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
+    png = client.get(f"{base}/fig4_3.png", headers=viewer)
+    assert png.status_code == 200 and png.content[:4] == b"\x89PNG"
+    assert client.get(f"{base}/nothere.png", headers=viewer).status_code == 404
+    assert client.get(f"{base}/..%2Fstatus.json", headers=viewer).status_code in (404, 422)
+    listed = client.get("/api/v1/usecase-reports", headers=viewer).json()
+    assert [j["id"] for j in listed] == [job["id"]]
+    # The files are on disk under the data directory.
+    assert (settings.data_dir / "reports" / str(job["id"]) / "report.md").exists()
+
+
+@pytest.mark.parametrize("server", ["sqlite"], indirect=True)
+def test_a_running_report_can_be_cancelled(server) -> None:
+    client, keys, _ = server
+    eng = keys["engineer"]
+    job = client.post("/api/v1/usecase-reports", headers=eng, json={"quick": True}).json()
+    r = client.post(f"/api/v1/usecase-reports/{job['id']}/cancel", headers=eng)
+    assert r.status_code == 200 and r.json()["status"] == "cancelled"
+    again = client.post(f"/api/v1/usecase-reports/{job['id']}/cancel", headers=eng)
+    assert again.status_code == 409
+    assert client.get("/api/v1/usecase-reports/999", headers=eng).status_code == 404
+    bad = client.post("/api/v1/usecase-reports", headers=eng, json={"quick": "maybe"})
+    assert bad.status_code == 422

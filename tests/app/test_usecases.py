@@ -1,0 +1,150 @@
+"""The three use-cases on a quick run: the report's contract, the sign checks and what the method
+must achieve, computed from the simulation (nothing here is written into the report)."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from app.cli import main
+from app.report import write_report
+from app.usecases import UsecaseConfig
+
+pytestmark = pytest.mark.timeout(600)
+
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    out = tmp_path_factory.mktemp("usecases")
+    steps: list[str] = []
+    write_report(out, UsecaseConfig(quick=True), steps.append)
+    assert steps[0].startswith("demonstration") and steps[-1] == "figures and report"
+    return out, json.loads((out / "report.json").read_text())
+
+
+def _ms(v) -> None:
+    assert isinstance(v, list) and len(v) == 2
+    assert all(isinstance(x, float) and math.isfinite(x) for x in v)
+    assert v[1] >= 0.0
+
+
+def _fraction(v) -> None:
+    assert isinstance(v, float) and 0.0 <= v <= 1.0
+
+
+def test_report_json_follows_the_contract(quick) -> None:
+    _, r = quick
+    for who in ("expert", "naive"):
+        b = r["uc1"][who]
+        _ms(b["max_fh_n"])
+        _ms(b["max_fh_t"])
+        _fraction(b["ink_removed"])
+        assert b["ink_per_impulse"] > 0.0
+        assert b["ink_uniformity"] >= 0.0
+    uc2 = r["uc2"]
+    assert uc2["default_features"] in ("thesis", "nocopy")
+    for s in ("whiteboard", "chipboard"):
+        b = uc2[s]
+        for k in ("max_fh_n", "max_fenv_t", "max_speed", "max_mu"):
+            _ms(b[k])
+        assert set(b["rmse_z"]) == {"thesis", "nocopy", "constant", "replay"}
+        for v in b["rmse_z"].values():
+            _ms(v)
+        assert set(b["auto"]) == {"thesis", "nocopy"}
+        for a in b["auto"].values():
+            assert set(a) == {
+                "ink_removed", "contact_fraction", "fenv_n", "expert_fenv_n", "fdelta_n",
+                "alpha", "path_error_m", "cycles", "safety_trips",
+            }  # fmt: skip
+            _fraction(a["ink_removed"])
+            _fraction(a["contact_fraction"])
+            _ms(a["expert_fenv_n"])
+            assert isinstance(a["cycles"], int) and isinstance(a["safety_trips"], int)
+    for fs in ("thesis", "nocopy"):
+        u = r["uc3"][fs]
+        assert set(u) == {
+            "dense_ink_left_alone", "dense_ink_left_with_intervention", "push_amplification",
+            "safety_trips",
+        }  # fmt: skip
+        _fraction(u["dense_ink_left_alone"])
+        _fraction(u["dense_ink_left_with_intervention"])
+    m = r["meta"]
+    assert m["quick"] is True and "epochs" in m["cut"]
+    assert m["control_hz"] == 500.0 and m["duration_s"] > 0 and m["version"]
+
+
+def test_sign_checks_of_the_plumbing(quick) -> None:
+    _, r = quick
+    uc1, uc2 = r["uc1"], r["uc2"]
+    assert uc1["expert"]["max_fh_n"][0] < uc1["naive"]["max_fh_n"][0]
+    assert uc1["expert"]["max_fh_t"][0] < uc1["naive"]["max_fh_t"][0]
+    assert uc2["chipboard"]["max_fh_n"][0] > uc2["whiteboard"]["max_fh_n"][0]
+    assert uc2["whiteboard"]["max_mu"][0] > uc2["chipboard"]["max_mu"][0]
+
+
+def test_the_thesis_features_beat_both_baselines_open_loop(quick) -> None:
+    _, r = quick
+    for s in ("whiteboard", "chipboard"):
+        rm = r["uc2"][s]["rmse_z"]
+        assert rm["thesis"][0] < rm["constant"][0]
+        assert rm["thesis"][0] < rm["replay"][0]
+
+
+def test_the_default_model_polishes_both_surfaces_like_the_expert(quick) -> None:
+    _, r = quick
+    d = r["uc2"]["default_features"]
+    pressing = {}
+    for s in ("whiteboard", "chipboard"):
+        a = r["uc2"][s]["auto"][d]
+        assert a["contact_fraction"] >= 0.95, (s, a)
+        ref = a["expert_fenv_n"][0]
+        assert abs(a["fenv_n"][0] - ref) <= 0.2 * ref, (s, a)
+        assert abs(a["fdelta_n"][0]) <= 0.3 and a["fdelta_n"][1] <= 1.0, (s, a)
+        assert a["ink_removed"] >= 0.9, (s, a)
+        assert a["safety_trips"] == 0, (s, a)
+        assert a["cycles"] >= 5 and a["path_error_m"] < 0.01, (s, a)
+        pressing[s] = a["fenv_n"][0]
+    assert pressing["chipboard"] > pressing["whiteboard"]  # one model, two surfaces
+
+
+def test_a_push_over_the_dense_arc_removes_more_of_it_without_amplification(quick) -> None:
+    _, r = quick
+    u = r["uc3"][r["uc2"]["default_features"]]
+    assert u["dense_ink_left_with_intervention"] < u["dense_ink_left_alone"]
+    assert 0.8 <= u["push_amplification"] <= 1.25
+    assert u["safety_trips"] == 0
+
+
+def test_the_other_feature_set_is_reported_as_it_is(quick) -> None:
+    """The thesis set copies the reaction: its α is near 1 and its closed loop does not hold."""
+    _, r = quick
+    assert r["meta"]["models"]["thesis"]["alpha"] > 0.5
+    a = r["uc2"]["whiteboard"]["auto"]["thesis"]
+    assert a["alpha"] == r["meta"]["models"]["thesis"]["alpha"]
+    # Whatever it shows, the checks list agrees with the numbers above.
+    assert all(c["passed"] for c in r["checks"]), [c for c in r["checks"] if not c["passed"]]
+
+
+def test_report_files_and_figures(quick) -> None:
+    out, r = quick
+    for f in ("report.html", "report.md"):
+        assert (out / f).stat().st_size > 1000
+    figures = set(r["figures"])
+    for f in ("fig3_2a", "fig3_2b", "fig3_3", "fig4_1", "fig4_2", "fig4_3"):
+        assert f"{f}.png" in figures
+    # An ink map (before and after) for each of the 8 autonomous runs.
+    assert len([f for f in figures if f.startswith("ink_")]) == 8
+    for f in figures:
+        assert (out / f).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", f
+    html = (out / "report.html").read_text()
+    assert "fig4_3.png" in html and "Quick run" in html
+
+
+def test_cli_refuses_a_file_as_the_output_directory(tmp_path: Path, capsys) -> None:
+    target = tmp_path / "report.txt"
+    target.write_text("x")
+    assert main(["usecases", "--out", str(target), "--quick"]) == 2
+    assert "must be a directory" in capsys.readouterr().err
