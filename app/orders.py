@@ -64,6 +64,7 @@ class Dispatcher:
                 meta = run.meta or {}
                 order.result = {
                     "ink_removed": meta.get("ink_removed"),
+                    "ink_left": meta.get("ink_left"),
                     "mean_fenv_n": meta.get("mean_fenv_n"),
                     "max_fenv_n": meta.get("max_fenv_n"),
                     "duration_s": meta.get("duration_s"),
@@ -100,8 +101,9 @@ class Dispatcher:
                 self._fail(s, order, f"the model may not drive the robot: {verdict.reason}")
                 return
             try:
+                # Each order is a new part: in simulation, a freshly marked workpiece.
                 run = await self.svc.start_autonomous(
-                    surface, int(model.id or 0), artifact, order.cycles
+                    surface, int(model.id or 0), artifact, order.cycles, fresh=True
                 )
             except Conflict:
                 return  # the cell got busy meanwhile: try again later

@@ -136,13 +136,14 @@ class CellService:
         return self.loop.submit(cmd)
 
     # --- runs ------------------------------------------------------------------------------------
-    async def _prepare(self, surface: Surface) -> Any:
-        """Refuse when the cell is busy; put the run's workpiece in. Returns the snapshot."""
+    async def _prepare(self, surface: Surface, fresh: bool = False) -> Any:
+        """Refuse when the cell is busy; put the run's workpiece in (in simulation with `fresh`, a
+        newly marked one even of the same surface: a new part). Returns the snapshot."""
         snap = self.loop.snapshot
         if self.active_run is not None or (snap is not None and snap.mode is not Mode.IDLE):
             mode = snap.mode.name.lower() if snap is not None else "starting"
             raise Conflict(f"the cell is busy ({mode}); stop the current run first")
-        if surface.id != self.surface_id:
+        if surface.id != self.surface_id or (fresh and self.loop.cell.info.simulated):
             await await_ticket(self.submit(SimSetWorkpiece(surface_spec(surface))))
             self.surface_id = surface.id
         return snap
@@ -183,13 +184,13 @@ class CellService:
             return run
 
     async def start_autonomous(
-        self, surface: Surface, model_id: int, artifact: Any, cycles: float
+        self, surface: Surface, model_id: int, artifact: Any, cycles: float, fresh: bool = False
     ) -> Run:
         from controller.loop import StartAutonomous
         from models.source import LearnedSource, autonomous_plan
 
         with self._lock:
-            await self._prepare(surface)
+            await self._prepare(surface, fresh)
             origin = self.session.cell.info.workpiece_origin_m
             plan = autonomous_plan(artifact, origin, cycles)
             centre_wp = (np.asarray(plan.circle_center_m) - origin).tolist()
@@ -316,7 +317,10 @@ class CellService:
                 if len(contact):
                     meta["first_contact_wp_m"] = contact[0, 1:4].tolist()
                 if len(rows):
-                    meta["ink_removed"] = float(rows[-1, COL["ink_removed"]])
+                    # What this run removed, as a fraction of the ink marked; and what is left.
+                    ink = rows[:, COL["ink_removed"]]
+                    meta["ink_removed"] = float(ink[-1] - ink[0])
+                    meta["ink_left"] = float(1.0 - ink[-1])
                     meta["duration_s"] = float(rows[-1, 0] - rows[0, 0])
                     meta["cycles_done"] = float(rows[-1, COL["cycles"]])
                 if len(contact):

@@ -261,7 +261,20 @@ def test_a_slow_client_loses_its_oldest_frames_only() -> None:
     asyncio.run(scenario())
 
 
-def test_end_to_end_demonstrate_train_in_a_child_process_and_check_activation(server) -> None:
+def _train(client: TestClient, eng: dict[str, str], body: dict) -> dict:
+    r = client.post("/api/v1/training-runs", json=body, headers=eng)
+    assert r.status_code == 202, r.text
+    tr_id = r.json()["id"]
+    deadline = time.monotonic() + 180
+    while time.monotonic() < deadline:
+        tr = client.get(f"/api/v1/training-runs/{tr_id}", headers=eng).json()
+        if tr["status"] in ("completed", "failed", "cancelled"):
+            return tr
+        time.sleep(0.3)
+    raise AssertionError(f"training run {tr_id} still {tr['status']}")
+
+
+def test_end_to_end_demonstrate_train_activate_polish_and_fulfil_a_work_order(server) -> None:
     client, keys, _ = server
     op, eng = keys["operator"], keys["engineer"]
     run_ids = []
@@ -271,46 +284,85 @@ def test_end_to_end_demonstrate_train_in_a_child_process_and_check_activation(se
         assert r.status_code == 201, r.text
         done = _wait_status(client, r.json()["id"], op)
         assert done["status"] == "completed"
+        assert len(done["cycle_stats"]["max_fh_n"]) == 2
         run_ids.append(done["id"])
-    body = {"run_ids": run_ids, "features": "thesis", "epochs": 15}
+    samples = client.get(f"/api/v1/runs/{run_ids[0]}/samples?format=json&every=50", headers=op)
+    assert samples.status_code == 200 and len(samples.json()["rows"]) > 100
+    body = {"run_ids": run_ids, "epochs": 40}  # the default feature set
     assert client.post("/api/v1/training-runs", json=body, headers=op).status_code == 403
-    r = client.post("/api/v1/training-runs", json=body, headers=eng)
-    assert r.status_code == 202, r.text
-    tr_id = r.json()["id"]
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline:
-        tr = client.get(f"/api/v1/training-runs/{tr_id}", headers=op).json()
-        if tr["status"] in ("completed", "failed", "cancelled"):
-            break
-        time.sleep(0.3)
+    tr = _train(client, eng, body)
     assert tr["status"] == "completed", tr
-    assert len(tr["progress"]["fold_rmse"]) == 3
+    assert tr["features"] == "nocopy" and len(tr["progress"]["fold_rmse"]) == 3
     model_id = tr["model_id"]
     model = client.get(f"/api/v1/models/{model_id}", headers=op).json()
     assert model["lineage"] == [f"run{i}" for i in run_ids]
-    assert 0.0 < model["alpha"] <= 1.2  # the thesis features follow the reaction
+    assert model["alpha"] == 0.0 and model["beta"] == 0.0  # nothing among its inputs to copy
     blob = client.get(f"/api/v1/models/{model_id}/download", headers=op)
     assert blob.status_code == 200 and blob.content[:2] == b"PK"
     r = client.post("/api/v1/autonomous", json={"surface": "whiteboard"}, headers=op)
     assert r.status_code == 409 and "no active model" in r.json()["detail"]
-    # Activation follows the loop-gain rules (b_t = 30 N·s/m here), with the reason when refused.
     r = client.post(
         f"/api/v1/models/{model_id}/activate", json={"surface": "whiteboard"}, headers=eng
     )
-    refuse = model["alpha"] >= 0.9 or model["beta"] >= 0.8 * 30
-    if refuse:
+    assert r.status_code == 200 and r.json()["warnings"] == [], r.text
+    # Autonomous: the surface's active model presses and moves like the expert did.
+    r = client.post("/api/v1/sim/workpiece", json={"surface": "whiteboard"}, headers=op)
+    assert r.status_code == 200, r.text
+    r = client.post("/api/v1/autonomous", json={"surface": "whiteboard", "cycles": 2}, headers=op)
+    assert r.status_code == 201, r.text
+    auto = _wait_status(client, r.json()["id"], op, timeout_s=120)
+    assert auto["status"] == "completed", auto
+    meta = auto["meta"]
+    assert meta["cycles_done"] >= 2.0 and meta["ink_removed"] > 0.3, meta
+    expert = [
+        client.get(f"/api/v1/runs/{i}", headers=op).json()["meta"]["mean_fenv_n"] for i in run_ids
+    ]
+    assert abs(meta["mean_fenv_n"] - sum(expert) / 3) < 0.3 * sum(expert) / 3, (meta, expert)
+    assert client.get("/api/v1/safety/events", headers=op).json() == []
+    # The MES's order runs the same way, on a new part, and reports its result.
+    order = {"order_id": "WO-E2E-1", "surface": "whiteboard", "cycles": 2}
+    r = client.post("/api/v1/work-orders", json=order, headers=op)
+    assert r.status_code == 201, r.text
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        o = client.get("/api/v1/work-orders/WO-E2E-1", headers=op).json()
+        if o["state"] in ("completed", "failed", "cancelled"):
+            break
+        time.sleep(0.3)
+    assert o["state"] == "completed", o
+    res = o["result"]
+    assert res["run_status"] == "completed" and res["cycles"] >= 2.0
+    assert res["ink_removed"] > 0.3 and res["ink_left"] < 0.7 and res["duration_s"] > 5
+    assert abs(res["mean_fenv_n"] - meta["mean_fenv_n"]) < 2.0
+    assert o["model_id"] == model_id
+
+
+def test_activation_follows_the_loop_gain_rules_with_the_reason(server) -> None:
+    """Whatever a model's α and β, activation follows the rules and says why."""
+    client, keys, _ = server
+    op, eng = keys["operator"], keys["engineer"]
+    run_ids = []
+    for seed in (1, 2):
+        body = {"surface": "whiteboard", "virtual_operator": "expert", "cycles": 2, "seed": seed}
+        r = client.post("/api/v1/demonstrations", json=body, headers=op)
+        run_ids.append(_wait_status(client, r.json()["id"], op)["id"])
+    tr = _train(client, eng, {"run_ids": run_ids, "features": "thesis", "epochs": 200})
+    assert tr["status"] == "completed", tr
+    model = client.get(f"/api/v1/models/{tr['model_id']}", headers=op).json()
+    assert 0.0 < model["alpha"] <= 1.2  # the thesis features follow the reaction, in part
+    b_t = min(client.get("/api/v1/controller/params", headers=op).json()["damping_n_s_per_m"][:2])
+    r = client.post(
+        f"/api/v1/models/{model['id']}/activate", json={"surface": "whiteboard"}, headers=eng
+    )
+    if model["alpha"] >= 0.9 or model["beta"] >= 0.8 * b_t:
         assert r.status_code == 409 and "activation refused" in r.json()["detail"]
-        auto = {"surface": "whiteboard", "model_id": model_id}
+        auto = {"surface": "whiteboard", "model_id": model["id"]}
         r = client.post("/api/v1/autonomous", json=auto, headers=op)
         assert r.status_code == 409 and "may not drive the robot" in r.json()["detail"]
     else:
         assert r.status_code == 200, r.text
-        assert bool(r.json()["warnings"]) == (model["alpha"] > 0.5)
-        r = client.post(
-            "/api/v1/autonomous", json={"surface": "whiteboard", "cycles": 1}, headers=op
-        )
-        assert r.status_code == 201, r.text
-        client.post(f"/api/v1/runs/{r.json()['id']}/stop", headers=op)
+        warned = "amplified" in " ".join(r.json()["warnings"])
+        assert warned == (model["alpha"] > 0.5), r.text
     bad = client.post("/api/v1/training-runs", json={"run_ids": [999]}, headers=eng)
     assert bad.status_code == 404
     both = client.post(
