@@ -370,10 +370,13 @@ def _intro(report: dict[str, Any]) -> list[str]:
 
 
 def write_markdown(report: dict[str, Any], figures: list[str], path: Path) -> None:
+    def row(cells: list[str]) -> str:
+        return "| " + " | ".join(c.replace("|", r"\|") for c in cells) + " |"
+
     out = ["# polishcell use-case report", ""] + _intro(report) + [""]
     for title, head, rows in _tables(report):
-        out += [f"## {title}", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-        out += ["| " + " | ".join(r) + " |" for r in rows]
+        out += [f"## {title}", "", row(head), "|" + "---|" * len(head)]
+        out += [row(r) for r in rows]
         out.append("")
     out += ["## Figures", ""] + [f"![{f}]({f})" for f in figures]
     path.write_text("\n".join(out) + "\n")

@@ -44,11 +44,10 @@ def read_status(job_dir: Path) -> dict[str, Any] | None:
 
 
 def child_main(job_dir: str, quick: bool, seed: int) -> None:
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    try:
-        os.nice(10)
-    except OSError:
-        pass
+    """Entry point of the report process."""
+    from app.training import background_priority
+
+    background_priority()
     from app.report import write_report
     from app.usecases import UsecaseConfig, plan_steps
 

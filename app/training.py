@@ -31,13 +31,18 @@ def _set_progress(engine: Any, tr_id: int, **values: Any) -> None:
         s.commit()
 
 
-def child_main(db_url: str, tr_id: int) -> None:
-    """Entry point of the training process."""
+def background_priority() -> None:
+    """A child process's first step: one thread for numpy/torch, and yield the CPU to the loop."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     try:
         os.nice(10)
     except OSError:
         pass
+
+
+def child_main(db_url: str, tr_id: int) -> None:
+    """Entry point of the training process."""
+    background_priority()
     from app.db import make_engine
     from app.runfile import to_columns
     from app.services import load_rows
