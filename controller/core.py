@@ -22,6 +22,8 @@ from controller.reference import ForceReferenceSource, ReferenceInput
 from controller.safety import SafetyEvent, SafetyLimits, SafetyMonitor, TripReason
 from controller.wrench import Wrench, WrenchConfig, WrenchProcessor
 
+_ZERO3 = np.zeros(3)
+
 
 class ControllerConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -58,6 +60,12 @@ class AutonomousPlan(BaseModel):
     ramp_s: float = Field(default=0.3, ge=0.0, le=10.0)
     retract_height_m: float = Field(default=0.02, gt=0.0, le=0.2)
     retract_speed_m_s: float = Field(default=0.02, gt=0.0, le=0.1)
+    path_stiffness_n_per_m: float = Field(
+        default=500.0,
+        ge=0.0,
+        le=5000.0,
+        description="radial spring holding the pad on the circle while polishing (0: none)",
+    )
 
 
 class TickOutput(NamedTuple):
@@ -292,6 +300,25 @@ class Controller:
         c = self.plan.circle_center_m
         return math.atan2(float(pos[1]) - c[1], float(pos[0]) - c[0])
 
+    @staticmethod
+    def _path_force(pos: np.ndarray, plan: AutonomousPlan) -> np.ndarray:
+        """The radial spring of the path: toward the circle, in the surface plane only.
+
+        A learned force reference sets how hard and how fast; nothing in it holds the pad on the
+        circle (the expert's own radial corrections are millimetres, too few to learn a restoring
+        force from), and a pass faster than the expert's lacks centripetal force and spirals out.
+        """
+        kr = plan.path_stiffness_n_per_m
+        if kr <= 0.0:
+            return _ZERO3
+        c = plan.circle_center_m
+        dx, dy = float(pos[0]) - c[0], float(pos[1]) - c[1]
+        rho = math.hypot(dx, dy)
+        if rho < 1e-6:
+            return _ZERO3
+        f = -kr * (rho - plan.radius_m) / rho
+        return np.array([f * dx, f * dy, 0.0])
+
     def _autonomous(self, r: CellReading, w: Wrench) -> tuple[np.ndarray, np.ndarray, bool]:
         plan = self.plan
         source = self.source
@@ -336,6 +363,7 @@ class Controller:
         self._theta_unwrapped += d * plan.direction
         self.cycles = max(self._theta_unwrapped, 0.0) / (2 * math.pi)
         finished = False
+        path = _ZERO3
         if self.phase is Phase.TOUCHDOWN:
             f_ref = self._f_ref
             if t - self._phase_t0 >= plan.touchdown_s:
@@ -351,6 +379,7 @@ class Controller:
             k = 1.0 if plan.ramp_s <= 0 else min((t - self._phase_t0) / plan.ramp_s, 1.0)
             f_ref = self._f_ramp_from + k * (target - self._f_ramp_from)
             self._f_ref = f_ref
+            path = self._path_force(pos, plan)
             if self.cycles >= plan.cycles:
                 self.phase = Phase.RETRACT
                 self._phase_t0 = t
@@ -367,4 +396,4 @@ class Controller:
                 self.modes.transition(Mode.IDLE)
                 self._to_idle()
                 return np.zeros(3), np.zeros(3), True
-        return self.admittance.update(f_ref + w.f_int), f_ref, finished
+        return self.admittance.update(f_ref + w.f_int + path), f_ref, finished

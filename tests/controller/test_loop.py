@@ -154,3 +154,19 @@ def test_live_pacing_tracks_wall_time() -> None:
     # not far behind. The real-time figures are `polishcell bench sim`'s, not a test's.
     assert 0.3 * wall < sim <= wall + 0.02
     assert not math.isnan(loop.snapshot.timing.rtf)
+
+
+def test_the_path_spring_pulls_toward_the_circle_in_the_surface_plane_only() -> None:
+    from controller.core import Controller
+
+    plan = AutonomousPlan(
+        start_point_m=(0.1, 0.0, 0.0), circle_center_m=(0.0, 0.0, 0.0), radius_m=0.1
+    )
+    out = Controller._path_force(np.array([0.0, 0.11, -0.001]), plan)  # 10 mm outside, at 90°
+    np.testing.assert_allclose(out, [0.0, -plan.path_stiffness_n_per_m * 0.01, 0.0], atol=1e-12)
+    inside = Controller._path_force(np.array([-0.095, 0.0, 0.0]), plan)  # 5 mm inside, at 180°
+    assert inside[0] < 0.0 and inside[1] == 0.0 and inside[2] == 0.0
+    on = Controller._path_force(np.array([0.0, -0.1, 0.0]), plan)
+    np.testing.assert_allclose(on, 0.0, atol=1e-12)
+    off = plan.model_copy(update={"path_stiffness_n_per_m": 0.0})
+    np.testing.assert_array_equal(Controller._path_force(np.array([0.0, 0.2, 0.0]), off), 0.0)
