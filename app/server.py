@@ -6,6 +6,8 @@ at import.
 
 from __future__ import annotations
 
+import gc
+import sys
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from pathlib import Path
@@ -29,12 +31,17 @@ from app.telemetry import TelemetryHub
 from app.training import TrainingManager
 from app.ws import router as ws_router
 
+GIL_SWITCH_S = 0.0005
 FRONTEND = Path(__file__).resolve().parent.parent / "frontend"
 
 
 @asynccontextmanager
 async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     settings: Settings = app.state.settings
+    # The loop thread gives up the GIL in every MuJoCo step and sleep; with the default 5 ms
+    # switch interval, each time it wants it back a busy request or telemetry thread may keep it
+    # for up to 5 ms. 0.5 ms bounds that wait at a small cost in switching.
+    sys.setswitchinterval(GIL_SWITCH_S)
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     url = settings.db_url()
     upgrade(url)
@@ -59,6 +66,10 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     training.listeners.append(hub.publish_threadsafe)
     dispatcher = Dispatcher(service, activation)
     dispatcher.start()
+    # Everything made so far lives as long as the server: keep the collector from walking it on
+    # every full collection (a pause that stops the loop's thread with all the others).
+    gc.collect()
+    gc.freeze()
     viewer = None
     if settings.viewer:
         from app.viewer import Viewer

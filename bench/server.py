@@ -32,6 +32,7 @@ async def _load(base: str, key: str, seconds: float, rps: float, n_ws: int) -> d
 
     headers = {"X-API-Key": key}
     latencies: list[float] = []
+    lags: list[float] = []  # the loop's lag as each /cell answer reports it: the whole run
     errors = 0
     frames = [0] * n_ws
     ticks = [0] * n_ws
@@ -67,6 +68,8 @@ async def _load(base: str, key: str, seconds: float, rps: float, n_ws: int) -> d
                 latencies.append(time.perf_counter() - t0)
                 if r.status_code != 200:
                     errors += 1
+                else:
+                    lags.append(float(r.json()["lag_ms"]))
 
             while not stop.is_set():
                 task = asyncio.create_task(one())
@@ -104,6 +107,12 @@ async def _load(base: str, key: str, seconds: float, rps: float, n_ws: int) -> d
         "loop_hz": after["loop_hz"],
         "lag_ms": after["lag_ms"],
         "lag_p99_ms": after["lag_p99_ms"],
+        "lag_sampled_ms": {
+            "p50": float(np.percentile(lags, 50)) if lags else float("nan"),
+            "p99": float(np.percentile(lags, 99)) if lags else float("nan"),
+            "max": max(lags) if lags else float("nan"),
+            "n": len(lags),
+        },
         "late_ticks": after["late_ticks"] - before["late_ticks"],
         "rtf": after["rtf"],
     }
@@ -142,6 +151,7 @@ def run(seconds: float = 20.0, rps: float = 50.0, n_ws: int = 10) -> dict[str, A
             proc.terminate()
             proc.wait(10)
     fps = res["ws_fps"]
+    lag = res["lag_sampled_ms"]
     res["text"] = "\n".join(
         [
             f"server live at 500 Hz, a demonstration running; {n_ws} telemetry clients, "
@@ -153,8 +163,10 @@ def run(seconds: float = 20.0, rps: float = 50.0, n_ws: int = 10) -> dict[str, A
             f"{np.mean(res['ws_ticks_per_s']):.0f} ticks/s delivered per client",
             f"loop: {res['loop_hz']:.0f} Hz achieved (target 500), "
             f"sim/wall {res['sim_over_wall']:.3f} (target within 1 %), "
-            f"lag p99 {res['lag_p99_ms']:.1f} ms (target <= 20 ms), "
+            f"lag p99 {res['lag_p99_ms']:.1f} ms over the last 10 s (target <= 20 ms), "
             f"{res['late_ticks']} ticks skipped, real-time factor {res['rtf']:.3f}",
+            f"lag over the whole run, as {lag['n']} REST answers saw it: p50 {lag['p50']:.1f} ms, "
+            f"p99 {lag['p99']:.1f} ms, max {lag['max']:.1f} ms",
         ]
     )
     return res

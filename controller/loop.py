@@ -617,8 +617,11 @@ class ControlLoop:
             now = time.perf_counter() - wall0
             due = int(now / self.period_s) - ticks
             if due > max_batch:
-                self._late += due - max_batch
-                ticks += due - max_batch
+                # Too far behind to catch up: drop those ticks (counted late) and move the
+                # schedule on, so the lag says how late the loop runs now, not what it once lost.
+                skipped = due - max_batch
+                self._late += skipped
+                wall0 += skipped * self.period_s
                 due = max_batch
             for _ in range(due):
                 self.tick()
