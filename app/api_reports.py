@@ -11,7 +11,7 @@ from fastapi.responses import FileResponse
 from pydantic import BaseModel, ConfigDict, Field
 
 from app.api import ERRORS, Engineer, Id, Viewer
-from app.report_jobs import ReportManager
+from app.report_jobs import Busy, ReportManager
 
 router = APIRouter(prefix="/api/v1")
 FileName = Annotated[
@@ -64,11 +64,10 @@ def _public(st: dict[str, Any]) -> ReportPublic:
 
 @router.post("/usecase-reports", response_model=ReportPublic, status_code=202, responses=ERRORS)
 async def start_report(body: ReportCreate, request: Request, _: Engineer) -> ReportPublic:
-    mgr = _manager(request)
-    running = mgr.running()
-    if running is not None:
-        raise HTTPException(409, f"use-case report {running} is still running; one at a time")
-    return _public(mgr.start(body.quick, body.seed))
+    try:
+        return _public(_manager(request).start(body.quick, body.seed))
+    except Busy as exc:
+        raise HTTPException(409, str(exc)) from None
 
 
 @router.get("/usecase-reports", response_model=list[ReportPublic], responses=ERRORS)
@@ -98,7 +97,13 @@ async def cancel_report(job_id: Id, request: Request, _: Engineer) -> ReportPubl
 @router.get(
     "/usecase-reports/{job_id}/files/{name}",
     response_class=FileResponse,
-    responses={**ERRORS, 200: {"description": "report.json, report.html, report.md or a PNG"}},
+    responses={
+        **ERRORS,
+        200: {
+            "description": "report.json, report.html, report.md or a PNG figure",
+            "content": {m: {} for m in MEDIA.values()},
+        },
+    },
 )
 async def report_file(job_id: Id, name: FileName, request: Request, _: Viewer) -> FileResponse:
     st = _status(request, job_id)
@@ -108,4 +113,6 @@ async def report_file(job_id: Id, name: FileName, request: Request, _: Viewer) -
         raise HTTPException(404, f"use-case report {job_id} has no file {name!r}")
     suffix = name[name.rfind(".") :]
     path = _manager(request).dir(job_id) / name
+    if not path.is_file():
+        raise HTTPException(404, f"use-case report {job_id}'s file {name!r} is gone from disk")
     return FileResponse(path, media_type=MEDIA.get(suffix, "application/octet-stream"))

@@ -198,6 +198,14 @@ def _cmd_usecases(args: argparse.Namespace) -> int:
     if out.exists() and not out.is_dir():
         print(f"error: --out must be a directory, {out} is a file", file=sys.stderr)
         return 2
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".write-test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as exc:
+        print(f"error: cannot write in {out}: {exc}", file=sys.stderr)
+        return 2
     cfg = UsecaseConfig(quick=args.quick, seed=args.seed, control_hz=args.control_hz)
     bar = tqdm(total=plan_steps(cfg) + 1, unit="step", desc="use-cases")
     steps = 0
@@ -295,7 +303,7 @@ def build_parser() -> argparse.ArgumentParser:
     uc.add_argument(
         "--quick", action="store_true", help="fewer training epochs; every trial and run kept"
     )
-    uc.add_argument("--seed", type=int, default=0)
+    uc.add_argument("--seed", type=_seed, default=0)
     uc.add_argument("--control-hz", type=_control_hz, default=500.0)
     uc.set_defaults(fn=_cmd_usecases)
 
@@ -331,6 +339,16 @@ def _positive_int(text: str) -> int:
         raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
     if v < 1 or v > 100:
         raise argparse.ArgumentTypeError(f"expected 1 to 100, got {v}")
+    return v
+
+
+def _seed(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if not 0 <= v < 2**31:
+        raise argparse.ArgumentTypeError(f"expected 0 to 2147483647, got {v}")
     return v
 
 

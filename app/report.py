@@ -154,7 +154,7 @@ def fig_4_2(tr: Traces, demos: list[Demo], path: Path, features: str) -> None:
                 break
     fig, axes = plt.subplots(len(picked), 1, figsize=(9, 3.2 * max(len(picked), 1)), squeeze=False)
     for ax, (s, run_id, meas, pred) in zip(axes[:, 0], picked, strict=True):
-        t = np.arange(len(meas)) / 125.0
+        t = np.arange(len(meas)) / tr.cv_rate_hz
         ax.plot(t, -meas[:, 2], lw=0.9, label="measured F_h,n")
         ax.plot(t, -pred[:, 2], lw=0.9, label=f"predicted F̂_h,n ({features})")
         ax.set_title(f"{s}: held-out trial {run_id}")
@@ -410,6 +410,17 @@ def write_html(report: dict[str, Any], figures: list[str], path: Path) -> None:
     path.write_text("\n".join(parts))
 
 
+def _json_safe(value: Any) -> Any:
+    """NaN and infinities (a diverged fold, say) as null: report.json stays strict JSON."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    return value
+
+
 def write_report(out: Path, cfg: UsecaseConfig, progress: Progress | None = None) -> dict[str, Any]:
     """Run every use-case and write the report into `out` (created). Returns report.json's data."""
     out = Path(out)
@@ -419,6 +430,7 @@ def write_report(out: Path, cfg: UsecaseConfig, progress: Progress | None = None
         progress("figures and report")
     figures = write_figures(report, traces, out)
     report["figures"] = figures
+    report = _json_safe(report)
     (out / "report.json").write_text(json.dumps(report, indent=2, allow_nan=False))
     write_markdown(report, figures, out / "report.md")
     write_html(report, figures, out / "report.html")

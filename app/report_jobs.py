@@ -2,37 +2,66 @@
 `<data dir>/reports/<id>/`, reporting progress in that directory's status.json.
 
 The child runs its own simulated cells (never the server's), at a lower priority; the control loop
-keeps its core. A child that exits without finishing its status is marked failed, and so is one
-left running by a server that stopped.
+keeps its core. A child that exits without finishing its status is marked failed; one whose server
+has gone (its parent changed) stops at its next step, and a job a stopped server left running is
+marked failed when the next server starts.
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import multiprocessing as mp
 import os
+import tempfile
 import threading
 import traceback
+from collections.abc import Iterator
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
 STATUS = "status.json"
+LOCK = ".status.lock"
+ACTIVE = ("queued", "running")
+
+
+class Busy(Exception):
+    """A report job is already running."""
 
 
 def _now() -> str:
     return datetime.now(UTC).isoformat()
 
 
-def write_status(job_dir: Path, **values: Any) -> dict[str, Any]:
-    """Merge values into the job's status.json (atomically: readers never see half a file)."""
-    path = job_dir / STATUS
-    status = read_status(job_dir) or {}
-    status.update(values)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(status))
-    os.replace(tmp, path)
-    return status
+@contextlib.contextmanager
+def _locked(job_dir: Path) -> Iterator[None]:
+    """One writer at a time across processes (the server and its child)."""
+    with open(job_dir / LOCK, "a") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def write_status(
+    job_dir: Path, only_if_active: bool = False, **values: Any
+) -> dict[str, Any] | None:
+    """Merge values into the job's status.json: under a lock, replaced whole, so readers never see
+    half a file and writers never lose each other's values. With `only_if_active`, nothing is
+    written once the job has ended (returns None)."""
+    with _locked(job_dir):
+        status = read_status(job_dir) or {}
+        if only_if_active and status.get("status") not in ACTIVE:
+            return None
+        status.update(values)
+        fd, tmp = tempfile.mkstemp(dir=job_dir, prefix=".status-", suffix=".tmp")
+        with os.fdopen(fd, "w") as fh:
+            json.dump(status, fh)
+        os.replace(tmp, job_dir / STATUS)
+        return status
 
 
 def read_status(job_dir: Path) -> dict[str, Any] | None:
@@ -43,7 +72,7 @@ def read_status(job_dir: Path) -> dict[str, Any] | None:
         return None
 
 
-def child_main(job_dir: str, quick: bool, seed: int) -> None:
+def child_main(job_dir: str, quick: bool, seed: int, parent_pid: int) -> None:
     """Entry point of the report process."""
     from app.training import background_priority
 
@@ -58,15 +87,19 @@ def child_main(job_dir: str, quick: bool, seed: int) -> None:
 
     def progress(step: str) -> None:
         nonlocal done
-        write_status(out, step=step, steps_done=done, steps_total=total)
+        if os.getppid() != parent_pid:  # the server is gone: nobody will read this report
+            raise SystemExit(1)
+        if write_status(out, True, step=step, steps_done=done, steps_total=total) is None:
+            raise SystemExit(0)  # cancelled meanwhile
         done += 1
 
     try:
-        write_status(out, status="running", started_at=_now())
+        write_status(out, status="running", started_at=_now(), pid=os.getpid())
         report = write_report(out, cfg, progress)
         passed = sum(1 for c in report["checks"] if c["passed"])
         write_status(
             out,
+            True,
             status="completed",
             ended_at=_now(),
             steps_done=total,
@@ -75,7 +108,9 @@ def child_main(job_dir: str, quick: bool, seed: int) -> None:
             files=["report.json", "report.html", "report.md", *report["figures"]],
         )
     except Exception as exc:
-        write_status(out, status="failed", ended_at=_now(), error=f"{type(exc).__name__}: {exc}")
+        write_status(
+            out, True, status="failed", ended_at=_now(), error=f"{type(exc).__name__}: {exc}"
+        )
         traceback.print_exc()
 
 
@@ -89,14 +124,13 @@ class ReportManager:
         self._procs: dict[int, Any] = {}
         self._lock = threading.Lock()
         for job_id in self.ids():  # a job left running by a server that stopped
-            st = read_status(self.dir(job_id))
-            if st and st.get("status") in ("queued", "running"):
-                write_status(
-                    self.dir(job_id),
-                    status="failed",
-                    ended_at=_now(),
-                    error="interrupted: the server stopped while it ran",
-                )
+            write_status(
+                self.dir(job_id),
+                True,
+                status="failed",
+                ended_at=_now(),
+                error="interrupted: the server stopped while it ran",
+            )
 
     def dir(self, job_id: int) -> Path:
         return self.root / str(job_id)
@@ -111,10 +145,20 @@ class ReportManager:
         return alive[0] if alive else None
 
     def start(self, quick: bool, seed: int) -> dict[str, Any]:
+        """Start a job; Busy when one is running."""
+        self.reap()
         with self._lock:
+            alive = [i for i, p in self._procs.items() if p.is_alive()]
+            if alive:
+                raise Busy(f"use-case report {alive[0]} is still running; one at a time")
             job_id = max(self.ids(), default=0) + 1
+            while True:  # another server on the same data directory may have taken the number
+                try:
+                    self.dir(job_id).mkdir()
+                    break
+                except FileExistsError:
+                    job_id += 1
             job = self.dir(job_id)
-            job.mkdir()
             status = write_status(
                 job,
                 id=job_id,
@@ -132,25 +176,38 @@ class ReportManager:
                 files=[],
             )
             proc = self._ctx.Process(
-                target=child_main, args=(str(job), quick, seed), daemon=True
+                target=child_main, args=(str(job), quick, seed, os.getpid()), daemon=True
             )
             proc.start()
             self._procs[job_id] = proc
+        assert status is not None
         return status
 
     def status(self, job_id: int) -> dict[str, Any] | None:
         self.reap()
         return read_status(self.dir(job_id)) if job_id in self.ids() else None
 
-    def cancel(self, job_id: int) -> bool:
-        with self._lock:
-            proc = self._procs.pop(job_id, None)
-        if proc is None or not proc.is_alive():
-            return False
+    def _end(self, job_id: int, proc: Any) -> None:
+        """Stop a child for good (terminate, then kill) and forget it."""
         proc.terminate()
         proc.join(5)
-        write_status(self.dir(job_id), status="cancelled", ended_at=_now())
-        return True
+        if proc.is_alive():
+            proc.kill()
+            proc.join()
+        with self._lock:
+            self._procs.pop(job_id, None)
+
+    def cancel(self, job_id: int) -> bool:
+        """Cancel a running job; False when it is not running (or has just finished)."""
+        with self._lock:
+            proc = self._procs.get(job_id)
+        if proc is None or not proc.is_alive():
+            return False
+        # Mark it first: the child stops writing once it is no longer active, and a job that
+        # completed a moment ago keeps its result.
+        marked = write_status(self.dir(job_id), True, status="cancelled", ended_at=_now())
+        self._end(job_id, proc)
+        return marked is not None
 
     def reap(self) -> None:
         with self._lock:
@@ -158,21 +215,18 @@ class ReportManager:
             for i, _ in done:
                 del self._procs[i]
         for job_id, proc in done:
-            st = read_status(self.dir(job_id)) or {}
-            if st.get("status") in ("queued", "running"):
-                write_status(
-                    self.dir(job_id),
-                    status="failed",
-                    ended_at=_now(),
-                    error=f"the report process exited with code {proc.exitcode}",
-                )
+            write_status(
+                self.dir(job_id),
+                True,
+                status="failed",
+                ended_at=_now(),
+                error=f"the report process exited with code {proc.exitcode}",
+            )
 
     def close(self) -> None:
         with self._lock:
             procs = list(self._procs.items())
-            self._procs.clear()
         for job_id, p in procs:
             if p.is_alive():
-                p.terminate()
-                p.join(2)
-                write_status(self.dir(job_id), status="cancelled", ended_at=_now())
+                write_status(self.dir(job_id), True, status="cancelled", ended_at=_now())
+            self._end(job_id, p)

@@ -51,6 +51,12 @@ class UsecaseConfig:
     quick_epochs: int = 60
     push_n: float = 5.0  # the person's extra normal force over the dense arc (UC3)
 
+    def __post_init__(self) -> None:
+        if not 0 <= self.seed < 2**31:
+            raise ValueError(f"seed must be 0 to 2**31 - 1, got {self.seed}")
+        if self.trials < 2 or self.cycles < 1 or self.push_n <= 0:
+            raise ValueError("trials ≥ 2, cycles ≥ 1 and a positive push are needed")
+
     @property
     def train_epochs(self) -> int:
         return self.quick_epochs if self.quick else self.epochs
@@ -101,6 +107,7 @@ class Traces:
         default_factory=dict
     )
     cycle_stats: dict[str, Any] = field(default_factory=dict)
+    cv_rate_hz: float = 125.0
 
 
 Progress = Callable[[str], None]
@@ -318,6 +325,7 @@ def run_usecases(
         preds: list[tuple[str, np.ndarray, np.ndarray]] = []
         cv[fs.value] = cross_validate(trials, fs, settings, predictions=preds)
         tr.cv_predictions[fs.value] = preds
+        tr.cv_rate_hz = float(cv[fs.value]["rate_hz"])
         say(f"pooled model: {fs.value} features on all {len(trials)} trials")
         models[fs.value] = train_artifact(trials, metas, fs, settings)
 
@@ -382,6 +390,8 @@ def run_usecases(
             "push_n": cfg.push_n,
             "dense_arc_deg": list(DENSE_ARC_DEG),
             "cv": {k: v["per_surface"] for k, v in cv.items()},
+            # Autonomous runs stopped because they did not finish in three times the expert's time.
+            "timed_out_runs": [a.name for a in tr.autos if a.meta.get("timed_out")],
             "models": {
                 k: {"alpha": m.alpha, "beta": m.beta, "features": m.feature_names}
                 for k, m in models.items()
@@ -395,6 +405,10 @@ def run_usecases(
 # --- what must come out --------------------------------------------------------------------------
 def _m(v: list[float] | None) -> float:
     return v[0] if v else math.nan
+
+
+def _fmt(v: float | None) -> str:
+    return "—" if v is None else f"{v:.3f}"
 
 
 def checks(report: dict[str, Any]) -> list[dict[str, Any]]:
@@ -479,13 +493,13 @@ def checks(report: dict[str, Any]) -> list[dict[str, Any]]:
         f"UC3 ({d}): the push leaves less ink in the dense arc",
         "result",
         left_a is not None and left_p is not None and left_p < left_a,
-        f"{left_p} vs {left_a} left",
+        f"{_fmt(left_p)} left with the push vs {_fmt(left_a)} alone",
     )
     add(
         f"UC3 ({d}): push amplification in [0.8, 1.25]",
         "result",
         amp is not None and 0.8 <= amp <= 1.25,
-        f"{amp}",
+        _fmt(amp),
     )
     add(
         f"UC3 ({d}): no safety trip", "result", u["safety_trips"] == 0, f"{u['safety_trips']} trips"
