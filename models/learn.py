@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +35,13 @@ def load_trials(
     return trials, metas
 
 
+def _stiffness(meta: dict[str, Any]) -> float:
+    """The contact stiffness a demonstration was recorded on (inf where unknown: no depth path)."""
+    spec = meta.get("surface_spec") or {}
+    k = spec.get("contact_stiffness_n_per_m")
+    return float(k) if k else math.inf
+
+
 def json_key(value: Any) -> str:
     import json
 
@@ -51,7 +59,10 @@ def train_artifact(
     model, metrics = fit_final(trials, fs, settings, progress)
     x = np.concatenate([trial_features(t, fs, surfaces) for t in trials])
     y = np.concatenate([t.f_h_n for t in trials])
-    alpha, beta = alpha_beta(model.jacobian(x), x, fs)
+    stiffness = np.concatenate(
+        [np.full(len(t), _stiffness(m)) for t, m in zip(trials, metas, strict=True)]
+    )
+    alpha, beta = alpha_beta(model.jacobian(x), x, fs, stiffness_n_per_m=stiffness)
     first = metas[0]
     geometry = {
         "first_contact_wp_m": first.get("first_contact_wp_m"),

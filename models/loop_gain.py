@@ -20,9 +20,16 @@ BETA_REFUSE_FRACTION_OF_B_T = 0.8
 
 
 def alpha_beta(
-    model_jacobian: np.ndarray, x: np.ndarray, fs: FeatureSet, percentile: float = 95.0
+    model_jacobian: np.ndarray,
+    x: np.ndarray,
+    fs: FeatureSet,
+    percentile: float = 95.0,
+    stiffness_n_per_m: np.ndarray | None = None,
 ) -> tuple[float, float]:
-    """α and β from the input Jacobian (n, 3, n_in) at the training inputs x (n, n_in)."""
+    """α and β from the input Jacobian (n, 3, n_in) at the training inputs x (n, n_in).
+
+    With the contact stiffness under each sample, α also counts the path through the depth: the
+    pad sinks F_env,n / k into the surface, and rel_z is an input of the thesis set."""
     j = model_jacobian
     if fs is not FeatureSet.THESIS:
         return 0.0, 0.0  # neither F_env, μ nor the velocity among the inputs: nothing to copy
@@ -46,6 +53,9 @@ def alpha_beta(
     d_mu = j[ok, 2, 9]
     # ∂F̂_h,n/∂F_env,n = (−∂F̂_h,z/∂F_env,z · −1) + (−∂F̂_h,z/∂μ) · (−μ/F_n)
     alpha_s = d_fz + d_mu * mu[ok] / fn[ok]
+    if stiffness_n_per_m is not None:
+        # depth = −rel_z = F_env,n / k, so ∂F̂_h,n/∂F_env,n gains (−∂F̂_h,z/∂(−rel_z)) / k.
+        alpha_s = alpha_s + j[ok, 2, 2] / np.asarray(stiffness_n_per_m, dtype=float)[ok]
     alpha = float(np.percentile(alpha_s, percentile)) if alpha_s.size else 0.0
     return alpha, beta
 

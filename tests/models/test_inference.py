@@ -100,6 +100,13 @@ def test_alpha_beta_on_an_exact_linear_jacobian() -> None:
     a, _ = alpha_beta(jac, x, FeatureSet.THESIS)
     assert a == pytest.approx(0.7 - 2.0 * 0.5 / 10.0)
     assert alpha_beta(jac, x, FeatureSet.NOCOPY)[0] == 0.0
+    # Through the depth: F̂_h,z = 5000·rel_z on a 2·10⁴ N/m surface adds 5000 / 2e4 = 0.25.
+    jac[:, 2, 9] = 0.0
+    jac[:, 2, 2] = 5000.0
+    a, _ = alpha_beta(jac, x, FeatureSet.THESIS, stiffness_n_per_m=np.full(n, 2e4))
+    assert a == pytest.approx(0.7 + 0.25)
+    a, _ = alpha_beta(jac, x, FeatureSet.THESIS, stiffness_n_per_m=np.full(n, np.inf))
+    assert a == pytest.approx(0.7)
 
 
 def test_activation_warns_and_refuses_as_stated() -> None:
