@@ -2,48 +2,20 @@
 
 from __future__ import annotations
 
-import socket
-import threading
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 import schemathesis
-import uvicorn
 from hypothesis import HealthCheck, given, settings
 
-from app.auth import create_key
-from app.db import make_engine, upgrade
-from app.server import create_app
-from app.settings import Settings
-from app.tables import Role
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+from tests.app.live import live_server as live
 
 
 @pytest.fixture(scope="module")
 def live_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, str]]:
-    data = Path(tmp_path_factory.mktemp("fuzz"))
-    port = _free_port()
-    cfg = Settings(data_dir=data, pacing="headless", port=port, viewer=False)
-    upgrade(cfg.db_url())
-    key = create_key(make_engine(cfg.db_url()), Role.ADMIN, "fuzz")
-    server = uvicorn.Server(
-        uvicorn.Config(create_app(cfg), host="127.0.0.1", port=port, log_level="warning")
-    )
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 30
-    while not server.started and time.monotonic() < deadline:
-        time.sleep(0.05)
-    yield f"http://127.0.0.1:{port}", key
-    server.should_exit = True
-    thread.join(10)
+    with live(Path(tmp_path_factory.mktemp("fuzz"))) as (base, keys):
+        yield base, keys["admin"]
 
 
 def test_api_never_fails_and_keeps_its_schema(live_server: tuple[str, str]) -> None:

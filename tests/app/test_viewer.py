@@ -2,25 +2,19 @@
 
 from __future__ import annotations
 
-import socket
 import urllib.request
 
 import numpy as np
 
 from app.viewer import Viewer
 from controller.loop import SimPush, StartDemonstration
+from tests.app.live import free_port
 from tests.helpers import session
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def test_view_serves_on_localhost_and_follows_the_tool() -> None:
     s = session()
-    viewer = Viewer(s.loop, "127.0.0.1", _free_port())
+    viewer = Viewer(s.loop, "127.0.0.1", free_port())
     try:
         page = urllib.request.urlopen(f"http://127.0.0.1:{viewer.port}/", timeout=10).read()
         assert b"<html" in page.lower()

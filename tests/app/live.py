@@ -1,0 +1,48 @@
+"""A real server on a free localhost port, for clients that speak HTTP (fuzzer, browser)."""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import uvicorn
+
+from app.auth import create_key
+from app.db import make_engine, upgrade
+from app.server import create_app
+from app.settings import Settings
+from app.tables import Role
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@contextmanager
+def live_server(data: Path) -> Iterator[tuple[str, dict[str, str]]]:
+    """The server (simulated cell, headless pacing, SQLite in `data`) and a key per role."""
+    port = free_port()
+    cfg = Settings(data_dir=data, pacing="headless", port=port, viewer=False)
+    upgrade(cfg.db_url())
+    engine = make_engine(cfg.db_url())
+    keys = {r.name.lower(): create_key(engine, r, r.name.lower()) for r in Role}
+    engine.dispose()
+    server = uvicorn.Server(
+        uvicorn.Config(create_app(cfg), host="127.0.0.1", port=port, log_level="warning")
+    )
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 30
+    while not server.started and time.monotonic() < deadline:
+        time.sleep(0.05)
+    try:
+        yield f"http://127.0.0.1:{port}", keys
+    finally:
+        server.should_exit = True
+        thread.join(10)
