@@ -66,6 +66,15 @@ class AutonomousPlan(BaseModel):
         le=5000.0,
         description="radial spring holding the pad on the circle while polishing (0: none)",
     )
+    speed_m_s: float | None = Field(
+        default=None, gt=0.0, le=0.5, description="the demonstrations' mean speed along the path"
+    )
+    speed_gain_n_s_per_m: float = Field(
+        default=100.0,
+        ge=0.0,
+        le=2000.0,
+        description="damper toward that speed along the path while polishing (0: none)",
+    )
 
 
 class TickOutput(NamedTuple):
@@ -301,23 +310,34 @@ class Controller:
         return math.atan2(float(pos[1]) - c[1], float(pos[0]) - c[0])
 
     @staticmethod
-    def _path_force(pos: np.ndarray, plan: AutonomousPlan) -> np.ndarray:
-        """The radial spring of the path: toward the circle, in the surface plane only.
+    def _path_force(pos: np.ndarray, vel: np.ndarray, plan: AutonomousPlan) -> np.ndarray:
+        """The path guide, in the surface plane only: a radial spring toward the circle, and a
+        damper toward the demonstrated speed along it.
 
-        A learned force reference sets how hard and how fast; nothing in it holds the pad on the
+        A learned force reference sets how hard and how fast. Nothing in it holds the pad on the
         circle (the expert's own radial corrections are millimetres, too few to learn a restoring
-        force from), and a pass faster than the expert's lacks centripetal force and spirals out.
+        force from): a pass faster than the expert's lacks centripetal force and spirals out. And
+        nothing in it answers friction it did not expect: where a person's push raises the normal
+        force on a rough spot, friction can exceed the learned tangential force and the pass
+        stalls. The damper adds k_v·(v_demo − v_t) along the path, so the net damping there is
+        b_t + k_v and a stall gets k_v·v_demo to break free with.
         """
-        kr = plan.path_stiffness_n_per_m
-        if kr <= 0.0:
-            return _ZERO3
+        kr, kv = plan.path_stiffness_n_per_m, plan.speed_gain_n_s_per_m
         c = plan.circle_center_m
         dx, dy = float(pos[0]) - c[0], float(pos[1]) - c[1]
         rho = math.hypot(dx, dy)
-        if rho < 1e-6:
+        if rho < 1e-6 or (kr <= 0.0 and (kv <= 0.0 or plan.speed_m_s is None)):
             return _ZERO3
-        f = -kr * (rho - plan.radius_m) / rho
-        return np.array([f * dx, f * dy, 0.0])
+        ux, uy = dx / rho, dy / rho
+        f_r = -kr * (rho - plan.radius_m)
+        fx, fy = f_r * ux, f_r * uy
+        if kv > 0.0 and plan.speed_m_s is not None:
+            tx, ty = -uy * plan.direction, ux * plan.direction  # along the path
+            v_t = float(vel[0]) * tx + float(vel[1]) * ty
+            f_t = kv * (plan.speed_m_s - v_t)
+            fx += f_t * tx
+            fy += f_t * ty
+        return np.array([fx, fy, 0.0])
 
     def _autonomous(self, r: CellReading, w: Wrench) -> tuple[np.ndarray, np.ndarray, bool]:
         plan = self.plan
@@ -379,7 +399,7 @@ class Controller:
             k = 1.0 if plan.ramp_s <= 0 else min((t - self._phase_t0) / plan.ramp_s, 1.0)
             f_ref = self._f_ramp_from + k * (target - self._f_ramp_from)
             self._f_ref = f_ref
-            path = self._path_force(pos, plan)
+            path = k * self._path_force(pos, r.tcp_vel_m_s, plan)
             if self.cycles >= plan.cycles:
                 self.phase = Phase.RETRACT
                 self._phase_t0 = t

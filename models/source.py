@@ -79,4 +79,5 @@ def autonomous_plan(
         radius_m=float(g.get("circle_radius_m") or 0.1),
         direction=int(g.get("circle_direction") or 1),
         cycles=cycles,
+        speed_m_s=g.get("mean_speed_m_s") or None,
     )

@@ -156,17 +156,30 @@ def test_live_pacing_tracks_wall_time() -> None:
     assert not math.isnan(loop.snapshot.timing.rtf)
 
 
-def test_the_path_spring_pulls_toward_the_circle_in_the_surface_plane_only() -> None:
+def test_the_path_guide_pulls_toward_the_circle_and_the_demonstrated_speed_in_plane() -> None:
     from controller.core import Controller
 
     plan = AutonomousPlan(
         start_point_m=(0.1, 0.0, 0.0), circle_center_m=(0.0, 0.0, 0.0), radius_m=0.1
     )
-    out = Controller._path_force(np.array([0.0, 0.11, -0.001]), plan)  # 10 mm outside, at 90°
-    np.testing.assert_allclose(out, [0.0, -plan.path_stiffness_n_per_m * 0.01, 0.0], atol=1e-12)
-    inside = Controller._path_force(np.array([-0.095, 0.0, 0.0]), plan)  # 5 mm inside, at 180°
+    still = np.zeros(3)
+    kr = plan.path_stiffness_n_per_m
+    out = Controller._path_force(np.array([0.0, 0.11, -0.001]), still, plan)  # 10 mm out, at 90°
+    np.testing.assert_allclose(out, [0.0, -kr * 0.01, 0.0], atol=1e-12)
+    inside = Controller._path_force(np.array([-0.095, 0.0, 0.0]), still, plan)  # 5 mm in, 180°
     assert inside[0] < 0.0 and inside[1] == 0.0 and inside[2] == 0.0
-    on = Controller._path_force(np.array([0.0, -0.1, 0.0]), plan)
+    on = Controller._path_force(np.array([0.0, -0.1, 0.0]), still, plan)
     np.testing.assert_allclose(on, 0.0, atol=1e-12)
     off = plan.model_copy(update={"path_stiffness_n_per_m": 0.0})
-    np.testing.assert_array_equal(Controller._path_force(np.array([0.0, 0.2, 0.0]), off), 0.0)
+    np.testing.assert_array_equal(Controller._path_force(np.array([0.0, 0.2, 0.0]), still, off), 0)
+    # With the demonstrated speed: at 0° counter-clockwise the path runs along +y.
+    fast = plan.model_copy(update={"speed_m_s": 0.1})
+    kv = fast.speed_gain_n_s_per_m
+    at0 = np.array([0.1, 0.0, 0.0])
+    np.testing.assert_allclose(Controller._path_force(at0, still, fast), [0, kv * 0.1, 0])
+    on_pace = Controller._path_force(at0, np.array([0.0, 0.1, 0.0]), fast)
+    np.testing.assert_allclose(on_pace, 0.0, atol=1e-12)
+    radial = Controller._path_force(at0, np.array([0.05, 0.1, -0.02]), fast)  # no v_r, v_z term
+    np.testing.assert_allclose(radial, 0.0, atol=1e-12)
+    cw = fast.model_copy(update={"direction": -1})
+    np.testing.assert_allclose(Controller._path_force(at0, still, cw), [0, -kv * 0.1, 0])
