@@ -25,6 +25,9 @@ class OperatorProfile(BaseModel):
     name: str
     press_n: float = Field(gt=0, le=100, description="mean press level on the reference surface")
     press_cycle_std: float = Field(ge=0, le=1, description="relative cycle-to-cycle spread")
+    press_trial_std: float = Field(
+        default=0.10, ge=0, le=1, description="relative spread of a whole trial's mean press"
+    )
     press_ripple: float = Field(ge=0, le=1, description="relative ripple within a cycle")
     adapts_to_surface: bool = Field(description="presses harder where ink comes off slower")
     speed_m_s: float = Field(gt=0, le=1)
@@ -107,11 +110,12 @@ class VirtualOperator:
         rng = np.random.default_rng(seed)
         scale = surface_scale if profile.adapts_to_surface else 1.0
         n = cycles + 2
-        self._press = np.clip(
-            profile.press_n * scale * (1 + profile.press_cycle_std * rng.standard_normal(n)),
-            0.3 * profile.press_n * scale,
-            None,
-        )
+        # Cycle-to-cycle the press wanders widely, but a trial's mean is the person's own level
+        # (within press_trial_std): an expert who pressed lightly all trial would not have erased
+        # the circle in five cycles, as the thesis's experts did in every trial.
+        z = rng.standard_normal(n)
+        z = (z - z.mean()) * math.sqrt(n / (n - 1))
+        cycle_levels = profile.press_cycle_std * z
         self._speed = np.clip(
             profile.speed_m_s * (1 + profile.speed_cycle_std * rng.standard_normal(n)),
             0.3 * profile.speed_m_s,
@@ -120,6 +124,12 @@ class VirtualOperator:
         self._radius = circle.radius_m + profile.path_jitter_m * rng.standard_normal(n)
         self._ripple_phase = rng.uniform(0, 2 * math.pi, size=(n, 2))
         self._friction_hint = friction_hint * (1 + 0.1 * rng.standard_normal())
+        trial = 1 + profile.press_trial_std * float(rng.standard_normal())
+        self._press = np.clip(
+            profile.press_n * scale * (trial + cycle_levels),
+            0.3 * profile.press_n * scale,
+            None,
+        )
         self._hover = hover_m
         self.phase = OperatorPhase.REACH
         self._s = 0.0  # arc length travelled along the path (m)
