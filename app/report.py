@@ -16,9 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from app.usecases import AutoRun, Demo, Progress, Traces, UsecaseConfig, run_usecases
-
-FIGURES = ("fig3_2a", "fig3_2b", "fig3_3", "fig4_1", "fig4_2", "fig4_3")
+from app.usecases import AutoRun, Demo, Progress, Traces, UsecaseConfig, in_contact, run_usecases
 
 
 def _plt() -> Any:
@@ -35,16 +33,12 @@ def _save(fig: Any, path: Path) -> None:
     _plt().close(fig)
 
 
-def _contact(cols: dict[str, np.ndarray]) -> np.ndarray:
-    return np.asarray(cols["in_contact"]) > 0.5
-
-
 def fig_3_2a(naive: Demo, expert: Demo, path: Path) -> None:
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(10, 4.6), sharex=True, sharey=True)
-    vmax = max(float(np.max(-d.cols["fh_z"][_contact(d.cols)])) for d in (naive, expert))
+    vmax = max(float(np.max(-d.cols["fh_z"][in_contact(d.cols)])) for d in (naive, expert))
     for ax, d, title in ((axes[0], naive, "naive"), (axes[1], expert, "expert")):
-        c = _contact(d.cols)
+        c = in_contact(d.cols)
         x, y = d.cols["pos_x"][c] * 1e3, d.cols["pos_y"][c] * 1e3
         sc = ax.scatter(x, y, c=-d.cols["fh_z"][c], s=2, cmap="viridis", vmin=0, vmax=vmax)
         ax.plot(x[0], y[0], "o", color="purple", ms=8, label="start")
@@ -92,7 +86,7 @@ def fig_3_3(d: Demo, path: Path) -> None:
 
     plt = _plt()
     cols = d.cols
-    c = _contact(cols)
+    c = in_contact(cols)
     idx = np.flatnonzero(c)
     sl = slice(idx[0], idx[-1] + 1)
     t = cols["t_s"][sl] - cols["t_s"][sl][0]
@@ -245,6 +239,11 @@ def _ms(v: Any, unit: str = "", digits: int = 2) -> str:
     return f"{v}{unit}"
 
 
+def _pct(v: float | None) -> str:
+    """A fraction in [0, 1] as a percentage."""
+    return _ms(None if v is None else v * 100, " %", 1)
+
+
 def _tables(report: dict[str, Any]) -> list[tuple[str, list[str], list[list[str]]]]:
     uc1, uc2, uc3 = report["uc1"], report["uc2"], report["uc3"]
     t1 = (
@@ -255,7 +254,7 @@ def _tables(report: dict[str, Any]) -> list[tuple[str, list[str], list[list[str]
                 who,
                 _ms(b["max_fh_n"], " N"),
                 _ms(b["max_fh_t"], " N"),
-                _ms(b["ink_removed"] * 100, " %", 1),
+                _pct(b["ink_removed"]),
                 f"{b['ink_per_impulse']:.2e}",
                 _ms(b["ink_uniformity"]),
             ]
@@ -303,8 +302,8 @@ def _tables(report: dict[str, Any]) -> list[tuple[str, list[str], list[list[str]
             [
                 s,
                 fs,
-                _ms(a["ink_removed"] * 100, " %", 1),
-                _ms(a["contact_fraction"] * 100, " %", 1),
+                _pct(a["ink_removed"]),
+                _pct(a["contact_fraction"]),
                 _ms(a["fenv_n"], " N"),
                 _ms(a["expert_fenv_n"], " N"),
                 _ms(a["fdelta_n"], " N", 3),
@@ -323,18 +322,8 @@ def _tables(report: dict[str, Any]) -> list[tuple[str, list[str], list[list[str]
         [
             [
                 fs,
-                _ms(
-                    None if u["dense_ink_left_alone"] is None else u["dense_ink_left_alone"] * 100,
-                    " %",
-                    1,
-                ),
-                _ms(
-                    None
-                    if u["dense_ink_left_with_intervention"] is None
-                    else u["dense_ink_left_with_intervention"] * 100,
-                    " %",
-                    1,
-                ),
+                _pct(u["dense_ink_left_alone"]),
+                _pct(u["dense_ink_left_with_intervention"]),
                 _ms(u["push_amplification"]),
                 str(u["safety_trips"]),
             ]

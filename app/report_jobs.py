@@ -138,19 +138,22 @@ class ReportManager:
     def ids(self) -> list[int]:
         return sorted(int(p.name) for p in self.root.iterdir() if p.name.isdigit() and p.is_dir())
 
+    def _alive(self) -> int | None:
+        """The job whose child is running (call with the lock held)."""
+        return next((i for i, p in self._procs.items() if p.is_alive()), None)
+
     def running(self) -> int | None:
         self.reap()
         with self._lock:
-            alive = [i for i, p in self._procs.items() if p.is_alive()]
-        return alive[0] if alive else None
+            return self._alive()
 
     def start(self, quick: bool, seed: int) -> dict[str, Any]:
         """Start a job; Busy when one is running."""
         self.reap()
         with self._lock:
-            alive = [i for i, p in self._procs.items() if p.is_alive()]
-            if alive:
-                raise Busy(f"use-case report {alive[0]} is still running; one at a time")
+            busy = self._alive()
+            if busy is not None:
+                raise Busy(f"use-case report {busy} is still running; one at a time")
             job_id = max(self.ids(), default=0) + 1
             while True:  # another server on the same data directory may have taken the number
                 try:

@@ -185,7 +185,7 @@ def _auto(
 
 
 # --- measures ------------------------------------------------------------------------------------
-def _in_contact(cols: dict[str, np.ndarray]) -> np.ndarray:
+def in_contact(cols: dict[str, np.ndarray]) -> np.ndarray:
     return np.asarray(cols["in_contact"]) > 0.5
 
 
@@ -196,7 +196,7 @@ def normal_impulse(cols: dict[str, np.ndarray]) -> float:
         return 0.0
     dt = float(np.median(np.diff(t)))
     fn = -np.asarray(cols["fenv_z"])
-    return float(np.sum(np.clip(fn, 0.0, None)[_in_contact(cols)]) * dt)
+    return float(np.sum(np.clip(fn, 0.0, None)[in_contact(cols)]) * dt)
 
 
 def _center(meta: dict[str, Any]) -> tuple[float, float]:
@@ -208,7 +208,7 @@ def auto_measures(run: AutoRun, expert_fenv_n: list[float] | None) -> dict[str, 
     """The AUTO block of report.json for one autonomous run."""
     cols, meta = run.cols, run.meta
     phase = np.asarray(cols["phase"])
-    contact = _in_contact(cols)
+    contact = in_contact(cols)
     idx = np.flatnonzero(contact)
     if idx.size:
         # From touchdown (first contact) to the start of the retract (or the end of the run).
@@ -243,7 +243,7 @@ def _in_arc(cols: dict[str, np.ndarray], meta: dict[str, Any]) -> np.ndarray:
     ang = np.degrees(np.arctan2(cols["pos_y"] - cy, cols["pos_x"] - cx)) % 360.0
     a0, a1 = DENSE_ARC_DEG
     polish = np.asarray(cols["phase"]) == POLISH
-    return polish & _in_contact(cols) & ((ang - a0) % 360.0 <= (a1 - a0) % 360.0)
+    return polish & in_contact(cols) & ((ang - a0) % 360.0 <= (a1 - a0) % 360.0)
 
 
 def uc3_measures(alone: AutoRun, pushed: AutoRun, push_n: float) -> dict[str, Any]:
@@ -283,7 +283,7 @@ def uc1_block(demos: list[Demo], stats: dict[str, np.ndarray]) -> dict[str, Any]
 
 def expert_fenv_n(demos: list[Demo]) -> list[float] | None:
     """The expert's pressing force on a surface: F_env,n in contact, over all its trials."""
-    fn = [-d.cols["fenv_z"][_in_contact(d.cols)] for d in demos]
+    fn = [-d.cols["fenv_z"][in_contact(d.cols)] for d in demos]
     return mean_std(np.concatenate(fn)) if fn else None
 
 
