@@ -184,9 +184,10 @@ class Controller:
         self._backoff_from_z = None
         return event
 
-    def cell_fault(self, detail: str) -> SafetyEvent:
-        """The cell refused a command: trip, brake and hold."""
-        event = self.safety.trip(self._t, TripReason.CELL, detail)
+    def cell_fault(self, detail: str, reason: TripReason = TripReason.CELL) -> SafetyEvent:
+        """The cell refused a command, or a tick failed (`TripReason.CONTROL`): trip, brake and
+        hold."""
+        event = self.safety.trip(self._t, reason, detail)
         self._brake_pending = True
         self.modes.fault()
         self.phase = Phase.NONE

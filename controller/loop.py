@@ -25,9 +25,9 @@ from controller.cell import Cell, CellCommand
 from controller.core import AutonomousPlan, Controller, ControllerConfig, TickOutput
 from controller.errors import CellError, ControllerError, ModeError
 from controller.modes import Mode, Phase
-from controller.record import TickBuffer
+from controller.record import COL, N_COLUMNS, TickBuffer
 from controller.reference import ForceReferenceSource
-from controller.safety import SafetyEvent, SafetyLimits
+from controller.safety import SafetyEvent, SafetyLimits, TripReason
 
 
 # --- commands: plain data ---
@@ -252,6 +252,14 @@ class Snapshot(NamedTuple):
         return float(self.row[33])
 
 
+class LoopHealth(NamedTuple):
+    running: bool  # the loop's thread is alive (live or headless)
+    mode: Mode | None  # None before the first tick
+    last_tick_age_s: float | None  # wall time since the last tick that read the cell
+    failed_ticks: int  # ticks that raised and were turned into a fault
+    last_failure: str | None
+
+
 class Pacing(enum.Enum):
     LIVE = "live"
     HEADLESS = "headless"
@@ -290,6 +298,11 @@ class ControlLoop:
         self._lag_s = 0.0
         self._listeners: list[Callable[[SafetyEvent], None]] = []
         self.events: list[SafetyEvent] = []
+        self._failed_ticks = 0
+        self._failed_actions = 0
+        self._last_failure: str | None = None
+        self._last_tick_wall: float | None = None  # time.monotonic() of the last measured tick
+        self._last_attempt_wall: float | None = None
         if auto_tare:
             self.controller.request_tare()
 
@@ -321,6 +334,7 @@ class ControlLoop:
                 return event
             case Reset():
                 c.reset()
+                self._last_failure = None
                 return c.mode
             case Tare():
                 c.request_tare()
@@ -378,12 +392,83 @@ class ControlLoop:
             try:
                 ticket._finish(self._apply(ticket.command))
             except (ControllerError, ValueError, KeyError) as exc:
+                ticket._finish(error=exc)  # refused: the cell's state or the input does not fit
+            except Exception as exc:
+                # Not a refusal but a failure of the cell or our code: the caller hears of it and
+                # the tick's guard latches a fault and stops motion.
                 ticket._finish(error=exc)
+                raise
 
     # --- the tick ---
     SECTIONS = ("commands", "read", "control", "send", "step", "publish")
 
     def tick(self) -> Snapshot:
+        """One tick. It never raises: any error latches a fault, stops motion and the spindle,
+        emits a safety event, and the loop goes on ticking so the cell can be watched and reset."""
+        try:
+            return self._tick()
+        except Exception as exc:
+            return self._tick_failed(exc)
+
+    def _tick_failed(self, exc: BaseException) -> Snapshot:
+        self._failed_ticks += 1
+        detail = f"control tick failed: {type(exc).__name__}: {exc}"[:500]
+        c = self.controller
+        if detail != self._last_failure or c.mode is not Mode.FAULT:
+            # One event per distinct failure while latched, not one per tick.
+            self._last_failure = detail
+            self._on_event_safely(c.cell_fault(detail, TripReason.CONTROL))
+        cell = self.cell
+        for action in (cell.stop_motion, lambda: cell.set_spindle(False), cell.step):
+            try:
+                action()
+            except Exception:  # the cell itself is failing; the fault is latched already
+                self._failed_actions += 1
+        # Publish the fault without a new measurement: nothing was read that could be trusted.
+        prev = self._snapshot
+        row = np.full(N_COLUMNS, math.nan) if prev is None else prev.row.copy()
+        row[COL["mode"]] = float(Mode.FAULT)
+        row.flags.writeable = False
+        self._seq += 1
+        snap = Snapshot(
+            seq=self._seq,
+            t_s=prev.t_s if prev is not None else math.nan,
+            mode=Mode.FAULT,
+            phase=c.phase,
+            row=row,
+            origin_m=self._origin,
+            in_contact=prev.in_contact if prev is not None else False,
+            contact_point_m=prev.contact_point_m if prev is not None else None,
+            spindle_on=False,
+            tripped=c.safety.tripped,
+            timing=self._timing or self._make_timing(self._seq, 0.0, time.perf_counter()),
+            extras=prev.extras if prev is not None else {},
+        )
+        self._snapshot = snap
+        self._last_attempt_wall = time.monotonic()
+        return snap
+
+    def _on_event_safely(self, event: SafetyEvent) -> None:
+        try:
+            self._on_event(event)
+        except Exception:  # a listener's failure must not take the guard down with it
+            self._failed_actions += 1
+
+    @property
+    def health(self) -> LoopHealth:
+        """What the loop is doing, for a health check: safe to call from any thread."""
+        snap = self._snapshot
+        now = time.monotonic()
+        last = self._last_tick_wall
+        return LoopHealth(
+            running=self.running,
+            mode=snap.mode if snap is not None else None,
+            last_tick_age_s=None if last is None else now - last,
+            failed_ticks=self._failed_ticks,
+            last_failure=self._last_failure,
+        )
+
+    def _tick(self) -> Snapshot:
         pc = time.perf_counter
         t0 = pc()
         if not self._queue.empty():
@@ -503,6 +588,7 @@ class ControlLoop:
             extras=ex,
         )
         self._snapshot = snap
+        self._last_tick_wall = self._last_attempt_wall = time.monotonic()
         return snap
 
     def _make_timing(self, ticks: int, t_s: float, wall: float) -> LoopTiming:
@@ -595,10 +681,14 @@ class ControlLoop:
 
     def _headless(self, idle_sleep_s: float, batch: int) -> None:
         while self._running.is_set():
-            if self._busy():
-                for _ in range(batch):
-                    self.tick()
-            else:
+            try:
+                if self._busy():
+                    for _ in range(batch):
+                        self.tick()
+                else:
+                    time.sleep(idle_sleep_s)
+            except Exception as exc:  # outside a tick: still never die silently
+                self._tick_failed(exc)
                 time.sleep(idle_sleep_s)
 
     def stop_live(self, timeout_s: float = 2.0) -> None:
@@ -614,26 +704,44 @@ class ControlLoop:
         simulated = self.cell.info.simulated
         max_batch = max(1, int(0.05 / self.period_s))  # never try to catch up more than 50 ms
         while self._running.is_set():
-            now = time.perf_counter() - wall0
-            due = int(now / self.period_s) - ticks
-            if due > max_batch:
-                # Too far behind to catch up: drop those ticks (counted late) and move the
-                # schedule on, so the lag says how late the loop runs now, not what it once lost.
-                skipped = due - max_batch
-                self._late += skipped
-                wall0 += skipped * self.period_s
-                due = max_batch
-            for _ in range(due):
-                self.tick()
-                ticks += 1
-            snap = self._snapshot
-            if snap is not None:
-                self._lag_s = (time.perf_counter() - wall0) - (snap.t_s - sim_start)
-                self._lags.append(self._lag_s)
-            if simulated:
+            try:
+                wall0, ticks = self._live_step(
+                    wall0, ticks, sim_start, simulated, max_batch, wake_s
+                )
+            except Exception as exc:  # outside a tick (pacing, timing): still never die silently
+                self._tick_failed(exc)
                 time.sleep(wake_s)
-            else:
-                next_deadline = wall0 + (ticks + 1) * self.period_s
-                delay = next_deadline - time.perf_counter()
-                if delay > 0:
-                    time.sleep(delay)
+
+    def _live_step(
+        self,
+        wall0: float,
+        ticks: int,
+        sim_start: float,
+        simulated: bool,
+        max_batch: int,
+        wake_s: float,
+    ) -> tuple[float, int]:
+        now = time.perf_counter() - wall0
+        due = int(now / self.period_s) - ticks
+        if due > max_batch:
+            # Too far behind to catch up: drop those ticks (counted late) and move the
+            # schedule on, so the lag says how late the loop runs now, not what it once lost.
+            skipped = due - max_batch
+            self._late += skipped
+            wall0 += skipped * self.period_s
+            due = max_batch
+        for _ in range(due):
+            self.tick()
+            ticks += 1
+        snap = self._snapshot
+        if snap is not None:
+            self._lag_s = (time.perf_counter() - wall0) - (snap.t_s - sim_start)
+            self._lags.append(self._lag_s)
+        if simulated:
+            time.sleep(wake_s)
+        else:
+            next_deadline = wall0 + (ticks + 1) * self.period_s
+            delay = next_deadline - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+        return wall0, ticks

@@ -45,6 +45,7 @@ class TripReason(enum.Enum):
     NAN = "nan"
     ESTOP = "estop"
     CELL = "cell_error"
+    CONTROL = "control_error"  # an unexpected error inside a control tick
 
 
 @dataclass(frozen=True)

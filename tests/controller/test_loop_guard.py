@@ -1,0 +1,185 @@
+"""The control thread never dies silently: any error in a tick latches a fault, stops motion and
+the spindle, emits one safety event, and the loop goes on ticking."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from controller.cell import Cell, CellCommand, CellInfo, CellReading
+from controller.core import AutonomousPlan
+from controller.loop import ControlLoop, EStop, Reset, SetSpindle, StartAutonomous, Stop
+from controller.modes import Mode
+from controller.reference import ReferenceInput
+from controller.safety import SafetyEvent, TripReason
+from sim.cell import MujocoCell
+from tests.helpers import session
+
+
+class FlakyCell:
+    """A `Cell` around the simulated one whose methods raise on demand (a driver's bug, a broken
+    socket): what the loop does then is what this tests."""
+
+    def __init__(self, inner: MujocoCell) -> None:
+        self.inner = inner
+        self.fail_send: Exception | None = None
+        self.fail_read: Exception | None = None
+        self.stop_motion_calls = 0
+        self.spindle_off_calls = 0
+
+    @property
+    def info(self) -> CellInfo:
+        return self.inner.info
+
+    def connect(self, control_period_s: float) -> None:
+        self.inner.connect(control_period_s)
+
+    def read(self) -> CellReading:
+        if self.fail_read is not None:
+            raise self.fail_read
+        return self.inner.read()
+
+    def send(self, command: CellCommand) -> CellCommand:
+        if self.fail_send is not None:
+            raise self.fail_send
+        return self.inner.send(command)
+
+    def step(self) -> None:
+        self.inner.step()
+
+    def set_spindle(self, on: bool) -> bool:
+        if not on:
+            self.spindle_off_calls += 1
+        return self.inner.set_spindle(on)
+
+    def stop_motion(self) -> None:
+        self.stop_motion_calls += 1
+        self.inner.stop_motion()
+
+    def close(self) -> None:
+        self.inner.close()
+
+
+class RaisingSource:
+    """A force-reference source that fails after some ticks, as a broken model would."""
+
+    name = "raising"
+
+    def __init__(self, after: int) -> None:
+        self.after = after
+        self.calls = 0
+
+    def reset(self) -> None:
+        self.calls = 0
+
+    def reference(self, x: ReferenceInput) -> np.ndarray:
+        self.calls += 1
+        if self.calls > self.after:
+            raise ZeroDivisionError("model blew up")
+        return np.array([0.0, 0.0, -8.0])
+
+
+def _flaky_loop() -> tuple[ControlLoop, FlakyCell, list[SafetyEvent]]:
+    s = session()
+    cell = FlakyCell(s.cell)
+    assert isinstance(cell, Cell)
+    loop = ControlLoop(cell, s.loop.config)
+    events: list[SafetyEvent] = []
+    loop.on_safety_event(events.append)
+    loop.run_for(0.3)  # tared, idle
+    return loop, cell, events
+
+
+def test_a_cell_that_raises_in_send_latches_a_fault_and_the_loop_keeps_ticking() -> None:
+    loop, cell, events = _flaky_loop()
+    loop.submit(SetSpindle(True))
+    loop.tick()
+    assert loop.snapshot is not None and loop.snapshot.spindle_on
+    cell.fail_send = RuntimeError("socket closed")
+    seq0 = loop.snapshot.seq
+    for _ in range(20):
+        loop.tick()  # never raises
+    snap = loop.snapshot
+    assert snap.mode is Mode.FAULT and snap.seq == seq0 + 20
+    assert snap.tripped is not None and snap.tripped.reason is TripReason.CONTROL
+    assert "RuntimeError: socket closed" in snap.tripped.detail
+    assert cell.stop_motion_calls >= 1 and cell.spindle_off_calls >= 1
+    assert not snap.spindle_on and not cell.inner.read().spindle_on
+    # One event for the failure, not one per tick.
+    assert [e.reason for e in events] == [TripReason.CONTROL]
+    assert loop.health.failed_ticks == 20
+
+
+def test_the_estop_and_reset_still_work_after_a_tick_failed() -> None:
+    loop, cell, events = _flaky_loop()
+    cell.fail_send = ValueError("bad frame")
+    loop.tick()
+    t = loop.submit(EStop())
+    loop.tick()
+    assert t.wait(0).reason is TripReason.ESTOP
+    cell.fail_send = None
+    t = loop.submit(Reset())
+    loop.tick()
+    assert t.wait(0) is Mode.IDLE
+    loop.run_for(0.1)
+    assert loop.snapshot.mode is Mode.IDLE and loop.snapshot.tripped is None
+    assert [e.reason for e in events] == [TripReason.CONTROL, TripReason.ESTOP]
+
+
+def test_a_force_reference_source_that_raises_faults_the_run_and_stops_motion() -> None:
+    s = session()
+    cell = FlakyCell(s.cell)
+    loop = ControlLoop(cell, s.loop.config)
+    events: list[SafetyEvent] = []
+    loop.on_safety_event(events.append)
+    loop.run_for(0.3)
+    origin, start = s.cell.workpiece_origin, s.cell.home_tcp
+    plan = AutonomousPlan(
+        start_point_m=(float(start[0]), float(start[1]), float(origin[2])),
+        circle_center_m=tuple(float(v) for v in s.cell.circle_center_world),
+        radius_m=0.1,
+        cycles=2,
+    )
+    source = RaisingSource(after=50)
+    loop.submit(StartAutonomous(plan, source))
+    loop.submit(SetSpindle(True))
+    # The source is asked once the pad is down; it fails 50 ticks later.
+    snap = loop.run_until(lambda sn: sn.mode is not Mode.AUTONOMOUS, timeout_s=20.0)
+    assert source.calls == 51
+    assert snap.mode is Mode.FAULT
+    assert snap.tripped is not None and "ZeroDivisionError: model blew up" in snap.tripped.detail
+    assert [e.reason for e in events] == [TripReason.CONTROL]
+    assert cell.stop_motion_calls >= 1 and not cell.inner.read().spindle_on
+    # The loop goes on reading the cell after the fault: the tool is held at rest.
+    seq = snap.seq
+    loop.run_for(0.2)
+    assert loop.snapshot.seq == seq + 100 and loop.snapshot.mode is Mode.FAULT
+    assert float(np.linalg.norm(loop.snapshot.v_cmd)) == 0.0
+    t = loop.submit(Stop())
+    loop.tick()
+    assert t.done  # refused in fault, but answered
+
+
+def test_a_live_loop_survives_a_raising_cell_and_health_shows_it_stale() -> None:
+    loop, cell, events = _flaky_loop()
+    loop.start_live()
+    try:
+        time.sleep(0.2)
+        h = loop.health
+        assert h.running and h.last_tick_age_s is not None and h.last_tick_age_s < 0.1
+        cell.fail_read = OSError("sensor cable pulled")
+        time.sleep(0.5)
+        h = loop.health
+        # Still ticking (the thread is alive, the fault latched) but nothing read for a while.
+        assert h.running and h.mode is Mode.FAULT and h.failed_ticks > 10
+        assert h.last_tick_age_s is not None and h.last_tick_age_s > 0.3
+        assert h.last_failure is not None and "sensor cable pulled" in h.last_failure
+        t = loop.submit(EStop())
+        assert t.wait(1.0).reason is TripReason.ESTOP
+        cell.fail_read = None
+        time.sleep(0.2)
+        assert loop.health.last_tick_age_s is not None and loop.health.last_tick_age_s < 0.1
+    finally:
+        loop.stop_live()
+    assert [e.reason for e in events][:1] == [TripReason.CONTROL]
