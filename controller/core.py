@@ -24,6 +24,12 @@ from controller.wrench import Wrench, WrenchConfig, WrenchProcessor
 
 _ZERO3 = np.zeros(3)
 
+# Autonomous approach: the tool is servoed in position to the point above the start, and begins
+# its descent once it is there and at rest.
+APPROACH_ARRIVED_M = 0.001  # distance to that point that counts as arrived
+APPROACH_AT_REST_M_S = 0.003  # tool speed below which it counts as at rest
+APPROACH_GAIN_PER_S = 3.0  # the servo's velocity per metre of position error
+
 
 class ControllerConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -80,7 +86,7 @@ class AutonomousPlan(BaseModel):
 class TickOutput(NamedTuple):
     v_cmd: np.ndarray  # (3,) velocity sent to the cell
     f_ref: np.ndarray  # (3,)
-    f_delta: np.ndarray  # (3,)
+    f_delta: np.ndarray  # (3,) exactly what went into the admittance (zero where nothing did)
     wrench: Wrench
     mode: Mode
     phase: Phase
@@ -88,6 +94,15 @@ class TickOutput(NamedTuple):
     event: SafetyEvent | None
     stop_motion: bool  # the cell should brake now (a trip without back-off)
     run_finished: bool  # an autonomous run reached its end this tick
+
+
+class _AutoStep(NamedTuple):
+    """One tick of an autonomous run."""
+
+    v: np.ndarray  # (3,) velocity before safety
+    f_ref: np.ndarray  # (3,)
+    f_delta: np.ndarray  # (3,) exactly what went into the admittance (zero where nothing did)
+    finished: bool
 
 
 class Controller:
@@ -265,8 +280,7 @@ class Controller:
             f_delta = w.f_int
             v = self.admittance.update(f_delta)
         else:
-            v, f_ref, finished = self._autonomous(r, w)
-            f_delta = f_ref + w.f_int
+            v, f_ref, f_delta, finished = self._autonomous(r, w)
         v_cmd = self.safety.clamp_velocity(v, r.tcp_pos_m)
         return TickOutput(
             v_cmd,
@@ -340,40 +354,113 @@ class Controller:
             fy += f_t * ty
         return np.array([fx, fy, 0.0])
 
-    def _autonomous(self, r: CellReading, w: Wrench) -> tuple[np.ndarray, np.ndarray, bool]:
+    # --- autonomous mode: one method per phase ---------------------------------------------------
+    def _autonomous(self, r: CellReading, w: Wrench) -> _AutoStep:
         plan = self.plan
         source = self.source
         if plan is None or source is None:
             raise ModeError("autonomous mode without a plan")
-        b_z = self.admittance.params.damping_n_s_per_m[2]
-        t = r.t_s
-        pos = r.tcp_pos_m
         if self.phase is Phase.APPROACH:
-            if not self._approach_descending:
-                above = np.array(plan.start_point_m) + np.array([0.0, 0.0, plan.approach_height_m])
-                err = above - pos
-                dist = float(np.linalg.norm(err))
-                if dist < 0.001 and float(np.linalg.norm(r.tcp_vel_m_s)) < 0.003:
-                    self._approach_descending = True
-                    self.admittance.reset()
-                else:
-                    v = err * 3.0
-                    n = float(np.linalg.norm(v))
-                    if n > plan.approach_speed_m_s:
-                        v *= plan.approach_speed_m_s / n
-                    return v, np.zeros(3), False
-            f_ref = np.array([0.0, 0.0, -b_z * plan.descent_speed_m_s])
-            if w.in_contact:
-                self.contact_point = pos.copy()
-                self.phase = Phase.TOUCHDOWN
-                self._phase_t0 = t
-                self._theta_prev = self._angle(pos)
-                self._theta_unwrapped = 0.0
-                f_ref = np.array([0.0, 0.0, -min(plan.touch_force_n, b_z * plan.descent_speed_m_s)])
-                self._f_ref = f_ref
-            return self.admittance.update(f_ref + w.f_int), f_ref, False
+            return self._approach(r, w, plan)
+        self._track_cycles(r.tcp_pos_m, plan)
+        # A phase that ends hands over within the same tick: touchdown → polish → retract.
+        f_ref = self._f_ref
+        path = _ZERO3
+        if self.phase is Phase.TOUCHDOWN:
+            f_ref = self._touchdown(r.t_s, plan)
+        if self.phase is Phase.POLISH:
+            f_ref, path = self._polish(r, w, plan, source)
+        if self.phase is Phase.RETRACT:
+            retract = self._retract(r, plan)
+            if retract is None:
+                return _AutoStep(np.zeros(3), np.zeros(3), np.zeros(3), True)
+            f_ref = retract
+        return self._admit(f_ref, f_ref + w.f_int + path)
 
-        # In contact phases: track the angle about the circle's centre for phase and cycles.
+    def _admit(self, f_ref: np.ndarray, f_delta: np.ndarray) -> _AutoStep:
+        """Drive the admittance with F_Δ; the step records exactly that F_Δ."""
+        return _AutoStep(self.admittance.update(f_delta), f_ref, f_delta, False)
+
+    def _approach(self, r: CellReading, w: Wrench, plan: AutonomousPlan) -> _AutoStep:
+        """Servo to the point above the start; once there and at rest, descend under admittance
+        until contact, which begins the touchdown."""
+        pos = r.tcp_pos_m
+        if not self._approach_descending:
+            above = np.array(plan.start_point_m) + np.array([0.0, 0.0, plan.approach_height_m])
+            err = above - pos
+            arrived = float(np.linalg.norm(err)) < APPROACH_ARRIVED_M
+            if arrived and float(np.linalg.norm(r.tcp_vel_m_s)) < APPROACH_AT_REST_M_S:
+                self._approach_descending = True
+                self.admittance.reset()
+            else:
+                v = err * APPROACH_GAIN_PER_S
+                n = float(np.linalg.norm(v))
+                if n > plan.approach_speed_m_s:
+                    v *= plan.approach_speed_m_s / n
+                # A position servo: nothing goes into the admittance.
+                return _AutoStep(v, np.zeros(3), np.zeros(3), False)
+        b_z = self._b_z
+        f_ref = np.array([0.0, 0.0, -b_z * plan.descent_speed_m_s])
+        if w.in_contact:
+            self.contact_point = pos.copy()
+            self.phase = Phase.TOUCHDOWN
+            self._phase_t0 = r.t_s
+            self._theta_prev = self._angle(pos)
+            self._theta_unwrapped = 0.0
+            f_ref = np.array([0.0, 0.0, -min(plan.touch_force_n, b_z * plan.descent_speed_m_s)])
+            self._f_ref = f_ref
+        return self._admit(f_ref, f_ref + w.f_int)
+
+    def _touchdown(self, t: float, plan: AutonomousPlan) -> np.ndarray:
+        """Hold the touch force for a while, then begin polishing from it."""
+        f_ref = self._f_ref
+        if t - self._phase_t0 >= plan.touchdown_s:
+            self._ramp_into(Phase.POLISH, t, f_ref)
+        return f_ref
+
+    def _polish(
+        self, r: CellReading, w: Wrench, plan: AutonomousPlan, source: ForceReferenceSource
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """F_ref ramps from the touch force to the source's; the path guide ramps in with it.
+        Returns (F_ref, path guide force)."""
+        assert self.contact_point is not None
+        t, pos = r.t_s, r.tcp_pos_m
+        x = ReferenceInput(
+            t, pos - self.contact_point, r.tcp_vel_m_s, w.f_env, w.mu, self._theta_unwrapped
+        )
+        target = np.asarray(source.reference(x), dtype=float)
+        k = self._ramp(t, plan)
+        f_ref = self._f_ramp_from + k * (target - self._f_ramp_from)
+        self._f_ref = f_ref
+        path = k * self._path_force(pos, r.tcp_vel_m_s, plan)
+        if self.cycles >= plan.cycles:
+            self._ramp_into(Phase.RETRACT, t, f_ref)
+        return f_ref, path
+
+    def _retract(self, r: CellReading, plan: AutonomousPlan) -> np.ndarray | None:
+        """F_ref ramps to zero, then lifts; None once the tool is clear (the run is over)."""
+        assert self.contact_point is not None
+        k = self._ramp(r.t_s, plan)
+        f_ref = (1 - k) * self._f_ramp_from
+        if k >= 1.0:
+            f_ref = np.array([0.0, 0.0, self._b_z * plan.retract_speed_m_s])
+        if float(r.tcp_pos_m[2]) >= float(self.contact_point[2]) + plan.retract_height_m:
+            self.modes.transition(Mode.IDLE)
+            self._to_idle()
+            return None
+        return f_ref
+
+    def _ramp_into(self, phase: Phase, t: float, f_ref: np.ndarray) -> None:
+        self.phase = phase
+        self._phase_t0 = t
+        self._f_ramp_from = f_ref.copy()
+
+    def _ramp(self, t: float, plan: AutonomousPlan) -> float:
+        """How far the current phase's ramp has come, 0 to 1."""
+        return 1.0 if plan.ramp_s <= 0 else min((t - self._phase_t0) / plan.ramp_s, 1.0)
+
+    def _track_cycles(self, pos: np.ndarray, plan: AutonomousPlan) -> None:
+        """In contact phases: the unwrapped angle about the circle's centre, and cycles done."""
         theta = self._angle(pos)
         d = theta - self._theta_prev
         if d > math.pi:
@@ -383,38 +470,7 @@ class Controller:
         self._theta_prev = theta
         self._theta_unwrapped += d * plan.direction
         self.cycles = max(self._theta_unwrapped, 0.0) / (2 * math.pi)
-        finished = False
-        path = _ZERO3
-        if self.phase is Phase.TOUCHDOWN:
-            f_ref = self._f_ref
-            if t - self._phase_t0 >= plan.touchdown_s:
-                self.phase = Phase.POLISH
-                self._phase_t0 = t
-                self._f_ramp_from = f_ref.copy()
-        if self.phase is Phase.POLISH:
-            assert self.contact_point is not None
-            x = ReferenceInput(
-                t, pos - self.contact_point, r.tcp_vel_m_s, w.f_env, w.mu, self._theta_unwrapped
-            )
-            target = np.asarray(source.reference(x), dtype=float)
-            k = 1.0 if plan.ramp_s <= 0 else min((t - self._phase_t0) / plan.ramp_s, 1.0)
-            f_ref = self._f_ramp_from + k * (target - self._f_ramp_from)
-            self._f_ref = f_ref
-            path = k * self._path_force(pos, r.tcp_vel_m_s, plan)
-            if self.cycles >= plan.cycles:
-                self.phase = Phase.RETRACT
-                self._phase_t0 = t
-                self._f_ramp_from = f_ref.copy()
-        if self.phase is Phase.RETRACT:
-            assert self.contact_point is not None
-            elapsed = t - self._phase_t0
-            k = 1.0 if plan.ramp_s <= 0 else min(elapsed / plan.ramp_s, 1.0)
-            f_ref = (1 - k) * self._f_ramp_from
-            if k >= 1.0:
-                f_ref = np.array([0.0, 0.0, b_z * plan.retract_speed_m_s])
-            if float(pos[2]) >= float(self.contact_point[2]) + plan.retract_height_m:
-                finished = True
-                self.modes.transition(Mode.IDLE)
-                self._to_idle()
-                return np.zeros(3), np.zeros(3), True
-        return self.admittance.update(f_ref + w.f_int + path), f_ref, finished
+
+    @property
+    def _b_z(self) -> float:
+        return self.admittance.params.damping_n_s_per_m[2]

@@ -22,6 +22,7 @@ from controller.loop import (
 from controller.modes import Mode, Phase
 from controller.record import COL, TickBuffer
 from controller.reference import ConstantSource, ReplaySource
+from controller.safety import SafetyLimits
 from models.cycles import unwrapped_angle
 from tests.helpers import press_down, session
 
@@ -183,3 +184,46 @@ def test_the_path_guide_pulls_toward_the_circle_and_the_demonstrated_speed_in_pl
     np.testing.assert_allclose(radial, 0.0, atol=1e-12)
     cw = fast.model_copy(update={"direction": -1})
     np.testing.assert_allclose(Controller._path_force(at0, still, cw), [0, -kv * 0.1, 0])
+
+
+def test_the_recorded_f_delta_is_what_drove_the_admittance_path_guide_included() -> None:
+    from controller.admittance import Admittance
+    from controller.core import Controller
+
+    s = make_session("whiteboard", seed=0)
+    plan = _plan(s, cycles=100).model_copy(update={"speed_m_s": 0.1})
+    rec = Recorder(s.loop)
+    s.loop.submit(StartAutonomous(plan, ConstantSource((0.0, 0.0, -10.0))))
+    s.loop.run_until(lambda snap: snap.phase is Phase.POLISH, timeout_s=10.0)
+    s.loop.run_for(1.5)
+    rows = rec.rows()
+    phase = rows[:, COL["phase"]]
+
+    def xyz(name: str) -> np.ndarray:
+        return rows[:, COL[f"{name}_x"] : COL[f"{name}_x"] + 3]
+
+    # In polish: F_Δ = F_ref + F_int + the path guide, which ramps in with the reference.
+    polish = np.flatnonzero(phase == int(Phase.POLISH))
+    t = rows[:, COL["t_s"]]
+    k = np.minimum((t[polish] - t[polish[0]]) / plan.ramp_s, 1.0)
+    origin = s.cell.info.workpiece_origin_m
+    path = np.array(
+        [
+            ki * Controller._path_force(p + origin, v, plan)
+            for ki, p, v in zip(k, xyz("pos")[polish], xyz("vel")[polish], strict=True)
+        ]
+    )
+    assert float(np.abs(path[:, :2]).max()) > 1.0  # the guide does pull here
+    np.testing.assert_allclose(
+        xyz("fdelta")[polish], xyz("fref")[polish] + xyz("fint")[polish] + path, atol=1e-9
+    )
+    # The admittance, run on the recorded F_Δ from its reset at the start of the descent, gives
+    # the velocity sent wherever the safety clamp left it alone.
+    descent = np.flatnonzero((phase == int(Phase.APPROACH)) & (rows[:, COL["fref_z"]] != 0.0))
+    run = slice(int(descent[0]), int(polish[-1]) + 1)
+    adm = Admittance(s.loop.config.admittance, s.loop.period_s)
+    v = np.array([adm.update(f).copy() for f in xyz("fdelta")[run]])
+    vcmd = xyz("vcmd")[run]
+    free = np.linalg.norm(v, axis=1) < 0.9 * SafetyLimits().max_speed_m_s
+    assert free.mean() > 0.95
+    np.testing.assert_allclose(vcmd[free], v[free], rtol=0, atol=1e-12)
