@@ -110,7 +110,7 @@ class Recorder:
 
 
 def operator_done(snap: Snapshot) -> bool:
-    return snap.extras.get("operator_phase") == int(OperatorPhase.DONE)
+    return snap.truth is not None and snap.truth.operator_phase == OperatorPhase.DONE
 
 
 def run_demonstration(
@@ -137,7 +137,7 @@ def run_demonstration(
     def tick_progress(snap: Snapshot) -> None:
         rec.drain()
         if progress is not None:
-            progress(float(snap.extras.get("operator_cycles", 0.0)))
+            progress(snap.truth.operator_cycles if snap.truth is not None else 0.0)
 
     snap = loop.run_until(operator_done, timeout_s=timeout_s, progress=tick_progress)
     loop.submit(Stop())

@@ -259,7 +259,7 @@ class CellService:
         snap = self.loop.snapshot
         if snap is None:
             return
-        op_done = snap.extras.get("operator_phase") == int(OperatorPhase.DONE)
+        op_done = snap.truth is not None and snap.truth.operator_phase == OperatorPhase.DONE
         if snap.mode is Mode.FAULT:
             if self.loop.cell.info.simulated:
                 self.submit(SimDetachOperator())  # a person lets go when the robot stops

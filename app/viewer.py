@@ -78,7 +78,7 @@ class Viewer:
         snap = self.loop.snapshot
         if snap is None:
             return False
-        scene = snap.extras.get("scene")
+        scene = snap.truth.scene if snap.truth is not None else None
         if scene is None:
             return False
         if not self._built:

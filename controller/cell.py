@@ -7,7 +7,7 @@ was actually applied after the cell's own clamping.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, NamedTuple, Protocol, runtime_checkable
+from typing import NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -20,6 +20,39 @@ class SensorSample(NamedTuple):
     t_s: float  # cell time of the sample
 
 
+class ContactTruth(NamedTuple):
+    """The simulator's own contact force on the workpiece (world frame) and the pair's μ."""
+
+    force_n: np.ndarray  # (3,) force the pad applies to the workpiece
+    mu: float
+    n_contacts: int
+
+
+class SceneView(NamedTuple):
+    """What a 3D view needs of a simulated cell (arrays are copies or never written again)."""
+
+    t_s: float
+    body_names: tuple[str, ...]
+    xpos: np.ndarray  # (nbody, 3) world
+    xquat: np.ndarray  # (nbody, 4) w, x, y, z
+    ink_xy: np.ndarray  # (n, 2) ring cells, workpiece frame
+    ink_left: np.ndarray  # (n,) fraction of each cell's ink left
+    workpiece_origin: np.ndarray  # (3,)
+
+
+class SimTruth(NamedTuple):
+    """What only a simulator knows, read with the sensors in the same tick. A real cell has none:
+    its readings carry `truth=None`."""
+
+    hand_force_n: np.ndarray  # (3,) force the (virtual) hand puts on the handle, world frame
+    contact: ContactTruth
+    ink_removed: float  # fraction of the workpiece's ink removed so far
+    operator_phase: int | None  # the virtual operator's `OperatorPhase`; None without one
+    operator_cycles: float  # cycles the virtual operator has polished
+    pushing: bool  # a person's push acts on the handle now
+    scene: SceneView | None  # for a 3D view, refreshed at about 30 Hz of cell time
+
+
 class CellReading(NamedTuple):
     """Everything the loop reads from the cell in one tick (arrays are copies)."""
 
@@ -30,7 +63,7 @@ class CellReading(NamedTuple):
     handle: SensorSample  # F_h sensor, handle ↔ polisher
     flange: SensorSample  # F_int sensor, polisher ↔ flange
     spindle_on: bool
-    extras: dict[str, Any]  # backend-specific readouts (sim truth); empty on hardware
+    truth: SimTruth | None  # the simulator's truth; None on hardware
 
 
 class CellCommand(NamedTuple):

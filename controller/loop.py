@@ -21,7 +21,7 @@ from typing import Any, NamedTuple, Protocol, runtime_checkable
 import numpy as np
 
 from controller.admittance import AdmittanceParams
-from controller.cell import Cell, CellCommand
+from controller.cell import Cell, CellCommand, SimTruth
 from controller.core import AutonomousPlan, Controller, ControllerConfig, TickOutput
 from controller.errors import CellError, ControllerError, ModeError
 from controller.modes import Mode, Phase
@@ -171,6 +171,17 @@ class Ticket:
 
 
 # --- snapshot ---
+def _xyz(name: str) -> slice:
+    """The record row's slice of a vector's columns: "pos" → pos_x, pos_y, pos_z."""
+    i = COL[f"{name}_x"]
+    return slice(i, i + 3)
+
+
+_POS, _VEL, _FH, _FINT, _FENV, _FREF, _FDELTA, _VCMD = (
+    _xyz(n) for n in ("pos", "vel", "fh", "fint", "fenv", "fref", "fdelta", "vcmd")
+)
+
+
 class LoopTiming(NamedTuple):
     ticks: int
     tick_compute_us_last: float
@@ -197,59 +208,59 @@ class Snapshot(NamedTuple):
     spindle_on: bool
     tripped: SafetyEvent | None
     timing: LoopTiming
-    extras: dict[str, Any]
+    truth: SimTruth | None  # the simulator's truth of this tick; None on hardware
 
     @property
     def pos_wp_m(self) -> np.ndarray:
-        return self.row[1:4]
+        return self.row[_POS]
 
     @property
     def pos_m(self) -> np.ndarray:
-        return self.row[1:4] + self.origin_m
+        return self.row[_POS] + self.origin_m
 
     @property
     def vel_m_s(self) -> np.ndarray:
-        return self.row[7:10]
+        return self.row[_VEL]
 
     @property
     def f_h(self) -> np.ndarray:
-        return self.row[10:13]
+        return self.row[_FH]
 
     @property
     def f_int(self) -> np.ndarray:
-        return self.row[13:16]
+        return self.row[_FINT]
 
     @property
     def f_env(self) -> np.ndarray:
-        return self.row[16:19]
+        return self.row[_FENV]
 
     @property
     def f_env_n(self) -> float:
-        return -float(self.row[18])
+        return -float(self.row[COL["fenv_z"]])
 
     @property
     def mu(self) -> float:
-        return float(self.row[19])
+        return float(self.row[COL["mu"]])
 
     @property
     def ink_removed(self) -> float:
-        return float(self.row[23])
+        return float(self.row[COL["ink_removed"]])
 
     @property
     def f_ref(self) -> np.ndarray:
-        return self.row[24:27]
+        return self.row[_FREF]
 
     @property
     def f_delta(self) -> np.ndarray:
-        return self.row[27:30]
+        return self.row[_FDELTA]
 
     @property
     def v_cmd(self) -> np.ndarray:
-        return self.row[30:33]
+        return self.row[_VCMD]
 
     @property
     def cycles(self) -> float:
-        return float(self.row[33])
+        return float(self.row[COL["cycles"]])
 
 
 class LoopHealth(NamedTuple):
@@ -442,7 +453,7 @@ class ControlLoop:
             spindle_on=False,
             tripped=c.safety.tripped,
             timing=self._timing or self._make_timing(self._seq, 0.0, time.perf_counter()),
-            extras=prev.extras if prev is not None else {},
+            truth=prev.truth if prev is not None else None,
         )
         self._snapshot = snap
         self._last_attempt_wall = time.monotonic()
@@ -535,9 +546,7 @@ class ControlLoop:
             rel = [px - cx, py - cy, pz - cz]
         else:
             rel = [math.nan, math.nan, math.nan]
-        ex = reading.extras
-        hand = ex.get("hand_force")
-        contact = ex.get("contact")
+        truth = reading.truth
         values = [reading.t_s, px - ox, py - oy, pz - oz, *rel]
         values += reading.tcp_vel_m_s.tolist()
         values += w.f_h.tolist()
@@ -548,18 +557,18 @@ class ControlLoop:
             1.0 if w.in_contact else 0.0,
             float(out.mode),
             float(out.phase),
-            ex.get("ink_removed", math.nan),
+            truth.ink_removed if truth is not None else math.nan,
         ]
         values += out.f_ref.tolist()
         values += out.f_delta.tolist()
         values += v_applied.tolist()
         values += [out.cycles, 1.0 if reading.spindle_on else 0.0]
-        values += hand.tolist() if hand is not None else [math.nan] * 3
-        if contact is not None:
-            values += contact.force_n.tolist()
-            values.append(contact.mu)
+        if truth is not None:
+            values += truth.hand_force_n.tolist()
+            values += truth.contact.force_n.tolist()
+            values.append(truth.contact.mu)
         else:
-            values += [math.nan] * 4
+            values += [math.nan] * 7
         row = np.array(values)
         self.buffer.append(row)
         self._seq += 1
@@ -585,7 +594,7 @@ class ControlLoop:
             spindle_on=reading.spindle_on,
             tripped=c.safety.tripped,
             timing=timing,
-            extras=ex,
+            truth=truth,
         )
         self._snapshot = snap
         self._last_tick_wall = self._last_attempt_wall = time.monotonic()
@@ -671,12 +680,12 @@ class ControlLoop:
 
     def _busy(self) -> bool:
         c = self.controller
-        extras = self._snapshot.extras if self._snapshot is not None else {}
+        snap = self._snapshot
         return (
             c.mode is not Mode.IDLE
             or c.tare_pending
             or not self._queue.empty()
-            or bool(extras.get("pushing", False))
+            or (snap is not None and snap.truth is not None and snap.truth.pushing)
         )
 
     def _headless(self, idle_sleep_s: float, batch: int) -> None:

@@ -8,13 +8,20 @@ and removes ink under the pad. Readouts are copies.
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
 
 import mujoco
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from controller.cell import CellCommand, CellInfo, CellReading, SensorSample
+from controller.cell import (
+    CellCommand,
+    CellInfo,
+    CellReading,
+    ContactTruth,
+    SceneView,
+    SensorSample,
+    SimTruth,
+)
 from controller.errors import CellError
 from sim import scene
 from sim.ink import InkMap, InkSpec
@@ -49,26 +56,6 @@ class SimConfig(BaseModel):
         description="interpolate commands over periods of this many steps (measured: worse)",
     )
     ink_update_period_s: float = Field(default=0.02, gt=0.0, le=0.05)
-
-
-class ContactTruth(NamedTuple):
-    """MuJoCo's own contact force on the workpiece (world frame) and the pair's μ."""
-
-    force_n: np.ndarray  # (3,) force the pad applies to the workpiece
-    mu: float
-    n_contacts: int
-
-
-class SceneView(NamedTuple):
-    """What a 3D view needs of the simulated cell (arrays are copies or never written again)."""
-
-    t_s: float
-    body_names: tuple[str, ...]
-    xpos: np.ndarray  # (nbody, 3) world
-    xquat: np.ndarray  # (nbody, 4) w, x, y, z
-    ink_xy: np.ndarray  # (n, 2) ring cells, workpiece frame
-    ink_left: np.ndarray  # (n,) fraction of each cell's ink left
-    workpiece_origin: np.ndarray  # (3,)
 
 
 class MujocoCell:
@@ -171,6 +158,7 @@ class MujocoCell:
         vel = self._vel_read
         mujoco.mj_objectVelocity(self.model, d, mujoco.mjtObj.mjOBJ_SITE, self._tcp, vel, 0)
         hs, fs = self.handle_sensor, self.flange_sensor
+        op = self.operator
         # Sensor values and the hand force are replaced by new arrays, never written in place,
         # so handing them out without a copy is safe.
         return CellReading(
@@ -181,17 +169,15 @@ class MujocoCell:
             handle=SensorSample(hs.value, hs.seq, hs.t_sample_s),
             flange=SensorSample(fs.value, fs.seq, fs.t_sample_s),
             spindle_on=self._spindle,
-            extras={
-                "ink_removed": self.ink.removed_fraction,
-                "operator_phase": (int(self.operator.phase) if self.operator is not None else -1),
-                "operator_cycles": (
-                    self.operator.cycles_done if self.operator is not None else 0.0
-                ),
-                "hand_force": self._hand_force,
-                "pushing": bool(self._pushes),
-                "scene": self._scene_view(),
-                "contact": self._truth,
-            },
+            truth=SimTruth(
+                hand_force_n=self._hand_force,
+                contact=self._truth,
+                ink_removed=self.ink.removed_fraction,
+                operator_phase=int(op.phase) if op is not None else None,
+                operator_cycles=op.cycles_done if op is not None else 0.0,
+                pushing=bool(self._pushes),
+                scene=self._scene_view(),
+            ),
         )
 
     def send(self, command: CellCommand) -> CellCommand:
