@@ -15,6 +15,12 @@ import numpy as np
 from controller.errors import ConfigError
 
 
+def phase_bin(phase_rad: float | np.ndarray, bins: int) -> np.ndarray:
+    """Which of `bins` equal bins of one cycle a phase falls in (any number of cycles, either
+    sign): an int array of phase_rad's shape."""
+    return ((np.mod(phase_rad, 2 * math.pi) / (2 * math.pi)) * bins).astype(int) % bins
+
+
 @dataclass(frozen=True)
 class ReferenceInput:
     """State handed to a source each tick (arrays (3,), world frame)."""
@@ -68,7 +74,7 @@ class ReplaySource:
                 f"replay needs phase (n,) and F_h (n, 3) with n ≥ {bins}, "
                 f"got {phase.shape}, {f.shape}"
             )
-        idx = ((np.mod(phase, 2 * math.pi) / (2 * math.pi)) * bins).astype(int) % bins
+        idx = phase_bin(phase, bins)
         table = np.zeros((bins, 3))
         counts = np.bincount(idx, minlength=bins)
         for axis in range(3):
@@ -91,5 +97,4 @@ class ReplaySource:
         pass
 
     def reference(self, x: ReferenceInput) -> np.ndarray:
-        b = int((x.phase_rad % (2 * math.pi)) / (2 * math.pi) * self.bins) % self.bins
-        return self.table[b]
+        return self.table[int(phase_bin(x.phase_rad, self.bins))]

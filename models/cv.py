@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from controller.reference import ReplaySource
+from controller.reference import ReplaySource, phase_bin
 from models.errors import DataError
 from models.features import FeatureSet, trial_features
 from models.mlp import ForceModel
@@ -66,8 +66,7 @@ class ReplayBaseline:
 
     def predict(self, trial: Trial) -> np.ndarray:
         src = self._source
-        idx = ((np.mod(trial.phase_rad, 2 * math.pi) / (2 * math.pi)) * src.bins).astype(int)
-        return src.table[idx % src.bins]
+        return src.table[phase_bin(trial.phase_rad, src.bins)]
 
 
 def surfaces_of(trials: list[Trial]) -> tuple[str, ...]:
