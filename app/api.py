@@ -3,21 +3,24 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable, Iterator
 from datetime import datetime
 from typing import Annotated, Any, Literal, TypeVar
 
 from fastapi import APIRouter, Depends, HTTPException, Query, Request, Response
 from fastapi import Path as FastPath
+from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
+from sqlalchemy import Engine
 from sqlmodel import Session, col, select
 
-from app.auth import TokenStore, role_of_key
-from app.services import CellService, Conflict, await_ticket, load_rows
+from app.auth import KeyCache, TokenStore
+from app.db import run_blocking
+from app.services import CellService, Conflict, NotFound, await_ticket, load_rows
 from app.tables import Role, Run, RunKind, RunStatus, SafetyEventRow, Surface
 from controller.admittance import AdmittanceParams
 from controller.errors import ControllerError
-from controller.loop import EStop, Reset, SetAdmittance, SimPush, SimSetWorkpiece, Tare
+from controller.loop import EStop, Reset, SetAdmittance, SimPush, Tare
 from controller.record import COLUMNS
 from sim.ink import InkSpec
 
@@ -30,12 +33,13 @@ def get_service(request: Request) -> CellService:
     return svc
 
 
-def get_db(request: Request) -> Any:
+def get_db(request: Request) -> Iterator[Session]:
+    """A database session for a synchronous route (run in the bounded worker pool)."""
     with Session(request.app.state.engine) as s:
         yield s
 
 
-def caller_role(request: Request) -> Role | None:
+async def caller_role(request: Request) -> Role | None:
     if not request.app.state.settings.auth:
         return Role.ADMIN
     key = request.headers.get("x-api-key")
@@ -43,7 +47,8 @@ def caller_role(request: Request) -> Role | None:
     if not key and auth.lower().startswith("bearer "):
         key = auth[7:].strip()
     if key:
-        return role_of_key(request.app.state.engine, key)
+        keys: KeyCache = request.app.state.keys
+        return await keys.role(key)
     cookie = request.cookies.get(SESSION_COOKIE)
     if cookie:
         tokens: TokenStore = request.app.state.tokens
@@ -51,9 +56,10 @@ def caller_role(request: Request) -> Role | None:
     return None
 
 
-def require(role: Role) -> Callable[..., Role]:
-    def dep(request: Request) -> Role:
-        got = caller_role(request)
+def require(role: Role) -> Callable[..., Awaitable[Role]]:
+    # Async, so that checking a key never takes a worker thread from the pool the database uses.
+    async def dep(request: Request) -> Role:
+        got = await caller_role(request)
         if got is None:
             raise HTTPException(401, "an API key (X-API-Key or Bearer) or a session is required")
         if got < role:
@@ -65,7 +71,13 @@ def require(role: Role) -> Callable[..., Role]:
     return dep
 
 
+def get_engine(request: Request) -> Engine:
+    engine: Engine = request.app.state.engine
+    return engine
+
+
 Service = Annotated[CellService, Depends(get_service)]
+DbEngine = Annotated[Engine, Depends(get_engine)]
 Id = Annotated[int, FastPath(ge=1, le=2**31 - 1)]
 DbId = Annotated[int, Field(ge=1, le=2**31 - 1)]
 Db = Annotated[Session, Depends(get_db)]
@@ -107,14 +119,39 @@ async def command(svc: CellService, cmd: Any) -> Any:
         raise _conflict(exc) from None
 
 
+async def blocking(fn: Callable[..., T], *args: Any) -> T:
+    """Blocking work of an async route, in the bounded pool, with the services' errors mapped."""
+    try:
+        return await run_blocking(fn, *args)
+    except NotFound as exc:
+        raise HTTPException(404, str(exc)) from None
+    except Conflict as exc:
+        raise _conflict(exc) from None
+
+
+def in_session(engine: Engine, fn: Callable[..., T], *args: Any) -> T:
+    """Call fn(session, *args) in a new session (from a worker thread)."""
+    with Session(engine) as s:
+        return fn(s, *args)
+
+
 # --- schemas -------------------------------------------------------------------------------------
 HandForce = Annotated[float, Field(ge=-200.0, le=200.0, allow_inf_nan=False)]
 Degrees = Annotated[float, Field(ge=-360.0, le=720.0, allow_inf_nan=False)]
 Positive = Annotated[float, Field(gt=0.0, le=1e5, allow_inf_nan=False)]
 
 
+class LoopState(BaseModel):
+    running: bool
+    mode: str | None
+    last_tick_age_ms: float | None
+    failed_ticks: int
+    last_failure: str | None
+
+
 class Health(BaseModel):
-    status: str
+    status: Literal["ok", "stale"]
+    loop: LoopState
 
 
 class SurfaceBase(BaseModel):
@@ -283,18 +320,39 @@ def _surface_by_name(db: Session, name: str) -> Surface:
 
 
 # --- routes --------------------------------------------------------------------------------------
-@router.get("/health", response_model=Health)
-async def health() -> Health:
-    return Health(status="ok")
+STALE_AFTER_S = 0.5  # no tick that read the cell for this long: the loop is stale
+
+
+@router.get(
+    "/health",
+    response_model=Health,
+    responses={503: {"model": Health, "description": "the control loop is stale or stopped"}},
+)
+async def health(svc: Service) -> Any:
+    """No key needed; never waits for the database or a run's start."""
+    h = svc.loop.health
+    stale = h.stale(STALE_AFTER_S, expect_ticks=svc.settings.pacing.value == "live")
+    body = Health(
+        status="stale" if stale else "ok",
+        loop=LoopState(
+            running=h.running,
+            mode=h.mode.name.lower() if h.mode is not None else None,
+            last_tick_age_ms=None if h.last_tick_age_s is None else h.last_tick_age_s * 1e3,
+            failed_ticks=h.failed_ticks,
+            last_failure=h.last_failure,
+        ),
+    )
+    if stale:
+        return JSONResponse(status_code=503, content=body.model_dump())
+    return body
 
 
 @router.get("/cell", response_model=CellState, responses=ERRORS)
-async def cell(svc: Service, db: Db, request: Request, _: Viewer) -> CellState:
+async def cell(svc: Service, request: Request, _: Viewer) -> CellState:
     snap = svc.loop.snapshot
     if snap is None:
         raise HTTPException(409, "the control loop has not started")
     info = svc.loop.cell.info
-    surface = db.get(Surface, svc.surface_id) if svc.surface_id else None
     ink = snap.ink_removed
     return CellState(
         backend=info.backend,
@@ -303,7 +361,7 @@ async def cell(svc: Service, db: Db, request: Request, _: Viewer) -> CellState:
         phase=snap.phase.name.lower(),
         t_s=snap.t_s,
         tripped=None if snap.tripped is None else snap.tripped.detail,
-        surface=surface.name if surface else None,
+        surface=svc.surface_name,
         active_run=svc.active_run,
         pos_wp_m=_finite(snap.pos_wp_m),
         f_h=_finite(snap.f_h),
@@ -323,13 +381,13 @@ async def cell(svc: Service, db: Db, request: Request, _: Viewer) -> CellState:
 
 
 @router.get("/surfaces", response_model=list[SurfacePublic], responses=ERRORS)
-async def list_surfaces(db: Db, _: Viewer) -> list[SurfacePublic]:
+def list_surfaces(db: Db, _: Viewer) -> list[SurfacePublic]:
     rows = db.exec(select(Surface).order_by(col(Surface.id))).all()
     return [SurfacePublic.model_validate(r.model_dump()) for r in rows]
 
 
 @router.post("/surfaces", response_model=SurfacePublic, status_code=201, responses=ERRORS)
-async def create_surface(body: SurfaceBase, db: Db, _: Engineer) -> SurfacePublic:
+def create_surface(body: SurfaceBase, db: Db, _: Engineer) -> SurfacePublic:
     if db.exec(select(Surface).where(Surface.name == body.name)).first() is not None:
         raise HTTPException(409, f"a surface named {body.name!r} exists")
     row = Surface(**body.model_dump())
@@ -340,7 +398,7 @@ async def create_surface(body: SurfaceBase, db: Db, _: Engineer) -> SurfacePubli
 
 
 @router.patch("/surfaces/{surface_id}", response_model=SurfacePublic, responses=ERRORS)
-async def update_surface(surface_id: Id, body: SurfaceUpdate, db: Db, _: Engineer) -> SurfacePublic:
+def update_surface(surface_id: Id, body: SurfaceUpdate, db: Db, _: Engineer) -> SurfacePublic:
     row = get_or_404(db, Surface, surface_id, "surface")
     if body.name is not None and body.name != row.name:
         if db.exec(select(Surface).where(Surface.name == body.name)).first() is not None:
@@ -355,7 +413,7 @@ async def update_surface(surface_id: Id, body: SurfaceUpdate, db: Db, _: Enginee
 
 
 @router.delete("/surfaces/{surface_id}", status_code=204, responses=ERRORS)
-async def delete_surface(surface_id: Id, db: Db, svc: Service, _: Engineer) -> Response:
+def delete_surface(surface_id: Id, db: Db, svc: Service, _: Engineer) -> Response:
     row = get_or_404(db, Surface, surface_id, "surface")
     used = db.exec(select(Run).where(Run.surface_id == surface_id)).first()
     if used is not None or svc.surface_id == surface_id:
@@ -367,20 +425,21 @@ async def delete_surface(surface_id: Id, db: Db, svc: Service, _: Engineer) -> R
 
 @router.post("/demonstrations", response_model=RunPublic, status_code=201, responses=ERRORS)
 async def start_demonstration(
-    body: DemonstrationCreate, db: Db, svc: Service, _: Operator
+    body: DemonstrationCreate, engine: DbEngine, svc: Service, _: Operator
 ) -> RunPublic:
-    surface = _surface_by_name(db, body.surface)
     try:
         run = await svc.start_demonstration(
-            surface, body.operator_label, body.virtual_operator, body.cycles, body.seed
+            body.surface, body.operator_label, body.virtual_operator, body.cycles, body.seed
         )
+    except NotFound as exc:
+        raise HTTPException(404, str(exc)) from None
     except (Conflict, ControllerError) as exc:
         raise _conflict(exc) from None
-    return _run_public(db, run)
+    return await blocking(in_session, engine, _run_public, run)
 
 
 @router.get("/runs", response_model=list[RunPublic], responses=ERRORS)
-async def list_runs(
+def list_runs(
     db: Db,
     _: Viewer,
     surface: str | None = None,
@@ -402,23 +461,28 @@ def _get_run(db: Session, run_id: int) -> Run:
 
 
 @router.get("/runs/{run_id}", response_model=RunPublic, responses=ERRORS)
-async def get_run(run_id: Id, db: Db, _: Viewer) -> RunPublic:
+def get_run(run_id: Id, db: Db, _: Viewer) -> RunPublic:
+    return _run_public(db, _get_run(db, run_id))
+
+
+def _run_by_id(db: Session, run_id: int) -> RunPublic:
     return _run_public(db, _get_run(db, run_id))
 
 
 @router.post("/runs/{run_id}/stop", response_model=RunPublic, responses=ERRORS)
-async def stop_run(run_id: Id, db: Db, svc: Service, _: Operator) -> RunPublic:
-    _get_run(db, run_id)
+async def stop_run(run_id: Id, engine: DbEngine, svc: Service, _: Operator) -> RunPublic:
+    """Never waits for a run being started: it goes onto the loop's queue at once."""
+    if svc.active_run != run_id:
+        await blocking(in_session, engine, _get_run, run_id)  # 404 for a run that never was
     try:
         await svc.stop_run(run_id)
     except (Conflict, ControllerError) as exc:
         raise _conflict(exc) from None
-    db.expire_all()
-    return _run_public(db, _get_run(db, run_id))
+    return await blocking(in_session, engine, _run_by_id, run_id)
 
 
 @router.patch("/runs/{run_id}", response_model=RunPublic, responses=ERRORS)
-async def relabel_run(run_id: Id, body: RunUpdate, db: Db, _: Operator) -> RunPublic:
+def relabel_run(run_id: Id, body: RunUpdate, db: Db, _: Operator) -> RunPublic:
     run = _get_run(db, run_id)
     run.operator_label = body.operator_label
     db.add(run)
@@ -428,7 +492,7 @@ async def relabel_run(run_id: Id, body: RunUpdate, db: Db, _: Operator) -> RunPu
 
 
 @router.delete("/runs/{run_id}", status_code=204, responses=ERRORS)
-async def delete_run(run_id: Id, db: Db, _: Operator) -> Response:
+def delete_run(run_id: Id, db: Db, _: Operator) -> Response:
     from app.tables import SampleChunk
 
     run = _get_run(db, run_id)
@@ -452,7 +516,7 @@ async def delete_run(run_id: Id, db: Db, _: Operator) -> Response:
         200: {"content": {"text/csv": {}, "application/vnd.apache.parquet": {}}},
     },
 )
-async def run_samples(
+def run_samples(
     run_id: Id,
     db: Db,
     _: Viewer,
@@ -486,14 +550,14 @@ async def human_force(body: HumanForce, svc: Service, _: Operator) -> Message:
 
 
 @router.post("/sim/workpiece", response_model=Message, responses=ERRORS)
-async def set_workpiece(body: Workpiece, db: Db, svc: Service, _: Operator) -> Message:
-    from app.services import surface_spec
-
-    row = _surface_by_name(db, body.surface)
+async def set_workpiece(body: Workpiece, svc: Service, _: Operator) -> Message:
     arc = None if body.dense_arc_deg is None else (body.dense_arc_deg[0], body.dense_arc_deg[1])
-    ink = InkSpec(dense_arc_deg=arc)
-    await command(svc, SimSetWorkpiece(surface_spec(row), ink))
-    svc.surface_id = row.id
+    try:
+        row = await svc.set_workpiece(body.surface, InkSpec(dense_arc_deg=arc))
+    except NotFound as exc:
+        raise HTTPException(404, str(exc)) from None
+    except (Conflict, ControllerError) as exc:
+        raise _conflict(exc) from None
     return Message(detail=f"workpiece: {row.name}, freshly marked")
 
 
@@ -535,7 +599,7 @@ async def reset(svc: Service, _: Operator) -> Message:
 
 
 @router.get("/safety/events", response_model=list[SafetyEventPublic], responses=ERRORS)
-async def safety_events(
+def safety_events(
     db: Db, _: Viewer, limit: Annotated[int, Query(ge=1, le=1000)] = 100
 ) -> list[SafetyEventPublic]:
     rows = db.exec(
@@ -564,7 +628,8 @@ class SessionCreate(BaseModel):
 
 @router.post("/session", response_model=Message, responses=ERRORS)
 async def create_session(body: SessionCreate, request: Request, response: Response) -> Message:
-    role = role_of_key(request.app.state.engine, body.api_key)
+    keys: KeyCache = request.app.state.keys
+    role = await keys.role(body.api_key)
     if role is None:
         raise HTTPException(401, "unknown or revoked API key")
     tokens: TokenStore = request.app.state.tokens

@@ -5,14 +5,15 @@ from __future__ import annotations
 from datetime import UTC, datetime
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, HTTPException, Request, Response
+from fastapi import APIRouter, Depends, HTTPException, Request, Response
 from fastapi import Path as FastPath
 from pydantic import BaseModel, ConfigDict, Field
-from sqlmodel import col, select
+from sqlmodel import Session, col, select
 
 from app.api import (
     ERRORS,
     Db,
+    DbEngine,
     DbId,
     Engineer,
     Id,
@@ -22,8 +23,11 @@ from app.api import (
     Viewer,
     _run_public,
     _surface_by_name,
+    blocking,
     get_or_404,
+    in_session,
 )
+from app.orders import Dispatcher
 from app.services import Conflict
 from app.tables import (
     ModelRow,
@@ -42,6 +46,14 @@ from models.features import DEFAULT_FEATURES
 from models.loop_gain import check_activation
 
 router = APIRouter(prefix="/api/v1")
+
+
+def get_dispatcher(request: Request) -> Dispatcher:
+    d: Dispatcher = request.app.state.dispatcher
+    return d
+
+
+Dispatch = Annotated[Dispatcher, Depends(get_dispatcher)]
 OrderId = Annotated[str, FastPath(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9_.:-]+$")]
 
 
@@ -101,6 +113,28 @@ class AutonomousCreate(BaseModel):
     cycles: float = Field(default=5.0, gt=0.0, le=100.0)
 
 
+# A named run that ended like this cannot teach the skill: why, for the refusal.
+_NOT_TRAINABLE = {
+    RunStatus.RECORDING.value: "still recording",
+    RunStatus.INTERRUPTED.value: "interrupted (the server stopped while it recorded)",
+    RunStatus.FAULTED.value: "faulted (a safety stop ended it)",
+}
+
+
+def _untrainable(runs: list[Run]) -> str:
+    """Why some of the named runs may not be trained on, or "" if all may. Stopped runs may: the
+    user named them."""
+    why: dict[str, list[int]] = {}
+    for r in runs:
+        if r.kind != RunKind.DEMONSTRATION.value:
+            why.setdefault(f"{r.kind}, not a demonstration", []).append(int(r.id or 0))
+        elif r.status in _NOT_TRAINABLE:
+            why.setdefault(_NOT_TRAINABLE[r.status], []).append(int(r.id or 0))
+    return "; ".join(
+        f"run{'s' if len(ids) > 1 else ''} {ids} {reason}" for reason, ids in why.items()
+    )
+
+
 def _tr_public(tr: TrainingRun) -> TrainingPublic:
     return TrainingPublic.model_validate(tr.model_dump())
 
@@ -126,9 +160,7 @@ def _manager(request: Request) -> TrainingManager:
 
 
 @router.post("/training-runs", response_model=TrainingPublic, status_code=202, responses=ERRORS)
-async def start_training(
-    body: TrainingCreate, request: Request, db: Db, _: Engineer
-) -> TrainingPublic:
+def start_training(body: TrainingCreate, request: Request, db: Db, _: Engineer) -> TrainingPublic:
     # The selection: the runs named, plus every completed demonstration on the surfaces named.
     runs: list[Run | None] = []
     if body.run_ids:
@@ -136,6 +168,9 @@ async def start_training(
         missing = [i for i, r in zip(body.run_ids, runs, strict=True) if r is None]
         if missing:
             raise HTTPException(404, f"no runs {missing}")
+        refused = _untrainable([r for r in runs if r is not None])
+        if refused:
+            raise HTTPException(409, "training takes completed demonstrations only: " + refused)
     if body.surfaces:
         ids = [_surface_by_name(db, n).id for n in body.surfaces]
         known = {r.id for r in runs if r is not None}
@@ -155,8 +190,6 @@ async def start_training(
         raise HTTPException(
             409, f"training needs at least 2 completed demonstrations, found {len(usable)}"
         )
-    if any(r.status == RunStatus.RECORDING.value for r in usable):
-        raise HTTPException(409, "a run is still recording")
     tr = TrainingRun(
         status=TrainingStatus.QUEUED.value,
         features=body.features,
@@ -171,18 +204,18 @@ async def start_training(
 
 
 @router.get("/training-runs", response_model=list[TrainingPublic], responses=ERRORS)
-async def list_training(db: Db, _: Viewer) -> list[TrainingPublic]:
+def list_training(db: Db, _: Viewer) -> list[TrainingPublic]:
     return [_tr_public(t) for t in db.exec(select(TrainingRun).order_by(col(TrainingRun.id))).all()]
 
 
 @router.get("/training-runs/{tr_id}", response_model=TrainingPublic, responses=ERRORS)
-async def get_training(tr_id: Id, db: Db, _: Viewer) -> TrainingPublic:
+def get_training(tr_id: Id, db: Db, _: Viewer) -> TrainingPublic:
     tr = get_or_404(db, TrainingRun, tr_id, "training run")
     return _tr_public(tr)
 
 
 @router.post("/training-runs/{tr_id}/cancel", response_model=TrainingPublic, responses=ERRORS)
-async def cancel_training(tr_id: Id, request: Request, db: Db, _: Engineer) -> TrainingPublic:
+def cancel_training(tr_id: Id, request: Request, db: Db, _: Engineer) -> TrainingPublic:
     tr = get_or_404(db, TrainingRun, tr_id, "training run")
     if not _manager(request).cancel(tr_id):
         raise HTTPException(409, f"training run {tr_id} is {tr.status}, not running")
@@ -191,7 +224,7 @@ async def cancel_training(tr_id: Id, request: Request, db: Db, _: Engineer) -> T
 
 
 @router.get("/models", response_model=list[ModelPublic], responses=ERRORS)
-async def list_models(db: Db, _: Viewer) -> list[ModelPublic]:
+def list_models(db: Db, _: Viewer) -> list[ModelPublic]:
     return [
         _model_public(db, m) for m in db.exec(select(ModelRow).order_by(col(ModelRow.id))).all()
     ]
@@ -202,7 +235,7 @@ def _get_model(db: Db, model_id: int) -> ModelRow:
 
 
 @router.get("/models/{model_id}", response_model=ModelPublic, responses=ERRORS)
-async def get_model(model_id: Id, db: Db, _: Viewer) -> ModelPublic:
+def get_model(model_id: Id, db: Db, _: Viewer) -> ModelPublic:
     return _model_public(db, _get_model(db, model_id))
 
 
@@ -210,7 +243,7 @@ async def get_model(model_id: Id, db: Db, _: Viewer) -> ModelPublic:
     "/models/{model_id}/download",
     responses={**ERRORS, 200: {"content": {"application/octet-stream": {}}}},
 )
-async def download_model(model_id: Id, db: Db, _: Viewer) -> Response:
+def download_model(model_id: Id, db: Db, _: Viewer) -> Response:
     m = _get_model(db, model_id)
     return Response(
         content=m.artifact,
@@ -232,7 +265,7 @@ def activation(svc: Any, artifact: Any) -> Any:
 
 
 @router.post("/models/{model_id}/activate", response_model=ActivationPublic, responses=ERRORS)
-async def activate_model(
+def activate_model(
     model_id: Id, body: Activate, db: Db, svc: Service, _: Engineer
 ) -> ActivationPublic:
     m = _get_model(db, model_id)
@@ -249,8 +282,8 @@ async def activate_model(
     return ActivationPublic(model_id=model_id, surface=surface.name, warnings=verdict.warnings)
 
 
-@router.post("/autonomous", response_model=RunPublic, status_code=201, responses=ERRORS)
-async def start_autonomous(body: AutonomousCreate, db: Db, svc: Service, _: Operator) -> RunPublic:
+def _driving_model(db: Session, svc: Any, body: AutonomousCreate) -> tuple[Surface, int, Any]:
+    """The surface, and the model that will drive the robot on it, checked to be allowed."""
     surface = _surface_by_name(db, body.surface)
     model_id = body.model_id if body.model_id is not None else surface.active_model_id
     if model_id is None:
@@ -260,11 +293,19 @@ async def start_autonomous(body: AutonomousCreate, db: Db, svc: Service, _: Oper
     verdict = activation(svc, artifact)
     if not verdict.allowed:
         raise HTTPException(409, f"the model may not drive the robot: {verdict.reason}")
+    return surface, model_id, artifact
+
+
+@router.post("/autonomous", response_model=RunPublic, status_code=201, responses=ERRORS)
+async def start_autonomous(
+    body: AutonomousCreate, engine: DbEngine, svc: Service, _: Operator
+) -> RunPublic:
+    surface, model_id, artifact = await blocking(in_session, engine, _driving_model, svc, body)
     try:
         run = await svc.start_autonomous(surface, model_id, artifact, body.cycles)
     except (Conflict, ControllerError, ValueError) as exc:
         raise HTTPException(409, str(exc)) from None
-    return _run_public(db, run)
+    return await blocking(in_session, engine, _run_public, run)
 
 
 class WorkOrderCreate(BaseModel):
@@ -319,7 +360,7 @@ def _get_order(db: Db, order_id: str) -> WorkOrder:
     status_code=201,
     responses={**ERRORS, 200: {"model": WorkOrderPublic, "description": "already queued"}},
 )
-async def create_work_order(
+def create_work_order(
     body: WorkOrderCreate, db: Db, response: Response, _: Operator
 ) -> WorkOrderPublic:
     surface = _surface_by_name(db, body.surface)
@@ -342,32 +383,43 @@ async def create_work_order(
 
 
 @router.get("/work-orders", response_model=list[WorkOrderPublic], responses=ERRORS)
-async def list_work_orders(db: Db, _: Viewer) -> list[WorkOrderPublic]:
+def list_work_orders(db: Db, _: Viewer) -> list[WorkOrderPublic]:
     rows = db.exec(select(WorkOrder).order_by(col(WorkOrder.id))).all()
     return [_order_public(db, o) for o in rows]
 
 
 @router.get("/work-orders/{order_id}", response_model=WorkOrderPublic, responses=ERRORS)
-async def get_work_order(order_id: OrderId, db: Db, _: Viewer) -> WorkOrderPublic:
+def get_work_order(order_id: OrderId, db: Db, _: Viewer) -> WorkOrderPublic:
     return _order_public(db, _get_order(db, order_id))
 
 
-@router.post("/work-orders/{order_id}/cancel", response_model=WorkOrderPublic, responses=ERRORS)
-async def cancel_work_order(
-    order_id: OrderId, db: Db, svc: Service, _: Operator
-) -> WorkOrderPublic:
+def _abort_waiting(db: Session, order_id: str) -> int | None:
+    """Abort a waiting order at once; for a running one, the run to stop."""
     o = _get_order(db, order_id)
     if o.state == OrderState.WAITING.value:
         o.state = OrderState.ABORTED.value
         o.ended_at = datetime.now(UTC)
         db.add(o)
         db.commit()
-    elif o.state == OrderState.RUNNING.value and o.run_id is not None:
+        return None
+    if o.state == OrderState.RUNNING.value and o.run_id is not None:
+        return o.run_id
+    raise HTTPException(409, f"work order {order_id!r} is {o.state}")
+
+
+def _order_by_id(db: Session, order_id: str) -> WorkOrderPublic:
+    return _order_public(db, _get_order(db, order_id))
+
+
+@router.post("/work-orders/{order_id}/cancel", response_model=WorkOrderPublic, responses=ERRORS)
+async def cancel_work_order(
+    order_id: OrderId, engine: DbEngine, svc: Service, dispatcher: Dispatch, _: Operator
+) -> WorkOrderPublic:
+    run_id = await blocking(in_session, engine, _abort_waiting, order_id)
+    if run_id is not None:
         try:
-            await svc.stop_run(o.run_id)
-        except Conflict as exc:
+            await svc.stop_run(run_id)
+        except (Conflict, ControllerError) as exc:
             raise HTTPException(409, str(exc)) from None
-    else:
-        raise HTTPException(409, f"work order {order_id!r} is {o.state}")
-    db.refresh(o)
-    return _order_public(db, o)
+        await dispatcher.settle()  # the order takes its run's outcome before we answer
+    return await blocking(in_session, engine, _order_by_id, order_id)

@@ -63,7 +63,7 @@ def _public(st: dict[str, Any]) -> ReportPublic:
 
 
 @router.post("/usecase-reports", response_model=ReportPublic, status_code=202, responses=ERRORS)
-async def start_report(body: ReportCreate, request: Request, _: Engineer) -> ReportPublic:
+def start_report(body: ReportCreate, request: Request, _: Engineer) -> ReportPublic:
     try:
         return _public(_manager(request).start(body.quick, body.seed))
     except Busy as exc:
@@ -71,7 +71,7 @@ async def start_report(body: ReportCreate, request: Request, _: Engineer) -> Rep
 
 
 @router.get("/usecase-reports", response_model=list[ReportPublic], responses=ERRORS)
-async def list_reports(request: Request, _: Viewer) -> list[ReportPublic]:
+def list_reports(request: Request, _: Viewer) -> list[ReportPublic]:
     mgr = _manager(request)
     out = []
     for job_id in mgr.ids():
@@ -82,12 +82,12 @@ async def list_reports(request: Request, _: Viewer) -> list[ReportPublic]:
 
 
 @router.get("/usecase-reports/{job_id}", response_model=ReportPublic, responses=ERRORS)
-async def get_report(job_id: Id, request: Request, _: Viewer) -> ReportPublic:
+def get_report(job_id: Id, request: Request, _: Viewer) -> ReportPublic:
     return _public(_status(request, job_id))
 
 
 @router.post("/usecase-reports/{job_id}/cancel", response_model=ReportPublic, responses=ERRORS)
-async def cancel_report(job_id: Id, request: Request, _: Engineer) -> ReportPublic:
+def cancel_report(job_id: Id, request: Request, _: Engineer) -> ReportPublic:
     st = _status(request, job_id)
     if not _manager(request).cancel(job_id):
         raise HTTPException(409, f"use-case report {job_id} is {st['status']}, not running")
@@ -105,7 +105,7 @@ async def cancel_report(job_id: Id, request: Request, _: Engineer) -> ReportPubl
         },
     },
 )
-async def report_file(job_id: Id, name: FileName, request: Request, _: Viewer) -> FileResponse:
+def report_file(job_id: Id, name: FileName, request: Request, _: Viewer) -> FileResponse:
     st = _status(request, job_id)
     if st.get("status") != "completed":
         raise HTTPException(409, f"use-case report {job_id} is {st.get('status')}, not completed")

@@ -13,6 +13,8 @@ import threading
 import time
 from dataclasses import dataclass
 
+import anyio
+import anyio.to_thread
 from sqlalchemy import Engine
 from sqlmodel import Session, select
 
@@ -37,8 +39,12 @@ def create_key(engine: Engine, role: Role, name: str = "") -> str:
 def role_of_key(engine: Engine, key: str) -> Role | None:
     if not key or len(key) > 200:
         return None
+    return _role_of_digest(engine, hash_key(key))
+
+
+def _role_of_digest(engine: Engine, digest: str) -> Role | None:
     with Session(engine) as s:
-        row = s.exec(select(ApiKey).where(ApiKey.key_hash == hash_key(key))).first()
+        row = s.exec(select(ApiKey).where(ApiKey.key_hash == digest)).first()
         if row is None or row.revoked:
             return None
         return Role(row.role)
@@ -77,3 +83,38 @@ class TokenStore:
     def revoke(self, token: str) -> None:
         with self._lock:
             self._grants.pop(token, None)
+
+
+class KeyCache:
+    """API keys checked against the database off the event loop, and trusted for `ttl_s` after.
+
+    The lookups have a small thread pool of their own, so a request that only needs its key
+    checked (the e-stop) never queues behind the database work of other requests."""
+
+    def __init__(self, engine: Engine, ttl_s: float, threads: int = 1) -> None:
+        self.engine = engine
+        self.ttl_s = ttl_s
+        self._limiter = anyio.CapacityLimiter(threads)
+        self._known: dict[str, _Grant] = {}
+        self._lock = threading.Lock()
+
+    async def role(self, key: str) -> Role | None:
+        if not key or len(key) > 200:
+            return None
+        digest = hash_key(key)
+        now = time.monotonic()
+        with self._lock:
+            g = self._known.get(digest)
+        if g is not None and g.expires > now:
+            return g.role
+        role = await anyio.to_thread.run_sync(
+            _role_of_digest, self.engine, digest, limiter=self._limiter
+        )
+        with self._lock:
+            if role is None:
+                self._known.pop(digest, None)
+            elif self.ttl_s > 0:
+                if len(self._known) > 10_000:
+                    self._known.clear()
+                self._known[digest] = _Grant(role, now + self.ttl_s)
+        return role

@@ -6,14 +6,18 @@ The schema is created and upgraded by the alembic migrations in `app/migrations`
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
+import anyio.to_thread
 from alembic import command
 from alembic.config import Config
 from sqlalchemy import Engine, event
 from sqlmodel import create_engine
 
+T = TypeVar("T")
 MIGRATIONS = Path(__file__).resolve().parent / "migrations"
 
 
@@ -43,3 +47,14 @@ def alembic_config(url: str) -> Config:
 def upgrade(url: str) -> None:
     """Bring the database at `url` to the newest schema."""
     command.upgrade(alembic_config(url), "head")
+
+
+def bound_threads(n: int) -> None:
+    """Bound the worker threads of blocking work (sync routes and dependencies, file responses,
+    `run_blocking`) to `n`; call from inside the running event loop (the lifespan)."""
+    anyio.to_thread.current_default_thread_limiter().total_tokens = n
+
+
+async def run_blocking(fn: Callable[..., T], *args: Any) -> T:
+    """Run blocking database or file work off the event loop, in the bounded pool."""
+    return await anyio.to_thread.run_sync(functools.partial(fn, *args))

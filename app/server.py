@@ -6,23 +6,26 @@ at import.
 
 from __future__ import annotations
 
+import asyncio
 import gc
 import sys
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from dataclasses import dataclass
 from pathlib import Path
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
+from sqlalchemy import Engine
 
 from app.api import router
 from app.api_learning import activation
 from app.api_learning import router as learning_router
 from app.api_reports import router as reports_router
-from app.auth import TokenStore
-from app.db import make_engine, upgrade
+from app.auth import KeyCache, TokenStore
+from app.db import bound_threads, make_engine, run_blocking, upgrade
 from app.orders import Dispatcher
 from app.report_jobs import ReportManager
 from app.services import CellService, mark_interrupted, seed_surfaces
@@ -35,13 +38,20 @@ GIL_SWITCH_S = 0.0005
 FRONTEND = Path(__file__).resolve().parent.parent / "frontend"
 
 
-@asynccontextmanager
-async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-    settings: Settings = app.state.settings
-    # The loop thread gives up the GIL in every MuJoCo step and sleep; with the default 5 ms
-    # switch interval, each time it wants it back a busy request or telemetry thread may keep it
-    # for up to 5 ms. 0.5 ms bounds that wait at a small cost in switching.
-    sys.setswitchinterval(GIL_SWITCH_S)
+JOBS_WATCH_S = 0.5  # how often child jobs are checked for progress and for having died
+
+
+@dataclass
+class _Parts:
+    engine: Engine
+    service: CellService
+    training: TrainingManager
+    reports: ReportManager
+
+
+def _open(settings: Settings) -> _Parts:
+    """The blocking part of start-up (migrations, the database, building the simulated cell), run
+    in a worker thread so that the event loop stays free."""
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     url = settings.db_url()
     upgrade(url)
@@ -50,14 +60,41 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     interrupted = mark_interrupted(engine)
     if interrupted:
         print(f"marked {interrupted} run(s) interrupted by the last shutdown")
-    service = CellService(settings, engine)
-    training = TrainingManager(engine, url)
-    service.training = training
+    return _Parts(
+        engine=engine,
+        service=CellService(settings, engine),
+        training=TrainingManager(engine, url),
+        reports=ReportManager(settings.data_dir / "reports"),
+    )
+
+
+async def _watch_jobs(training: TrainingManager) -> None:
+    while True:
+        await asyncio.sleep(JOBS_WATCH_S)
+        try:
+            await run_blocking(training.reap)
+            await run_blocking(training.report)
+        except Exception as exc:  # a database hiccup: say so, look again next time
+            print(f"training watcher: {exc!r}")
+
+
+@asynccontextmanager
+async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+    settings: Settings = app.state.settings
+    # The loop thread gives up the GIL in every MuJoCo step and sleep; with the default 5 ms
+    # switch interval, each time it wants it back a busy request or telemetry thread may keep it
+    # for up to 5 ms. 0.5 ms bounds that wait at a small cost in switching.
+    sys.setswitchinterval(GIL_SWITCH_S)
+    # Few worker threads for blocking work: each one competes with the control thread for the GIL.
+    bound_threads(settings.db_threads)
+    parts = await run_blocking(_open, settings)
+    engine, service, training = parts.engine, parts.service, parts.training
     app.state.training = training
-    app.state.reports = ReportManager(settings.data_dir / "reports")
+    app.state.reports = parts.reports
     app.state.engine = engine
     app.state.service = service
     app.state.tokens = TokenStore()
+    app.state.keys = KeyCache(engine, settings.key_cache_s)
     service.start()
     hub = TelemetryHub(service.loop)
     app.state.hub = hub
@@ -65,7 +102,9 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     service.listeners.append(hub.publish_threadsafe)
     training.listeners.append(hub.publish_threadsafe)
     dispatcher = Dispatcher(service, activation)
+    app.state.dispatcher = dispatcher
     dispatcher.start()
+    watcher = asyncio.create_task(_watch_jobs(training))
     # Everything made so far lives as long as the server: keep the collector from walking it on
     # every full collection (a pause that stops the loop's thread with all the others).
     gc.collect()
@@ -75,19 +114,23 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         from app.viewer import Viewer
 
         viewer = Viewer(service.loop, settings.viewer_host, settings.viewer_port)
-        viewer.start()
+        await run_blocking(viewer.start)
     app.state.viewer = viewer
     try:
         yield
     finally:
-        if viewer is not None:
-            viewer.stop()
-        await dispatcher.stop()
-        await hub.stop()
-        training.close()
-        app.state.reports.close()
-        service.close()
-        engine.dispose()
+        # Motion and the spindle first, then the recording (interrupted), then the rest.
+        try:
+            await service.shutdown()
+        finally:
+            watcher.cancel()
+            await dispatcher.stop()
+            await hub.stop()
+            if viewer is not None:
+                await run_blocking(viewer.stop)
+            await run_blocking(training.close)
+            await run_blocking(parts.reports.close)
+            engine.dispose()
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -115,4 +158,12 @@ def serve(settings: Settings | None = None) -> None:
     import uvicorn
 
     settings = settings or Settings()
-    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level="info")
+    uvicorn.run(
+        create_app(settings),
+        host=settings.host,
+        port=settings.port,
+        log_level="info",
+        # On SIGTERM, open connections (websockets, a slow download) get this long, then the
+        # lifespan's shutdown stops the cell: the process ends within a few seconds.
+        timeout_graceful_shutdown=settings.shutdown_grace_s,
+    )

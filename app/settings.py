@@ -33,6 +33,23 @@ class Settings(BaseSettings):
     viewer: bool = Field(default=True, description="serve the viser 3D view")
     viewer_host: str = "127.0.0.1"
     viewer_port: int = Field(default=8080, ge=1, le=65535)
+    db_threads: int = Field(
+        default=4,
+        ge=1,
+        le=32,
+        description="threads for blocking database and file work (anyio's default is 40, which "
+        "would compete with the control thread for the GIL)",
+    )
+    key_cache_s: float = Field(
+        default=2.0,
+        ge=0.0,
+        le=60.0,
+        description="how long a checked API key is trusted before the database is asked again "
+        "(a revoked key is refused at most this long after revocation)",
+    )
+    shutdown_grace_s: int = Field(
+        default=2, ge=1, le=30, description="seconds open connections get on SIGTERM"
+    )
 
     @field_validator("control_hz")
     @classmethod

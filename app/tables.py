@@ -6,7 +6,7 @@ import enum
 from datetime import UTC, datetime
 from typing import Any
 
-from sqlalchemy import JSON, Column, LargeBinary
+from sqlalchemy import JSON, Column, LargeBinary, UniqueConstraint
 from sqlmodel import Field, SQLModel
 
 
@@ -64,7 +64,11 @@ class Run(SQLModel, table=True):
 
 
 class SampleChunk(SQLModel, table=True):
-    """A few hundred ms of a run's rows, float64 little-endian, columns as `controller.record`."""
+    """A few hundred ms of a run's rows, float64 little-endian, columns as `controller.record`.
+
+    Each run's chunks are numbered 0, 1, 2, ... by the recorder; a number is stored once."""
+
+    __table_args__ = (UniqueConstraint("run_id", "seq", name="uq_samplechunk_run_seq"),)
 
     id: int | None = Field(default=None, primary_key=True)
     run_id: int = Field(foreign_key="run.id", index=True)

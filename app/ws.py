@@ -9,14 +9,14 @@ import contextlib
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
 from app.api import SESSION_COOKIE
-from app.auth import TokenStore, role_of_key
+from app.auth import KeyCache, TokenStore
 from app.tables import Role
 from app.telemetry import QUEUE_EVENTS, QUEUE_FRAMES, Client, TelemetryHub
 
 router = APIRouter()
 
 
-def _ws_role(ws: WebSocket) -> Role | None:
+async def _ws_role(ws: WebSocket) -> Role | None:
     app = ws.app
     if not app.state.settings.auth:
         return Role.ADMIN
@@ -29,12 +29,13 @@ def _ws_role(ws: WebSocket) -> Role | None:
         return tokens.role(cookie)
     key = ws.headers.get("x-api-key")
     if key:
-        return role_of_key(app.state.engine, key)
+        keys: KeyCache = app.state.keys
+        return await keys.role(key)
     return None
 
 
 async def _serve(ws: WebSocket, clients: set[Client], queue_size: int) -> None:
-    if _ws_role(ws) is None:
+    if await _ws_role(ws) is None:
         await ws.close(code=4401, reason="a ticket, session cookie or API key is required")
         return
     await ws.accept()

@@ -151,6 +151,7 @@ class Ticket:
         self._done = threading.Event()
         self._result: Any = None
         self._error: BaseException | None = None
+        self.row: int | None = None  # the tick buffer row of the tick that took the command
 
     def _finish(self, result: Any = None, error: BaseException | None = None) -> None:
         self._result, self._error = result, error
@@ -267,8 +268,20 @@ class LoopHealth(NamedTuple):
     running: bool  # the loop's thread is alive (live or headless)
     mode: Mode | None  # None before the first tick
     last_tick_age_s: float | None  # wall time since the last tick that read the cell
+    heartbeat_age_s: float | None  # wall time since the loop's thread last came round
     failed_ticks: int  # ticks that raised and were turned into a fault
     last_failure: str | None
+    failing: bool  # ticks are being tried and fail
+
+    def stale(self, after_s: float, expect_ticks: bool) -> bool:
+        """The loop cannot be trusted to act: its thread is gone or stuck, ticks fail, or (paced
+        live, where a tick is due every period) nothing has been read for `after_s`."""
+        if not self.running or self.heartbeat_age_s is None or self.heartbeat_age_s > after_s:
+            return True
+        age = self.last_tick_age_s
+        if self.failing and (age is None or age > after_s):
+            return True
+        return expect_ticks and (age is None or age > after_s)
 
 
 class Pacing(enum.Enum):
@@ -314,6 +327,7 @@ class ControlLoop:
         self._last_failure: str | None = None
         self._last_tick_wall: float | None = None  # time.monotonic() of the last measured tick
         self._last_attempt_wall: float | None = None
+        self._heartbeat: float | None = None  # time.monotonic() each time the thread comes round
         if auto_tare:
             self.controller.request_tare()
 
@@ -400,6 +414,7 @@ class ControlLoop:
                 ticket = self._queue.get_nowait()
             except queue.Empty:
                 return
+            ticket.row = self.buffer.written  # this tick's row comes next
             try:
                 ticket._finish(self._apply(ticket.command))
             except (ControllerError, ValueError, KeyError) as exc:
@@ -470,13 +485,15 @@ class ControlLoop:
         """What the loop is doing, for a health check: safe to call from any thread."""
         snap = self._snapshot
         now = time.monotonic()
-        last = self._last_tick_wall
+        last, beat, tried = self._last_tick_wall, self._heartbeat, self._last_attempt_wall
         return LoopHealth(
             running=self.running,
             mode=snap.mode if snap is not None else None,
             last_tick_age_s=None if last is None else now - last,
+            heartbeat_age_s=None if beat is None else now - beat,
             failed_ticks=self._failed_ticks,
             last_failure=self._last_failure,
+            failing=tried is not None and (last is None or tried > last),
         )
 
     def _tick(self) -> Snapshot:
@@ -690,6 +707,7 @@ class ControlLoop:
 
     def _headless(self, idle_sleep_s: float, batch: int) -> None:
         while self._running.is_set():
+            self._heartbeat = time.monotonic()
             try:
                 if self._busy():
                     for _ in range(batch):
@@ -713,6 +731,7 @@ class ControlLoop:
         simulated = self.cell.info.simulated
         max_batch = max(1, int(0.05 / self.period_s))  # never try to catch up more than 50 ms
         while self._running.is_set():
+            self._heartbeat = time.monotonic()
             try:
                 wall0, ticks = self._live_step(
                     wall0, ticks, sim_start, simulated, max_batch, wake_s

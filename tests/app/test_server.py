@@ -43,7 +43,9 @@ def _wait_mode(client: TestClient, headers: dict[str, str], mode: str, timeout_s
 
 def test_health_needs_no_key_and_everything_else_does(server) -> None:
     client, keys, _ = server
-    assert client.get("/api/v1/health").json() == {"status": "ok"}
+    h = client.get("/api/v1/health").json()
+    assert h["status"] == "ok" and h["loop"]["running"] and h["loop"]["mode"] == "idle"
+    assert h["loop"]["failed_ticks"] == 0 and h["loop"]["last_failure"] is None
     r = client.get("/api/v1/cell")
     assert r.status_code == 401 and "API key" in r.json()["detail"]
     assert client.get("/api/v1/cell", headers={"X-API-Key": "pc_nonsense"}).status_code == 401

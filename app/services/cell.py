@@ -1,0 +1,278 @@
+"""The run lifecycle: the cell, through the loop's queue and snapshots only.
+
+One owner, an `asyncio.Lock`, orders what starts a run or changes the workpiece; a second start
+while one is under way is refused at once (409), never queued. Stop and e-stop never wait for the
+owner: they go onto the loop's command queue. No thread lock is held across an `await`; the
+database is reached only from worker threads (`run_blocking`).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from typing import Any
+
+import numpy as np
+from sqlalchemy import Engine
+from sqlmodel import Session, select
+
+from app.db import run_blocking
+from app.headless import SimSession, make_session
+from app.services.recorder import Recorder
+from app.services.runs import surface_spec
+from app.settings import PacingSetting, Settings
+from app.tables import Run, RunKind, RunStatus, Surface
+from controller.errors import ControllerError
+from controller.loop import (
+    Command,
+    SetSpindle,
+    SimAttachOperator,
+    SimDetachOperator,
+    SimSetWorkpiece,
+    StartAutonomous,
+    StartDemonstration,
+    Stop,
+    Ticket,
+)
+from controller.modes import Mode
+from sim.surfaces import PRESETS
+
+STOP_WAIT_S = 5.0  # how long a stop waits for the recorder to write the run's end
+
+
+class Conflict(Exception):
+    """The request does not fit the cell's state (HTTP 409)."""
+
+
+class NotFound(Exception):
+    """No such resource (HTTP 404)."""
+
+
+async def await_ticket(ticket: Ticket, timeout_s: float = 5.0) -> Any:
+    """Wait for the loop to take a command without blocking the event loop."""
+    deadline = time.monotonic() + timeout_s
+    while not ticket.done:
+        if time.monotonic() > deadline:
+            raise TimeoutError("the control loop did not answer in time")
+        await asyncio.sleep(0.001)
+    return ticket.wait(0)
+
+
+def _surface_named(engine: Engine, name: str) -> Surface:
+    with Session(engine) as s:
+        row = s.exec(select(Surface).where(Surface.name == name)).first()
+    if row is None:
+        raise NotFound(f"no surface named {name!r}")
+    return row
+
+
+def _insert_run(engine: Engine, run: Run) -> Run:
+    with Session(engine) as s:
+        s.add(run)
+        s.commit()
+        s.refresh(run)
+    return run
+
+
+class CellService:
+    def __init__(self, settings: Settings, engine: Engine) -> None:
+        self.settings = settings
+        self.engine = engine
+        with Session(engine) as s:
+            row = s.exec(select(Surface).where(Surface.name == settings.surface)).first()
+            spec = surface_spec(row) if row is not None else PRESETS["whiteboard"]
+            self.surface_id: int | None = row.id if row is not None else None
+            self.surface_name: str | None = row.name if row is not None else None
+        self.session: SimSession = make_session(
+            spec, seed=settings.seed, control_hz=settings.control_hz
+        )
+        self.loop = self.session.loop
+        self.listeners: list[Any] = []  # called with event dicts, from any thread
+        self.recorder = Recorder(engine, self.loop, settings.chunk_s, self._emit)
+        self._owner: asyncio.Lock | None = None
+
+    def _emit(self, msg: dict[str, Any]) -> None:
+        for fn in list(self.listeners):
+            fn(msg)
+
+    # --- lifecycle -------------------------------------------------------------------------------
+    def start(self) -> None:
+        """Start the loop and the recorder; call from the event loop (the lifespan)."""
+        self._owner = asyncio.Lock()
+        if self.settings.pacing is PacingSetting.LIVE:
+            self.loop.start_live()
+        else:
+            self.loop.start_headless()
+        self.recorder.start()
+
+    async def shutdown(self) -> None:
+        """Stop motion and the spindle first, then end the recording (interrupted), then the
+        loop."""
+        run_id = self.recorder.active_run
+        if run_id is not None:
+            self.recorder.request_end(run_id, RunStatus.INTERRUPTED)
+        tickets = [self.submit(Stop()), self.submit(SetSpindle(False))]
+        for t in tickets:
+            try:
+                await await_ticket(t, timeout_s=1.0)
+            except (ControllerError, TimeoutError):
+                pass  # in fault the robot is held already; a dead loop is stopped below
+        await run_blocking(self.recorder.close)
+        await run_blocking(self.loop.stop_live)
+
+    def close(self) -> None:
+        """Synchronous last resort (the loop and the recorder, no waiting for commands)."""
+        self.recorder.close()
+        self.loop.stop_live()
+
+    def submit(self, cmd: Command) -> Ticket:
+        return self.loop.submit(cmd)
+
+    @property
+    def active_run(self) -> int | None:
+        return self.recorder.active_run
+
+    @property
+    def owner(self) -> asyncio.Lock:
+        if self._owner is None:
+            raise RuntimeError("the cell service has not been started")
+        return self._owner
+
+    # --- runs ------------------------------------------------------------------------------------
+    def _claim(self, what: str) -> asyncio.Lock:
+        """The owner, if free now; a start never waits behind another."""
+        owner = self.owner
+        if owner.locked():
+            raise Conflict(f"cannot {what}: another run is being started on the cell")
+        return owner
+
+    def _require_idle(self) -> Any:
+        snap = self.loop.snapshot
+        if self.active_run is not None:
+            raise Conflict(f"the cell is busy (run {self.active_run}); stop the current run first")
+        if snap is not None and snap.mode is not Mode.IDLE:
+            reason = f": {snap.tripped.detail}" if snap.tripped is not None else ""
+            raise Conflict(f"the cell is busy ({snap.mode.name.lower()}{reason})")
+        return snap
+
+    async def _workpiece(self, surface: Surface, fresh: bool) -> None:
+        """Put the run's workpiece in (in simulation with `fresh`, a newly marked one even of the
+        same surface: a new part)."""
+        if surface.id != self.surface_id or (fresh and self.loop.cell.info.simulated):
+            await await_ticket(self.submit(SimSetWorkpiece(surface_spec(surface))))
+            self.surface_id, self.surface_name = surface.id, surface.name
+
+    async def set_workpiece(self, surface_name: str, ink: Any) -> Surface:
+        async with self._claim("change the workpiece"):
+            self._require_idle()
+            row = await run_blocking(_surface_named, self.engine, surface_name)
+            await await_ticket(self.submit(SimSetWorkpiece(surface_spec(row), ink)))
+            self.surface_id, self.surface_name = row.id, row.name
+            return row
+
+    async def _undo_start(self) -> None:
+        """A start failed half way: leave the cell idle, spindle off, hands off."""
+        for cmd in (Stop(), SetSpindle(False), SimDetachOperator()):
+            try:
+                await await_ticket(self.submit(cmd), timeout_s=1.0)
+            except (ControllerError, TimeoutError):
+                pass
+
+    async def _start(self, surface: Surface, commands: list[Command], run: Run) -> Run:
+        """Queue the start commands, store the run and hand it to the recorder from the tick that
+        took the start on. Called with the owner held."""
+        cursor: int | None = None
+        try:
+            for cmd in commands:
+                ticket = self.submit(cmd)
+                await await_ticket(ticket)
+                if isinstance(cmd, StartDemonstration | StartAutonomous):
+                    cursor = ticket.row
+            await await_ticket(self.submit(SetSpindle(True)))
+            run = await run_blocking(_insert_run, self.engine, run)
+        except BaseException:
+            await asyncio.shield(self._undo_start())
+            raise
+        assert cursor is not None and run.id is not None
+        mode = Mode.DEMONSTRATION if run.kind == RunKind.DEMONSTRATION.value else Mode.AUTONOMOUS
+        self.recorder.begin(run.id, mode, cursor, virtual_operator=run.virtual_operator is not None)
+        self._emit({"type": "run", "run_id": run.id, "kind": run.kind, "status": run.status})
+        return run
+
+    async def start_demonstration(
+        self,
+        surface_name: str,
+        operator_label: str,
+        virtual_operator: str | None,
+        cycles: int,
+        seed: int,
+    ) -> Run:
+        async with self._claim("start a demonstration"):
+            self._require_idle()
+            surface = await run_blocking(_surface_named, self.engine, surface_name)
+            await self._workpiece(surface, fresh=False)
+            commands: list[Command] = []
+            if virtual_operator is not None:
+                commands.append(SimAttachOperator(virtual_operator, cycles, seed))
+            commands.append(StartDemonstration())
+            run = Run(
+                kind=RunKind.DEMONSTRATION.value,
+                surface_id=int(surface.id or 0),
+                operator_label=operator_label,
+                virtual_operator=virtual_operator,
+                status=RunStatus.RECORDING.value,
+                sample_rate_hz=self.loop.config.control_hz,
+                meta=self.session.demonstration_meta(
+                    virtual_operator or operator_label, cycles, seed
+                ),
+            )
+            return await self._start(surface, commands, run)
+
+    async def start_autonomous(
+        self, surface: Surface, model_id: int, artifact: Any, cycles: float, fresh: bool = False
+    ) -> Run:
+        from models.source import LearnedSource, autonomous_plan
+
+        async with self._claim("start an autonomous run"):
+            self._require_idle()
+            await self._workpiece(surface, fresh)
+            origin = self.session.cell.info.workpiece_origin_m
+            plan = autonomous_plan(artifact, origin, cycles)
+            centre_wp = (np.asarray(plan.circle_center_m) - origin).tolist()
+            source = LearnedSource(artifact, surface.name)
+            run = Run(
+                kind=RunKind.AUTONOMOUS.value,
+                surface_id=int(surface.id or 0),
+                operator_label=f"model {model_id}",
+                status=RunStatus.RECORDING.value,
+                sample_rate_hz=self.loop.config.control_hz,
+                meta={
+                    "kind": "autonomous",
+                    "surface": surface.name,
+                    "model_id": model_id,
+                    "features": artifact.features.value,
+                    "alpha": artifact.alpha,
+                    "cycles": cycles,
+                    "control_hz": self.loop.config.control_hz,
+                    "sample_rate_hz": self.loop.config.control_hz,
+                    "circle_center_wp_m": centre_wp,
+                    "circle_radius_m": plan.radius_m,
+                    "circle_direction": plan.direction,
+                },
+            )
+            return await self._start(surface, [StartAutonomous(plan, source)], run)
+
+    async def stop_run(self, run_id: int) -> RunStatus:
+        """Stop run `run_id` and wait until its end is written. Never waits for the owner."""
+        done = self.recorder.request_end(run_id, RunStatus.STOPPED)
+        if done is None:
+            raise Conflict(f"run {run_id} is not running")
+        try:
+            await await_ticket(self.submit(Stop()))
+        except ControllerError:
+            pass  # the cell faulted meanwhile: the run ends as faulted, the robot is held
+        await await_ticket(self.submit(SetSpindle(False)))
+        if self.loop.cell.info.simulated:
+            await await_ticket(self.submit(SimDetachOperator()))
+        self.recorder.wake()
+        return await asyncio.wait_for(asyncio.wrap_future(done), STOP_WAIT_S)

@@ -1,0 +1,261 @@
+"""The recorder: the one writer of a run's samples and of safety events.
+
+A thread of its own. It alone owns the read cursor into the loop's tick buffer and the chunk
+numbers of the run it records, so no chunk is written twice or skipped (the database refuses a
+second `(run_id, seq)` as well). A run's rows are its ticks from the one where the loop took its
+start command to the first tick in another mode (which ends it, and is kept). The recorder decides
+how a run ended from that tick: a fault, a stop someone asked for, the virtual operator done, or
+the end of the plan; and writes the run's facts.
+
+Other threads talk to it only through `begin`, `request_end` and `close`; none of them blocks on
+the database.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import queue
+import threading
+import traceback
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from sqlalchemy import Engine
+from sqlmodel import Session
+
+from app.headless import operator_done
+from app.services.runs import finish_run
+from app.tables import Run, RunStatus, SafetyEventRow, SampleChunk
+from controller.loop import ControlLoop, SetSpindle, SimDetachOperator, Stop
+from controller.modes import Mode
+from controller.record import COL
+from controller.safety import SafetyEvent
+
+Emit = Callable[[dict[str, Any]], None]
+
+
+@dataclass(eq=False)
+class _Active:
+    run_id: int
+    mode: Mode
+    cursor: int  # next buffer row to read
+    virtual_operator: bool
+    done: concurrent.futures.Future[RunStatus]
+    seq: int = 0  # the next chunk's number
+    pending: list[np.ndarray] = field(default_factory=list)  # rows read, not yet stored
+    end_status: RunStatus | None = None  # asked for (stop, shutdown) or decided (operator done)
+    ended: RunStatus | None = None  # the rows ended: the run's facts still to be written
+    dropped: int = 0
+
+
+class Recorder:
+    def __init__(self, engine: Engine, loop: ControlLoop, chunk_s: float, emit: Emit) -> None:
+        self.engine = engine
+        self.loop = loop
+        self.chunk_s = chunk_s
+        self.emit = emit
+        self._lock = threading.Lock()  # guards `_active` hand-over; never held across I/O
+        self._active: _Active | None = None
+        self._events: queue.SimpleQueue[SafetyEvent] = queue.SimpleQueue()
+        self._unsaved_events: list[tuple[SafetyEvent, int | None]] = []
+        self._wake = threading.Event()
+        self._closing = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.errors = 0  # database errors survived (each retried)
+        self.chunks_written = 0
+        loop.on_safety_event(self._events.put)  # one queue for the server's life: none lost
+
+    # --- from any thread ---------------------------------------------------------------------
+    @property
+    def active_run(self) -> int | None:
+        a = self._active
+        return None if a is None else a.run_id
+
+    def begin(
+        self, run_id: int, mode: Mode, cursor: int, virtual_operator: bool
+    ) -> concurrent.futures.Future[RunStatus]:
+        """Record run `run_id` from buffer row `cursor` on. Returns a future of how it ended."""
+        done: concurrent.futures.Future[RunStatus] = concurrent.futures.Future()
+        with self._lock:
+            if self._active is not None:
+                raise RuntimeError(f"run {self._active.run_id} is still being recorded")
+            self._active = _Active(run_id, mode, cursor, virtual_operator, done)
+        self._wake.set()
+        return done
+
+    def request_end(
+        self, run_id: int, status: RunStatus
+    ) -> concurrent.futures.Future[RunStatus] | None:
+        """Say how run `run_id` is about to end (call before the command that ends it reaches the
+        loop). None if it is not the run being recorded."""
+        with self._lock:
+            a = self._active
+            if a is None or a.run_id != run_id:
+                return None
+            if a.end_status is None:
+                a.end_status = status
+            return a.done
+
+    def wake(self) -> None:
+        self._wake.set()
+
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._run, name="recorder", daemon=True)
+        self._thread.start()
+
+    def close(self, timeout_s: float = 3.0) -> None:
+        """Store what is left and stop; a run still recording ends as interrupted."""
+        a = self._active
+        if a is not None:
+            self.request_end(a.run_id, RunStatus.INTERRUPTED)
+        self._closing.set()
+        self._wake.set()
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+            self._thread = None
+        else:
+            self.step(final=True)
+
+    # --- the recorder's thread ---------------------------------------------------------------
+    def _run(self) -> None:
+        while not self._closing.is_set():
+            self._wake.wait(self.chunk_s)
+            self._wake.clear()
+            self._guarded_step(final=False)
+        self._guarded_step(final=True)
+
+    def _guarded_step(self, final: bool) -> None:
+        try:
+            self.step(final)
+        except Exception:  # the database is down or refused: keep everything, retry next time
+            self.errors += 1
+            traceback.print_exc()
+
+    def step(self, final: bool = False) -> None:
+        """Read new rows, store a chunk, store events, and end the run where its rows end.
+        With `final`, the run ends here (as its requested status, or interrupted)."""
+        self._save_events()
+        a = self._active
+        if a is None:
+            return
+        if a.ended is None:
+            self._read(a, final)
+        if a.pending:
+            self._write_chunk(a)
+        if a.ended is not None:
+            self._end(a)
+
+    def _read(self, a: _Active, final: bool) -> None:
+        d = self.loop.buffer.drain(a.cursor)
+        a.dropped += d.dropped
+        rows = d.rows
+        mode = rows[:, COL["mode"]] if len(rows) else rows[:, 0]
+        other = np.flatnonzero(mode != float(a.mode))
+        if len(other):
+            last = int(other[0])  # the tick that ended the run belongs to it
+            rows = rows[: last + 1]
+            end_mode = Mode(int(mode[last]))
+            a.ended = self._how_it_ended(a, end_mode)
+            if end_mode is Mode.FAULT and a.virtual_operator and self.loop.cell.info.simulated:
+                self.loop.submit(SimDetachOperator())  # a person lets go when the robot stops
+        elif final:
+            a.ended = a.end_status or RunStatus.INTERRUPTED
+        else:
+            self._check_operator(a)
+        a.cursor = d.cursor - (d.rows.shape[0] - rows.shape[0])
+        if len(rows):
+            a.pending.append(rows)
+
+    @staticmethod
+    def _how_it_ended(a: _Active, end_mode: Mode) -> RunStatus:
+        if end_mode is Mode.FAULT:
+            return RunStatus.FAULTED
+        if a.end_status is not None:
+            return a.end_status
+        return RunStatus.COMPLETED  # the plan ran out (autonomous)
+
+    def _check_operator(self, a: _Active) -> None:
+        """A virtual operator that has finished its cycles ends the demonstration: complete."""
+        snap = self.loop.snapshot
+        if (
+            a.mode is Mode.DEMONSTRATION
+            and a.end_status is None
+            and snap is not None
+            and operator_done(snap)
+        ):
+            with self._lock:
+                if a.end_status is None:
+                    a.end_status = RunStatus.COMPLETED
+            self.loop.submit(Stop())
+            self.loop.submit(SetSpindle(False))
+
+    def _write_chunk(self, a: _Active) -> None:
+        rows = np.concatenate(a.pending) if len(a.pending) > 1 else a.pending[0]
+        with Session(self.engine) as s:
+            s.add(
+                SampleChunk(
+                    run_id=a.run_id,
+                    seq=a.seq,
+                    t0_s=float(rows[0, 0]),
+                    t1_s=float(rows[-1, 0]),
+                    n_rows=int(rows.shape[0]),
+                    n_cols=int(rows.shape[1]),
+                    data=np.ascontiguousarray(rows, dtype="<f8").tobytes(),
+                )
+            )
+            run = s.get(Run, a.run_id)
+            if run is not None:
+                run.n_samples += int(rows.shape[0])
+                s.add(run)
+            s.commit()
+        # Only once stored: a failed write keeps the rows and the number for the next try.
+        a.pending = []
+        a.seq += 1
+        self.chunks_written += 1
+
+    def _end(self, a: _Active) -> None:
+        assert a.ended is not None
+        with Session(self.engine) as s:
+            run = finish_run(s, a.run_id, a.ended)
+            if run is not None and a.dropped:
+                run.meta = {**run.meta, "dropped_rows": a.dropped}
+                s.add(run)
+                s.commit()
+            msg = {
+                "type": "run",
+                "run_id": a.run_id,
+                "kind": run.kind if run else None,
+                "status": a.ended.value,
+                "n_samples": run.n_samples if run else 0,
+                "ink_removed": (run.meta or {}).get("ink_removed") if run else None,
+            }
+        with self._lock:
+            self._active = None
+        a.done.set_result(a.ended)
+        self.emit(msg)
+
+    def _save_events(self) -> None:
+        run_id = self.active_run
+        while True:
+            try:
+                e = self._events.get_nowait()
+            except queue.Empty:
+                break
+            self._unsaved_events.append((e, run_id))
+        if not self._unsaved_events:
+            return
+        with Session(self.engine) as s:
+            for e, rid in self._unsaved_events:
+                s.add(
+                    SafetyEventRow(
+                        cell_t_s=e.t_s,
+                        reason=e.reason.value,
+                        detail=e.detail,
+                        backoff=e.backoff,
+                        run_id=rid,
+                    )
+                )
+            s.commit()
+        self._unsaved_events = []

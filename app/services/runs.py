@@ -1,0 +1,129 @@
+"""Run records in the database: surfaces seeded, samples loaded, a run's facts written when it ends
+(by the recorder, or at start-up for runs a crash left recording). Blocking: call from a worker
+thread, never from the event loop."""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime, timedelta
+from typing import Any
+
+import numpy as np
+from sqlalchemy import Engine, func
+from sqlmodel import Session, col, select
+
+from app.runfile import to_columns
+from app.tables import Run, RunStatus, SampleChunk, Surface
+from controller.record import COL, N_COLUMNS
+from models.cycles import cycle_stats
+from sim.surfaces import PRESETS, SurfaceSpec
+
+
+def surface_spec(row: Surface) -> SurfaceSpec:
+    return SurfaceSpec(
+        name=row.name,
+        label=row.label,
+        friction_mean=row.friction_mean,
+        friction_std=row.friction_std,
+        friction_scale_m=row.friction_scale_m,
+        friction_seed=row.friction_seed,
+        contact_stiffness_n_per_m=row.contact_stiffness_n_per_m,
+        ink_removal_per_pa=row.ink_removal_per_pa,
+    )
+
+
+def seed_surfaces(engine: Engine) -> None:
+    with Session(engine) as s:
+        existing = {r.name for r in s.exec(select(Surface)).all()}
+        for spec in PRESETS.values():
+            if spec.name not in existing:
+                s.add(Surface(**spec.model_dump()))
+        s.commit()
+
+
+def load_rows(s: Session, run_id: int) -> np.ndarray:
+    chunks = s.exec(
+        select(SampleChunk).where(SampleChunk.run_id == run_id).order_by(col(SampleChunk.seq))
+    ).all()
+    if not chunks:
+        return np.zeros((0, N_COLUMNS))
+    return np.concatenate(
+        [np.frombuffer(c.data, dtype="<f8").reshape(c.n_rows, c.n_cols) for c in chunks]
+    )
+
+
+def finish_run(
+    s: Session, run_id: int, status: RunStatus, ended_at: datetime | None = None
+) -> Run | None:
+    """Write a run's end: status, end time, cycle statistics and the outcome in `meta`.
+
+    `ended_at` defaults to now; for a run a crash interrupted, pass the time of its last sample."""
+    run = s.get(Run, run_id)
+    if run is None:
+        return None
+    rows = load_rows(s, run_id)
+    run.status = status.value
+    run.ended_at = ended_at or datetime.now(UTC)
+    run.n_samples = int(rows.shape[0])
+    run.cycle_stats = _stats(rows, run.meta)
+    run.meta = {**dict(run.meta or {}), **outcome(rows)}
+    s.add(run)
+    s.commit()
+    s.refresh(run)
+    return run
+
+
+def outcome(rows: np.ndarray) -> dict[str, Any]:
+    """What a run did, from its rows: first contact, ink removed and left, duration, forces."""
+    out: dict[str, Any] = {}
+    if not len(rows):
+        return out
+    contact = rows[rows[:, COL["in_contact"]] > 0]
+    if len(contact):
+        out["first_contact_wp_m"] = contact[0, 1:4].tolist()
+    # What this run removed, as a fraction of the ink marked; and what is left.
+    ink = rows[:, COL["ink_removed"]]
+    if np.isfinite(ink[0]) and np.isfinite(ink[-1]):
+        out["ink_removed"] = float(ink[-1] - ink[0])
+        out["ink_left"] = float(1.0 - ink[-1])
+    out["duration_s"] = float(rows[-1, 0] - rows[0, 0])
+    out["cycles_done"] = float(rows[-1, COL["cycles"]])
+    if len(contact):
+        fn = -contact[:, COL["fenv_z"]]
+        out["mean_fenv_n"] = float(fn.mean())
+        out["max_fenv_n"] = float(fn.max())
+    return out
+
+
+def _stats(rows: np.ndarray, meta: dict[str, Any]) -> dict[str, Any]:
+    if not len(rows) or "circle_center_wp_m" not in meta:
+        return {}
+    cols = to_columns(rows)
+    c = meta["circle_center_wp_m"]
+    st = cycle_stats(cols, (float(c[0]), float(c[1])), int(meta.get("circle_direction", 1)))
+    return {k: getattr(st, k).tolist() for k in st._fields}
+
+
+def mark_interrupted(engine: Engine) -> int:
+    """Runs a crash left recording are marked interrupted, with their facts: they end at their last
+    sample (start time plus the cell time they span), with cycle statistics and duration."""
+    with Session(engine) as s:
+        ids = [
+            int(r.id or 0)
+            for r in s.exec(select(Run).where(Run.status == RunStatus.RECORDING.value)).all()
+        ]
+        for run_id in ids:
+            run = s.get(Run, run_id)
+            if run is None:
+                continue
+            span = s.exec(
+                select(func.min(SampleChunk.t0_s), func.max(SampleChunk.t1_s)).where(
+                    SampleChunk.run_id == run_id
+                )
+            ).one()
+            started = run.started_at
+            if started.tzinfo is None:
+                started = started.replace(tzinfo=UTC)
+            t0, t1 = span
+            ended = started + timedelta(seconds=float(t1 - t0)) if t0 is not None else started
+            finish_run(s, run_id, RunStatus.INTERRUPTED, ended_at=ended)
+        return len(ids)

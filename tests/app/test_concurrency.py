@@ -1,0 +1,367 @@
+"""The server under concurrent clients, as a real process paced live: starts race, stops and
+e-stops race a run's natural end, the e-stop is answered while a start is in flight, SIGTERM ends
+it. Afterwards nothing hangs, the states agree, and every sample is stored exactly once.
+
+Latencies are printed (the figures are `polishcell bench server`'s); the bounds asserted here are
+far above them and only catch a hang."""
+
+from __future__ import annotations
+
+import asyncio
+import tempfile
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import pytest
+from sqlmodel import Session, col, select
+
+from app.db import make_engine
+from app.tables import ModelRow, Run, RunStatus, SafetyEventRow, SampleChunk, Surface
+from controller.modes import Mode
+from controller.record import COL
+from tests.app.server_proc import ServerProcess, server_process
+
+HANG_S = 10.0  # an answer slower than this is a hang, not a slow machine
+PERIOD_S = 1 / 500
+
+
+def _model_blob() -> tuple[bytes, dict[str, Any]]:
+    """A real model of the expert (two short headless demonstrations, few epochs)."""
+    from app.headless import make_session, run_demonstration
+    from app.runfile import to_columns
+    from models.artifact import save
+    from models.features import FeatureSet
+    from models.learn import load_trials, train_artifact
+    from models.train import TrainSettings
+
+    runs = []
+    for seed in (1, 2):
+        rows, meta = run_demonstration(make_session("whiteboard", seed=seed), "expert", 1, seed)
+        runs.append((f"demo{seed}", to_columns(rows), meta))
+    trials, metas = load_trials(runs)
+    art = train_artifact(trials, metas, FeatureSet.NOCOPY, TrainSettings(epochs=10))
+    with tempfile.TemporaryDirectory() as tmp:
+        blob = save(art, Path(tmp) / "model.npz").read_bytes()
+    return blob, art.metadata()
+
+
+@pytest.fixture(scope="module")
+def model_blob() -> tuple[bytes, dict[str, Any]]:
+    return _model_blob()
+
+
+@pytest.fixture
+def srv(tmp_path: Path, model_blob: tuple[bytes, dict[str, Any]]) -> Iterator[ServerProcess]:
+    with server_process(tmp_path) as server:
+        blob, meta = model_blob
+        engine = make_engine(server.db_url)
+        with Session(engine) as s:
+            m = ModelRow(features="nocopy", meta=meta, artifact=blob)
+            s.add(m)
+            s.commit()
+            s.refresh(m)
+            model_id = m.id
+        engine.dispose()
+        r = httpx.post(
+            f"{server.base}/api/v1/models/{model_id}/activate",
+            json={"surface": "whiteboard"},
+            headers=server.keys["engineer"],
+            timeout=HANG_S,
+        )
+        assert r.status_code == 200, r.text
+        yield server
+
+
+async def _timed(
+    client: httpx.AsyncClient, method: str, url: str, **kw: Any
+) -> tuple[int, Any, float]:
+    t0 = time.perf_counter()
+    r = await client.request(method, url, **kw)
+    dt = time.perf_counter() - t0
+    try:
+        body = r.json()
+    except ValueError:
+        body = r.text
+    return r.status_code, body, dt
+
+
+def _check_records(server: ServerProcess) -> list[Run]:
+    """Every run ended; each run's chunks are numbered 0..n-1 once, its sample count is the rows
+    stored, and its rows are consecutive ticks (none twice, none skipped)."""
+    from app.services import load_rows
+
+    engine = make_engine(server.db_url)
+    try:
+        with Session(engine) as s:
+            runs = list(s.exec(select(Run).order_by(col(Run.id))).all())
+            for run in runs:
+                assert run.status != RunStatus.RECORDING.value, f"run {run.id} still recording"
+                chunks = s.exec(
+                    select(SampleChunk)
+                    .where(SampleChunk.run_id == run.id)
+                    .order_by(col(SampleChunk.seq))
+                ).all()
+                assert [c.seq for c in chunks] == list(range(len(chunks)))
+                rows = load_rows(s, int(run.id or 0))
+                assert run.n_samples == len(rows) == sum(c.n_rows for c in chunks) > 0
+                dt = np.diff(rows[:, COL["t_s"]])
+                np.testing.assert_allclose(dt, PERIOD_S, atol=1e-9)
+                # It starts in its own mode, and only its last row (the one that ended it) is not.
+                want = Mode.DEMONSTRATION if run.kind == "demonstration" else Mode.AUTONOMOUS
+                modes = rows[:, COL["mode"]]
+                assert (modes[:-1] == float(want)).all()
+                assert run.ended_at is not None and run.cycle_stats
+            s.expunge_all()
+            return runs
+    finally:
+        engine.dispose()
+
+
+async def _wait_idle(client: httpx.AsyncClient, keys: dict[str, dict[str, str]]) -> dict[str, Any]:
+    """The cell back to idle and free (resetting a fault), no run active."""
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        cell = (await client.get("/api/v1/cell", headers=keys["viewer"])).json()
+        if cell["mode"] == "fault":
+            await client.post("/api/v1/safety/reset", headers=keys["operator"])
+        elif cell["mode"] == "idle" and cell["active_run"] is None:
+            return cell
+        await asyncio.sleep(0.05)
+    raise AssertionError(f"the cell did not come back to idle: {cell}")
+
+
+def test_twenty_simultaneous_starts_one_wins_and_the_server_stays_responsive(
+    srv: ServerProcess,
+) -> None:
+    keys = srv.keys
+
+    async def main() -> dict[str, Any]:
+        async with httpx.AsyncClient(base_url=srv.base, timeout=HANG_S) as client:
+            demo = {"surface": "whiteboard", "virtual_operator": "expert", "cycles": 1}
+            auto = {"surface": "whiteboard", "cycles": 0.3}
+            order = {"order_id": "WO-race-1", "surface": "whiteboard", "cycles": 0.3}
+            starts = [
+                _timed(
+                    client, "POST", "/api/v1/demonstrations", json=demo, headers=keys["operator"]
+                )
+                for _ in range(14)
+            ] + [
+                _timed(client, "POST", "/api/v1/autonomous", json=auto, headers=keys["operator"])
+                for _ in range(6)
+            ]
+            others = [
+                _timed(client, "POST", "/api/v1/work-orders", json=order, headers=keys["operator"]),
+                _timed(client, "GET", "/api/v1/health"),
+                _timed(client, "GET", "/api/v1/cell", headers=keys["viewer"]),
+                _timed(client, "GET", "/api/v1/runs", headers=keys["viewer"]),
+            ]
+            results = await asyncio.gather(*starts, *others)
+            start_results, other_results = results[:20], results[20:]
+            health = [await _timed(client, "GET", "/api/v1/health") for _ in range(5)]
+            # One start wins (or, rarely, the dispatcher took the cell for the work order first).
+            # Stop the winner; then the work order gets the cell and completes.
+            winner = [b for code, b, _ in start_results if code == 201]
+            assert len(winner) <= 1, [(c, b) for c, b, _ in start_results]
+            stop_dt = 0.0
+            if winner:
+                code, stopped, stop_dt = await _timed(
+                    client, "POST", f"/api/v1/runs/{winner[0]['id']}/stop", headers=keys["operator"]
+                )
+                assert code == 200 and stopped["status"] == "stopped", stopped
+            deadline = time.monotonic() + 120
+            wo: dict[str, Any] = {}
+            while time.monotonic() < deadline:
+                wo = (
+                    await client.get("/api/v1/work-orders/WO-race-1", headers=keys["viewer"])
+                ).json()
+                if wo["state"] not in ("waiting", "running"):
+                    break
+                await asyncio.sleep(0.2)
+            await _wait_idle(client, keys)
+            return {
+                "starts": start_results,
+                "others": other_results,
+                "health": health,
+                "stop_dt": stop_dt,
+                "wo": wo,
+                "won": bool(winner),
+            }
+
+    out = asyncio.run(main())
+    codes = sorted(c for c, _, _ in out["starts"])
+    assert codes == ([201] if out["won"] else []) + [409] * (19 if out["won"] else 20), codes
+    for code, body, _ in out["starts"]:
+        if code == 409:
+            assert "busy" in body["detail"] or "being started" in body["detail"], body
+    assert [c for c, _, _ in out["others"]] == [201, 200, 200, 200]
+    assert all(c == 200 for c, _, _ in out["health"])
+    assert out["wo"]["state"] == "completed", out["wo"]
+    runs = _check_records(srv)
+    assert [r.status for r in runs] == (["stopped", "completed"] if out["won"] else ["completed"])
+    assert out["wo"]["run_id"] == runs[-1].id
+    worst = max(dt for _, _, dt in out["starts"] + out["others"] + out["health"])
+    print(
+        f"\n20 racing starts: slowest answer {worst * 1e3:.0f} ms; "
+        f"stop {out['stop_dt'] * 1e3:.0f} ms"
+    )
+
+
+def test_stops_and_estops_racing_the_natural_end_of_runs(srv: ServerProcess) -> None:
+    keys = srv.keys
+
+    async def one(client: httpx.AsyncClient, i: int) -> dict[str, Any]:
+        # Alternate: autonomous runs (which end when their plan does) and demonstrations (which end
+        # when the virtual operator is done); a stop, an e-stop or both at about that moment.
+        if i % 2 == 0:
+            code, run, _ = await _timed(
+                client, "POST", "/api/v1/autonomous",
+                json={"surface": "whiteboard", "cycles": 0.15}, headers=keys["operator"],
+            )  # fmt: skip
+        else:
+            code, run, _ = await _timed(
+                client, "POST", "/api/v1/demonstrations",
+                json={"surface": "whiteboard", "virtual_operator": "expert", "cycles": 1},
+                headers=keys["operator"],
+            )  # fmt: skip
+        assert code == 201, run
+        run_id = run["id"]
+        # Wait for the end to come: the autonomous run's retract (its end follows within a
+        # second), or the tick where the demonstration's operator was done (its records are being
+        # written); then strike at once or a little later.
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline:
+            cell = (await client.get("/api/v1/cell", headers=keys["viewer"])).json()
+            if i % 2 == 0 and cell["phase"] == "retract":
+                break
+            if cell["mode"] != ("autonomous" if i % 2 == 0 else "demonstration"):
+                break
+            await asyncio.sleep(0.005)
+        await asyncio.sleep(0.1 * (i // 2))
+        actions = []
+        if i % 3 != 1:
+            actions.append(
+                _timed(client, "POST", f"/api/v1/runs/{run_id}/stop", headers=keys["operator"])
+            )
+        if i % 3 != 0:
+            actions.append(_timed(client, "POST", "/api/v1/safety/estop", headers=keys["viewer"]))
+        actions.append(_timed(client, "GET", "/api/v1/health"))
+        answers = await asyncio.gather(*actions)
+        await _wait_idle(client, keys)
+        final = (await client.get(f"/api/v1/runs/{run_id}", headers=keys["viewer"])).json()
+        return {"run_id": run_id, "answers": answers, "final": final}
+
+    async def main() -> list[dict[str, Any]]:
+        async with httpx.AsyncClient(base_url=srv.base, timeout=HANG_S) as client:
+            return [await one(client, i) for i in range(6)]
+
+    results = asyncio.run(main())
+    runs = {r.id: r for r in _check_records(srv)}
+    worst = 0.0
+    for res in results:
+        final = res["final"]
+        assert final["status"] == runs[res["run_id"]].status
+        for code, body, dt in res["answers"]:
+            worst = max(worst, dt)
+            if isinstance(body, dict) and "kind" in body:  # a stop's answer: the run as it ended
+                assert code == 200 and body["status"] == final["status"], (body, final)
+                assert body["n_samples"] == final["n_samples"]
+            elif isinstance(body, dict) and "status" in body and "loop" in body:
+                assert code == 200  # health
+            elif code == 409:  # a stop that came after the run had ended by itself
+                assert "not running" in body["detail"] and final["status"] == "completed"
+            else:
+                assert code == 200, body  # the e-stop is always taken
+        assert final["status"] in ("stopped", "completed", "faulted")
+    print(f"\nstop/e-stop/health racing run ends: slowest answer {worst * 1e3:.0f} ms")
+    engine = make_engine(srv.db_url)
+    with Session(engine) as s:
+        estops = s.exec(select(SafetyEventRow).where(SafetyEventRow.reason == "estop")).all()
+    engine.dispose()
+    assert len(estops) == sum(1 for i in range(6) if i % 3 != 0)  # every one stored
+
+
+def test_estop_is_answered_while_a_start_is_in_flight(srv: ServerProcess) -> None:
+    keys = srv.keys
+
+    async def main() -> list[tuple[float, int, int]]:
+        out = []
+        async with httpx.AsyncClient(base_url=srv.base, timeout=HANG_S) as client:
+            for delay_ms in (0, 1, 2, 5, 10, 20):
+                start = asyncio.create_task(
+                    _timed(
+                        client,
+                        "POST",
+                        "/api/v1/demonstrations",
+                        json={"surface": "whiteboard", "virtual_operator": "expert", "cycles": 1},
+                        headers=keys["operator"],
+                    )  # fmt: skip
+                )
+                await asyncio.sleep(delay_ms / 1000)
+                code, _, dt = await _timed(
+                    client, "POST", "/api/v1/safety/estop", headers=keys["viewer"]
+                )
+                start_code, run, _ = await start
+                assert code == 200
+                out.append((dt, code, start_code))
+                if start_code == 201:  # the run began before the e-stop: it ends faulted
+                    deadline = time.monotonic() + 20
+                    while time.monotonic() < deadline:
+                        got = (
+                            await client.get(f"/api/v1/runs/{run['id']}", headers=keys["viewer"])
+                        ).json()
+                        if got["status"] != "recording":
+                            break
+                        await asyncio.sleep(0.05)
+                    assert got["status"] == "faulted", got
+                else:
+                    assert start_code == 409, run  # refused: the e-stop came first or in between
+                cell = await _wait_idle(client, keys)
+                assert cell["tripped"] is None
+        return out
+
+    out = asyncio.run(main())
+    lat = [dt * 1e3 for dt, _, _ in out]
+    print(f"\ne-stop while a start is in flight: {', '.join(f'{v:.1f}' for v in lat)} ms")
+    assert max(lat) < HANG_S * 1e3
+    if any(sc == 201 for _, _, sc in out):
+        _check_records(srv)
+
+
+def test_sigterm_stops_the_cell_and_ends_the_recording_as_interrupted(tmp_path: Path) -> None:
+    with server_process(tmp_path) as srv:
+        r = httpx.post(
+            f"{srv.base}/api/v1/demonstrations",
+            json={"surface": "whiteboard", "virtual_operator": "expert", "cycles": 5},
+            headers=srv.keys["operator"],
+            timeout=HANG_S,
+        )
+        assert r.status_code == 201, r.text
+        run_id = r.json()["id"]
+        time.sleep(1.5)
+        took = srv.terminate()
+        print(f"\nSIGTERM to exit: {took:.2f} s")
+        # uvicorn ends gracefully, then re-raises the signal: -15 is a clean exit here.
+        log = srv.log.read_text()
+        assert srv.proc.returncode in (0, -15) and "Application shutdown complete" in log, log
+        assert took < HANG_S
+    engine = make_engine(srv.db_url)
+    with Session(engine) as s:
+        run = s.get(Run, run_id)
+        assert run is not None and run.status == RunStatus.INTERRUPTED.value
+        from app.services import load_rows
+
+        rows = load_rows(s, run_id)
+        assert run.n_samples == len(rows) > 500
+        # Motion and the spindle were stopped before the recording ended: its last row is the
+        # tick that took the stop, idle, spindle off.
+        assert rows[-1, COL["mode"]] == float(Mode.IDLE)
+        assert rows[-1, COL["spindle"]] == 0.0
+        assert (rows[:-1, COL["mode"]] == float(Mode.DEMONSTRATION)).all()
+        assert run.ended_at is not None and run.meta["duration_s"] > 1.0
+        surface = s.exec(select(Surface).where(Surface.name == "whiteboard")).one()
+        assert surface.id == run.surface_id
+    engine.dispose()
