@@ -144,7 +144,7 @@ def _cmd_cv(args: argparse.Namespace) -> int:
         settings = TrainSettings(epochs=args.epochs, seed=args.seed)
         bar, progress = _epoch_bar(settings.epochs, f"cv {args.features} ({len(trials)} folds)")
         try:
-            res = cross_validate(trials, FeatureSet(args.features), settings, progress)
+            res = cross_validate(trials, FeatureSet(args.features), settings, progress).as_dict()
         finally:
             bar.close()
     except (RunFileError, ModelError, ValueError) as exc:

@@ -89,7 +89,7 @@ def child_main(db_url: str, tr_id: int) -> None:
 
         cv: dict[str, Any] = {}
         if len(trials) >= 3:
-            cv = cross_validate(trials, fs, settings, progress("cross-validation"))
+            cv = cross_validate(trials, fs, settings, progress("cross-validation")).as_dict()
             _set_progress(engine, tr_id, fold_rmse=[f["rmse"] for f in cv["folds"]])
         art = train_artifact(trials, metas, fs, settings, progress("final fit"))
         art.metrics["cv"] = cv.get("per_surface", {})

@@ -27,7 +27,7 @@ import numpy as np
 from app.headless import Push, SimSession, make_session, run_autonomous, run_demonstration
 from app.runfile import to_columns
 from controller.modes import Phase
-from models.cv import cross_validate
+from models.cv import CVResult, cross_validate
 from models.cycles import cycle_stats
 from models.features import DEFAULT_FEATURES, FeatureSet
 from models.learn import load_trials, train_artifact
@@ -318,14 +318,14 @@ def run_usecases(
     pooled = expert["whiteboard"] + expert["chipboard"]
     trials, metas = load_trials([(d.name, d.cols, d.meta) for d in pooled])
     settings = TrainSettings(epochs=cfg.train_epochs, seed=cfg.seed)
-    cv: dict[str, dict[str, Any]] = {}
+    cv: dict[str, CVResult] = {}
     models: dict[str, Any] = {}
     for fs in FEATURE_SETS:
         say(f"cross-validation: {fs.value} features, {len(trials)} folds")
         preds: list[tuple[str, np.ndarray, np.ndarray]] = []
         cv[fs.value] = cross_validate(trials, fs, settings, predictions=preds)
         tr.cv_predictions[fs.value] = preds
-        tr.cv_rate_hz = float(cv[fs.value]["rate_hz"])
+        tr.cv_rate_hz = cv[fs.value].rate_hz
         say(f"pooled model: {fs.value} features on all {len(trials)} trials")
         models[fs.value] = train_artifact(trials, metas, fs, settings)
 
@@ -333,7 +333,7 @@ def run_usecases(
     stats = {"whiteboard": st_expert_wb, "chipboard": _cycle_block(expert["chipboard"])}
     tr.cycle_stats = {"expert_whiteboard": st_expert_wb, "naive_whiteboard": st_naive, **stats}
     for s in SURFACES:
-        per = cv["thesis"]["per_surface"][s]
+        per = cv["thesis"].per_surface[s]
         ref = expert_fenv_n(expert[s])
         block: dict[str, Any] = {
             "max_fh_n": mean_std(stats[s]["max_fh_n"]),
@@ -341,10 +341,10 @@ def run_usecases(
             "max_speed": mean_std(stats[s]["max_speed"]),
             "max_mu": mean_std(stats[s]["max_mu"]),
             "rmse_z": {
-                "thesis": per["mlp"]["z"],
-                "nocopy": cv["nocopy"]["per_surface"][s]["mlp"]["z"],
-                "constant": per["constant"]["z"],
-                "replay": per["replay"]["z"],
+                "thesis": list(per.mlp.z),
+                "nocopy": list(cv["nocopy"].per_surface[s].mlp.z),
+                "constant": list(per.constant.z),
+                "replay": list(per.replay.z),
             },
             "auto": {},
         }
@@ -389,7 +389,7 @@ def run_usecases(
             "cycles": cfg.cycles,
             "push_n": cfg.push_n,
             "dense_arc_deg": list(DENSE_ARC_DEG),
-            "cv": {k: v["per_surface"] for k, v in cv.items()},
+            "cv": {k: v.per_surface_dict() for k, v in cv.items()},
             # Autonomous runs stopped because they did not finish in three times the expert's time.
             "timed_out_runs": [a.name for a in tr.autos if a.meta.get("timed_out")],
             "models": {

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -22,6 +22,8 @@ from models.preprocess import Trial
 from models.train import Progress, TrainJob, TrainSettings, train_many
 
 REPLAY_BINS = 180
+PREDICTORS = ("mlp", "constant", "replay")
+AXES = ("x", "y", "z")
 
 
 @dataclass(frozen=True)
@@ -41,8 +43,9 @@ def folds(n: int) -> list[Fold]:
     return out
 
 
-def rmse_xyz(pred: np.ndarray, target: np.ndarray) -> list[float]:
-    return [float(v) for v in np.sqrt(np.mean((pred - target) ** 2, axis=0))]
+def rmse_xyz(pred: np.ndarray, target: np.ndarray) -> tuple[float, float, float]:
+    x, y, z = (float(v) for v in np.sqrt(np.mean((pred - target) ** 2, axis=0)))
+    return x, y, z
 
 
 class ConstantBaseline:
@@ -85,13 +88,90 @@ def make_job(
     )
 
 
+class PredictorRmse(NamedTuple):
+    """RMSE of F_h (N) along (x, y, z) of each predictor on one test trial."""
+
+    mlp: tuple[float, float, float]
+    constant: tuple[float, float, float]
+    replay: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class FoldResult:
+    test_run: str
+    surface: str  # the test trial's
+    val_run: str
+    train_runs: tuple[str, ...]
+    best_epoch: int
+    rmse: PredictorRmse
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "test_run": self.test_run,
+            "surface": self.surface,
+            "val_run": self.val_run,
+            "train_runs": list(self.train_runs),
+            "best_epoch": self.best_epoch,
+            "rmse": {name: list(getattr(self.rmse, name)) for name in PREDICTORS},
+        }
+
+
+class MeanStd(NamedTuple):
+    mean: float
+    std: float
+
+
+class AxesMeanStd(NamedTuple):
+    """Mean ± std over folds of an RMSE (N), per axis."""
+
+    x: MeanStd
+    y: MeanStd
+    z: MeanStd
+
+
+class SurfaceSummary(NamedTuple):
+    """Over the folds whose test trial is on one surface, per predictor."""
+
+    mlp: AxesMeanStd
+    constant: AxesMeanStd
+    replay: AxesMeanStd
+
+    def as_dict(self) -> dict[str, dict[str, list[float]]]:
+        return {
+            name: {axis: list(getattr(getattr(self, name), axis)) for axis in AXES}
+            for name in PREDICTORS
+        }
+
+
+@dataclass(frozen=True)
+class CVResult:
+    features: FeatureSet
+    settings: TrainSettings
+    rate_hz: float
+    folds: tuple[FoldResult, ...]
+    per_surface: dict[str, SurfaceSummary]
+
+    def per_surface_dict(self) -> dict[str, dict[str, dict[str, list[float]]]]:
+        return {s: summary.as_dict() for s, summary in self.per_surface.items()}
+
+    def as_dict(self) -> dict[str, Any]:
+        """The result as JSON stores it (the `cv` command's file, a training run's record)."""
+        return {
+            "features": self.features.value,
+            "settings": self.settings.model_dump(),
+            "rate_hz": self.rate_hz,
+            "folds": [f.as_dict() for f in self.folds],
+            "per_surface": self.per_surface_dict(),
+        }
+
+
 def cross_validate(
     trials: list[Trial],
     fs: FeatureSet,
     settings: TrainSettings,
     progress: Progress | None = None,
     predictions: list[tuple[str, np.ndarray, np.ndarray]] | None = None,
-) -> dict[str, Any]:
+) -> CVResult:
     """Per-fold RMSEs of the MLP and both baselines, and their per-surface mean ± std.
 
     With a `predictions` list, each fold appends (test run id, measured F_h, predicted F_h)."""
@@ -99,7 +179,7 @@ def cross_validate(
     fl = folds(len(trials))
     jobs = [make_job(trials, f, fs, surfaces) for f in fl]
     trained = train_many(jobs, settings, progress)
-    per_fold: list[dict[str, Any]] = []
+    per_fold: list[FoldResult] = []
     for f, tr in zip(fl, trained, strict=True):
         test = trials[f.test]
         x_test = trial_features(test, fs, surfaces)
@@ -108,41 +188,38 @@ def cross_validate(
         if predictions is not None:
             predictions.append((test.run_id, test.f_h_n, predicted))
         per_fold.append(
-            {
-                "test_run": test.run_id,
-                "surface": test.surface,
-                "val_run": trials[f.val].run_id,
-                "train_runs": [trials[i].run_id for i in f.train],
-                "best_epoch": tr.best_epoch,
-                "rmse": {
-                    "mlp": rmse_xyz(predicted, test.f_h_n),
-                    "constant": rmse_xyz(ConstantBaseline(train_trials).predict(test), test.f_h_n),
-                    "replay": rmse_xyz(ReplayBaseline(train_trials).predict(test), test.f_h_n),
-                },
-            }
+            FoldResult(
+                test_run=test.run_id,
+                surface=test.surface,
+                val_run=trials[f.val].run_id,
+                train_runs=tuple(trials[i].run_id for i in f.train),
+                best_epoch=tr.best_epoch,
+                rmse=PredictorRmse(
+                    mlp=rmse_xyz(predicted, test.f_h_n),
+                    constant=rmse_xyz(ConstantBaseline(train_trials).predict(test), test.f_h_n),
+                    replay=rmse_xyz(ReplayBaseline(train_trials).predict(test), test.f_h_n),
+                ),
+            )
         )
-    summary: dict[str, Any] = {}
-    for s in surfaces:
-        rows = [p for p in per_fold if p["surface"] == s]
-        summary[s] = {
-            name: {
-                axis: _mean_std([r["rmse"][name][i] for r in rows])
-                for i, axis in enumerate(("x", "y", "z"))
-            }
-            for name in ("mlp", "constant", "replay")
-        }
-    return {
-        "features": fs.value,
-        "settings": settings.model_dump(),
-        "rate_hz": trials[0].rate_hz,
-        "folds": per_fold,
-        "per_surface": summary,
-    }
+    return CVResult(
+        features=fs,
+        settings=settings,
+        rate_hz=trials[0].rate_hz,
+        folds=tuple(per_fold),
+        per_surface={s: _summary([p.rmse for p in per_fold if p.surface == s]) for s in surfaces},
+    )
 
 
-def _mean_std(values: list[float]) -> list[float]:
+def _summary(rows: list[PredictorRmse]) -> SurfaceSummary:
+    def over_folds(name: str) -> AxesMeanStd:
+        return AxesMeanStd(*(_mean_std([getattr(r, name)[i] for r in rows]) for i in range(3)))
+
+    return SurfaceSummary(*(over_folds(name) for name in PREDICTORS))
+
+
+def _mean_std(values: list[float]) -> MeanStd:
     a = np.asarray(values, dtype=float)
-    return [float(a.mean()), float(a.std())] if a.size else [math.nan, math.nan]
+    return MeanStd(float(a.mean()), float(a.std())) if a.size else MeanStd(math.nan, math.nan)
 
 
 def fit_final(
@@ -160,7 +237,7 @@ def fit_final(
     metrics = {
         "val_run": trials[-1].run_id,
         "best_epoch": tr.best_epoch,
-        "val_rmse": rmse_xyz(tr.model.predict(x_val), job.y_val),
-        "train_rmse": rmse_xyz(tr.model.predict(job.x_train), job.y_train),
+        "val_rmse": list(rmse_xyz(tr.model.predict(x_val), job.y_val)),
+        "train_rmse": list(rmse_xyz(tr.model.predict(job.x_train), job.y_train)),
     }
     return tr.model, metrics

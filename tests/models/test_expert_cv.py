@@ -22,14 +22,14 @@ def trials_and_metas(expert_runs):
 def test_thesis_features_beat_both_baselines_on_both_surfaces(trials_and_metas) -> None:
     trials, _ = trials_and_metas
     res = cross_validate(trials, FeatureSet.THESIS, TrainSettings(epochs=100))
-    assert len(res["folds"]) == 6
-    for fold in res["folds"]:
-        mlp_z = fold["rmse"]["mlp"][2]
-        assert mlp_z < fold["rmse"]["constant"][2]
-        assert mlp_z < fold["rmse"]["replay"][2]
+    assert len(res.folds) == 6
+    for fold in res.folds:
+        mlp_z = fold.rmse.mlp[2]
+        assert mlp_z < fold.rmse.constant[2]
+        assert mlp_z < fold.rmse.replay[2]
     for surface in ("whiteboard", "chipboard"):
-        row = res["per_surface"][surface]
-        assert row["mlp"]["z"][0] < row["replay"]["z"][0] < row["constant"]["z"][0] + 0.5
+        row = res.per_surface[surface]
+        assert row.mlp.z.mean < row.replay.z.mean < row.constant.z.mean + 0.5
 
 
 def test_the_thesis_model_copies_the_reaction_and_the_nocopy_model_cannot(

@@ -1,3 +1,5 @@
+import json
+
 import numpy as np
 import pytest
 
@@ -13,11 +15,21 @@ def test_mlp_learns_a_known_force_law_to_within_one_and_a_half_times_its_noise(
 ) -> None:
     noise = 0.2
     res = cross_validate(synthetic_trials, FeatureSet.THESIS, TrainSettings())
-    for fold in res["folds"]:
-        for rmse in fold["rmse"]["mlp"]:
+    for fold in res.folds:
+        for rmse in fold.rmse.mlp:
             assert rmse <= 1.5 * noise, fold
         # …and both baselines cannot follow a law of the inputs.
-        assert fold["rmse"]["constant"][0] > 3 * noise
+        assert fold.rmse.constant[0] > 3 * noise
+    # As JSON stores it: the same numbers, in plain dicts and lists.
+    stored = res.as_dict()
+    assert json.loads(json.dumps(stored)) == stored
+    assert set(stored) == {"features", "settings", "rate_hz", "folds", "per_surface"}
+    assert stored["features"] == "thesis" and stored["settings"] == TrainSettings().model_dump()
+    first = stored["folds"][0]
+    assert set(first) == {"test_run", "surface", "val_run", "train_runs", "best_epoch", "rmse"}
+    assert first["rmse"]["mlp"] == list(res.folds[0].rmse.mlp)
+    z = stored["per_surface"]["chipboard"]["replay"]["z"]
+    assert z == list(res.per_surface["chipboard"].replay.z) and len(z) == 2
 
 
 def test_folds_keep_the_test_trial_out_of_scaling_training_and_validation() -> None:
