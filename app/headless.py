@@ -24,6 +24,7 @@ from controller.loop import (
 )
 from controller.modes import Mode
 from controller.record import COL
+from models.geometry import WorkpieceCircle
 from sim.cell import MujocoCell, SimConfig
 from sim.ink import InkSpec
 from sim.operators import OperatorPhase
@@ -57,9 +58,8 @@ class SimSession:
             "seed": seed,
             "control_hz": loop.config.control_hz,
             "sample_rate_hz": loop.config.control_hz,
-            "circle_center_wp_m": [ink.center_m[0], ink.center_m[1], 0.0],
-            "circle_radius_m": ink.radius_m,
-            "circle_direction": 1,
+            # The virtual operators go round the ink circle counter-clockwise.
+            **WorkpieceCircle((ink.center_m[0], ink.center_m[1], 0.0), ink.radius_m, 1).to_meta(),
             "workpiece_origin_world_m": self.cell.info.workpiece_origin_m.tolist(),
             "admittance": loop.config.admittance.model_dump(),
             "payload_flange_kg": self.cell.info.payload_flange_kg,
@@ -213,6 +213,7 @@ def run_autonomous(
     rows = rec.rows()
     rows = rows[rows[:, COL["mode"]] == int(Mode.AUTONOMOUS)]
     events = loop.controller.safety.events[events0:]
+    cx, cy, cz = (np.asarray(plan.circle_center_m) - session.cell.info.workpiece_origin_m).tolist()
     meta = {
         "kind": "autonomous",
         "surface": session.cell.surface.name,
@@ -221,10 +222,7 @@ def run_autonomous(
         "cycles_planned": cycles,
         "cycles": float(loop.controller.cycles),
         "control_hz": loop.config.control_hz,
-        "circle_center_wp_m": (
-            np.asarray(plan.circle_center_m) - session.cell.info.workpiece_origin_m
-        ).tolist(),
-        "circle_radius_m": plan.radius_m,
+        **WorkpieceCircle((cx, cy, cz), plan.radius_m, plan.direction).to_meta(),
         "ink_removed": session.cell.ink.removed_fraction,
         "safety_events": [
             {"t_s": e.t_s, "reason": e.reason.value, "detail": e.detail} for e in events

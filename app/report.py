@@ -105,8 +105,7 @@ def fig_3_3(d: Demo, path: Path) -> None:
     axes[4].plot(t, cols["mu"][sl], lw=0.8, color="k")
     axes[4].set_ylabel("μ")
     axes[4].set_xlabel("time from first contact (s)")
-    center = d.meta["circle_center_wp_m"]
-    cyc = cycle_index(unwrapped_angle(cols["pos_x"][sl], cols["pos_y"][sl], (center[0], center[1])))
+    cyc = cycle_index(unwrapped_angle(cols["pos_x"][sl], cols["pos_y"][sl], d.circle.center_xy))
     edges = t[np.flatnonzero(np.diff(cyc)) + 1]
     for ax in axes:
         for e in [t[0], *edges, t[-1]]:

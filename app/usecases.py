@@ -30,6 +30,7 @@ from controller.modes import Phase
 from models.cv import CVResult, cross_validate
 from models.cycles import cycle_stats
 from models.features import DEFAULT_FEATURES, FeatureSet
+from models.geometry import WorkpieceCircle
 from models.learn import load_trials, train_artifact
 from models.train import TrainSettings
 from sim.ink import InkSpec
@@ -79,6 +80,7 @@ class Demo:
     seed: int
     cols: dict[str, np.ndarray]
     meta: dict[str, Any]
+    circle: WorkpieceCircle
     ink_before: np.ndarray
     ink_after: np.ndarray
     ink_uniformity: float
@@ -91,6 +93,7 @@ class AutoRun:
     features: str
     cols: dict[str, np.ndarray]
     meta: dict[str, Any]
+    circle: WorkpieceCircle
     ink_before: np.ndarray
     ink_after: np.ndarray
     dense_left: float
@@ -140,13 +143,15 @@ def _demo(cfg: UsecaseConfig, operator: str, surface: str, trial: int) -> Demo:
     before = session.cell.ink.thickness_grid()
     rows, meta = run_demonstration(session, operator, cfg.cycles, seed)
     ink = session.cell.ink
+    name = f"{operator}-{surface}-{trial + 1}"
     return Demo(
-        name=f"{operator}-{surface}-{trial + 1}",
+        name=name,
         operator=operator,
         surface=surface,
         seed=seed,
         cols=to_columns(rows),
         meta=meta,
+        circle=WorkpieceCircle.from_meta(meta, f"demonstration {name}"),
         ink_before=before,
         ink_after=ink.thickness_grid(),
         ink_uniformity=ink.left_uniformity(),
@@ -177,6 +182,7 @@ def _auto(
         features=artifact.features.value,
         cols=to_columns(rows),
         meta=meta,
+        circle=WorkpieceCircle.from_meta(meta, f"autonomous run {name}"),
         ink_before=before,
         ink_after=session.cell.ink.thickness_grid(),
         dense_left=1.0 - q.dense if math.isfinite(q.dense) else math.nan,
@@ -199,11 +205,6 @@ def normal_impulse(cols: dict[str, np.ndarray]) -> float:
     return float(np.sum(np.clip(fn, 0.0, None)[in_contact(cols)]) * dt)
 
 
-def _center(meta: dict[str, Any]) -> tuple[float, float]:
-    c = meta.get("circle_center_wp_m") or [0.0, 0.0, 0.0]
-    return (float(c[0]), float(c[1]))
-
-
 def auto_measures(run: AutoRun, expert_fenv_n: list[float] | None) -> dict[str, Any]:
     """The AUTO block of report.json for one autonomous run."""
     cols, meta = run.cols, run.meta
@@ -221,10 +222,9 @@ def auto_measures(run: AutoRun, expert_fenv_n: list[float] | None) -> dict[str, 
     polish = phase == POLISH
     fn = -np.asarray(cols["fenv_z"])
     fdelta = -np.asarray(cols["fdelta_z"])
-    cx, cy = _center(meta)
+    cx, cy = run.circle.center_xy
     r = np.hypot(np.asarray(cols["pos_x"]) - cx, np.asarray(cols["pos_y"]) - cy)
-    radius = float(meta.get("circle_radius_m", 0.1))
-    path_err = np.abs(r - radius)[polish]
+    path_err = np.abs(r - run.circle.radius_m)[polish]
     return {
         "ink_removed": float(meta["ink_removed"]),
         "contact_fraction": contact_fraction,
@@ -238,8 +238,8 @@ def auto_measures(run: AutoRun, expert_fenv_n: list[float] | None) -> dict[str, 
     }
 
 
-def _in_arc(cols: dict[str, np.ndarray], meta: dict[str, Any]) -> np.ndarray:
-    cx, cy = _center(meta)
+def _in_arc(cols: dict[str, np.ndarray], circle: WorkpieceCircle) -> np.ndarray:
+    cx, cy = circle.center_xy
     ang = np.degrees(np.arctan2(cols["pos_y"] - cy, cols["pos_x"] - cx)) % 360.0
     a0, a1 = DENSE_ARC_DEG
     polish = np.asarray(cols["phase"]) == POLISH
@@ -248,8 +248,8 @@ def _in_arc(cols: dict[str, np.ndarray], meta: dict[str, Any]) -> np.ndarray:
 
 def uc3_measures(alone: AutoRun, pushed: AutoRun, push_n: float) -> dict[str, Any]:
     """The UC3 block: ink left in the dense arc, and how much of the push reached the surface."""
-    fa = -alone.cols["fenv_z"][_in_arc(alone.cols, alone.meta)]
-    fp = -pushed.cols["fenv_z"][_in_arc(pushed.cols, pushed.meta)]
+    fa = -alone.cols["fenv_z"][_in_arc(alone.cols, alone.circle)]
+    fp = -pushed.cols["fenv_z"][_in_arc(pushed.cols, pushed.circle)]
     amp = (float(fp.mean()) - float(fa.mean())) / push_n if fa.size and fp.size else math.nan
     return {
         "dense_ink_left_alone": _finite(alone.dense_left),
@@ -263,7 +263,7 @@ def _cycle_block(demos: list[Demo]) -> dict[str, np.ndarray]:
     keys = ("max_fh_n", "max_fh_t", "max_fenv_t", "max_speed", "max_mu")
     acc: dict[str, list[np.ndarray]] = {k: [] for k in keys}
     for d in demos:
-        cs = cycle_stats(d.cols, _center(d.meta), int(d.meta.get("circle_direction", 1)))
+        cs = cycle_stats(d.cols, d.circle.center_xy, d.circle.direction)
         for k in keys:
             acc[k].append(getattr(cs, k))
     return {k: np.concatenate(v) if v else np.zeros(0) for k, v in acc.items()}

@@ -66,9 +66,7 @@ def train_artifact(
     first = metas[0]
     geometry = {
         "first_contact_wp_m": first.get("first_contact_wp_m"),
-        "circle_center_wp_m": first.get("circle_center_wp_m"),
-        "circle_radius_m": first.get("circle_radius_m"),
-        "circle_direction": first.get("circle_direction", 1),
+        **trials[0].circle.to_meta(),
         # How fast the expert went along the surface, in contact (the path guide's speed).
         "mean_speed_m_s": float(
             np.mean(np.concatenate([np.hypot(t.vel_m_s[:, 0], t.vel_m_s[:, 1]) for t in trials]))

@@ -17,6 +17,7 @@ from controller.errors import ConfigError
 from controller.wrench import butterworth2
 from models.cycles import unwrapped_angle
 from models.errors import DataError
+from models.geometry import WorkpieceCircle
 
 
 def hampel(x: np.ndarray, half_window: int = 5, n_sigmas: float = 4.0) -> np.ndarray:
@@ -78,9 +79,7 @@ class Trial:
     phase_rad: np.ndarray  # (n,) unwrapped angle about the circle centre, 0 at first contact
     f_h_n: np.ndarray  # (n, 3) target: outliers removed, zero-phase low-passed
     first_contact_wp_m: tuple[float, float, float]
-    circle_center_wp_m: tuple[float, float, float]
-    radius_m: float
-    direction: int
+    circle: WorkpieceCircle
 
     def __len__(self) -> int:
         return int(self.t_s.size)
@@ -108,8 +107,7 @@ def trial_from_columns(
     if idx.size < 10 * step_i:
         raise DataError(f"run {run_id}: fewer than {10 * step_i} samples in contact")
     sl = slice(int(idx[0]), int(idx[-1]) + 1)
-    center = tuple(float(v) for v in meta.get("circle_center_wp_m", (0.0, 0.0, 0.0)))
-    direction = int(meta.get("circle_direction", 1))
+    circle = WorkpieceCircle.from_meta(meta, f"run {run_id}")
     first = cols["pos_x"][sl][0], cols["pos_y"][sl][0], cols["pos_z"][sl][0]
     pos = np.stack([cols["pos_x"][sl], cols["pos_y"][sl], cols["pos_z"][sl]], axis=1)
     rel = pos - np.array(first)
@@ -122,7 +120,7 @@ def trial_from_columns(
     fh = np.stack(
         [butter2_zero_phase(hampel(fh[:, i]), cutoff, src_rate) for i in range(3)], axis=1
     )
-    phase = direction * unwrapped_angle(pos[:, 0], pos[:, 1], (center[0], center[1]))
+    phase = circle.direction * unwrapped_angle(pos[:, 0], pos[:, 1], circle.center_xy)
     t = np.asarray(cols["t_s"][sl], dtype=float)
     if whole:
         pick = slice(0, None, step_i)
@@ -152,7 +150,5 @@ def trial_from_columns(
         phase_rad=at(phase),
         f_h_n=at(fh),
         first_contact_wp_m=(float(first[0]), float(first[1]), float(first[2])),
-        circle_center_wp_m=(center[0], center[1], center[2]),
-        radius_m=float(meta.get("circle_radius_m", 0.1)),
-        direction=direction,
+        circle=circle,
     )

@@ -14,6 +14,7 @@ from controller.reference import ReferenceInput
 from models.artifact import ModelArtifact
 from models.errors import DataError
 from models.features import live_features
+from models.geometry import WorkpieceCircle
 
 
 class LearnedSource:
@@ -68,16 +69,16 @@ def autonomous_plan(
 ) -> AutonomousPlan:
     """Where the model polishes: its demonstrations' first contact and circle (world frame)."""
     g = artifact.geometry
+    circle = WorkpieceCircle.from_meta(g, "the model's geometry")
     origin = np.asarray(workpiece_origin_m, dtype=float)
     first = g.get("first_contact_wp_m") or [0.1, 0.0, 0.0]
-    centre = g.get("circle_center_wp_m") or [0.0, 0.0, 0.0]
     sp = (np.asarray(first, dtype=float) + origin).tolist()
-    cp = (np.asarray(centre, dtype=float) + origin).tolist()
+    cp = (np.asarray(circle.center_wp_m) + origin).tolist()
     return AutonomousPlan(
         start_point_m=(sp[0], sp[1], sp[2]),
         circle_center_m=(cp[0], cp[1], cp[2]),
-        radius_m=float(g.get("circle_radius_m") or 0.1),
-        direction=int(g.get("circle_direction") or 1),
+        radius_m=circle.radius_m,
+        direction=circle.direction,
         cycles=cycles,
         speed_m_s=g.get("mean_speed_m_s") or None,
     )

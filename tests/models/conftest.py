@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from models.geometry import WorkpieceCircle
 from models.preprocess import Trial
 
 
@@ -57,9 +58,7 @@ def synthetic_trial(
         phase_rad=phase,
         f_h_n=target,
         first_contact_wp_m=(0.1, 0.0, 0.0),
-        circle_center_wp_m=(0.0, 0.0, 0.0),
-        radius_m=0.1,
-        direction=1,
+        circle=WorkpieceCircle((0.0, 0.0, 0.0), 0.1, 1),
     )
 
 

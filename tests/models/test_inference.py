@@ -182,3 +182,20 @@ def test_nocopy_source_needs_a_surface_it_knows() -> None:
     with pytest.raises(DataError, match="cannot polish 'glass'"):
         LearnedSource(art, "glass")
     assert art.alpha == 0.0
+
+
+def test_the_plan_takes_the_models_circle_and_refuses_a_geometry_without_one(
+    trained_artifact,
+) -> None:
+    import dataclasses
+
+    from models.source import autonomous_plan
+
+    origin = np.array([0.5, 0.1, 0.2])
+    plan = autonomous_plan(trained_artifact, origin, cycles=2.0)
+    np.testing.assert_allclose(plan.circle_center_m, origin)
+    assert plan.radius_m == 0.1 and plan.direction == 1
+    g = {k: v for k, v in trained_artifact.geometry.items() if k != "circle_radius_m"}
+    no_radius = dataclasses.replace(trained_artifact, geometry=g)
+    with pytest.raises(DataError, match="the model's geometry has no circle_radius_m"):
+        autonomous_plan(no_radius, origin, cycles=2.0)

@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 
 from models.errors import DataError
+from models.geometry import WorkpieceCircle
 from models.preprocess import butter2_zero_phase, hampel, trial_from_columns
 
 
@@ -42,3 +43,21 @@ def test_trial_is_the_contact_interval_at_the_training_rate(expert_runs) -> None
     odd = trial_from_columns(cols, meta, run_id, rate_hz=150.0)
     np.testing.assert_allclose(np.diff(odd.t_s), 1 / 150.0, atol=1e-9)
     assert odd.f_h_n.shape == (len(odd), 3)
+
+
+def test_the_circle_is_read_from_metadata_once_and_a_missing_field_is_an_error(
+    expert_runs,
+) -> None:
+    run_id, cols, meta, _ = expert_runs[0]
+    circle = trial_from_columns(cols, meta, run_id).circle
+    assert circle == WorkpieceCircle.from_meta(meta)
+    assert circle.radius_m == meta["circle_radius_m"] and circle.direction == 1
+    assert WorkpieceCircle.from_meta(circle.to_meta()) == circle
+    for key in ("circle_center_wp_m", "circle_radius_m", "circle_direction"):
+        partial = {k: v for k, v in meta.items() if k != key}
+        with pytest.raises(DataError, match=f"run {run_id} has no {key}"):
+            trial_from_columns(cols, partial, run_id)
+    with pytest.raises(DataError, match="must be \\+1 or -1"):
+        WorkpieceCircle.from_meta({**meta, "circle_direction": 0})
+    with pytest.raises(DataError, match="3 numbers"):
+        WorkpieceCircle.from_meta({**meta, "circle_center_wp_m": [0.0, 0.0]})
