@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from app.usecases import AutoRun, Demo, Progress, Traces, UsecaseConfig, in_contact, run_usecases
+from models.features import FeatureSet
 
 
 def _plt() -> Any:
@@ -135,7 +136,7 @@ def fig_4_1(report: dict[str, Any], path: Path) -> None:
     _save(fig, path)
 
 
-def fig_4_2(tr: Traces, demos: list[Demo], path: Path, features: str) -> None:
+def fig_4_2(tr: Traces, demos: list[Demo], path: Path, features: FeatureSet) -> None:
     plt = _plt()
     preds = tr.cv_predictions.get(features, [])
     surface_of = {d.name: d.surface for d in demos}
@@ -204,12 +205,12 @@ def write_figures(report: dict[str, Any], tr: Traces, out: Path) -> list[str]:
     fig_3_3(by["expert-whiteboard-1"], out / "fig3_3.png")
     fig_4_1(report, out / "fig4_1.png")
     experts = [d for d in tr.demos if d.operator == "expert"]
-    fig_4_2(tr, experts, out / "fig4_2.png", "thesis")
-    fig_4_2(tr, experts, out / "fig4_2_nocopy.png", "nocopy")
+    fig_4_2(tr, experts, out / "fig4_2.png", FeatureSet.THESIS)
+    fig_4_2(tr, experts, out / "fig4_2_nocopy.png", FeatureSet.NOCOPY)
     autos = {a.name: a for a in tr.autos}
-    default = report["uc2"]["default_features"]
+    default = FeatureSet(report["uc2"]["default_features"])
     fig_4_3(autos[f"uc3-alone-{default}"], autos[f"uc3-push-{default}"], out / "fig4_3.png")
-    other = "thesis" if default == "nocopy" else "nocopy"
+    other = FeatureSet.THESIS if default is FeatureSet.NOCOPY else FeatureSet.NOCOPY
     fig_4_3(autos[f"uc3-alone-{other}"], autos[f"uc3-push-{other}"], out / f"fig4_3_{other}.png")
     names = [
         "fig3_2a",

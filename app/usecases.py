@@ -27,6 +27,7 @@ import numpy as np
 from app.headless import Push, SimSession, make_session, run_autonomous, run_demonstration
 from app.runfile import to_columns
 from controller.modes import Phase
+from models.artifact import ModelArtifact
 from models.cv import CVResult, cross_validate
 from models.cycles import cycle_stats
 from models.features import DEFAULT_FEATURES, FeatureSet
@@ -90,7 +91,7 @@ class Demo:
 class AutoRun:
     name: str
     surface: str
-    features: str
+    features: FeatureSet
     cols: dict[str, np.ndarray]
     meta: dict[str, Any]
     circle: WorkpieceCircle
@@ -106,7 +107,7 @@ class Traces:
 
     demos: list[Demo] = field(default_factory=list)
     autos: list[AutoRun] = field(default_factory=list)
-    cv_predictions: dict[str, list[tuple[str, np.ndarray, np.ndarray]]] = field(
+    cv_predictions: dict[FeatureSet, list[tuple[str, np.ndarray, np.ndarray]]] = field(
         default_factory=dict
     )
     cycle_stats: dict[str, Any] = field(default_factory=dict)
@@ -160,7 +161,7 @@ def _demo(cfg: UsecaseConfig, operator: str, surface: str, trial: int) -> Demo:
 
 def _auto(
     cfg: UsecaseConfig,
-    artifact: Any,
+    artifact: ModelArtifact,
     surface: str,
     name: str,
     ink: InkSpec | None = None,
@@ -179,7 +180,7 @@ def _auto(
     return AutoRun(
         name=name,
         surface=surface,
-        features=artifact.features.value,
+        features=artifact.features,
         cols=to_columns(rows),
         meta=meta,
         circle=WorkpieceCircle.from_meta(meta, f"autonomous run {name}"),
@@ -318,22 +319,22 @@ def run_usecases(
     pooled = expert["whiteboard"] + expert["chipboard"]
     trials, metas = load_trials([(d.name, d.cols, d.meta) for d in pooled])
     settings = TrainSettings(epochs=cfg.train_epochs, seed=cfg.seed)
-    cv: dict[str, CVResult] = {}
-    models: dict[str, Any] = {}
+    cv: dict[FeatureSet, CVResult] = {}
+    models: dict[FeatureSet, ModelArtifact] = {}
     for fs in FEATURE_SETS:
         say(f"cross-validation: {fs.value} features, {len(trials)} folds")
         preds: list[tuple[str, np.ndarray, np.ndarray]] = []
-        cv[fs.value] = cross_validate(trials, fs, settings, predictions=preds)
-        tr.cv_predictions[fs.value] = preds
-        tr.cv_rate_hz = cv[fs.value].rate_hz
+        cv[fs] = cross_validate(trials, fs, settings, predictions=preds)
+        tr.cv_predictions[fs] = preds
+        tr.cv_rate_hz = cv[fs].rate_hz
         say(f"pooled model: {fs.value} features on all {len(trials)} trials")
-        models[fs.value] = train_artifact(trials, metas, fs, settings)
+        models[fs] = train_artifact(trials, metas, fs, settings)
 
     uc2: dict[str, Any] = {"default_features": DEFAULT_FEATURES.value}
     stats = {"whiteboard": st_expert_wb, "chipboard": _cycle_block(expert["chipboard"])}
     tr.cycle_stats = {"expert_whiteboard": st_expert_wb, "naive_whiteboard": st_naive, **stats}
     for s in SURFACES:
-        per = cv["thesis"].per_surface[s]
+        per = cv[FeatureSet.THESIS].per_surface[s]
         ref = expert_fenv_n(expert[s])
         block: dict[str, Any] = {
             "max_fh_n": mean_std(stats[s]["max_fh_n"]),
@@ -342,7 +343,7 @@ def run_usecases(
             "max_mu": mean_std(stats[s]["max_mu"]),
             "rmse_z": {
                 "thesis": list(per.mlp.z),
-                "nocopy": list(cv["nocopy"].per_surface[s].mlp.z),
+                "nocopy": list(cv[FeatureSet.NOCOPY].per_surface[s].mlp.z),
                 "constant": list(per.constant.z),
                 "replay": list(per.replay.z),
             },
@@ -350,7 +351,7 @@ def run_usecases(
         }
         for fs in FEATURE_SETS:
             say(f"autonomous: {fs.value} model on {s}")
-            run = _auto(cfg, models[fs.value], s, f"uc2-{s}-{fs.value}")
+            run = _auto(cfg, models[fs], s, f"uc2-{s}-{fs.value}")
             tr.autos.append(run)
             block["auto"][fs.value] = auto_measures(run, ref)
         uc2[s] = block
@@ -361,11 +362,9 @@ def run_usecases(
     push = Push((0.0, 0.0, -cfg.push_n), 3600.0, DENSE_ARC_DEG)
     for fs in FEATURE_SETS:
         say(f"intervention: {fs.value} model alone")
-        alone = _auto(cfg, models[fs.value], "whiteboard", f"uc3-alone-{fs.value}", ink=dense)
+        alone = _auto(cfg, models[fs], "whiteboard", f"uc3-alone-{fs.value}", ink=dense)
         say(f"intervention: {fs.value} model with a {cfg.push_n:g} N push over the dense arc")
-        pushed = _auto(
-            cfg, models[fs.value], "whiteboard", f"uc3-push-{fs.value}", ink=dense, push=push
-        )
+        pushed = _auto(cfg, models[fs], "whiteboard", f"uc3-push-{fs.value}", ink=dense, push=push)
         tr.autos += [alone, pushed]
         uc3[fs.value] = uc3_measures(alone, pushed, cfg.push_n)
 
@@ -389,11 +388,11 @@ def run_usecases(
             "cycles": cfg.cycles,
             "push_n": cfg.push_n,
             "dense_arc_deg": list(DENSE_ARC_DEG),
-            "cv": {k: v.per_surface_dict() for k, v in cv.items()},
+            "cv": {k.value: v.per_surface_dict() for k, v in cv.items()},
             # Autonomous runs stopped because they did not finish in three times the expert's time.
             "timed_out_runs": [a.name for a in tr.autos if a.meta.get("timed_out")],
             "models": {
-                k: {"alpha": m.alpha, "beta": m.beta, "features": m.feature_names}
+                k.value: {"alpha": m.alpha, "beta": m.beta, "features": m.feature_names}
                 for k, m in models.items()
             },
         },

@@ -13,7 +13,7 @@ from controller.core import AutonomousPlan
 from controller.reference import ReferenceInput
 from models.artifact import ModelArtifact
 from models.errors import DataError
-from models.features import live_features
+from models.features import FeatureSet, live_features
 from models.geometry import WorkpieceCircle
 
 
@@ -23,7 +23,7 @@ class LearnedSource:
     def __init__(self, artifact: ModelArtifact, surface: str) -> None:
         if (
             artifact.surfaces
-            and artifact.features.value == "nocopy"
+            and artifact.features is FeatureSet.NOCOPY
             and surface not in artifact.surfaces
         ):
             raise DataError(
