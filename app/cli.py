@@ -177,7 +177,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "server":
         from bench.server import run as bench_server
 
-        report = bench_server(seconds=args.seconds)
+        report = bench_server(seconds=args.seconds, db_rps=args.db_rps)
         print(json.dumps(report, indent=2) if args.json else report["text"])
         return 0
     if args.what == "inference":
@@ -327,6 +327,12 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--control-hz", type=_control_hz, default=500.0)
     bench.add_argument("--seconds", type=float, default=20.0, help="simulated seconds")
     bench.add_argument("--repeats", type=_positive_int, default=3)
+    bench.add_argument(
+        "--db-rps",
+        type=float,
+        default=10.0,
+        help="server: requests/s on routes that read the database (0: none)",
+    )
     bench.add_argument("--json", action="store_true")
     bench.set_defaults(fn=_cmd_bench)
     return p

@@ -1,8 +1,10 @@
 """`polishcell bench server`: REST latency and telemetry frame rate under load, with the loop live.
 
 The server runs in its own process (`polishcell serve`, live pacing, a fresh SQLite file) while
-this process plays the clients: 50 REST requests a second (GET /api/v1/cell) and 10 websocket
-telemetry clients, for `seconds`. The loop's own figures (achieved rate, lag, late ticks, real-time
+this process plays the clients: 50 REST requests a second (GET /api/v1/cell), 10 websocket
+telemetry clients, and an engineer's screens on routes that read the database (the run list, the
+running demonstration's samples, the safety log; each followed by GET /api/v1/health), for
+`seconds`. The loop's own figures (achieved rate, lag, late ticks, real-time
 factor) are read from the server at the end of the same run.
 """
 
@@ -14,6 +16,7 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from typing import Any
 
@@ -26,12 +29,16 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-async def _load(base: str, key: str, seconds: float, rps: float, n_ws: int) -> dict[str, Any]:
+async def _load(
+    base: str, key: str, seconds: float, rps: float, n_ws: int, db_rps: float
+) -> dict[str, Any]:
     import httpx
     import websockets
 
     headers = {"X-API-Key": key}
     latencies: list[float] = []
+    db_latencies: list[float] = []  # GET /runs and the running demonstration's samples
+    health_latencies: list[float] = []
     lags: list[float] = []  # the loop's lag as each /cell answer reports it: the whole run
     errors = 0
     frames = [0] * n_ws
@@ -64,7 +71,12 @@ async def _load(base: str, key: str, seconds: float, rps: float, n_ws: int) -> d
             async def one() -> None:
                 nonlocal errors
                 t0 = time.perf_counter()
-                r = await client.get("/api/v1/cell")
+                try:
+                    r = await client.get("/api/v1/cell")
+                except httpx.HTTPError:  # a timeout counts, at its full wait
+                    latencies.append(time.perf_counter() - t0)
+                    errors += 1
+                    return
                 latencies.append(time.perf_counter() - t0)
                 if r.status_code != 200:
                     errors += 1
@@ -79,8 +91,34 @@ async def _load(base: str, key: str, seconds: float, rps: float, n_ws: int) -> d
                 await asyncio.sleep(max(0.0, next_t - time.perf_counter()))
             await asyncio.gather(*pending, return_exceptions=True)
 
+        async def database(run_id: int) -> None:
+            # An engineer's screens: the run list, the running demonstration's samples (decimated),
+            # the safety log; and a health probe. Each waits for its answer.
+            nonlocal errors
+            urls = [
+                "/api/v1/runs",
+                f"/api/v1/runs/{run_id}/samples?every=25",
+                "/api/v1/safety/events",
+            ]
+            async def timed(url: str, into: list[float]) -> None:
+                nonlocal errors
+                t0 = time.perf_counter()
+                try:
+                    r = await client.get(url)
+                    errors += r.status_code != 200
+                except httpx.HTTPError:
+                    errors += 1
+                into.append(time.perf_counter() - t0)
+
+            i = 0
+            while not stop.is_set():
+                await timed(urls[i % len(urls)], db_latencies)
+                await timed("/api/v1/health", health_latencies)
+                i += 1
+                await asyncio.sleep(1.0 / db_rps)
+
         # A demonstration keeps the cell busy (contact, friction, ink) during the measurement.
-        await client.post(
+        demo = await client.post(
             "/api/v1/demonstrations",
             json={"surface": "whiteboard", "virtual_operator": "expert", "cycles": 20},
         )
@@ -88,12 +126,19 @@ async def _load(base: str, key: str, seconds: float, rps: float, n_ws: int) -> d
         wall0 = time.perf_counter()
         tasks = [asyncio.create_task(ws_client(i)) for i in range(n_ws)]
         tasks.append(asyncio.create_task(rest()))
+        if db_rps > 0:
+            tasks.append(asyncio.create_task(database(int(demo.json()["id"]))))
         await asyncio.sleep(seconds)
         stop.set()
         await asyncio.gather(*tasks, return_exceptions=True)
         wall = time.perf_counter() - wall0
         after = (await client.get("/api/v1/cell")).json()
     lat = np.asarray(latencies) * 1e3
+    db_lat = np.asarray(db_latencies) * 1e3
+    h_lat = np.asarray(health_latencies) * 1e3
+
+    def pct(a: np.ndarray, q: float) -> float:
+        return float(np.percentile(a, q)) if a.size else float("nan")
     sim = after["t_s"] - before["t_s"]
     return {
         "seconds": wall,
@@ -101,6 +146,11 @@ async def _load(base: str, key: str, seconds: float, rps: float, n_ws: int) -> d
         "rest_errors": errors,
         "rest_p50_ms": float(np.percentile(lat, 50)) if lat.size else float("nan"),
         "rest_p99_ms": float(np.percentile(lat, 99)) if lat.size else float("nan"),
+        "db_requests": len(db_latencies),
+        "db_p50_ms": pct(db_lat, 50),
+        "db_p99_ms": pct(db_lat, 99),
+        "health_p99_ms": pct(h_lat, 99),
+        "health_max_ms": float(h_lat.max()) if h_lat.size else float("nan"),
         "ws_fps": [f / wall for f in frames],
         "ws_ticks_per_s": [t / wall for t in ticks],
         "sim_over_wall": sim / wall,
@@ -118,7 +168,9 @@ async def _load(base: str, key: str, seconds: float, rps: float, n_ws: int) -> d
     }
 
 
-def run(seconds: float = 20.0, rps: float = 50.0, n_ws: int = 10) -> dict[str, Any]:
+def run(
+    seconds: float = 20.0, rps: float = 50.0, n_ws: int = 10, db_rps: float = 10.0
+) -> dict[str, Any]:
     port = _free_port()
     with tempfile.TemporaryDirectory() as tmp:
         env = {**os.environ, "POLISHCELL_DATA_DIR": tmp, "POLISHCELL_PORT": str(port)}
@@ -137,6 +189,8 @@ def run(seconds: float = 20.0, rps: float = 50.0, n_ws: int = 10) -> dict[str, A
                 line = proc.stdout.readline()
                 if "admin key" in line:
                     key = line.rsplit(":", 1)[1].strip()
+            # Keep reading what the server prints (its access log): a full pipe would block it.
+            threading.Thread(target=proc.stdout.read, daemon=True).start()
             base = f"http://127.0.0.1:{port}"
             import httpx
 
@@ -146,7 +200,7 @@ def run(seconds: float = 20.0, rps: float = 50.0, n_ws: int = 10) -> dict[str, A
                         break
                 except httpx.HTTPError:
                     time.sleep(0.2)
-            res = asyncio.run(_load(base, key, seconds, rps, n_ws))
+            res = asyncio.run(_load(base, key, seconds, rps, n_ws, db_rps))
         finally:
             proc.terminate()
             proc.wait(10)
@@ -159,6 +213,10 @@ def run(seconds: float = 20.0, rps: float = 50.0, n_ws: int = 10) -> dict[str, A
             f"REST GET /api/v1/cell: p50 {res['rest_p50_ms']:.1f} ms, "
             f"p99 {res['rest_p99_ms']:.1f} ms (target p99 <= 50 ms), "
             f"{res['rest_errors']} errors of {res['rest_requests']}",
+            f"database routes (runs, samples of the running demonstration, safety log) at "
+            f"{db_rps:g}/s: p50 {res['db_p50_ms']:.1f} ms, p99 {res['db_p99_ms']:.1f} ms "
+            f"({res['db_requests']} requests); GET /api/v1/health p99 "
+            f"{res['health_p99_ms']:.1f} ms, max {res['health_max_ms']:.1f} ms",
             f"telemetry: {min(fps):.1f}-{max(fps):.1f} frames/s per client, "
             f"{np.mean(res['ws_ticks_per_s']):.0f} ticks/s delivered per client",
             f"loop: {res['loop_hz']:.0f} Hz achieved (target 500), "
