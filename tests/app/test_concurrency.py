@@ -341,8 +341,23 @@ def test_sigterm_stops_the_cell_and_ends_the_recording_as_interrupted(tmp_path: 
         )
         assert r.status_code == 201, r.text
         run_id = r.json()["id"]
-        time.sleep(1.5)
-        took = srv.terminate()
+
+        async def watch_then_terminate() -> tuple[float, int]:
+            # A dashboard's telemetry socket stays open through the shutdown.
+            import websockets
+
+            url = srv.base.replace("http", "ws") + "/ws/telemetry"
+            async with websockets.connect(url, additional_headers=srv.keys["viewer"]) as ws:
+                frames = 0
+                t_end = time.monotonic() + 1.5
+                while time.monotonic() < t_end:
+                    await asyncio.wait_for(ws.recv(), timeout=HANG_S)
+                    frames += 1
+                took = await asyncio.to_thread(srv.terminate)
+                return took, frames
+
+        took, frames = asyncio.run(watch_then_terminate())
+        assert frames > 10
         print(f"\nSIGTERM to exit: {took:.2f} s")
         # uvicorn ends gracefully, then re-raises the signal: -15 is a clean exit here.
         log = srv.log.read_text()
