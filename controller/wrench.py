@@ -8,6 +8,8 @@ sensor, the force the child side transmits is
 
 which is F_h for the handle sensor and F_int for the flange sensor. The bias is the tare reading
 minus the payload's predicted gravity reading at the tare pose, so gravity is not removed twice.
+F_env = F_h − F_int, exactly unless `inertia_compensation` also removes the inertia of the tool body
+between the sensors.
 """
 
 from __future__ import annotations
@@ -36,8 +38,11 @@ class WrenchConfig(BaseModel):
     contact_hysteresis_n: float = Field(default=0.5, ge=0.0, le=20.0)
     contact_debounce_s: float = Field(default=0.004, ge=0.0, le=0.1)
     inertia_compensation: bool = Field(
-        default=True,
-        description="remove the inertia of the tool body between the sensors from F_env",
+        default=False,
+        description=(
+            "remove the inertia m_b·a of the tool body between the sensors from F_env; off, "
+            "F_env = F_h − F_int exactly (contact is judged without that inertia either way)"
+        ),
     )
     spike_reject_n: float = Field(
         default=6.0, gt=0.0, description="a jump this large in one tick, alone, is held back"
@@ -218,26 +223,33 @@ class WrenchProcessor:
             -(r20 * fx + r21 * fy + r22 * fz) + gf,
         ]
         # The tool body between the two sensors (housing and pad) has mass m_b; Newton for it gives
-        # F_env = F_h − F_int − m_b·a. F_int itself is left as measured: it is the admittance input.
+        # F_h − F_int = F_env + m_b·a. F_int itself is left as measured: it is the admittance input.
         v = vel_m_s.tolist() if vel_m_s is not None else [0.0, 0.0, 0.0]
         pv = self._prev_vel if self._prev_vel is not None else v
         inv_t = 1.0 / self.period_s
         x += [(v[0] - pv[0]) * inv_t, (v[1] - pv[1]) * inv_t, (v[2] - pv[2]) * inv_t]
         self._prev_vel = v
         y = self._lp.update_list(x)
-        mb = self._m_between if self.config.inertia_compensation else 0.0
+        mb = self._m_between
         f_h = np.array(y[0:3])
         f_int = np.array(y[3:6])
-        ex = y[0] - y[3] - mb * y[6]
-        ey = y[1] - y[4] - mb * y[7]
-        ez = y[2] - y[5] - mb * y[8]
+        dx, dy, dz = y[0] - y[3], y[1] - y[4], y[2] - y[5]
+        # Contact is judged on the normal force without the body's inertia, so a hand's jerk in
+        # free air (m_b·a reaches 2–4 N) is not taken for a touchdown. F_env keeps the term only if
+        # asked: the acceleration, differentiated from the velocity, is noisy (measured against
+        # MuJoCo's contact force over an expert cycle: 0.13 N RMS along z with it, 0.09 N without).
+        fn_contact = -(dz - mb * y[8])
+        if self.config.inertia_compensation:
+            ex, ey, ez = dx - mb * y[6], dy - mb * y[7], dz - mb * y[8]
+        else:
+            ex, ey, ez = dx, dy, dz
         f_env = np.array((ex, ey, ez))
         f_n = -ez
         thr = self.config.contact_threshold_n
         self._t += self.period_s
         if self._in_contact:
-            self._in_contact = f_n > thr - self.config.contact_hysteresis_n
-        elif f_n > thr:
+            self._in_contact = fn_contact > thr - self.config.contact_hysteresis_n
+        elif fn_contact > thr:
             # Contact is declared once the force has stayed above the threshold a little while,
             # so a one- or two-tick transient of the estimate is not taken for a touchdown.
             if self._contact_since is None:
@@ -245,7 +257,7 @@ class WrenchProcessor:
             self._in_contact = self._t - self._contact_since >= self.config.contact_debounce_s
         else:
             self._contact_since = None
-        if not self._in_contact and f_n <= thr:
+        if not self._in_contact and fn_contact <= thr:
             self._contact_since = None
         mu = math.hypot(ex, ey) / f_n if f_n > thr else 0.0
         mh = math.sqrt(y[0] * y[0] + y[1] * y[1] + y[2] * y[2])

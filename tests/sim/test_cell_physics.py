@@ -3,13 +3,14 @@
 import numpy as np
 import pytest
 
-from app.headless import Recorder
+from app.headless import Recorder, run_demonstration
 from controller.admittance import AdmittanceParams, defaults_for_rate
 from controller.core import AutonomousPlan, ControllerConfig
 from controller.loop import SetSafetyLimits, StartAutonomous, StartDemonstration
 from controller.record import COL
 from controller.reference import ConstantSource
 from controller.safety import SafetyLimits
+from controller.wrench import WrenchConfig
 from sim.surfaces import SurfaceSpec, preset
 from tests.helpers import UNIFORM, col, press_down, push, session, window
 
@@ -159,3 +160,61 @@ def test_touchdown_at_25_mm_s_then_a_10_n_press_settles_without_rebound(hz: int)
     settled = fn[t >= t[i0] + 0.1]
     assert float(np.max(np.abs(settled - 10.0))) <= 0.5
     assert not s.loop.events
+
+
+def _expert_cycle(surface: str, seed: int, inertia: bool) -> tuple[np.ndarray, list]:
+    """One expert cycle, F_env with or without the inertia of the tool body between the
+    sensors. The robot moves the same either way: the admittance is driven by F_int alone."""
+    wrench = WrenchConfig(inertia_compensation=inertia)
+    s = session(surface, seed=seed, controller=ControllerConfig(wrench=wrench))
+    rows, _ = run_demonstration(s, "expert", 1, seed)
+    return rows, list(s.loop.events)
+
+
+def test_every_recorded_row_has_f_env_equal_to_f_h_minus_f_int() -> None:
+    rows, events = _expert_cycle("whiteboard", 1, WrenchConfig().inertia_compensation)
+    assert not events and len(rows) > 1000
+    for a in "xyz":
+        np.testing.assert_array_equal(
+            col(rows, f"fenv_{a}"), col(rows, f"fh_{a}") - col(rows, f"fint_{a}")
+        )
+
+
+def test_f_env_against_mujoco_contact_force_with_and_without_the_inertia_term() -> None:
+    default = WrenchConfig().inertia_compensation
+    figures = {}
+    for inertia in (False, True):
+        rows, events = _expert_cycle("whiteboard", 1, inertia)
+        assert not events
+        est, truth = -col(rows, "fenv_z"), -col(rows, "contact_fz")
+        contact = col(rows, "in_contact") > 0.5
+        rms = float(np.sqrt(np.mean((est - truth)[contact] ** 2)))
+        # Touchdown: the first 0.3 s of MuJoCo's contact, and the sample of its peak force.
+        i0 = int(np.argmax(truth > 0.5))
+        td = slice(i0, i0 + int(0.3 / 0.002))
+        k = i0 + int(np.argmax(truth[td]))
+        figures[inertia] = (
+            rms,
+            abs(float(est[td].max() - truth[td].max())),
+            abs(est[k] - truth[k]),
+        )
+        print(
+            f"inertia term {'on ' if inertia else 'off'}: F_env,z RMS over the cycle {rms:.3f} N; "
+            f"touchdown peak {truth[td].max():.2f} N, estimated {est[td].max():.2f} N, "
+            f"error at the peak {figures[inertia][2]:.3f} N"
+        )
+    # Over the cycle (what training sees) the default is the better estimate, and so is its
+    # height of the touchdown peak: the differentiated acceleration overshoots it...
+    assert figures[default][0] <= figures[not default][0]
+    assert figures[default][1] <= figures[not default][1]
+    # ...though at the instant of the true peak, where the body decelerates hard, the term is
+    # right: its error there is the smaller one.
+    assert figures[True][2] < figures[False][2]
+
+
+def test_a_jerk_of_the_hand_in_free_air_is_not_taken_for_contact() -> None:
+    # This expert starts its descent with a jerk: m_b·a ≈ 3.6 N while nothing touches the pad.
+    rows, events = _expert_cycle("chipboard", 3, WrenchConfig().inertia_compensation)
+    assert not events
+    first = int(np.argmax(col(rows, "in_contact") > 0.5))
+    assert -col(rows, "contact_fz")[first] > 0.5  # detected once MuJoCo has the pad touching
