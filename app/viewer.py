@@ -110,6 +110,19 @@ class Viewer:
         self.updates += 1
         return True
 
+    @property
+    def frame_names(self) -> frozenset[str]:
+        """The scene's body frames (empty until the first update builds them)."""
+        return frozenset(self._frames)
+
+    def frame_position(self, name: str) -> np.ndarray:
+        """Where the view shows a body's frame now (world, m)."""
+        return np.array(self._frames[name].position, dtype=float)
+
+    @property
+    def status_text(self) -> str:
+        return str(self._label.text) if self._label is not None else ""
+
     def start(self, rate_hz: float = 30.0) -> None:
         def run() -> None:
             period = 1.0 / rate_hz

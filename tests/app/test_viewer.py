@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import urllib.request
 
-import numpy as np
-
 from app.viewer import Viewer
 from controller.loop import SimPush, StartDemonstration
 from tests.app.live import free_port
@@ -20,16 +18,16 @@ def test_view_serves_on_localhost_and_follows_the_tool() -> None:
         assert b"<html" in page.lower()
         s.loop.run_for(0.1)
         assert viewer.update()
-        names_before = set(viewer._frames)
-        flange_before = np.array(viewer._frames["polisher"].position)
+        names_before = viewer.frame_names
+        flange_before = viewer.frame_position("polisher")
         s.loop.submit(StartDemonstration())
         s.loop.submit(SimPush((0.0, 0.0, 10.0), 0.5))
         s.loop.run_for(0.5)
         assert viewer.update()
-        assert set(viewer._frames) == names_before  # moved, never re-added
-        moved = np.array(viewer._frames["polisher"].position) - flange_before
+        assert viewer.frame_names == names_before  # moved, never re-added
+        moved = viewer.frame_position("polisher") - flange_before
         assert moved[2] > 0.005  # the tool rose with the push, and so did its frame
-        assert "demonstration" in viewer._label.text
+        assert "demonstration" in viewer.status_text
         assert viewer.updates == 2
     finally:
         viewer.stop()

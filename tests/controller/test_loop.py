@@ -8,11 +8,13 @@ import pytest
 
 from app.headless import Recorder, make_session, run_demonstration
 from app.runfile import to_columns
+from controller.cell import Cell
 from controller.core import AutonomousPlan
 from controller.errors import CellError, ModeError
 from controller.loop import (
     ControlLoop,
     SetSpindle,
+    SimControls,
     SimPush,
     StartAutonomous,
     StartDemonstration,
@@ -24,6 +26,7 @@ from controller.record import COL, TickBuffer
 from controller.reference import ConstantSource, ReplaySource
 from controller.safety import SafetyLimits
 from models.cycles import unwrapped_angle
+from tests.fakes import HardwareLikeCell
 from tests.helpers import press_down, session
 
 
@@ -73,13 +76,28 @@ def test_tare_is_refused_in_contact() -> None:
 
 def test_a_simulation_command_on_a_cell_without_simulation_is_refused() -> None:
     s = session()
-    object.__setattr__(
-        s.cell, "_info", s.cell.info.__class__(**{**s.cell.info.__dict__, "simulated": False})
-    )
-    t = s.loop.submit(SimPush((0, 0, 1), 1.0))
-    s.loop.tick()
+    cell = HardwareLikeCell(s.cell)
+    assert isinstance(cell, Cell) and isinstance(cell, SimControls)
+    loop = ControlLoop(cell, s.loop.config)
+    t = loop.submit(SimPush((0, 0, 1), 1.0))
+    loop.tick()
     with pytest.raises(CellError, match="needs a simulated cell"):
         t.wait(0)
+
+
+def test_a_cell_without_simulator_truth_records_none_of_it() -> None:
+    s = session()
+    loop = ControlLoop(HardwareLikeCell(s.cell), s.loop.config)
+    rec = Recorder(loop)
+    snap = loop.run_for(0.2)
+    assert snap.truth is None and math.isnan(snap.ink_removed)
+    rows = rec.rows()
+    truth_cols = [COL[n] for n in ("ink_removed", "hand_x", "contact_fz", "local_mu")]
+    assert np.isnan(rows[:, truth_cols]).all()
+    assert np.isfinite(rows[:, COL["fh_x"] : COL["fenv_z"] + 1]).all()
+    # The simulated cell itself reports its truth (no virtual operator holds the handle here).
+    truth = s.cell.read().truth
+    assert truth is not None and truth.operator_phase is None and not truth.pushing
 
 
 def _plan(s, cycles: float = 1.5, ramp_s: float = 0.3) -> AutonomousPlan:

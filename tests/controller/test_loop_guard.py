@@ -7,58 +7,14 @@ import time
 
 import numpy as np
 
-from controller.cell import Cell, CellCommand, CellInfo, CellReading
+from controller.cell import Cell
 from controller.core import AutonomousPlan
 from controller.loop import ControlLoop, EStop, Reset, SetSpindle, StartAutonomous, Stop
 from controller.modes import Mode
 from controller.reference import ReferenceInput
 from controller.safety import SafetyEvent, TripReason
-from sim.cell import MujocoCell
+from tests.fakes import FlakyCell
 from tests.helpers import session
-
-
-class FlakyCell:
-    """A `Cell` around the simulated one whose methods raise on demand (a driver's bug, a broken
-    socket): what the loop does then is what this tests."""
-
-    def __init__(self, inner: MujocoCell) -> None:
-        self.inner = inner
-        self.fail_send: Exception | None = None
-        self.fail_read: Exception | None = None
-        self.stop_motion_calls = 0
-        self.spindle_off_calls = 0
-
-    @property
-    def info(self) -> CellInfo:
-        return self.inner.info
-
-    def connect(self, control_period_s: float) -> None:
-        self.inner.connect(control_period_s)
-
-    def read(self) -> CellReading:
-        if self.fail_read is not None:
-            raise self.fail_read
-        return self.inner.read()
-
-    def send(self, command: CellCommand) -> CellCommand:
-        if self.fail_send is not None:
-            raise self.fail_send
-        return self.inner.send(command)
-
-    def step(self) -> None:
-        self.inner.step()
-
-    def set_spindle(self, on: bool) -> bool:
-        if not on:
-            self.spindle_off_calls += 1
-        return self.inner.set_spindle(on)
-
-    def stop_motion(self) -> None:
-        self.stop_motion_calls += 1
-        self.inner.stop_motion()
-
-    def close(self) -> None:
-        self.inner.close()
 
 
 class RaisingSource:

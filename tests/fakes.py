@@ -1,0 +1,109 @@
+"""Cells for tests: each implements the `controller.cell.Cell` protocol around the simulated cell
+and changes only what its test is about."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import numpy as np
+
+from controller.cell import CellCommand, CellInfo, CellReading
+from sim.cell import MujocoCell
+
+
+class WrappedCell:
+    """A `Cell` that passes every call on to a simulated one."""
+
+    def __init__(self, inner: MujocoCell) -> None:
+        self.inner = inner
+
+    @property
+    def info(self) -> CellInfo:
+        return self.inner.info
+
+    def connect(self, control_period_s: float) -> None:
+        self.inner.connect(control_period_s)
+
+    def read(self) -> CellReading:
+        return self.inner.read()
+
+    def send(self, command: CellCommand) -> CellCommand:
+        return self.inner.send(command)
+
+    def step(self) -> None:
+        self.inner.step()
+
+    def set_spindle(self, on: bool) -> bool:
+        return self.inner.set_spindle(on)
+
+    def stop_motion(self) -> None:
+        self.inner.stop_motion()
+
+    def close(self) -> None:
+        self.inner.close()
+
+
+class HardwareLikeCell(WrappedCell):
+    """The simulated cell presented as a real one: `simulated=False` and no simulator truth in its
+    readings. Its simulation controls are still there, so whatever refuses a simulation command
+    does so on the flag, not on a missing method."""
+
+    def __init__(self, inner: MujocoCell) -> None:
+        super().__init__(inner)
+        self._info = dataclasses.replace(inner.info, backend="hardware-like", simulated=False)
+
+    @property
+    def info(self) -> CellInfo:
+        return self._info
+
+    def read(self) -> CellReading:
+        return self.inner.read()._replace(truth=None)
+
+    def attach_operator(self, kind: str, cycles: int, seed: int) -> Any:
+        return self.inner.attach_operator(kind, cycles, seed)
+
+    def detach_operator(self) -> None:
+        self.inner.detach_operator()
+
+    def push(
+        self, force_n: np.ndarray, duration_s: float, sector_deg: tuple[float, float] | None = None
+    ) -> Any:
+        return self.inner.push(force_n, duration_s, sector_deg)
+
+    def set_workpiece(self, surface: Any, ink: Any = None) -> None:
+        self.inner.set_workpiece(surface, ink)
+
+    def sensor_fault(self, which: str, fault: str) -> None:
+        self.inner.sensor_fault(which, fault)
+
+
+class FlakyCell(WrappedCell):
+    """A cell whose methods raise on demand (a driver's bug, a broken socket): what the loop does
+    then is what its tests are about."""
+
+    def __init__(self, inner: MujocoCell) -> None:
+        super().__init__(inner)
+        self.fail_send: Exception | None = None
+        self.fail_read: Exception | None = None
+        self.stop_motion_calls = 0
+        self.spindle_off_calls = 0
+
+    def read(self) -> CellReading:
+        if self.fail_read is not None:
+            raise self.fail_read
+        return self.inner.read()
+
+    def send(self, command: CellCommand) -> CellCommand:
+        if self.fail_send is not None:
+            raise self.fail_send
+        return self.inner.send(command)
+
+    def set_spindle(self, on: bool) -> bool:
+        if not on:
+            self.spindle_off_calls += 1
+        return self.inner.set_spindle(on)
+
+    def stop_motion(self) -> None:
+        self.stop_motion_calls += 1
+        self.inner.stop_motion()
