@@ -237,14 +237,14 @@ def _cmd_usecases(args: argparse.Namespace) -> int:
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:
-    from app.server import serve
+    from app.main import serve
     from app.settings import Settings
 
     overrides = {k: v for k, v in (("host", args.host), ("port", args.port)) if v is not None}
     settings = Settings(**overrides)
     if args.dev_admin_key:
-        from app.auth import create_key
         from app.db import make_engine, upgrade
+        from app.services.auth import create_key
         from app.tables import Role
 
         settings.data_dir.mkdir(parents=True, exist_ok=True)
@@ -256,8 +256,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
 
 def _cmd_keys(args: argparse.Namespace) -> int:
-    from app.auth import create_key
     from app.db import make_engine, upgrade
+    from app.services.auth import create_key
     from app.settings import Settings
     from app.tables import Role
 

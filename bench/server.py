@@ -48,7 +48,7 @@ async def _load(
     async with httpx.AsyncClient(base_url=base, headers=headers, timeout=10) as client:
 
         async def ws_client(i: int) -> None:
-            from app.telemetry import unpack_frame
+            from app.services.telemetry import unpack_frame
 
             ticket = (await client.post("/api/v1/ws-ticket")).json()["ticket"]
             url = base.replace("http", "ws") + f"/ws/telemetry?ticket={ticket}"

@@ -1,6 +1,7 @@
 """Services the routes use: the run lifecycle (`cell`), the recorder, and run records."""
 
-from app.services.cell import CellService, Conflict, NotFound, await_ticket
+from app.services.cell import CellService, await_ticket
+from app.services.errors import Conflict, NotFound
 from app.services.recorder import Recorder
 from app.services.runs import (
     finish_run,

@@ -18,8 +18,9 @@ from sqlmodel import Session, select
 
 from app.db import run_blocking
 from app.headless import SimSession, make_session
+from app.services.errors import Conflict
 from app.services.recorder import Recorder
-from app.services.runs import surface_spec
+from app.services.runs import surface_named, surface_spec
 from app.settings import PacingSetting, Settings
 from app.tables import Run, RunKind, RunStatus, Surface
 from controller.errors import ControllerError
@@ -40,14 +41,6 @@ from sim.surfaces import PRESETS
 STOP_WAIT_S = 5.0  # how long a stop waits for the recorder to write the run's end
 
 
-class Conflict(Exception):
-    """The request does not fit the cell's state (HTTP 409)."""
-
-
-class NotFound(Exception):
-    """No such resource (HTTP 404)."""
-
-
 async def await_ticket(ticket: Ticket, timeout_s: float = 5.0) -> Any:
     """Wait for the loop to take a command without blocking the event loop."""
     deadline = time.monotonic() + timeout_s
@@ -60,10 +53,7 @@ async def await_ticket(ticket: Ticket, timeout_s: float = 5.0) -> Any:
 
 def _surface_named(engine: Engine, name: str) -> Surface:
     with Session(engine) as s:
-        row = s.exec(select(Surface).where(Surface.name == name)).first()
-    if row is None:
-        raise NotFound(f"no surface named {name!r}")
-    return row
+        return surface_named(s, name)
 
 
 def _insert_run(engine: Engine, run: Run) -> Run:

@@ -12,9 +12,11 @@ from sqlalchemy import Engine, func
 from sqlmodel import Session, col, select
 
 from app.runfile import to_columns
-from app.tables import Run, RunStatus, SampleChunk, Surface
+from app.services.errors import Conflict, NotFound
+from app.tables import Run, RunStatus, SafetyEventRow, SampleChunk, Surface
 from controller.record import COL, N_COLUMNS
 from models.cycles import cycle_stats
+from models.geometry import CENTER_KEY, WorkpieceCircle
 from sim.surfaces import PRESETS, SurfaceSpec
 
 
@@ -38,6 +40,29 @@ def seed_surfaces(engine: Engine) -> None:
             if spec.name not in existing:
                 s.add(Surface(**spec.model_dump()))
         s.commit()
+
+
+def surface_named(s: Session, name: str) -> Surface:
+    row = s.exec(select(Surface).where(Surface.name == name)).first()
+    if row is None:
+        raise NotFound(f"no surface named {name!r}")
+    return row
+
+
+def delete_run(s: Session, run_id: int) -> None:
+    """Delete a run and its samples; its safety events stay, no longer linked to it."""
+    run = s.get(Run, run_id)
+    if run is None:
+        raise NotFound(f"no run {run_id}")
+    if run.status == RunStatus.RECORDING.value:
+        raise Conflict(f"run {run_id} is recording; stop it first")
+    for c in s.exec(select(SampleChunk).where(SampleChunk.run_id == run_id)).all():
+        s.delete(c)
+    for e in s.exec(select(SafetyEventRow).where(SafetyEventRow.run_id == run_id)).all():
+        e.run_id = None
+        s.add(e)
+    s.delete(run)
+    s.commit()
 
 
 def load_rows(s: Session, run_id: int) -> np.ndarray:
@@ -95,11 +120,12 @@ def outcome(rows: np.ndarray) -> dict[str, Any]:
 
 
 def _stats(rows: np.ndarray, meta: dict[str, Any]) -> dict[str, Any]:
-    if not len(rows) or "circle_center_wp_m" not in meta:
+    """Per-cycle statistics about the run's circle; none for a run that has no circle (a run
+    stored without one, by hand)."""
+    if not len(rows) or CENTER_KEY not in meta:
         return {}
-    cols = to_columns(rows)
-    c = meta["circle_center_wp_m"]
-    st = cycle_stats(cols, (float(c[0]), float(c[1])), int(meta.get("circle_direction", 1)))
+    circle = WorkpieceCircle.from_meta(meta, "the run's metadata")
+    st = cycle_stats(to_columns(rows), circle.center_xy, circle.direction)
     return {k: getattr(st, k).tolist() for k in st._fields}
 
 

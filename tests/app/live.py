@@ -11,9 +11,9 @@ from pathlib import Path
 
 import uvicorn
 
-from app.auth import create_key
 from app.db import make_engine, upgrade
-from app.server import create_app
+from app.main import create_app
+from app.services.auth import create_key
 from app.settings import Settings
 from app.tables import Role
 

@@ -15,8 +15,8 @@ from pathlib import Path
 
 import httpx
 
-from app.auth import create_key
 from app.db import make_engine, upgrade
+from app.services.auth import create_key
 from app.settings import Settings
 from app.tables import Role
 from tests.app.live import free_port

@@ -13,10 +13,10 @@ from fastapi.testclient import TestClient
 from sqlalchemy.exc import IntegrityError
 from sqlmodel import Session
 
-from app.auth import create_key
 from app.db import make_engine, upgrade
-from app.server import create_app
+from app.main import create_app
 from app.services import seed_surfaces
+from app.services.auth import create_key
 from app.settings import Settings
 from app.tables import Role, Run, RunStatus, SampleChunk
 from controller.record import COL

@@ -6,7 +6,7 @@ import json
 import threading
 from pathlib import Path
 
-from app.report_jobs import ReportManager, read_status, write_status
+from app.jobs.reports import ReportManager, read_status, write_status
 
 
 def test_concurrent_writers_never_fail_and_never_lose_a_value(tmp_path: Path) -> None:

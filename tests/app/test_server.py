@@ -12,10 +12,10 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlmodel import Session
 
-from app.auth import create_key
 from app.db import make_engine, upgrade
-from app.server import create_app
+from app.main import create_app
 from app.services import seed_surfaces
+from app.services.auth import create_key
 from app.settings import Settings
 from app.tables import Role, Run, RunStatus
 
@@ -207,7 +207,7 @@ def test_runs_left_recording_by_a_crash_are_marked_interrupted(tmp_path: Path) -
 
 
 def test_telemetry_frames_carry_every_tick_and_events_report_modes(server) -> None:
-    from app.telemetry import unpack_frame
+    from app.services.telemetry import unpack_frame
 
     client, keys, _ = server
     op = keys["operator"]
@@ -246,7 +246,7 @@ def test_telemetry_frames_carry_every_tick_and_events_report_modes(server) -> No
 def test_a_slow_client_loses_its_oldest_frames_only() -> None:
     import asyncio
 
-    from app.telemetry import QUEUE_FRAMES, Client
+    from app.services.telemetry import QUEUE_FRAMES, Client
 
     async def scenario() -> None:
         slow, fast = Client(), Client()

@@ -8,10 +8,10 @@ import contextlib
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
-from app.api import SESSION_COOKIE
-from app.auth import KeyCache, TokenStore
+from app.api.deps import SESSION_COOKIE
+from app.services.auth import KeyCache, TokenStore
+from app.services.telemetry import QUEUE_EVENTS, QUEUE_FRAMES, Client, TelemetryHub
 from app.tables import Role
-from app.telemetry import QUEUE_EVENTS, QUEUE_FRAMES, Client, TelemetryHub
 
 router = APIRouter()
 

@@ -7,10 +7,7 @@ one thread. If it dies, the parent marks the training run failed.
 
 from __future__ import annotations
 
-import multiprocessing as mp
-import os
 import tempfile
-import threading
 import traceback
 from datetime import UTC, datetime
 from pathlib import Path
@@ -18,6 +15,7 @@ from typing import Any
 
 from sqlmodel import Session
 
+from app.jobs.child import Children, background_priority
 from app.tables import ModelRow, Run, TrainingRun, TrainingStatus
 
 
@@ -29,15 +27,6 @@ def _set_progress(engine: Any, tr_id: int, **values: Any) -> None:
         tr.progress = {**(tr.progress or {}), **values}
         s.add(tr)
         s.commit()
-
-
-def background_priority() -> None:
-    """A child process's first step: one thread for numpy/torch, and yield the CPU to the loop."""
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    try:
-        os.nice(10)
-    except OSError:
-        pass
 
 
 def child_main(db_url: str, tr_id: int) -> None:
@@ -123,45 +112,44 @@ def child_main(db_url: str, tr_id: int) -> None:
         engine.dispose()
 
 
+ACTIVE = (TrainingStatus.QUEUED.value, TrainingStatus.RUNNING.value)
+
+
 class TrainingManager:
     """Starts, watches and cancels training processes."""
 
     def __init__(self, engine: Any, db_url: str) -> None:
         self.engine = engine
         self.db_url = db_url
-        self._procs: dict[int, Any] = {}
-        self._lock = threading.Lock()
-        self._ctx = mp.get_context("spawn")
+        self._children = Children()
         self.listeners: list[Any] = []
         self._last_seen: dict[int, tuple[str, int]] = {}
 
     def start(self, tr_id: int) -> None:
-        proc = self._ctx.Process(target=child_main, args=(self.db_url, tr_id), daemon=True)
-        proc.start()
-        with self._lock:
-            self._procs[tr_id] = proc
-            self._last_seen[tr_id] = ("", -1)
+        self._last_seen[tr_id] = ("", -1)
+        self._children.spawn(tr_id, child_main, self.db_url, tr_id)
 
     def cancel(self, tr_id: int) -> bool:
-        with self._lock:
-            proc = self._procs.pop(tr_id, None)
-        if proc is None or not proc.is_alive():
+        if not self._children.end(tr_id):
             return False
-        proc.terminate()
-        proc.join(5)
+        self._end_row(tr_id, TrainingStatus.CANCELLED)
+        return True
+
+    def _end_row(self, tr_id: int, status: TrainingStatus, error: str = "") -> None:
+        """End a training run that is still active (one that finished keeps its result)."""
         with Session(self.engine) as s:
             tr = s.get(TrainingRun, tr_id)
-            if tr is not None:
-                tr.status = TrainingStatus.CANCELLED.value
+            if tr is not None and tr.status in ACTIVE:
+                tr.status = status.value
+                tr.error = error or tr.error
                 tr.ended_at = datetime.now(UTC)
                 s.add(tr)
                 s.commit()
-        return True
 
     def report(self) -> None:
         """Announce progress and state changes of the training runs being watched."""
-        with self._lock:
-            ids = list(self._procs) + [i for i in self._last_seen if i not in self._procs]
+        watched = self._children.watched()
+        ids = watched + [i for i in list(self._last_seen) if i not in watched]
         if not ids or not self.listeners:
             return
         with Session(self.engine) as s:
@@ -185,36 +173,18 @@ class TrainingManager:
                 }
                 for fn in list(self.listeners):
                     fn(msg)
-                if tr.status not in (TrainingStatus.QUEUED.value, TrainingStatus.RUNNING.value):
+                if tr.status not in ACTIVE:
                     self._last_seen.pop(tr_id, None)
 
     def reap(self) -> None:
         """A child that exited without finishing its row has failed (a crash, a kill)."""
-        with self._lock:
-            done = [(i, p) for i, p in self._procs.items() if not p.is_alive()]
-            for i, _ in done:
-                del self._procs[i]
-        for tr_id, proc in done:
-            with Session(self.engine) as s:
-                tr = s.get(TrainingRun, tr_id)
-                if tr is not None and tr.status in (
-                    TrainingStatus.QUEUED.value,
-                    TrainingStatus.RUNNING.value,
-                ):
-                    tr.status = TrainingStatus.FAILED.value
-                    tr.error = f"the training process exited with code {proc.exitcode}"
-                    tr.ended_at = datetime.now(UTC)
-                    s.add(tr)
-                    s.commit()
+        for tr_id, code in self._children.reap():
+            self._end_row(
+                tr_id, TrainingStatus.FAILED, f"the training process exited with code {code}"
+            )
 
     def close(self) -> None:
-        with self._lock:
-            procs = list(self._procs.values())
-            self._procs.clear()
-        for p in procs:
-            if p.is_alive():
-                p.terminate()
-                p.join(2)
+        self._children.close()
 
 
 def artifact_from_blob(blob: bytes) -> Any:

@@ -14,9 +14,10 @@ from typing import Any
 from sqlmodel import Session, col, select
 
 from app.db import run_blocking
-from app.services import CellService, Conflict
+from app.jobs.training import artifact_from_blob
+from app.services import CellService, Conflict, NotFound
+from app.services.runs import surface_named
 from app.tables import ModelRow, OrderState, Run, RunStatus, Surface, WorkOrder
-from app.training import artifact_from_blob
 from controller.modes import Mode
 
 RUN_TO_ORDER = {
@@ -53,6 +54,14 @@ class Dispatcher:
                 await self.step()
             except Exception as exc:  # one bad order must not stop the queue; say so
                 print(f"dispatcher: {exc!r}")
+
+    async def cancel(self, order_id: str) -> None:
+        """Cancel an order: a waiting one is aborted at once; a running one's run is stopped and
+        the order takes its outcome before this returns. Conflict for an order that has ended."""
+        run_id = await run_blocking(_abort_waiting, self.svc.engine, order_id)
+        if run_id is not None:
+            await self.svc.stop_run(run_id)
+            await self.settle()
 
     async def settle(self) -> None:
         """Copy the outcome of ended runs into their orders now."""
@@ -165,3 +174,48 @@ class Dispatcher:
         order.ended_at = datetime.now(UTC)
         s.add(order)
         s.commit()
+
+
+def order_named(s: Session, order_id: str) -> WorkOrder:
+    o = s.exec(select(WorkOrder).where(WorkOrder.order_id == order_id)).first()
+    if o is None:
+        raise NotFound(f"no work order {order_id!r}")
+    return o
+
+
+def _abort_waiting(engine: Any, order_id: str) -> int | None:
+    """Abort a waiting order at once; for a running one, the run to stop."""
+    with Session(engine) as s:
+        o = order_named(s, order_id)
+        if o.state == OrderState.WAITING.value:
+            o.state = OrderState.ABORTED.value
+            o.ended_at = datetime.now(UTC)
+            s.add(o)
+            s.commit()
+            return None
+        if o.state == OrderState.RUNNING.value and o.run_id is not None:
+            return o.run_id
+        raise Conflict(f"work order {order_id!r} is {o.state}")
+
+
+def queue_order(
+    s: Session, order_id: str, surface_name: str, cycles: float
+) -> tuple[WorkOrder, bool]:
+    """Queue an order from the MES; (the order, whether it is new). The same order posted again
+    is the same job; the same id with other parameters is a conflict."""
+    surface = surface_named(s, surface_name)
+    existing = s.exec(select(WorkOrder).where(WorkOrder.order_id == order_id)).first()
+    if existing is not None:
+        if existing.surface_id != surface.id or existing.cycles != cycles:
+            raise Conflict(f"work order {order_id!r} exists with other parameters")
+        return existing, False
+    order = WorkOrder(
+        order_id=order_id,
+        surface_id=int(surface.id or 0),
+        cycles=cycles,
+        state=OrderState.WAITING.value,
+    )
+    s.add(order)
+    s.commit()
+    s.refresh(order)
+    return order, True

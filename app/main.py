@@ -20,19 +20,18 @@ from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 from sqlalchemy import Engine
 
-from app.api import router
-from app.api_learning import activation
-from app.api_learning import router as learning_router
-from app.api_reports import router as reports_router
-from app.auth import KeyCache, TokenStore
+from app.api.routes import cell, learning, orders, reports, runs, session, surfaces
+from app.api.ws import router as ws_router
 from app.db import bound_threads, make_engine, run_blocking, upgrade
-from app.orders import Dispatcher
-from app.report_jobs import ReportManager
-from app.services import CellService, mark_interrupted, seed_surfaces
+from app.jobs.reports import ReportManager
+from app.jobs.training import TrainingManager
+from app.services import CellService, Conflict, NotFound, mark_interrupted, seed_surfaces
+from app.services.auth import KeyCache, TokenStore
+from app.services.dispatcher import Dispatcher
+from app.services.learning import activation
+from app.services.telemetry import TelemetryHub
 from app.settings import Settings
-from app.telemetry import TelemetryHub
-from app.training import TrainingManager
-from app.ws import router as ws_router
+from controller.errors import ControllerError
 
 GIL_SWITCH_S = 0.0005
 FRONTEND = Path(__file__).resolve().parent.parent / "frontend"
@@ -136,10 +135,23 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
 def create_app(settings: Settings | None = None) -> FastAPI:
     app = FastAPI(title="polishcell", version="0.1.0", lifespan=lifespan)
     app.state.settings = settings or Settings()
-    app.include_router(router)
-    app.include_router(learning_router)
-    app.include_router(reports_router)
+    for module in (cell, surfaces, runs, session, learning, orders, reports):
+        app.include_router(module.router)
     app.include_router(ws_router)
+
+    # The services' errors, answered with their message: routes need not translate them.
+    @app.exception_handler(NotFound)
+    async def _not_found(request: Request, exc: NotFound) -> JSONResponse:
+        return JSONResponse(status_code=404, content={"detail": str(exc)})
+
+    @app.exception_handler(Conflict)
+    async def _conflict(request: Request, exc: Conflict) -> JSONResponse:
+        return JSONResponse(status_code=409, content={"detail": str(exc)})
+
+    @app.exception_handler(ControllerError)
+    async def _refused(request: Request, exc: ControllerError) -> JSONResponse:
+        # The cell's state refused a command (a mode, a fault, a simulation-only command).
+        return JSONResponse(status_code=409, content={"detail": str(exc)})
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:

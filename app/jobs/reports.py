@@ -12,7 +12,6 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import json
-import multiprocessing as mp
 import os
 import tempfile
 import threading
@@ -21,6 +20,8 @@ from collections.abc import Iterator
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
+
+from app.jobs.child import Children, background_priority
 
 STATUS = "status.json"
 LOCK = ".status.lock"
@@ -74,8 +75,6 @@ def read_status(job_dir: Path) -> dict[str, Any] | None:
 
 def child_main(job_dir: str, quick: bool, seed: int, parent_pid: int) -> None:
     """Entry point of the report process."""
-    from app.training import background_priority
-
     background_priority()
     from app.report import write_report
     from app.usecases import UsecaseConfig, plan_steps
@@ -120,9 +119,8 @@ class ReportManager:
     def __init__(self, root: Path) -> None:
         self.root = Path(root)
         self.root.mkdir(parents=True, exist_ok=True)
-        self._ctx = mp.get_context("spawn")
-        self._procs: dict[int, Any] = {}
-        self._lock = threading.Lock()
+        self._children = Children()
+        self._lock = threading.Lock()  # one start at a time
         for job_id in self.ids():  # a job left running by a server that stopped
             write_status(
                 self.dir(job_id),
@@ -138,22 +136,18 @@ class ReportManager:
     def ids(self) -> list[int]:
         return sorted(int(p.name) for p in self.root.iterdir() if p.name.isdigit() and p.is_dir())
 
-    def _alive(self) -> int | None:
-        """The job whose child is running (call with the lock held)."""
-        return next((i for i, p in self._procs.items() if p.is_alive()), None)
-
     def running(self) -> int | None:
         self.reap()
-        with self._lock:
-            return self._alive()
+        alive = self._children.alive()
+        return alive[0] if alive else None
 
     def start(self, quick: bool, seed: int) -> dict[str, Any]:
         """Start a job; Busy when one is running."""
         self.reap()
         with self._lock:
-            busy = self._alive()
-            if busy is not None:
-                raise Busy(f"use-case report {busy} is still running; one at a time")
+            alive = self._children.alive()
+            if alive:
+                raise Busy(f"use-case report {alive[0]} is still running; one at a time")
             job_id = max(self.ids(), default=0) + 1
             while True:  # another server on the same data directory may have taken the number
                 try:
@@ -178,11 +172,7 @@ class ReportManager:
                 checks_total=None,
                 files=[],
             )
-            proc = self._ctx.Process(
-                target=child_main, args=(str(job), quick, seed, os.getpid()), daemon=True
-            )
-            proc.start()
-            self._procs[job_id] = proc
+            self._children.spawn(job_id, child_main, str(job), quick, seed, os.getpid())
         assert status is not None
         return status
 
@@ -190,46 +180,27 @@ class ReportManager:
         self.reap()
         return read_status(self.dir(job_id)) if job_id in self.ids() else None
 
-    def _end(self, job_id: int, proc: Any) -> None:
-        """Stop a child for good (terminate, then kill) and forget it."""
-        proc.terminate()
-        proc.join(5)
-        if proc.is_alive():
-            proc.kill()
-            proc.join()
-        with self._lock:
-            self._procs.pop(job_id, None)
-
     def cancel(self, job_id: int) -> bool:
         """Cancel a running job; False when it is not running (or has just finished)."""
-        with self._lock:
-            proc = self._procs.get(job_id)
-        if proc is None or not proc.is_alive():
+        if not self._children.is_alive(job_id):
             return False
         # Mark it first: the child stops writing once it is no longer active, and a job that
         # completed a moment ago keeps its result.
         marked = write_status(self.dir(job_id), True, status="cancelled", ended_at=_now())
-        self._end(job_id, proc)
+        self._children.end(job_id)
         return marked is not None
 
     def reap(self) -> None:
-        with self._lock:
-            done = [(i, p) for i, p in self._procs.items() if not p.is_alive()]
-            for i, _ in done:
-                del self._procs[i]
-        for job_id, proc in done:
+        for job_id, code in self._children.reap():
             write_status(
                 self.dir(job_id),
                 True,
                 status="failed",
                 ended_at=_now(),
-                error=f"the report process exited with code {proc.exitcode}",
+                error=f"the report process exited with code {code}",
             )
 
     def close(self) -> None:
-        with self._lock:
-            procs = list(self._procs.items())
-        for job_id, p in procs:
-            if p.is_alive():
-                write_status(self.dir(job_id), True, status="cancelled", ended_at=_now())
-            self._end(job_id, p)
+        for job_id in self._children.alive():
+            write_status(self.dir(job_id), True, status="cancelled", ended_at=_now())
+        self._children.close()

@@ -1,0 +1,162 @@
+"""The cell itself: health, its state, the controller's parameters, sensors, safety, and the
+simulation's own controls (a person's push, a new workpiece)."""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Any
+
+from fastapi import APIRouter, HTTPException, Query, Request
+from fastapi.responses import JSONResponse
+from sqlmodel import col, select
+
+from app.api.deps import ERRORS, Db, Engineer, Operator, Service, Viewer, command
+from app.api.schemas import (
+    CellState,
+    ControllerParams,
+    Health,
+    HumanForce,
+    LoopState,
+    Message,
+    SafetyEventPublic,
+    Workpiece,
+)
+from app.services import await_ticket
+from app.tables import SafetyEventRow
+from controller.admittance import AdmittanceParams
+from controller.loop import EStop, Reset, SetAdmittance, SimPush, Tare
+from sim.ink import InkSpec
+
+router = APIRouter(prefix="/api/v1")
+STALE_AFTER_S = 0.5  # no tick that read the cell for this long: the loop is stale
+
+
+@router.get(
+    "/health",
+    response_model=Health,
+    responses={503: {"model": Health, "description": "the control loop is stale or stopped"}},
+)
+async def health(svc: Service) -> Any:
+    """No key needed; never waits for the database or a run's start."""
+    h = svc.loop.health
+    stale = h.stale(STALE_AFTER_S, expect_ticks=svc.settings.pacing.value == "live")
+    body = Health(
+        status="stale" if stale else "ok",
+        loop=LoopState(
+            running=h.running,
+            mode=h.mode.name.lower() if h.mode is not None else None,
+            last_tick_age_ms=None if h.last_tick_age_s is None else h.last_tick_age_s * 1e3,
+            failed_ticks=h.failed_ticks,
+            last_failure=h.last_failure,
+        ),
+    )
+    if stale:
+        return JSONResponse(status_code=503, content=body.model_dump())
+    return body
+
+
+@router.get("/cell", response_model=CellState, responses=ERRORS)
+async def cell(svc: Service, request: Request, _: Viewer) -> CellState:
+    snap = svc.loop.snapshot
+    if snap is None:
+        raise HTTPException(409, "the control loop has not started")
+    info = svc.loop.cell.info
+    ink = snap.ink_removed
+    return CellState(
+        backend=info.backend,
+        simulated=info.simulated,
+        mode=snap.mode.name.lower(),
+        phase=snap.phase.name.lower(),
+        t_s=snap.t_s,
+        tripped=None if snap.tripped is None else snap.tripped.detail,
+        surface=svc.surface_name,
+        active_run=svc.active_run,
+        pos_wp_m=_finite(snap.pos_wp_m),
+        f_h=_finite(snap.f_h),
+        f_int=_finite(snap.f_int),
+        f_env=_finite(snap.f_env),
+        f_env_normal_n=snap.f_env_n if math.isfinite(snap.f_env_n) else 0.0,
+        mu=snap.mu if math.isfinite(snap.mu) else 0.0,
+        in_contact=snap.in_contact,
+        ink_removed=ink if math.isfinite(ink) else None,
+        loop_hz=snap.timing.achieved_hz,
+        rtf=snap.timing.rtf,
+        lag_ms=snap.timing.lag_ms,
+        lag_p99_ms=snap.timing.lag_p99_ms,
+        late_ticks=snap.timing.late_ticks,
+        viewer_url=_viewer_url(request),
+    )
+
+
+def _viewer_url(request: Request) -> str | None:
+    viewer = getattr(request.app.state, "viewer", None)
+    if viewer is None:
+        return None
+    host = request.app.state.settings.viewer_host
+    return f"http://{host}:{viewer.port}/"
+
+
+def _finite(values: Any) -> list[float]:
+    return [float(v) if math.isfinite(float(v)) else 0.0 for v in values]
+
+
+@router.post("/sim/human-force", response_model=Message, responses=ERRORS)
+async def human_force(body: HumanForce, svc: Service, _: Operator) -> Message:
+    f = (body.force[0], body.force[1], body.force[2])
+    sector = None if body.sector_deg is None else (body.sector_deg[0], body.sector_deg[1])
+    await command(svc, SimPush(f, body.duration_s, sector))
+    return Message(detail=f"pushing {list(body.force)} N for {body.duration_s:g} s")
+
+
+@router.post("/sim/workpiece", response_model=Message, responses=ERRORS)
+async def set_workpiece(body: Workpiece, svc: Service, _: Operator) -> Message:
+    arc = None if body.dense_arc_deg is None else (body.dense_arc_deg[0], body.dense_arc_deg[1])
+    row = await svc.set_workpiece(body.surface, InkSpec(dense_arc_deg=arc))
+    return Message(detail=f"workpiece: {row.name}, freshly marked")
+
+
+@router.get("/controller/params", response_model=ControllerParams, responses=ERRORS)
+async def get_params(svc: Service, _: Viewer) -> ControllerParams:
+    p = svc.loop.controller.admittance.params
+    return ControllerParams(mass_kg=list(p.mass_kg), damping_n_s_per_m=list(p.damping_n_s_per_m))
+
+
+@router.patch("/controller/params", response_model=ControllerParams, responses=ERRORS)
+async def set_params(body: ControllerParams, svc: Service, _: Engineer) -> ControllerParams:
+    m, b = body.mass_kg, body.damping_n_s_per_m
+    params = AdmittanceParams(mass_kg=(m[0], m[1], m[2]), damping_n_s_per_m=(b[0], b[1], b[2]))
+    try:
+        await await_ticket(svc.submit(SetAdmittance(params)))
+    except ValueError as exc:
+        # The validator's reason: these values cannot be stable with this cell's payload and rate.
+        raise HTTPException(409, str(exc)) from None
+    return body
+
+
+@router.post("/sensors/tare", response_model=Message, responses=ERRORS)
+async def tare(svc: Service, _: Operator) -> Message:
+    await command(svc, Tare())
+    return Message(detail="taring: hands off for a moment")
+
+
+@router.post("/safety/estop", response_model=Message, responses=ERRORS)
+async def estop(svc: Service, _: Viewer) -> Message:
+    # Anyone who can see the cell may stop it.
+    await command(svc, EStop())
+    return Message(detail="e-stop latched; reset to continue")
+
+
+@router.post("/safety/reset", response_model=Message, responses=ERRORS)
+async def reset(svc: Service, _: Operator) -> Message:
+    await command(svc, Reset())
+    return Message(detail="reset: the cell is idle")
+
+
+@router.get("/safety/events", response_model=list[SafetyEventPublic], responses=ERRORS)
+def safety_events(
+    db: Db, _: Viewer, limit: Annotated[int, Query(ge=1, le=1000)] = 100
+) -> list[SafetyEventPublic]:
+    rows = db.exec(
+        select(SafetyEventRow).order_by(col(SafetyEventRow.id).desc()).limit(limit)
+    ).all()
+    return [SafetyEventPublic.model_validate(r.model_dump()) for r in rows]

@@ -1,0 +1,115 @@
+"""Learning the skill: training runs, the models they make, activating a model for a surface, and
+autonomous runs driven by one. The rules live in `app.services.learning`."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, HTTPException, Response
+from sqlmodel import col, select
+
+from app.api.deps import (
+    ERRORS,
+    Db,
+    DbEngine,
+    Engineer,
+    Id,
+    Operator,
+    Service,
+    Training,
+    Viewer,
+    get_or_404,
+    in_session,
+)
+from app.api.schemas import (
+    Activate,
+    ActivationPublic,
+    AutonomousCreate,
+    ModelPublic,
+    RunPublic,
+    TrainingCreate,
+    TrainingPublic,
+    model_public,
+    run_public,
+    training_public,
+)
+from app.db import run_blocking
+from app.services import learning
+from app.tables import ModelRow, TrainingRun
+
+router = APIRouter(prefix="/api/v1")
+
+
+@router.post("/training-runs", response_model=TrainingPublic, status_code=202, responses=ERRORS)
+def start_training(
+    body: TrainingCreate, db: Db, training: Training, _: Engineer
+) -> TrainingPublic:
+    runs = learning.training_runs(db, body.run_ids, body.surfaces)
+    settings = {"epochs": body.epochs, "learning_rate": body.learning_rate, "seed": body.seed}
+    tr = learning.new_training_run(db, runs, body.features, settings)
+    training.start(int(tr.id or 0))
+    return training_public(tr)
+
+
+@router.get("/training-runs", response_model=list[TrainingPublic], responses=ERRORS)
+def list_training(db: Db, _: Viewer) -> list[TrainingPublic]:
+    rows = db.exec(select(TrainingRun).order_by(col(TrainingRun.id))).all()
+    return [training_public(t) for t in rows]
+
+
+@router.get("/training-runs/{tr_id}", response_model=TrainingPublic, responses=ERRORS)
+def get_training(tr_id: Id, db: Db, _: Viewer) -> TrainingPublic:
+    return training_public(get_or_404(db, TrainingRun, tr_id, "training run"))
+
+
+@router.post("/training-runs/{tr_id}/cancel", response_model=TrainingPublic, responses=ERRORS)
+def cancel_training(tr_id: Id, db: Db, training: Training, _: Engineer) -> TrainingPublic:
+    tr = get_or_404(db, TrainingRun, tr_id, "training run")
+    if not training.cancel(tr_id):
+        raise HTTPException(409, f"training run {tr_id} is {tr.status}, not running")
+    db.refresh(tr)
+    return training_public(tr)
+
+
+@router.get("/models", response_model=list[ModelPublic], responses=ERRORS)
+def list_models(db: Db, _: Viewer) -> list[ModelPublic]:
+    rows = db.exec(select(ModelRow).order_by(col(ModelRow.id))).all()
+    return [model_public(db, m) for m in rows]
+
+
+@router.get("/models/{model_id}", response_model=ModelPublic, responses=ERRORS)
+def get_model(model_id: Id, db: Db, _: Viewer) -> ModelPublic:
+    return model_public(db, learning.model_row(db, model_id))
+
+
+@router.get(
+    "/models/{model_id}/download",
+    responses={**ERRORS, 200: {"content": {"application/octet-stream": {}}}},
+)
+def download_model(model_id: Id, db: Db, _: Viewer) -> Response:
+    m = learning.model_row(db, model_id)
+    return Response(
+        content=m.artifact,
+        media_type="application/octet-stream",
+        headers={"Content-Disposition": f'attachment; filename="model-{model_id}.npz"'},
+    )
+
+
+@router.post("/models/{model_id}/activate", response_model=ActivationPublic, responses=ERRORS)
+def activate_model(
+    model_id: Id, body: Activate, db: Db, svc: Service, _: Engineer
+) -> ActivationPublic:
+    warnings = learning.activate(db, svc, model_id, body.surface)
+    return ActivationPublic(model_id=model_id, surface=body.surface, warnings=warnings)
+
+
+@router.post("/autonomous", response_model=RunPublic, status_code=201, responses=ERRORS)
+async def start_autonomous(
+    body: AutonomousCreate, engine: DbEngine, svc: Service, _: Operator
+) -> RunPublic:
+    surface, model_id, artifact = await run_blocking(
+        in_session, engine, learning.driving_model, svc, body.surface, body.model_id
+    )
+    try:
+        run = await svc.start_autonomous(surface, model_id, artifact, body.cycles)
+    except ValueError as exc:  # the model's plan does not fit this cell
+        raise HTTPException(409, str(exc)) from None
+    return await run_blocking(in_session, engine, run_public, run)

@@ -1,0 +1,119 @@
+"""Runs: demonstrations started, listed, stopped, relabelled, deleted, and their samples."""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Any, Literal
+
+from fastapi import APIRouter, Query, Response
+from sqlmodel import Session, col, select
+
+from app.api.deps import ERRORS, Db, DbEngine, Id, Operator, Service, Viewer, get_or_404, in_session
+from app.api.schemas import DemonstrationCreate, RunPublic, RunUpdate, Samples, run_public
+from app.db import run_blocking
+from app.services import load_rows
+from app.services.runs import delete_run as delete_run_record
+from app.services.runs import surface_named
+from app.tables import Run, RunKind
+from controller.record import COLUMNS
+
+router = APIRouter(prefix="/api/v1")
+
+
+@router.post("/demonstrations", response_model=RunPublic, status_code=201, responses=ERRORS)
+async def start_demonstration(
+    body: DemonstrationCreate, engine: DbEngine, svc: Service, _: Operator
+) -> RunPublic:
+    run = await svc.start_demonstration(
+        body.surface, body.operator_label, body.virtual_operator, body.cycles, body.seed
+    )
+    return await run_blocking(in_session, engine, run_public, run)
+
+
+@router.get("/runs", response_model=list[RunPublic], responses=ERRORS)
+def list_runs(
+    db: Db,
+    _: Viewer,
+    surface: str | None = None,
+    operator: str | None = None,
+    kind: Literal["demonstration", "autonomous"] | None = None,
+) -> list[RunPublic]:
+    q = select(Run).order_by(col(Run.id))
+    if surface is not None:
+        q = q.where(Run.surface_id == surface_named(db, surface).id)
+    if operator is not None:
+        q = q.where(Run.operator_label == operator)
+    if kind is not None:
+        q = q.where(Run.kind == RunKind(kind).value)
+    return [run_public(db, r) for r in db.exec(q).all()]
+
+
+def _get_run(db: Session, run_id: int) -> Run:
+    return get_or_404(db, Run, run_id, "run")
+
+
+def _run_by_id(db: Session, run_id: int) -> RunPublic:
+    return run_public(db, _get_run(db, run_id))
+
+
+@router.get("/runs/{run_id}", response_model=RunPublic, responses=ERRORS)
+def get_run(run_id: Id, db: Db, _: Viewer) -> RunPublic:
+    return _run_by_id(db, run_id)
+
+
+@router.post("/runs/{run_id}/stop", response_model=RunPublic, responses=ERRORS)
+async def stop_run(run_id: Id, engine: DbEngine, svc: Service, _: Operator) -> RunPublic:
+    """Never waits for a run being started: it goes onto the loop's queue at once."""
+    if svc.active_run != run_id:
+        await run_blocking(in_session, engine, _get_run, run_id)  # 404 for a run that never was
+    await svc.stop_run(run_id)
+    return await run_blocking(in_session, engine, _run_by_id, run_id)
+
+
+@router.patch("/runs/{run_id}", response_model=RunPublic, responses=ERRORS)
+def relabel_run(run_id: Id, body: RunUpdate, db: Db, _: Operator) -> RunPublic:
+    run = _get_run(db, run_id)
+    run.operator_label = body.operator_label
+    db.add(run)
+    db.commit()
+    db.refresh(run)
+    return run_public(db, run)
+
+
+@router.delete("/runs/{run_id}", status_code=204, responses=ERRORS)
+def delete_run(run_id: Id, db: Db, _: Operator) -> Response:
+    delete_run_record(db, run_id)
+    return Response(status_code=204)
+
+
+@router.get(
+    "/runs/{run_id}/samples",
+    response_model=Samples,
+    responses={
+        **ERRORS,
+        200: {"content": {"text/csv": {}, "application/vnd.apache.parquet": {}}},
+    },
+)
+def run_samples(
+    run_id: Id,
+    db: Db,
+    _: Viewer,
+    format: Literal["json", "csv", "parquet"] = "json",
+    t0: Annotated[float | None, Query(ge=0.0, le=1e7)] = None,
+    t1: Annotated[float | None, Query(ge=0.0, le=1e7)] = None,
+    every: Annotated[int, Query(ge=1, le=100000, description="keep every n-th row")] = 1,
+) -> Any:
+    run = _get_run(db, run_id)
+    rows = load_rows(db, int(run.id or 0))
+    if t0 is not None:
+        rows = rows[rows[:, 0] >= t0]
+    if t1 is not None:
+        rows = rows[rows[:, 0] <= t1]
+    rows = rows[::every]
+    if format == "json":
+        out = [[None if not math.isfinite(v) else v for v in r] for r in rows.tolist()]
+        return Samples(columns=list(COLUMNS), rows=out)
+    from app.runfile import write_run_bytes
+
+    data, media = write_run_bytes(rows, dict(run.meta or {}), format)
+    return Response(content=data, media_type=media)

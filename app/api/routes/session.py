@@ -1,0 +1,33 @@
+"""Signing in: a browser exchanges an API key for an HttpOnly session cookie; a websocket client
+gets a short-lived ticket."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, HTTPException, Request, Response
+
+from app.api.deps import ERRORS, SESSION_COOKIE, Viewer
+from app.api.schemas import Message, SessionCreate, Ticket
+from app.services.auth import KeyCache, TokenStore
+
+router = APIRouter(prefix="/api/v1")
+
+
+@router.post("/ws-ticket", response_model=Ticket, responses=ERRORS)
+async def ws_ticket(request: Request, role: Viewer) -> Ticket:
+    """A single-use ticket for a websocket (`?ticket=…`), valid for 30 s."""
+    tokens: TokenStore = request.app.state.tokens
+    return Ticket(ticket=tokens.issue(role, 30.0), expires_in_s=30.0)
+
+
+@router.post("/session", response_model=Message, responses=ERRORS)
+async def create_session(body: SessionCreate, request: Request, response: Response) -> Message:
+    keys: KeyCache = request.app.state.keys
+    role = await keys.role(body.api_key)
+    if role is None:
+        raise HTTPException(401, "unknown or revoked API key")
+    tokens: TokenStore = request.app.state.tokens
+    ttl = request.app.state.settings.session_ttl_s
+    response.set_cookie(
+        SESSION_COOKIE, tokens.issue(role, ttl), httponly=True, samesite="strict", max_age=int(ttl)
+    )
+    return Message(detail=f"signed in as {role.name.lower()}")

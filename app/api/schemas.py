@@ -1,0 +1,337 @@
+"""Every request and answer body of the API, in one place, and the functions that make answers
+from database rows. Base/Create/Public/Update split, `extra="forbid"` on what clients send."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+from sqlmodel import Session, select
+
+from app.api.deps import DbId
+from app.tables import ModelRow, Run, Surface, TrainingRun, WorkOrder
+from models.features import DEFAULT_FEATURES
+
+# --- schemas -------------------------------------------------------------------------------------
+HandForce = Annotated[float, Field(ge=-200.0, le=200.0, allow_inf_nan=False)]
+
+
+Degrees = Annotated[float, Field(ge=-360.0, le=720.0, allow_inf_nan=False)]
+
+
+Positive = Annotated[float, Field(gt=0.0, le=1e5, allow_inf_nan=False)]
+
+
+class LoopState(BaseModel):
+    running: bool
+    mode: str | None
+    last_tick_age_ms: float | None
+    failed_ticks: int
+    last_failure: str | None
+
+
+class Health(BaseModel):
+    status: Literal["ok", "stale"]
+    loop: LoopState
+
+
+class SurfaceBase(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    name: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.-]+$")
+    label: str = Field(default="", max_length=200)
+    friction_mean: float = Field(gt=0.0, le=3.0)
+    friction_std: float = Field(default=0.0, ge=0.0, le=1.0)
+    friction_scale_m: float = Field(default=0.03, gt=0.002, le=1.0)
+    friction_seed: int = Field(default=0, ge=0, le=2**31 - 1)
+    contact_stiffness_n_per_m: float = Field(default=2e4, ge=1e3, le=2e4)
+    ink_removal_per_pa: float = Field(gt=0.0, le=1e-6)
+
+
+class SurfacePublic(SurfaceBase):
+    model_config = ConfigDict(extra="ignore")
+
+    id: int
+    created_at: datetime
+
+
+class SurfaceUpdate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    name: str | None = Field(
+        default=None, min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.-]+$"
+    )
+    label: str | None = Field(default=None, max_length=200)
+
+
+class DemonstrationCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    surface: str = Field(min_length=1, max_length=64)
+    operator_label: str = Field(default="", max_length=100)
+    virtual_operator: Literal["expert", "naive"] | None = None
+    cycles: int = Field(default=5, ge=1, le=100)
+    seed: int = Field(default=0, ge=0, le=2**31 - 1)
+
+
+class RunPublic(BaseModel):
+    id: int
+    kind: str
+    surface: str
+    operator_label: str
+    virtual_operator: str | None
+    status: str
+    started_at: datetime
+    ended_at: datetime | None
+    sample_rate_hz: float
+    n_samples: int
+    meta: dict[str, Any]
+    cycle_stats: dict[str, Any]
+
+
+class RunUpdate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    operator_label: str = Field(max_length=100)
+
+
+class Samples(BaseModel):
+    columns: list[str]
+    rows: list[list[float | None]]
+
+
+class HumanForce(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    force: list[HandForce] = Field(
+        min_length=3, max_length=3, description="N, world frame; −z presses down"
+    )
+    duration_s: float = Field(gt=0.0, le=600.0)
+    sector_deg: list[Degrees] | None = Field(default=None, min_length=2, max_length=2)
+
+
+class Workpiece(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    surface: str = Field(min_length=1, max_length=64)
+    dense_arc_deg: list[Degrees] | None = Field(default=None, min_length=2, max_length=2)
+
+
+class ControllerParams(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    mass_kg: list[Positive] = Field(min_length=3, max_length=3)
+    damping_n_s_per_m: list[Positive] = Field(min_length=3, max_length=3)
+
+
+class SafetyEventPublic(BaseModel):
+    id: int
+    at: datetime
+    cell_t_s: float
+    reason: str
+    detail: str
+    backoff: bool
+    run_id: int | None
+
+
+class CellState(BaseModel):
+    backend: str
+    simulated: bool
+    mode: str
+    phase: str
+    t_s: float
+    tripped: str | None
+    surface: str | None
+    active_run: int | None
+    pos_wp_m: list[float]
+    f_h: list[float]
+    f_int: list[float]
+    f_env: list[float]
+    f_env_normal_n: float
+    mu: float
+    in_contact: bool
+    ink_removed: float | None
+    loop_hz: float
+    rtf: float
+    lag_ms: float
+    lag_p99_ms: float
+    late_ticks: int
+    viewer_url: str | None
+
+
+class Message(BaseModel):
+    detail: str
+
+
+class Ticket(BaseModel):
+    ticket: str
+    expires_in_s: float
+
+
+class SessionCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    api_key: str = Field(min_length=1, max_length=200)
+
+
+class TrainingCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    surfaces: list[str] | None = Field(default=None, max_length=20)
+    run_ids: list[DbId] | None = Field(default=None, max_length=200)
+    features: Literal["thesis", "nocopy"] = DEFAULT_FEATURES.value
+    epochs: int = Field(default=200, ge=1, le=10000)
+    learning_rate: float = Field(default=0.05, gt=0.0, le=10.0)
+    seed: int = Field(default=0, ge=0, le=2**31 - 1)
+
+
+class TrainingPublic(BaseModel):
+    id: int
+    status: str
+    features: str
+    settings: dict[str, Any]
+    run_ids: list[int]
+    progress: dict[str, Any]
+    cv: dict[str, Any]
+    error: str
+    model_id: int | None
+    created_at: datetime
+    ended_at: datetime | None
+
+
+class ModelPublic(BaseModel):
+    id: int
+    features: str
+    created_at: datetime
+    alpha: float
+    beta: float
+    lineage: list[str]
+    metrics: dict[str, Any]
+    active_for: list[str]
+
+
+class Activate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    surface: str = Field(min_length=1, max_length=64)
+
+
+class ActivationPublic(BaseModel):
+    model_id: int
+    surface: str
+    warnings: list[str]
+
+
+class AutonomousCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    surface: str = Field(min_length=1, max_length=64)
+    model_id: DbId | None = None
+    cycles: float = Field(default=5.0, gt=0.0, le=100.0)
+
+
+class WorkOrderCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    order_id: str = Field(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9_.:/-]+$")
+    surface: str = Field(min_length=1, max_length=64)
+    cycles: float = Field(default=5.0, gt=0.0, le=100.0)
+
+
+class WorkOrderPublic(BaseModel):
+    order_id: str
+    surface: str
+    cycles: float
+    state: str
+    run_id: int | None
+    model_id: int | None
+    result: dict[str, Any]
+    error: str
+    created_at: datetime
+    started_at: datetime | None
+    ended_at: datetime | None
+
+
+class ReportCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    quick: bool = Field(default=True, description="fewer training epochs (about a minute)")
+    seed: int = Field(default=0, ge=0, le=2**31 - 1)
+
+
+class ReportPublic(BaseModel):
+    id: int
+    status: str = Field(description="queued, running, completed, failed or cancelled")
+    quick: bool
+    seed: int
+    created_at: str
+    started_at: str | None = None
+    ended_at: str | None = None
+    error: str = ""
+    step: str = ""
+    steps_done: int = 0
+    steps_total: int = 0
+    checks_passed: int | None = None
+    checks_total: int | None = None
+    files: list[str] = []
+
+
+# --- answers from rows ---
+def run_public(db: Session, run: Run) -> RunPublic:
+    surface = db.get(Surface, run.surface_id)
+    return RunPublic(
+        id=int(run.id or 0),
+        kind=run.kind,
+        surface=surface.name if surface else "",
+        operator_label=run.operator_label,
+        virtual_operator=run.virtual_operator,
+        status=run.status,
+        started_at=run.started_at,
+        ended_at=run.ended_at,
+        sample_rate_hz=run.sample_rate_hz,
+        n_samples=run.n_samples,
+        meta=dict(run.meta or {}),
+        cycle_stats=dict(run.cycle_stats or {}),
+    )
+
+
+def training_public(tr: TrainingRun) -> TrainingPublic:
+    return TrainingPublic.model_validate(tr.model_dump())
+
+
+def model_public(db: Session, m: ModelRow) -> ModelPublic:
+    active = db.exec(select(Surface).where(Surface.active_model_id == m.id)).all()
+    meta = m.meta or {}
+    return ModelPublic(
+        id=int(m.id or 0),
+        features=m.features,
+        created_at=m.created_at,
+        alpha=float(meta.get("alpha", 0.0)),
+        beta=float(meta.get("beta", 0.0)),
+        lineage=list(meta.get("lineage", [])),
+        metrics=dict(meta.get("metrics", {})),
+        active_for=[s.name for s in active],
+    )
+
+
+def order_public(db: Session, o: WorkOrder) -> WorkOrderPublic:
+    surface = db.get(Surface, o.surface_id)
+    return WorkOrderPublic(
+        order_id=o.order_id,
+        surface=surface.name if surface else "",
+        cycles=o.cycles,
+        state=o.state,
+        run_id=o.run_id,
+        model_id=o.model_id,
+        result=dict(o.result or {}),
+        error=o.error,
+        created_at=o.created_at,
+        started_at=o.started_at,
+        ended_at=o.ended_at,
+    )
+
+
+def report_public(st: dict[str, Any]) -> ReportPublic:
+    fields = ReportPublic.model_fields
+    return ReportPublic.model_validate({k: v for k, v in st.items() if k in fields})
