@@ -6,8 +6,9 @@ import argparse
 import json
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 from tqdm import tqdm
 
@@ -88,37 +89,62 @@ def _epoch_bar(total_epochs: int, desc: str):
     return bar, progress
 
 
-def _cmd_train(args: argparse.Namespace) -> int:
+def _fit_from_runs(
+    args: argparse.Namespace,
+    suffix: str,
+    min_runs: int,
+    why: str,
+    label: Callable[[int], str],
+    fit: Callable[..., Any],
+    write: Callable[[Path, Any], object],
+) -> tuple[Any, int] | None:
+    """What `train` and `cv` share: check the output name, load the runs, fit with an epoch bar,
+    write the result. (result, number of runs), or None after printing the error."""
     from app.runfile import RunFileError
-    from models.artifact import save
     from models.errors import ModelError
     from models.features import FeatureSet
-    from models.learn import train_artifact
     from models.train import TrainSettings
 
     out = Path(args.out)
-    if out.suffix != ".npz":
-        print(f"error: --out must end in .npz, got {out.name!r}", file=sys.stderr)
-        return 2
+    if out.suffix != suffix:
+        print(f"error: --out must end in {suffix}, got {out.name!r}", file=sys.stderr)
+        return None
     try:
         trials, metas = _load_runs(args.runs)
-        if len(trials) < 2:
-            raise ModelError(
-                f"training needs at least 2 runs (one for validation), got {len(trials)}"
-            )
+        if len(trials) < min_runs:
+            raise ModelError(f"{why} needs at least {min_runs} runs, got {len(trials)}")
         settings = TrainSettings(epochs=args.epochs, seed=args.seed)
-        bar, progress = _epoch_bar(settings.epochs, f"train {args.features}")
+        bar, progress = _epoch_bar(settings.epochs, label(len(trials)))
         try:
-            art = train_artifact(trials, metas, FeatureSet(args.features), settings, progress)
+            result = fit(trials, metas, FeatureSet(args.features), settings, progress)
         finally:
             bar.close()
-        save(art, out)
+        write(out, result)
     except (RunFileError, ModelError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
+        return None
+    return result, len(trials)
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from models.artifact import save
+    from models.learn import train_artifact
+
+    done = _fit_from_runs(
+        args,
+        ".npz",
+        2,
+        "training (one run for validation)",
+        lambda n: f"train {args.features}",
+        train_artifact,
+        lambda out, art: save(art, out),
+    )
+    if done is None:
         return 2
+    art, n = done
     m = art.metrics
     print(
-        f"wrote {out}: {args.features} features, trained on {len(trials)} runs "
+        f"wrote {args.out}: {args.features} features, trained on {n} runs "
         f"(validation {m['val_run']}, best epoch {m['best_epoch']}); validation RMSE x/y/z "
         f"{'/'.join(f'{v:.2f}' for v in m['val_rmse'])} N; alpha {art.alpha:.2f}, "
         f"beta {art.beta:.1f} N s/m"
@@ -126,38 +152,32 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_cv(args: argparse.Namespace) -> int:
-    from app.runfile import RunFileError
-    from models.cv import cross_validate
-    from models.errors import ModelError
-    from models.features import FeatureSet
-    from models.train import TrainSettings
-
-    out = Path(args.out)
-    if out.suffix != ".json":
-        print(f"error: --out must end in .json, got {out.name!r}", file=sys.stderr)
-        return 2
-    try:
-        trials, _ = _load_runs(args.runs)
-        if len(trials) < 3:
-            raise ModelError(f"leave-one-trial-out needs at least 3 runs, got {len(trials)}")
-        settings = TrainSettings(epochs=args.epochs, seed=args.seed)
-        bar, progress = _epoch_bar(settings.epochs, f"cv {args.features} ({len(trials)} folds)")
-        try:
-            res = cross_validate(trials, FeatureSet(args.features), settings, progress).as_dict()
-        finally:
-            bar.close()
-    except (RunFileError, ModelError, ValueError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+def _write_json(out: Path, res: dict[str, Any]) -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(res, indent=2))
+
+
+def _cmd_cv(args: argparse.Namespace) -> int:
+    from models.cv import cross_validate
+
+    done = _fit_from_runs(
+        args,
+        ".json",
+        3,
+        "leave-one-trial-out",
+        lambda n: f"cv {args.features} ({n} folds)",
+        lambda trials, metas, fs, st, progress: cross_validate(trials, fs, st, progress).as_dict(),
+        _write_json,
+    )
+    if done is None:
+        return 2
+    res, _ = done
     for surface, row in res["per_surface"].items():
         cells = ", ".join(
             f"{name} {row[name]['z'][0]:.2f} ± {row[name]['z'][1]:.2f}" for name in row
         )
         print(f"{surface}: RMSE z {cells} N")
-    print(f"wrote {out}")
+    print(f"wrote {args.out}")
     return 0
 
 

@@ -76,6 +76,13 @@ def test_every_route_for_every_role(server, who: str) -> None:
             # Allowed through: whatever the answer, it is not an auth refusal and not a crash.
             assert r.status_code not in (401, 403), (method, path, who, r.status_code, r.text)
             assert r.status_code < 500, (method, path, who, r.status_code, r.text)
-    for method, path in PUBLIC:
-        r = client.request(method, path, headers=headers, json={})
-        assert r.status_code not in (401, 403) or path.endswith("/session")
+    # The public routes answer whoever calls: health with the loop's state, the session with a
+    # clear refusal of a body without a key, and a sign-in for a key of any role.
+    assert client.get("/api/v1/health", headers=headers).json()["status"] == "ok"
+    r = client.post("/api/v1/session", headers=headers, json={})
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "api_key"]
+    r = client.post("/api/v1/session", json={"api_key": "pc_not-a-key"})
+    assert r.status_code == 401 and "unknown" in r.json()["detail"]
+    if have is not None:
+        r = client.post("/api/v1/session", json={"api_key": headers["X-API-Key"]})
+        assert r.status_code == 200 and r.json()["detail"] == f"signed in as {who}"

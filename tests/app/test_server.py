@@ -378,7 +378,7 @@ def test_work_orders_are_idempotent_queued_and_fail_without_a_model(server) -> N
     op = keys["operator"]
     body = {"order_id": "WO-1001", "surface": "whiteboard", "cycles": 2}
     r = client.post("/api/v1/work-orders", json=body, headers=op)
-    assert r.status_code == 201 and r.json()["state"] in ("waiting", "failed")
+    assert r.status_code == 201 and r.json()["state"] == "waiting"  # as queued
     again = client.post("/api/v1/work-orders", json=body, headers=op)
     assert again.status_code == 200 and again.json()["order_id"] == "WO-1001"
     other = client.post("/api/v1/work-orders", json={**body, "cycles": 3}, headers=op)
@@ -391,10 +391,21 @@ def test_work_orders_are_idempotent_queued_and_fail_without_a_model(server) -> N
             break
         time.sleep(0.1)
     assert o["state"] == "failed" and "no active model" in o["error"]
+    c = client.post("/api/v1/work-orders/WO-1001/cancel", headers=op)
+    assert c.status_code == 409 and "is failed" in c.json()["detail"]
+    # While the cell is busy an order waits; cancelled then, it is aborted and never runs.
+    demo = {"surface": "whiteboard", "virtual_operator": "expert", "cycles": 5}
+    run = client.post("/api/v1/demonstrations", json=demo, headers=op).json()
     r = client.post("/api/v1/work-orders", json={**body, "order_id": "WO-1002"}, headers=op)
-    time.sleep(0.05)
+    time.sleep(0.5)  # more than the dispatcher's period: it saw the order and left it waiting
+    assert client.get("/api/v1/work-orders/WO-1002", headers=op).json()["state"] == "waiting"
     c = client.post("/api/v1/work-orders/WO-1002/cancel", headers=op)
-    assert c.status_code in (200, 409)
+    assert c.status_code == 200 and c.json()["state"] == "aborted", c.text
+    assert client.post("/api/v1/work-orders/WO-1002/cancel", headers=op).status_code == 409
+    assert client.post(f"/api/v1/runs/{run['id']}/stop", headers=op).status_code == 200
+    time.sleep(0.5)
+    got = client.get("/api/v1/work-orders/WO-1002", headers=op).json()
+    assert got["state"] == "aborted" and got["run_id"] is None
     assert client.get("/api/v1/work-orders/WO-404", headers=op).status_code == 404
 
 
