@@ -110,7 +110,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     gc.freeze()
     viewer = None
     if settings.viewer:
-        from app.viewer import Viewer
+        from app.services.viewer import Viewer
 
         viewer = Viewer(service.loop, settings.viewer_host, settings.viewer_port)
         await run_blocking(viewer.start)
