@@ -115,6 +115,11 @@ class CellService:
         self.recorder.close()
         self.loop.stop_live()
 
+    def surface_changed(self, row: Surface) -> None:
+        """A surface was renamed: the cell's state names its workpiece anew."""
+        if row.id == self.surface_id:
+            self.surface_name = row.name
+
     def submit(self, cmd: Command) -> Ticket:
         return self.loop.submit(cmd)
 

@@ -105,6 +105,22 @@ def test_surfaces_crud_with_clear_errors(server) -> None:
     assert client.delete(f"/api/v1/surfaces/{sid}", headers=eng).status_code == 404
 
 
+def test_the_cell_names_its_workpiece_by_the_surface_s_new_name(server) -> None:
+    client, keys, _ = server
+    eng = keys["engineer"]
+    assert client.get("/api/v1/cell", headers=eng).json()["surface"] == "whiteboard"
+    wb = next(
+        s for s in client.get("/api/v1/surfaces", headers=eng).json() if s["name"] == "whiteboard"
+    )
+    r = client.patch(f"/api/v1/surfaces/{wb['id']}", json={"name": "wb-2"}, headers=eng)
+    assert r.status_code == 200 and r.json()["name"] == "wb-2"
+    assert client.get("/api/v1/cell", headers=eng).json()["surface"] == "wb-2"
+    r = client.delete(f"/api/v1/surfaces/{wb['id']}", headers=eng)
+    assert r.status_code == 409 and "the cell's workpiece" in r.json()["detail"]
+    r = client.patch(f"/api/v1/surfaces/{wb['id']}", json={"name": "chipboard"}, headers=eng)
+    assert r.status_code == 409 and "exists" in r.json()["detail"]
+
+
 def test_demonstration_records_samples_and_stats_and_exports(server) -> None:
     client, keys, _ = server
     op = keys["operator"]

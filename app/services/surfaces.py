@@ -1,0 +1,58 @@
+"""Surfaces: names are unique, a surface in use (by runs or as the cell's workpiece) stays, and
+the cell's state shows a renamed workpiece by its new name. Blocking: call from a worker thread."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from sqlmodel import Session, select
+
+from app.services.cell import CellService
+from app.services.errors import Conflict, NotFound
+from app.tables import Run, Surface
+
+
+def _get(s: Session, surface_id: int) -> Surface:
+    row = s.get(Surface, surface_id)
+    if row is None:
+        raise NotFound(f"no surface {surface_id}")
+    return row
+
+
+def _name_free(s: Session, name: str) -> None:
+    if s.exec(select(Surface).where(Surface.name == name)).first() is not None:
+        raise Conflict(f"a surface named {name!r} exists")
+
+
+def create(s: Session, fields: dict[str, Any]) -> Surface:
+    _name_free(s, fields["name"])
+    row = Surface(**fields)
+    s.add(row)
+    s.commit()
+    s.refresh(row)
+    return row
+
+
+def update(
+    s: Session, svc: CellService, surface_id: int, name: str | None, label: str | None
+) -> Surface:
+    row = _get(s, surface_id)
+    if name is not None and name != row.name:
+        _name_free(s, name)
+        row.name = name
+    if label is not None:
+        row.label = label
+    s.add(row)
+    s.commit()
+    s.refresh(row)
+    svc.surface_changed(row)
+    return row
+
+
+def delete(s: Session, svc: CellService, surface_id: int) -> None:
+    row = _get(s, surface_id)
+    used = s.exec(select(Run).where(Run.surface_id == surface_id)).first()
+    if used is not None or svc.surface_id == surface_id:
+        raise Conflict(f"surface {row.name!r} is in use (runs or the cell's workpiece)")
+    s.delete(row)
+    s.commit()
