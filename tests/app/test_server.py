@@ -18,27 +18,7 @@ from app.services import seed_surfaces
 from app.services.auth import create_key
 from app.settings import Settings
 from app.tables import Role, Run, RunStatus
-
-
-def _wait_status(client: TestClient, run_id: int, headers: dict[str, str], timeout_s: float = 60):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        run = client.get(f"/api/v1/runs/{run_id}", headers=headers).json()
-        if run["status"] != "recording":
-            return run
-        time.sleep(0.1)
-    raise AssertionError(f"run {run_id} still recording after {timeout_s} s")
-
-
-def _wait_mode(client: TestClient, headers: dict[str, str], mode: str, timeout_s: float = 20):
-    deadline = time.monotonic() + timeout_s
-    cell = {}
-    while time.monotonic() < deadline:
-        cell = client.get("/api/v1/cell", headers=headers).json()
-        if cell["mode"] == mode:
-            return cell
-        time.sleep(0.05)
-    raise AssertionError(f"the cell stayed {cell.get('mode')} ({cell.get('tripped')})")
+from tests.app.waits import wait_mode, wait_status
 
 
 def test_health_needs_no_key_and_everything_else_does(server) -> None:
@@ -133,7 +113,7 @@ def test_demonstration_records_samples_and_stats_and_exports(server) -> None:
     busy = client.post("/api/v1/demonstrations", json=body, headers=op)
     assert busy.status_code == 409 and "busy" in busy.json()["detail"]
     assert client.delete(f"/api/v1/runs/{run['id']}", headers=op).status_code == 409
-    done = _wait_status(client, run["id"], op)
+    done = wait_status(client, run["id"], op)
     assert done["status"] == "completed"
     assert done["n_samples"] > 1000
     assert len(done["cycle_stats"]["max_fh_n"]) == 1
@@ -168,11 +148,11 @@ def test_stop_estop_reset_and_safety_events(server) -> None:
     assert stopped["status"] == "stopped"
     assert client.post(f"/api/v1/runs/{run['id']}/stop", headers=op).status_code == 409
     assert client.post("/api/v1/safety/estop", headers=keys["viewer"]).status_code == 200
-    _wait_mode(client, op, "fault")
+    wait_mode(client, op, "fault")
     r = client.post("/api/v1/demonstrations", json=body, headers=op)
     assert r.status_code == 409
     assert client.post("/api/v1/safety/reset", headers=op).status_code == 200
-    _wait_mode(client, op, "idle")
+    wait_mode(client, op, "idle")
     # Events reach the database with the recorder's next chunk (every 250 ms).
     deadline = time.monotonic() + 10
     events = []
@@ -300,7 +280,7 @@ def test_end_to_end_demonstrate_train_activate_polish_and_fulfil_a_work_order(se
         body = {"surface": "whiteboard", "virtual_operator": "expert", "cycles": 2, "seed": seed}
         r = client.post("/api/v1/demonstrations", json=body, headers=op)
         assert r.status_code == 201, r.text
-        done = _wait_status(client, r.json()["id"], op)
+        done = wait_status(client, r.json()["id"], op)
         assert done["status"] == "completed"
         assert len(done["cycle_stats"]["max_fh_n"]) == 2
         run_ids.append(done["id"])
@@ -328,7 +308,7 @@ def test_end_to_end_demonstrate_train_activate_polish_and_fulfil_a_work_order(se
     assert r.status_code == 200, r.text
     r = client.post("/api/v1/autonomous", json={"surface": "whiteboard", "cycles": 2}, headers=op)
     assert r.status_code == 201, r.text
-    auto = _wait_status(client, r.json()["id"], op, timeout_s=120)
+    auto = wait_status(client, r.json()["id"], op, timeout_s=120)
     assert auto["status"] == "completed", auto
     meta = auto["meta"]
     assert meta["cycles_done"] >= 2.0 and meta["ink_removed"] > 0.3, meta
@@ -363,7 +343,7 @@ def test_activation_follows_the_loop_gain_rules_with_the_reason(server) -> None:
     for seed in (1, 2):
         body = {"surface": "whiteboard", "virtual_operator": "expert", "cycles": 2, "seed": seed}
         r = client.post("/api/v1/demonstrations", json=body, headers=op)
-        run_ids.append(_wait_status(client, r.json()["id"], op)["id"])
+        run_ids.append(wait_status(client, r.json()["id"], op)["id"])
     tr = _train(client, eng, {"run_ids": run_ids, "features": "thesis", "epochs": 200})
     assert tr["status"] == "completed", tr
     model = client.get(f"/api/v1/models/{tr['model_id']}", headers=op).json()

@@ -20,28 +20,7 @@ from app.services.auth import create_key
 from app.settings import Settings
 from app.tables import Role, Run, RunStatus, SampleChunk
 from controller.record import COL
-
-
-def _events(client: TestClient, headers: dict[str, str], n: int, timeout_s: float = 10) -> list:
-    deadline = time.monotonic() + timeout_s
-    events: list = []
-    while time.monotonic() < deadline:
-        events = client.get("/api/v1/safety/events", headers=headers).json()
-        if len(events) >= n:
-            return events
-        time.sleep(0.05)
-    return events
-
-
-def _wait(client: TestClient, headers: dict[str, str], mode: str, timeout_s: float = 20) -> dict:
-    deadline = time.monotonic() + timeout_s
-    cell: dict = {}
-    while time.monotonic() < deadline:
-        cell = client.get("/api/v1/cell", headers=headers).json()
-        if cell["mode"] == mode:
-            return cell
-        time.sleep(0.02)
-    raise AssertionError(f"the cell stayed {cell.get('mode')}")
+from tests.app.waits import wait_events, wait_mode
 
 
 def test_every_safety_event_is_stored_three_estops_and_a_force_limit(server) -> None:
@@ -49,9 +28,9 @@ def test_every_safety_event_is_stored_three_estops_and_a_force_limit(server) -> 
     op, viewer = keys["operator"], keys["viewer"]
     for _ in range(3):
         assert client.post("/api/v1/safety/estop", headers=viewer).status_code == 200
-        _wait(client, op, "fault")
+        wait_mode(client, op, "fault")
         assert client.post("/api/v1/safety/reset", headers=op).status_code == 200
-        _wait(client, op, "idle")
+        wait_mode(client, op, "idle")
         time.sleep(0.3)  # more than one of the recorder's chunk periods between them
     # A person yanks the handle during a demonstration: the force limit trips.
     body = {"surface": "whiteboard", "operator_label": "tester"}
@@ -60,8 +39,8 @@ def test_every_safety_event_is_stored_three_estops_and_a_force_limit(server) -> 
         "/api/v1/sim/human-force", json={"force": [0, 0, -150], "duration_s": 1.0}, headers=op
     )
     assert r.status_code == 200
-    _wait(client, op, "fault")
-    events = _events(client, op, 4)
+    wait_mode(client, op, "fault")
+    events = wait_events(client, op, 4)
     reasons = sorted(e["reason"] for e in events)
     assert reasons == ["estop", "estop", "estop", "force_limit"], events
     limit = next(e for e in events if e["reason"] == "force_limit")
@@ -203,7 +182,7 @@ def test_health_answers_503_when_the_loop_cannot_read_the_cell(server) -> None:
     cell = client.get("/api/v1/cell", headers=keys["viewer"]).json()
     assert cell["mode"] == "fault" and "sensor cable pulled" in cell["tripped"]
     assert client.post("/api/v1/safety/estop", headers=keys["viewer"]).status_code == 200
-    events = _events(client, keys["viewer"], 2)
+    events = wait_events(client, keys["viewer"], 2)
     assert [e["reason"] for e in events][-1] == "control_error"
     flaky.fail_read = None
     assert client.post("/api/v1/safety/reset", headers=keys["operator"]).status_code == 200

@@ -1,0 +1,41 @@
+"""Waiting for the server's state through its API, with a deadline (a test client or httpx)."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+
+def wait_status(client: Any, run_id: int, headers: dict[str, str], timeout_s: float = 60) -> dict:
+    """The run once it is no longer recording."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        run = client.get(f"/api/v1/runs/{run_id}", headers=headers).json()
+        if run["status"] != "recording":
+            return run
+        time.sleep(0.05)
+    raise AssertionError(f"run {run_id} still recording after {timeout_s} s")
+
+
+def wait_mode(client: Any, headers: dict[str, str], mode: str, timeout_s: float = 20) -> dict:
+    """The cell's state once it is in `mode`."""
+    deadline = time.monotonic() + timeout_s
+    cell: dict = {}
+    while time.monotonic() < deadline:
+        cell = client.get("/api/v1/cell", headers=headers).json()
+        if cell["mode"] == mode:
+            return cell
+        time.sleep(0.02)
+    raise AssertionError(f"the cell stayed {cell.get('mode')} ({cell.get('tripped')})")
+
+
+def wait_events(client: Any, headers: dict[str, str], n: int, timeout_s: float = 10) -> list:
+    """The safety log once it holds at least `n` events (or as it is at the deadline)."""
+    deadline = time.monotonic() + timeout_s
+    events: list = []
+    while time.monotonic() < deadline:
+        events = client.get("/api/v1/safety/events", headers=headers).json()
+        if len(events) >= n:
+            return events
+        time.sleep(0.05)
+    return events
