@@ -23,8 +23,8 @@ def _surface_arg(text: str) -> str | SurfaceSpec:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from app.headless import make_session, run_demonstration
-    from app.runfile import RunFileError, write_run
+    from app.usecases.headless import make_session, run_demonstration
+    from app.usecases.runfile import RunFileError, write_run
     from sim.surfaces import UnknownSurfaceError
 
     out = Path(args.out)
@@ -69,7 +69,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _load_runs(paths: list[str]) -> tuple[list, list]:
-    from app.runfile import read_run
+    from app.usecases.runfile import read_run
     from models.learn import load_trials, run_id_of
 
     runs = []
@@ -100,7 +100,7 @@ def _fit_from_runs(
 ) -> tuple[Any, int] | None:
     """What `train` and `cv` share: check the output name, load the runs, fit with an epoch bar,
     write the result. (result, number of runs), or None after printing the error."""
-    from app.runfile import RunFileError
+    from app.usecases.runfile import RunFileError
     from models.errors import ModelError
     from models.features import FeatureSet
     from models.train import TrainSettings
@@ -211,8 +211,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 
 def _cmd_usecases(args: argparse.Namespace) -> int:
-    from app.report import write_report
-    from app.usecases import UsecaseConfig, plan_steps
+    from app.usecases.report import write_report
+    from app.usecases.runner import UsecaseConfig, plan_steps
 
     out = Path(args.out)
     if out.exists() and not out.is_dir():

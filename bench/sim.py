@@ -34,7 +34,7 @@ def run(control_hz: float = 500.0, seconds: float = 20.0, repeats: int = 3) -> d
 
 
 def _run_once(control_hz: float, seconds: float) -> dict[str, Any]:
-    from app.headless import make_session
+    from app.usecases.headless import make_session
 
     session = make_session("whiteboard", seed=1, control_hz=control_hz)
     loop = session.loop

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from app.headless import Recorder, SimSession, make_session
+from app.usecases.headless import Recorder, SimSession, make_session
 from controller.core import ControllerConfig
 from controller.loop import SimPush, StartDemonstration
 from controller.record import COL

@@ -76,8 +76,8 @@ def read_status(job_dir: Path) -> dict[str, Any] | None:
 def child_main(job_dir: str, quick: bool, seed: int, parent_pid: int) -> None:
     """Entry point of the report process."""
     background_priority()
-    from app.report import write_report
-    from app.usecases import UsecaseConfig, plan_steps
+    from app.usecases.report import write_report
+    from app.usecases.runner import UsecaseConfig, plan_steps
 
     out = Path(job_dir)
     cfg = UsecaseConfig(quick=quick, seed=seed)

@@ -33,8 +33,8 @@ def child_main(db_url: str, tr_id: int) -> None:
     """Entry point of the training process."""
     background_priority()
     from app.db import make_engine
-    from app.runfile import to_columns
     from app.services import load_rows
+    from app.usecases.runfile import to_columns
     from models.artifact import save
     from models.cv import cross_validate
     from models.features import FeatureSet

@@ -17,12 +17,12 @@ from sqlalchemy import Engine
 from sqlmodel import Session, select
 
 from app.db import run_blocking
-from app.headless import SimSession, make_session
 from app.services.errors import Conflict
 from app.services.recorder import Recorder
 from app.services.runs import surface_named, surface_spec
 from app.settings import PacingSetting, Settings
 from app.tables import Run, RunKind, RunStatus, Surface
+from app.usecases.headless import SimSession, make_session
 from controller.errors import ControllerError
 from controller.loop import (
     Command,

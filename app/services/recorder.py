@@ -25,9 +25,9 @@ import numpy as np
 from sqlalchemy import Engine
 from sqlmodel import Session
 
-from app.headless import operator_done
 from app.services.runs import finish_run
 from app.tables import Run, RunStatus, SafetyEventRow, SampleChunk
+from app.usecases.headless import operator_done
 from controller.loop import ControlLoop, SetSpindle, SimDetachOperator, Stop
 from controller.modes import Mode
 from controller.record import COL

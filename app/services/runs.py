@@ -11,9 +11,9 @@ import numpy as np
 from sqlalchemy import Engine, func
 from sqlmodel import Session, col, select
 
-from app.runfile import to_columns
 from app.services.errors import Conflict, NotFound
 from app.tables import Run, RunStatus, SafetyEventRow, SampleChunk, Surface
+from app.usecases.runfile import to_columns
 from controller.record import COL, N_COLUMNS
 from models.cycles import cycle_stats
 from models.geometry import CENTER_KEY, WorkpieceCircle

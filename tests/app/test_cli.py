@@ -9,7 +9,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from app.runfile import RunFileError, read_run
+from app.usecases.runfile import RunFileError, read_run
 
 REQUIRED = (
     "t_s pos_x pos_y pos_z rel_x rel_y rel_z vel_x vel_y vel_z fh_x fh_y fh_z fint_x fint_y "

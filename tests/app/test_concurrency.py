@@ -31,8 +31,8 @@ PERIOD_S = 1 / 500
 
 def _model_blob() -> tuple[bytes, dict[str, Any]]:
     """A real model of the expert (two short headless demonstrations, few epochs)."""
-    from app.headless import make_session, run_demonstration
-    from app.runfile import to_columns
+    from app.usecases.headless import make_session, run_demonstration
+    from app.usecases.runfile import to_columns
     from models.artifact import save
     from models.features import FeatureSet
     from models.learn import load_trials, train_artifact

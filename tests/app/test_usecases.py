@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 
 from app.cli import main
-from app.report import write_report
-from app.usecases import UsecaseConfig
+from app.usecases.report import write_report
+from app.usecases.runner import UsecaseConfig
 
 pytestmark = pytest.mark.timeout(600)
 

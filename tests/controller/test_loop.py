@@ -6,8 +6,8 @@ import time
 import numpy as np
 import pytest
 
-from app.headless import Recorder, make_session, run_demonstration
-from app.runfile import to_columns
+from app.usecases.headless import Recorder, make_session, run_demonstration
+from app.usecases.runfile import to_columns
 from controller.cell import Cell
 from controller.core import AutonomousPlan
 from controller.errors import CellError, ModeError

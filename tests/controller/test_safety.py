@@ -4,7 +4,7 @@ reset."""
 import numpy as np
 import pytest
 
-from app.headless import Recorder
+from app.usecases.headless import Recorder
 from controller.errors import ModeError
 from controller.loop import (
     EStop,

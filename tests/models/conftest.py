@@ -71,8 +71,8 @@ def synthetic_trials() -> list[Trial]:
 @pytest.fixture(scope="session")
 def expert_runs(tmp_path_factory: pytest.TempPathFactory) -> list:
     """Six recorded expert demonstrations (3 whiteboard, 3 chipboard), 3 cycles each."""
-    from app.headless import make_session, run_demonstration
-    from app.runfile import read_run, write_run
+    from app.usecases.headless import make_session, run_demonstration
+    from app.usecases.runfile import read_run, write_run
 
     out = tmp_path_factory.mktemp("runs")
     runs = []

@@ -35,7 +35,8 @@ def test_cycle_segmentation_by_angle_and_per_cycle_maxima() -> None:
 
 def test_the_control_loop_and_the_learned_source_do_not_import_torch() -> None:
     code = (
-        "import sys, controller.loop, models.source, models.artifact, sim.cell, app.headless;"
+        "import sys, controller.loop, models.source, models.artifact, sim.cell,"
+        " app.usecases.headless;"
         "assert 'torch' not in sys.modules, 'torch was imported'"
     )
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)

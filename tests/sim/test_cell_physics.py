@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from app.headless import Recorder, run_demonstration
+from app.usecases.headless import Recorder, run_demonstration
 from controller.admittance import AdmittanceParams, defaults_for_rate
 from controller.core import AutonomousPlan, ControllerConfig
 from controller.loop import SetSafetyLimits, StartAutonomous, StartDemonstration

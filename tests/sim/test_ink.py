@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from app.headless import make_session, run_demonstration
+from app.usecases.headless import make_session, run_demonstration
 from controller.record import COL
 from sim import scene
 from sim.ink import InkMap, InkSpec

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from app.headless import make_session, run_demonstration
-from app.runfile import to_columns
+from app.usecases.headless import make_session, run_demonstration
+from app.usecases.runfile import to_columns
 from models.cycles import cycle_stats
 
 

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from app.headless import Recorder
+from app.usecases.headless import Recorder
 from controller.loop import SimPush, StartDemonstration
 from tests.helpers import col, session
 

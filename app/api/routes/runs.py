@@ -113,7 +113,7 @@ def run_samples(
     if format == "json":
         out = [[None if not math.isfinite(v) else v for v in r] for r in rows.tolist()]
         return Samples(columns=list(COLUMNS), rows=out)
-    from app.runfile import write_run_bytes
+    from app.usecases.runfile import write_run_bytes
 
     data, media = write_run_bytes(rows, dict(run.meta or {}), format)
     return Response(content=data, media_type=media)

@@ -16,7 +16,15 @@ from typing import Any
 
 import numpy as np
 
-from app.usecases import AutoRun, Demo, Progress, Traces, UsecaseConfig, in_contact, run_usecases
+from app.usecases.runner import (
+    AutoRun,
+    Demo,
+    Progress,
+    Traces,
+    UsecaseConfig,
+    in_contact,
+    run_usecases,
+)
 from models.features import FeatureSet
 
 

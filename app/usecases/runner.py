@@ -24,8 +24,8 @@ from typing import Any
 
 import numpy as np
 
-from app.headless import Push, SimSession, make_session, run_autonomous, run_demonstration
-from app.runfile import to_columns
+from app.usecases.headless import Push, SimSession, make_session, run_autonomous, run_demonstration
+from app.usecases.runfile import to_columns
 from controller.modes import Phase
 from models.artifact import ModelArtifact
 from models.cv import CVResult, cross_validate
