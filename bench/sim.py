@@ -11,7 +11,7 @@ from typing import Any
 
 import mujoco
 
-from controller.loop import SetSpindle, SimAttachOperator, StartDemonstration
+from controller.commands import SetSpindle, SimAttachOperator, StartDemonstration
 
 
 def run(control_hz: float = 500.0, seconds: float = 20.0, repeats: int = 3) -> dict[str, Any]:

@@ -15,273 +15,36 @@ import queue
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
-from typing import Any, NamedTuple, Protocol, runtime_checkable
+from typing import Any
 
 import numpy as np
 
-from controller.admittance import AdmittanceParams
-from controller.cell import Cell, CellCommand, SimTruth
-from controller.core import AutonomousPlan, Controller, ControllerConfig, TickOutput
+from controller.cell import Cell, CellCommand
+from controller.commands import (
+    Command,
+    EStop,
+    Reset,
+    SetAdmittance,
+    SetSafetyLimits,
+    SetSpindle,
+    SimAttachOperator,
+    SimControls,
+    SimDetachOperator,
+    SimPush,
+    SimSensorFault,
+    SimSetWorkpiece,
+    StartAutonomous,
+    StartDemonstration,
+    Stop,
+    Tare,
+    Ticket,
+)
+from controller.core import Controller, ControllerConfig, TickOutput
 from controller.errors import CellError, ControllerError, ModeError
-from controller.modes import Mode, Phase
+from controller.modes import Mode
 from controller.record import COL, N_COLUMNS, TickBuffer
-from controller.reference import ForceReferenceSource
-from controller.safety import SafetyEvent, SafetyLimits, TripReason
-
-
-# --- commands: plain data ---
-@dataclass(frozen=True)
-class StartDemonstration:
-    pass
-
-
-@dataclass(frozen=True)
-class StartAutonomous:
-    plan: AutonomousPlan
-    source: ForceReferenceSource
-
-
-@dataclass(frozen=True)
-class Stop:
-    pass
-
-
-@dataclass(frozen=True)
-class EStop:
-    pass
-
-
-@dataclass(frozen=True)
-class Reset:
-    pass
-
-
-@dataclass(frozen=True)
-class Tare:
-    pass
-
-
-@dataclass(frozen=True)
-class SetAdmittance:
-    params: AdmittanceParams
-
-
-@dataclass(frozen=True)
-class SetSafetyLimits:
-    limits: SafetyLimits
-
-
-@dataclass(frozen=True)
-class SetSpindle:
-    on: bool
-
-
-@dataclass(frozen=True)
-class SimAttachOperator:
-    kind: str
-    cycles: int
-    seed: int
-
-
-@dataclass(frozen=True)
-class SimDetachOperator:
-    """The virtual operator lets go of the handle."""
-
-
-@dataclass(frozen=True)
-class SimPush:
-    force_n: tuple[float, float, float]
-    duration_s: float
-    sector_deg: tuple[float, float] | None = None
-
-
-@dataclass(frozen=True)
-class SimSetWorkpiece:
-    surface: Any  # sim.surfaces.SurfaceSpec (the loop does not import sim)
-    ink: Any = None  # sim.ink.InkSpec | None
-
-
-@dataclass(frozen=True)
-class SimSensorFault:
-    which: str  # "handle" | "flange"
-    fault: str  # "none" | "freeze" | "nan"
-
-
-Command = (
-    StartDemonstration
-    | StartAutonomous
-    | Stop
-    | EStop
-    | Reset
-    | Tare
-    | SetAdmittance
-    | SetSafetyLimits
-    | SetSpindle
-    | SimAttachOperator
-    | SimDetachOperator
-    | SimPush
-    | SimSetWorkpiece
-    | SimSensorFault
-)
-
-
-@runtime_checkable
-class SimControls(Protocol):
-    """What a simulated cell offers beyond `Cell`."""
-
-    def attach_operator(self, kind: str, cycles: int, seed: int) -> Any: ...
-
-    def detach_operator(self) -> None: ...
-
-    def push(
-        self, force_n: np.ndarray, duration_s: float, sector_deg: tuple[float, float] | None = None
-    ) -> Any: ...
-
-    def set_workpiece(self, surface: Any, ink: Any = None) -> None: ...
-
-    def sensor_fault(self, which: str, fault: str) -> None: ...
-
-
-class Ticket:
-    """The result of a queued command, available once the loop has taken it."""
-
-    def __init__(self, command: Command) -> None:
-        self.command = command
-        self._done = threading.Event()
-        self._result: Any = None
-        self._error: BaseException | None = None
-        self.row: int | None = None  # the tick buffer row of the tick that took the command
-
-    def _finish(self, result: Any = None, error: BaseException | None = None) -> None:
-        self._result, self._error = result, error
-        self._done.set()
-
-    @property
-    def done(self) -> bool:
-        return self._done.is_set()
-
-    def wait(self, timeout_s: float | None = 5.0) -> Any:
-        if not self._done.wait(timeout_s):
-            raise TimeoutError(
-                f"the control loop did not take {type(self.command).__name__} in time"
-            )
-        if self._error is not None:
-            raise self._error
-        return self._result
-
-
-# --- snapshot ---
-def _xyz(name: str) -> slice:
-    """The record row's slice of a vector's columns: "pos" → pos_x, pos_y, pos_z."""
-    i = COL[f"{name}_x"]
-    return slice(i, i + 3)
-
-
-_POS, _VEL, _FH, _FINT, _FENV, _FREF, _FDELTA, _VCMD = (
-    _xyz(n) for n in ("pos", "vel", "fh", "fint", "fenv", "fref", "fdelta", "vcmd")
-)
-
-
-class LoopTiming(NamedTuple):
-    ticks: int
-    tick_compute_us_last: float
-    tick_compute_us_mean: float
-    achieved_hz: float
-    lag_ms: float  # wall time ahead of cell time (live), 0 headless
-    lag_p99_ms: float  # 99th percentile of the lag over the last ~10 s (live)
-    late_ticks: int
-    rtf: float  # cell time / wall time since start
-
-
-class Snapshot(NamedTuple):
-    """The loop's state after one tick. Arrays are read-only views of a private copy of the tick's
-    record row (see `controller.record.COLUMNS`), so holding a snapshot never races the loop."""
-
-    seq: int
-    t_s: float
-    mode: Mode
-    phase: Phase
-    row: np.ndarray  # (N_COLUMNS,) read-only
-    origin_m: np.ndarray  # (3,) workpiece frame origin in the world
-    in_contact: bool
-    contact_point_m: np.ndarray | None
-    spindle_on: bool
-    tripped: SafetyEvent | None
-    timing: LoopTiming
-    truth: SimTruth | None  # the simulator's truth of this tick; None on hardware
-
-    @property
-    def pos_wp_m(self) -> np.ndarray:
-        return self.row[_POS]
-
-    @property
-    def pos_m(self) -> np.ndarray:
-        return self.row[_POS] + self.origin_m
-
-    @property
-    def vel_m_s(self) -> np.ndarray:
-        return self.row[_VEL]
-
-    @property
-    def f_h(self) -> np.ndarray:
-        return self.row[_FH]
-
-    @property
-    def f_int(self) -> np.ndarray:
-        return self.row[_FINT]
-
-    @property
-    def f_env(self) -> np.ndarray:
-        return self.row[_FENV]
-
-    @property
-    def f_env_n(self) -> float:
-        return -float(self.row[COL["fenv_z"]])
-
-    @property
-    def mu(self) -> float:
-        return float(self.row[COL["mu"]])
-
-    @property
-    def ink_removed(self) -> float:
-        return float(self.row[COL["ink_removed"]])
-
-    @property
-    def f_ref(self) -> np.ndarray:
-        return self.row[_FREF]
-
-    @property
-    def f_delta(self) -> np.ndarray:
-        return self.row[_FDELTA]
-
-    @property
-    def v_cmd(self) -> np.ndarray:
-        return self.row[_VCMD]
-
-    @property
-    def cycles(self) -> float:
-        return float(self.row[COL["cycles"]])
-
-
-class LoopHealth(NamedTuple):
-    running: bool  # the loop's thread is alive (live or headless)
-    mode: Mode | None  # None before the first tick
-    last_tick_age_s: float | None  # wall time since the last tick that read the cell
-    heartbeat_age_s: float | None  # wall time since the loop's thread last came round
-    failed_ticks: int  # ticks that raised and were turned into a fault
-    last_failure: str | None
-    failing: bool  # ticks are being tried and fail
-
-    def stale(self, after_s: float, expect_ticks: bool) -> bool:
-        """The loop cannot be trusted to act: its thread is gone or stuck, ticks fail, or (paced
-        live, where a tick is due every period) nothing has been read for `after_s`."""
-        if not self.running or self.heartbeat_age_s is None or self.heartbeat_age_s > after_s:
-            return True
-        age = self.last_tick_age_s
-        if self.failing and (age is None or age > after_s):
-            return True
-        return expect_ticks and (age is None or age > after_s)
+from controller.safety import SafetyEvent, TripReason
+from controller.snapshot import LoopHealth, LoopTiming, Snapshot
 
 
 class Pacing(enum.Enum):

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from app.usecases.headless import Recorder, SimSession, make_session
+from controller.commands import SimPush, StartDemonstration
 from controller.core import ControllerConfig
-from controller.loop import SimPush, StartDemonstration
 from controller.record import COL
 from sim.surfaces import SurfaceSpec
 

@@ -23,8 +23,7 @@ from app.services.runs import surface_named, surface_spec
 from app.settings import PacingSetting, Settings
 from app.tables import Run, RunKind, RunStatus, Surface
 from app.usecases.headless import SimSession, make_session
-from controller.errors import ControllerError
-from controller.loop import (
+from controller.commands import (
     Command,
     SetSpindle,
     SimAttachOperator,
@@ -35,6 +34,7 @@ from controller.loop import (
     Stop,
     Ticket,
 )
+from controller.errors import ControllerError
 from controller.modes import Mode
 from sim.surfaces import PRESETS
 

@@ -28,7 +28,8 @@ from sqlmodel import Session
 from app.services.runs import finish_run
 from app.tables import Run, RunStatus, SafetyEventRow, SampleChunk
 from app.usecases.headless import operator_done
-from controller.loop import ControlLoop, SetSpindle, SimDetachOperator, Stop
+from controller.commands import SetSpindle, SimDetachOperator, Stop
+from controller.loop import ControlLoop
 from controller.modes import Mode
 from controller.record import COL
 from controller.safety import SafetyEvent

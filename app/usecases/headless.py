@@ -11,19 +11,19 @@ from typing import Any
 import numpy as np
 
 from controller.admittance import defaults_for_rate
-from controller.core import ControllerConfig
-from controller.loop import (
-    ControlLoop,
+from controller.commands import (
     SetSpindle,
     SimAttachOperator,
     SimPush,
-    Snapshot,
     StartAutonomous,
     StartDemonstration,
     Stop,
 )
+from controller.core import ControllerConfig
+from controller.loop import ControlLoop
 from controller.modes import Mode
 from controller.record import COL
+from controller.snapshot import Snapshot
 from models.geometry import WorkpieceCircle
 from sim.cell import MujocoCell, SimConfig
 from sim.ink import InkSpec

@@ -9,10 +9,7 @@ import pytest
 from app.usecases.headless import Recorder, make_session, run_demonstration
 from app.usecases.runfile import to_columns
 from controller.cell import Cell
-from controller.core import AutonomousPlan
-from controller.errors import CellError, ModeError
-from controller.loop import (
-    ControlLoop,
+from controller.commands import (
     SetSpindle,
     SimControls,
     SimPush,
@@ -21,6 +18,9 @@ from controller.loop import (
     Stop,
     Tare,
 )
+from controller.core import AutonomousPlan
+from controller.errors import CellError, ModeError
+from controller.loop import ControlLoop
 from controller.modes import Mode, Phase
 from controller.record import COL, TickBuffer
 from controller.reference import ConstantSource, ReplaySource

@@ -8,8 +8,9 @@ import time
 import numpy as np
 
 from controller.cell import Cell
+from controller.commands import EStop, Reset, SetSpindle, StartAutonomous, Stop
 from controller.core import AutonomousPlan
-from controller.loop import ControlLoop, EStop, Reset, SetSpindle, StartAutonomous, Stop
+from controller.loop import ControlLoop
 from controller.modes import Mode
 from controller.reference import ReferenceInput
 from controller.safety import SafetyEvent, TripReason

@@ -5,8 +5,7 @@ import numpy as np
 import pytest
 
 from app.usecases.headless import Recorder
-from controller.errors import ModeError
-from controller.loop import (
+from controller.commands import (
     EStop,
     Reset,
     SetSafetyLimits,
@@ -15,6 +14,7 @@ from controller.loop import (
     SimSensorFault,
     StartDemonstration,
 )
+from controller.errors import ModeError
 from controller.modes import Mode, Phase
 from controller.safety import SafetyLimits, TripReason
 from tests.helpers import col, press_down, push, session

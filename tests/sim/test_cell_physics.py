@@ -5,8 +5,8 @@ import pytest
 
 from app.usecases.headless import Recorder, run_demonstration
 from controller.admittance import AdmittanceParams, defaults_for_rate
+from controller.commands import SetSafetyLimits, StartAutonomous, StartDemonstration
 from controller.core import AutonomousPlan, ControllerConfig
-from controller.loop import SetSafetyLimits, StartAutonomous, StartDemonstration
 from controller.record import COL
 from controller.reference import ConstantSource
 from controller.safety import SafetyLimits

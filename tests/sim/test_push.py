@@ -3,7 +3,7 @@
 import numpy as np
 
 from app.usecases.headless import Recorder
-from controller.loop import SimPush, StartDemonstration
+from controller.commands import SimPush, StartDemonstration
 from tests.helpers import col, session
 
 

@@ -24,7 +24,7 @@ from app.api.schemas import (
 from app.services import await_ticket
 from app.tables import SafetyEventRow
 from controller.admittance import AdmittanceParams
-from controller.loop import EStop, Reset, SetAdmittance, SimPush, Tare
+from controller.commands import EStop, Reset, SetAdmittance, SimPush, Tare
 from sim.ink import InkSpec
 
 router = APIRouter(prefix="/api/v1")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import urllib.request
 
 from app.services.viewer import Viewer
-from controller.loop import SimPush, StartDemonstration
+from controller.commands import SimPush, StartDemonstration
 from tests.app.live import free_port
 from tests.helpers import session
 
