@@ -42,7 +42,7 @@ def _run_once(control_hz: float, seconds: float) -> dict[str, Any]:
     loop.submit(StartDemonstration())
     loop.submit(SetSpindle(True))
     loop.run_for(3.0)  # reach, touch down, start polishing
-    before = loop.section_s.copy()
+    before = loop.clock.section_s.copy()
     ticks0 = loop.timing_ticks
     t_cell0 = loop.snapshot.t_s if loop.snapshot else 0.0
     wall0 = time.perf_counter()
@@ -51,7 +51,7 @@ def _run_once(control_hz: float, seconds: float) -> dict[str, Any]:
     ticks = loop.timing_ticks - ticks0
     sections = {
         name: float(v) / ticks * 1e6
-        for name, v in zip(loop.SECTIONS, loop.section_s - before, strict=True)
+        for name, v in zip(loop.SECTIONS, loop.clock.section_s - before, strict=True)
     }
     sim_s = snap.t_s - t_cell0
     # The bare physics step in the same state, for scale.

@@ -8,7 +8,6 @@ velocity, let the period pass, record the tick, publish an immutable snapshot. P
 
 from __future__ import annotations
 
-import collections
 import enum
 import math
 import queue
@@ -19,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from controller.cell import Cell, CellCommand
+from controller.cell import Cell, CellCommand, CellReading
 from controller.commands import (
     Command,
     EStop,
@@ -42,9 +41,10 @@ from controller.commands import (
 from controller.core import Controller, ControllerConfig, TickOutput
 from controller.errors import CellError, ControllerError, ModeError
 from controller.modes import Mode
-from controller.record import COL, N_COLUMNS, TickBuffer
+from controller.record import COL, N_COLUMNS, TickBuffer, tick_row
 from controller.safety import SafetyEvent, TripReason
-from controller.snapshot import LoopHealth, LoopTiming, Snapshot
+from controller.snapshot import LoopHealth, Snapshot
+from controller.timing import SECTIONS, CycleTimer
 
 
 class Pacing(enum.Enum):
@@ -71,18 +71,9 @@ class ControlLoop:
         self._snapshot: Snapshot | None = None
         self._origin = np.array(cell.info.workpiece_origin_m, dtype=float)
         self._origin.flags.writeable = False
-        self._origin_list = self._origin.tolist()
         self._thread: threading.Thread | None = None
         self._running = threading.Event()
-        self._compute_sum_s = 0.0
-        self._timing: LoopTiming | None = None
-        self._lags: collections.deque[float] = collections.deque(maxlen=2000)
-        self.section_s = np.zeros(len(self.SECTIONS))
-        self._compute_last_s = 0.0
-        self._late = 0
-        self._wall0: float | None = None
-        self._cell_t0 = 0.0
-        self._lag_s = 0.0
+        self.clock = CycleTimer()
         self._listeners: list[Callable[[SafetyEvent], None]] = []
         self.events: list[SafetyEvent] = []
         self._failed_ticks = 0
@@ -189,7 +180,7 @@ class ControlLoop:
                 raise
 
     # --- the tick ---
-    SECTIONS = ("commands", "read", "control", "send", "step", "publish")
+    SECTIONS = SECTIONS
 
     def tick(self) -> Snapshot:
         """One tick. It never raises: any error latches a fault, stops motion and the spindle,
@@ -230,7 +221,7 @@ class ControlLoop:
             contact_point_m=prev.contact_point_m if prev is not None else None,
             spindle_on=False,
             tripped=c.safety.tripped,
-            timing=self._timing or self._make_timing(self._seq, 0.0, time.perf_counter()),
+            timing=self.clock.last(self._seq),
             truth=prev.truth if prev is not None else None,
         )
         self._snapshot = snap
@@ -285,16 +276,7 @@ class ControlLoop:
         cell.step()
         t5 = pc()
         snap = self._publish(reading, out, v_applied)
-        t6 = pc()
-        sec = self.section_s
-        sec[0] += t1 - t0
-        sec[1] += t2 - t1
-        sec[2] += t3 - t2
-        sec[3] += t4 - t3
-        sec[4] += t5 - t4
-        sec[5] += t6 - t5
-        self._compute_last_s = t6 - t0
-        self._compute_sum_s += t6 - t0
+        self.clock.tick_done((t0, t1, t2, t3, t4, t5, pc()))
         return snap
 
     @property
@@ -304,95 +286,37 @@ class ControlLoop:
 
     def section_breakdown_us(self) -> dict[str, float]:
         """Mean time per tick of each section since the loop was built (µs)."""
-        n = max(self._seq, 1)
-        return {
-            name: float(v) / n * 1e6 for name, v in zip(self.SECTIONS, self.section_s, strict=True)
-        }
+        return self.clock.breakdown_us(self._seq)
 
     def _on_event(self, event: SafetyEvent) -> None:
         self.events.append(event)
         for fn in self._listeners:
             fn(event)
 
-    def _publish(self, reading: Any, out: TickOutput, v_applied: np.ndarray) -> Snapshot:
-        w = out.wrench
+    def _publish(self, reading: CellReading, out: TickOutput, v_applied: np.ndarray) -> Snapshot:
         c = self.controller
-        pos = reading.tcp_pos_m
-        px, py, pz = pos.tolist()
-        ox, oy, oz = self._origin_list
         cp = c.contact_point
-        if cp is not None:
-            cx, cy, cz = cp.tolist()
-            rel = [px - cx, py - cy, pz - cz]
-        else:
-            rel = [math.nan, math.nan, math.nan]
-        truth = reading.truth
-        values = [reading.t_s, px - ox, py - oy, pz - oz, *rel]
-        values += reading.tcp_vel_m_s.tolist()
-        values += w.f_h.tolist()
-        values += w.f_int.tolist()
-        values += w.f_env.tolist()
-        values += [
-            w.mu,
-            1.0 if w.in_contact else 0.0,
-            float(out.mode),
-            float(out.phase),
-            truth.ink_removed if truth is not None else math.nan,
-        ]
-        values += out.f_ref.tolist()
-        values += out.f_delta.tolist()
-        values += v_applied.tolist()
-        values += [out.cycles, 1.0 if reading.spindle_on else 0.0]
-        if truth is not None:
-            values += truth.hand_force_n.tolist()
-            values += truth.contact.force_n.tolist()
-            values.append(truth.contact.mu)
-        else:
-            values += [math.nan] * 7
-        row = np.array(values)
+        row = tick_row(reading, out, v_applied, self._origin, cp)
         self.buffer.append(row)
         self._seq += 1
-        ticks = self._seq
-        wall = time.perf_counter()
-        if self._wall0 is None:
-            self._wall0 = wall
-            self._cell_t0 = reading.t_s
-        if ticks % 16 == 1 or self._timing is None:
-            self._timing = self._make_timing(ticks, reading.t_s, wall)
-        timing = self._timing
-        frozen_row = row
-        frozen_row.flags.writeable = False
+        row.flags.writeable = False
         snap = Snapshot(
-            seq=ticks,
+            seq=self._seq,
             t_s=reading.t_s,
             mode=out.mode,
             phase=out.phase,
-            row=frozen_row,
+            row=row,
             origin_m=self._origin,
-            in_contact=w.in_contact,
+            in_contact=out.wrench.in_contact,
             contact_point_m=None if cp is None else cp.copy(),
             spindle_on=reading.spindle_on,
             tripped=c.safety.tripped,
-            timing=timing,
-            truth=truth,
+            timing=self.clock.timing(self._seq, reading.t_s),
+            truth=reading.truth,
         )
         self._snapshot = snap
         self._last_tick_wall = self._last_attempt_wall = time.monotonic()
         return snap
-
-    def _make_timing(self, ticks: int, t_s: float, wall: float) -> LoopTiming:
-        elapsed = wall - (self._wall0 or wall)
-        cell_elapsed = t_s - self._cell_t0
-        return LoopTiming(
-            ticks=ticks,
-            tick_compute_us_last=self._compute_last_s * 1e6,
-            tick_compute_us_mean=self._compute_sum_s / ticks * 1e6,
-            achieved_hz=ticks / elapsed if elapsed > 0 else 0.0,
-            lag_ms=self._lag_s * 1e3,
-            lag_p99_ms=float(np.percentile(self._lags, 99)) * 1e3 if self._lags else 0.0,
-            late_ticks=self._late,
-            rtf=cell_elapsed / elapsed if elapsed > 0 else 0.0,
-        )
 
     # --- pacing ---
     @property
@@ -518,7 +442,7 @@ class ControlLoop:
             # Too far behind to catch up: drop those ticks (counted late) and move the
             # schedule on, so the lag says how late the loop runs now, not what it once lost.
             skipped = due - max_batch
-            self._late += skipped
+            self.clock.late += skipped
             wall0 += skipped * self.period_s
             due = max_batch
         for _ in range(due):
@@ -526,8 +450,7 @@ class ControlLoop:
             ticks += 1
         snap = self._snapshot
         if snap is not None:
-            self._lag_s = (time.perf_counter() - wall0) - (snap.t_s - sim_start)
-            self._lags.append(self._lag_s)
+            self.clock.lag((time.perf_counter() - wall0) - (snap.t_s - sim_start))
         if simulated:
             time.sleep(wake_s)
         else:

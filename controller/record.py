@@ -6,10 +6,15 @@ than its capacity behind loses the oldest rows and is told how many.
 
 from __future__ import annotations
 
+import math
 import threading
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from controller.cell import CellReading
+    from controller.core import TickOutput
 
 COLUMNS: tuple[str, ...] = (
     "t_s",
@@ -74,3 +79,47 @@ class TickBuffer:
             else:
                 rows = np.concatenate([self._buf[i0:], self._buf[: i1 - self._cap]])
         return Drained(rows, end, dropped)
+
+
+def tick_row(
+    reading: CellReading,
+    out: TickOutput,
+    v_applied: np.ndarray,
+    origin_m: np.ndarray,
+    contact_point_m: np.ndarray | None,
+) -> np.ndarray:
+    """One tick's record row (`COLUMNS`): positions in the workpiece frame, the processed wrench,
+    what the controller decided, what the cell applied, and the simulator's truth (NaN on
+    hardware)."""
+    w = out.wrench
+    px, py, pz = reading.tcp_pos_m.tolist()
+    ox, oy, oz = origin_m.tolist()
+    if contact_point_m is not None:
+        cx, cy, cz = contact_point_m.tolist()
+        rel = [px - cx, py - cy, pz - cz]
+    else:
+        rel = [math.nan, math.nan, math.nan]
+    truth = reading.truth
+    values = [reading.t_s, px - ox, py - oy, pz - oz, *rel]
+    values += reading.tcp_vel_m_s.tolist()
+    values += w.f_h.tolist()
+    values += w.f_int.tolist()
+    values += w.f_env.tolist()
+    values += [
+        w.mu,
+        1.0 if w.in_contact else 0.0,
+        float(out.mode),
+        float(out.phase),
+        truth.ink_removed if truth is not None else math.nan,
+    ]
+    values += out.f_ref.tolist()
+    values += out.f_delta.tolist()
+    values += v_applied.tolist()
+    values += [out.cycles, 1.0 if reading.spindle_on else 0.0]
+    if truth is not None:
+        values += truth.hand_force_n.tolist()
+        values += truth.contact.force_n.tolist()
+        values.append(truth.contact.mu)
+    else:
+        values += [math.nan] * 7
+    return np.array(values)
