@@ -245,14 +245,14 @@ def _cmd_usecases(args: argparse.Namespace) -> int:
     finally:
         bar.n = steps
         bar.close()
-    failed = [c for c in report["checks"] if not c["passed"]]
+    failed = [c for c in report.checks if not c.passed]
     print(
-        f"wrote {out / 'report.json'}, report.html, report.md and {len(report['figures'])} "
-        f"figures in {report['meta']['duration_s']:.0f} s; "
-        f"{len(report['checks']) - len(failed)} of {len(report['checks'])} checks hold"
+        f"wrote {out / 'report.json'}, report.html, report.md and {len(report.figures)} "
+        f"figures in {report.meta.duration_s:.0f} s; "
+        f"{len(report.checks) - len(failed)} of {len(report.checks)} checks hold"
     )
     for c in failed:
-        print(f"  does not hold: {c['name']} ({c['detail']})")
+        print(f"  does not hold: {c.name} ({c.detail})")
     return 0
 
 

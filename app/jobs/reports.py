@@ -95,7 +95,7 @@ def child_main(job_dir: str, quick: bool, seed: int, parent_pid: int) -> None:
     try:
         write_status(out, status="running", started_at=_now(), pid=os.getpid())
         report = write_report(out, cfg, progress)
-        passed = sum(1 for c in report["checks"] if c["passed"])
+        passed = sum(1 for c in report.checks if c.passed)
         write_status(
             out,
             True,
@@ -103,8 +103,8 @@ def child_main(job_dir: str, quick: bool, seed: int, parent_pid: int) -> None:
             ended_at=_now(),
             steps_done=total,
             checks_passed=passed,
-            checks_total=len(report["checks"]),
-            files=["report.json", "report.html", "report.md", *report["figures"]],
+            checks_total=len(report.checks),
+            files=["report.json", "report.html", "report.md", *report.figures],
         )
     except Exception as exc:
         write_status(

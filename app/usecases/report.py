@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from app.usecases.results import SURFACES, MeanStd, UsecaseReport, mean_of
 from app.usecases.runner import (
     AutoRun,
     Demo,
@@ -62,27 +63,25 @@ def fig_3_2a(naive: Demo, expert: Demo, path: Path) -> None:
     _save(fig, path)
 
 
-def _bars(
-    ax: Any, groups: list[str], series: dict[str, list[list[float] | None]], unit: str
-) -> None:
+def _bars(ax: Any, groups: list[str], series: dict[str, list[MeanStd | None]], unit: str) -> None:
     width = 0.8 / max(len(series), 1)
     for i, (label, vals) in enumerate(series.items()):
-        m = [v[0] if v else math.nan for v in vals]
-        s = [v[1] if v else 0.0 for v in vals]
+        m = [mean_of(v) for v in vals]
+        s = [v.std if v else 0.0 for v in vals]
         xs = np.arange(len(groups)) + (i - (len(series) - 1) / 2) * width
         ax.bar(xs, m, width, yerr=s, capsize=4, label=label)
     ax.set_xticks(np.arange(len(groups)), groups)
     ax.set_ylabel(unit)
 
 
-def fig_3_2b(report: dict[str, Any], path: Path) -> None:
+def fig_3_2b(report: UsecaseReport, path: Path) -> None:
     plt = _plt()
-    uc1 = report["uc1"]
+    ops = report.uc1.operators()
     fig, ax = plt.subplots(figsize=(6, 4))
     _bars(
         ax,
         ["max tangential F_h,t", "max normal F_h,n"],
-        {who: [uc1[who]["max_fh_t"], uc1[who]["max_fh_n"]] for who in ("naive", "expert")},
+        {who: [ops[who].max_fh_t, ops[who].max_fh_n] for who in ("naive", "expert")},
         "force (N)",
     )
     ax.set_title("per-cycle max human force, whiteboard (mean ± std, all cycles of 3 trials)")
@@ -123,23 +122,18 @@ def fig_3_3(d: Demo, path: Path) -> None:
     _save(fig, path)
 
 
-def fig_4_1(report: dict[str, Any], path: Path) -> None:
+def fig_4_1(report: UsecaseReport, path: Path) -> None:
     plt = _plt()
-    uc2 = report["uc2"]
+    wb, cb = report.uc2.whiteboard, report.uc2.chipboard
     fig, axes = plt.subplots(1, 4, figsize=(13, 3.8))
     panels = [
-        ("max_fh_n", "max F_h,n (N)"),
-        ("max_fenv_t", "max F_env,t (N)"),
-        ("max_speed", "max tangential speed (m/s)"),
-        ("max_mu", "max μ"),
+        ("max F_h,n (N)", wb.max_fh_n, cb.max_fh_n),
+        ("max F_env,t (N)", wb.max_fenv_t, cb.max_fenv_t),
+        ("max tangential speed (m/s)", wb.max_speed, cb.max_speed),
+        ("max μ", wb.max_mu, cb.max_mu),
     ]
-    for ax, (key, label) in zip(axes, panels, strict=True):
-        _bars(
-            ax,
-            ["whiteboard", "chipboard"],
-            {"expert": [uc2["whiteboard"][key], uc2["chipboard"][key]]},
-            label,
-        )
+    for ax, (label, on_wb, on_cb) in zip(axes, panels, strict=True):
+        _bars(ax, ["whiteboard", "chipboard"], {"expert": [on_wb, on_cb]}, label)
     fig.suptitle("expert, per-cycle maxima (mean ± std, all cycles of 3 trials per surface)")
     _save(fig, path)
 
@@ -205,7 +199,7 @@ def fig_ink(run: AutoRun, path: Path) -> None:
     _save(fig, path)
 
 
-def write_figures(report: dict[str, Any], tr: Traces, out: Path) -> list[str]:
+def write_figures(report: UsecaseReport, tr: Traces, out: Path) -> list[str]:
     out.mkdir(parents=True, exist_ok=True)
     by = {d.name: d for d in tr.demos}
     fig_3_2a(by["naive-whiteboard-1"], by["expert-whiteboard-1"], out / "fig3_2a.png")
@@ -216,7 +210,7 @@ def write_figures(report: dict[str, Any], tr: Traces, out: Path) -> list[str]:
     fig_4_2(tr, experts, out / "fig4_2.png", FeatureSet.THESIS)
     fig_4_2(tr, experts, out / "fig4_2_nocopy.png", FeatureSet.NOCOPY)
     autos = {a.name: a for a in tr.autos}
-    default = FeatureSet(report["uc2"]["default_features"])
+    default = report.uc2.default_features
     fig_4_3(autos[f"uc3-alone-{default}"], autos[f"uc3-push-{default}"], out / "fig4_3.png")
     other = FeatureSet.THESIS if default is FeatureSet.NOCOPY else FeatureSet.NOCOPY
     fig_4_3(autos[f"uc3-alone-{other}"], autos[f"uc3-push-{other}"], out / f"fig4_3_{other}.png")
@@ -237,14 +231,12 @@ def write_figures(report: dict[str, Any], tr: Traces, out: Path) -> list[str]:
 
 
 # --- text ----------------------------------------------------------------------------------------
-def _ms(v: Any, unit: str = "", digits: int = 2) -> str:
+def _ms(v: MeanStd | float | None, unit: str = "", digits: int = 2) -> str:
     if v is None:
         return "—"
-    if isinstance(v, list):
-        return f"{v[0]:.{digits}f} ± {v[1]:.{digits}f}{unit}"
-    if isinstance(v, float):
-        return f"{v:.{digits}f}{unit}" if math.isfinite(v) else "—"
-    return f"{v}{unit}"
+    if isinstance(v, MeanStd):
+        return f"{v.mean:.{digits}f} ± {v.std:.{digits}f}{unit}"
+    return f"{v:.{digits}f}{unit}" if math.isfinite(v) else "—"
 
 
 def _pct(v: float | None) -> str:
@@ -252,21 +244,21 @@ def _pct(v: float | None) -> str:
     return _ms(None if v is None else v * 100, " %", 1)
 
 
-def _tables(report: dict[str, Any]) -> list[tuple[str, list[str], list[list[str]]]]:
-    uc1, uc2, uc3 = report["uc1"], report["uc2"], report["uc3"]
+def _tables(report: UsecaseReport) -> list[tuple[str, list[str], list[list[str]]]]:
+    uc1, uc2, uc3 = report.uc1, report.uc2, report.uc3
     t1 = (
         "UC1 — expert vs naive, whiteboard (3 trials, per-cycle maxima)",
         ["operator", "max F_h,n", "max F_h,t", "ink removed", "ink per N·s", "ink left CV"],
         [
             [
                 who,
-                _ms(b["max_fh_n"], " N"),
-                _ms(b["max_fh_t"], " N"),
-                _pct(b["ink_removed"]),
-                f"{b['ink_per_impulse']:.2e}",
-                _ms(b["ink_uniformity"]),
+                _ms(b.max_fh_n, " N"),
+                _ms(b.max_fh_t, " N"),
+                _pct(b.ink_removed),
+                f"{b.ink_per_impulse:.2e}",
+                _ms(b.ink_uniformity),
             ]
-            for who, b in uc1.items()
+            for who, b in uc1.operators().items()
         ],
     )
     t2 = (
@@ -275,20 +267,20 @@ def _tables(report: dict[str, Any]) -> list[tuple[str, list[str], list[list[str]
         [
             [
                 s,
-                _ms(uc2[s]["max_fh_n"], " N"),
-                _ms(uc2[s]["max_fenv_t"], " N"),
-                _ms(uc2[s]["max_speed"], " m/s", 3),
-                _ms(uc2[s]["max_mu"]),
+                _ms(b.max_fh_n, " N"),
+                _ms(b.max_fenv_t, " N"),
+                _ms(b.max_speed, " m/s", 3),
+                _ms(b.max_mu),
             ]
-            for s in ("whiteboard", "chipboard")
+            for s, b in ((s, uc2.surface(s)) for s in SURFACES)
         ],
     )
     t3 = (
         "UC2 — leave-one-trial-out RMSE of F_h along z (N)",
         ["surface", "MLP thesis", "MLP nocopy", "constant", "record-and-play"],
         [
-            [s] + [_ms(uc2[s]["rmse_z"][k]) for k in ("thesis", "nocopy", "constant", "replay")]
-            for s in ("whiteboard", "chipboard")
+            [s] + [_ms(r.thesis), _ms(r.nocopy), _ms(r.constant), _ms(r.replay)]
+            for s, r in ((s, uc2.surface(s).rmse_z) for s in SURFACES)
         ],
     )
     t4 = (
@@ -309,19 +301,19 @@ def _tables(report: dict[str, Any]) -> list[tuple[str, list[str], list[list[str]
         [
             [
                 s,
-                fs,
-                _pct(a["ink_removed"]),
-                _pct(a["contact_fraction"]),
-                _ms(a["fenv_n"], " N"),
-                _ms(a["expert_fenv_n"], " N"),
-                _ms(a["fdelta_n"], " N", 3),
-                _ms(a["alpha"]),
-                _ms((a["path_error_m"] or math.nan) * 1e3, " mm", 1),
-                str(a["cycles"]),
-                str(a["safety_trips"]),
+                fs.value,
+                _pct(a.ink_removed),
+                _pct(a.contact_fraction),
+                _ms(a.fenv_n, " N"),
+                _ms(a.expert_fenv_n, " N"),
+                _ms(a.fdelta_n, " N", 3),
+                _ms(a.alpha),
+                _ms((a.path_error_m or math.nan) * 1e3, " mm", 1),
+                str(a.cycles),
+                str(a.safety_trips),
             ]
-            for s in ("whiteboard", "chipboard")
-            for fs, a in uc2[s]["auto"].items()
+            for s in SURFACES
+            for fs, a in uc2.surface(s).auto.items()
         ],
     )
     t5 = (
@@ -329,11 +321,11 @@ def _tables(report: dict[str, Any]) -> list[tuple[str, list[str], list[list[str]
         ["features", "dense ink left alone", "with push", "push amplification", "trips"],
         [
             [
-                fs,
-                _pct(u["dense_ink_left_alone"]),
-                _pct(u["dense_ink_left_with_intervention"]),
-                _ms(u["push_amplification"]),
-                str(u["safety_trips"]),
+                fs.value,
+                _pct(u.dense_ink_left_alone),
+                _pct(u.dense_ink_left_with_intervention),
+                _ms(u.push_amplification),
+                str(u.safety_trips),
             ]
             for fs, u in uc3.items()
         ],
@@ -342,31 +334,31 @@ def _tables(report: dict[str, Any]) -> list[tuple[str, list[str], list[list[str]
         "What must come out",
         ["check", "kind", "result", "measured"],
         [
-            [c["name"], c["kind"], "pass" if c["passed"] else "FAIL", c["detail"]]
-            for c in report["checks"]
+            [c.name, c.kind, "pass" if c.passed else "FAIL", c.detail]
+            for c in report.checks
         ],
     )
     return [t1, t2, t3, t4, t5, checks]
 
 
-def _intro(report: dict[str, Any]) -> list[str]:
-    m = report["meta"]
+def _intro(report: UsecaseReport) -> list[str]:
+    m = report.meta
     lines = [
-        f"polishcell {m['version']}; seed {m['seed']}; control {m['control_hz']:g} Hz; "
-        f"{m['trials']} trials × {m['cycles']} cycles; {m['epochs']} training epochs; "
-        f"took {m['duration_s']:.0f} s.",
-        f"Default feature set: {report['uc2']['default_features']}. Model α/β: "
+        f"polishcell {m.version}; seed {m.seed}; control {m.control_hz:g} Hz; "
+        f"{m.trials} trials × {m.cycles} cycles; {m.epochs} training epochs; "
+        f"took {m.duration_s:.0f} s.",
+        f"Default feature set: {report.uc2.default_features.value}. Model α/β: "
         + "; ".join(
-            f"{k} α = {v['alpha']:.2f}, β = {v['beta']:.1f} N·s/m" for k, v in m["models"].items()
+            f"{k.value} α = {v.alpha:.2f}, β = {v.beta:.1f} N·s/m" for k, v in m.models.items()
         )
         + ".",
     ]
-    if m["quick"]:
-        lines.append(f"Quick run — cut: {m['cut']}.")
+    if m.quick:
+        lines.append(f"Quick run — cut: {m.cut}.")
     return lines
 
 
-def write_markdown(report: dict[str, Any], figures: list[str], path: Path) -> None:
+def write_markdown(report: UsecaseReport, path: Path) -> None:
     def row(cells: list[str]) -> str:
         return "| " + " | ".join(c.replace("|", r"\|") for c in cells) + " |"
 
@@ -375,11 +367,11 @@ def write_markdown(report: dict[str, Any], figures: list[str], path: Path) -> No
         out += [f"## {title}", "", row(head), "|" + "---|" * len(head)]
         out += [row(r) for r in rows]
         out.append("")
-    out += ["## Figures", ""] + [f"![{f}]({f})" for f in figures]
+    out += ["## Figures", ""] + [f"![{f}]({f})" for f in report.figures]
     path.write_text("\n".join(out) + "\n")
 
 
-def write_html(report: dict[str, Any], figures: list[str], path: Path) -> None:
+def write_html(report: UsecaseReport, path: Path) -> None:
     e = html.escape
     parts = [
         "<!doctype html><html lang='en'><head><meta charset='utf-8'>",
@@ -401,34 +393,25 @@ def write_html(report: dict[str, Any], figures: list[str], path: Path) -> None:
     parts.append("<h2>Figures</h2>")
     parts += [
         f"<figure><img src='{e(f)}' alt='{e(f)}'><figcaption>{e(f)}</figcaption></figure>"
-        for f in figures
+        for f in report.figures
     ]
     parts.append("</body></html>")
     path.write_text("\n".join(parts))
 
 
-def _json_safe(value: Any) -> Any:
-    """NaN and infinities (a diverged fold, say) as null: report.json stays strict JSON."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: _json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_safe(v) for v in value]
-    return value
-
-
-def write_report(out: Path, cfg: UsecaseConfig, progress: Progress | None = None) -> dict[str, Any]:
-    """Run every use-case and write the report into `out` (created). Returns report.json's data."""
+def write_report(
+    out: Path, cfg: UsecaseConfig, progress: Progress | None = None
+) -> UsecaseReport:
+    """Run every use-case and write the report into `out` (created). Returns what report.json
+    holds: NaN there is null (`results.Real`), so the file stays strict JSON."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     report, traces = run_usecases(cfg, progress)
     if progress is not None:
         progress("figures and report")
-    figures = write_figures(report, traces, out)
-    report["figures"] = figures
-    report = _json_safe(report)
-    (out / "report.json").write_text(json.dumps(report, indent=2, allow_nan=False))
-    write_markdown(report, figures, out / "report.md")
-    write_html(report, figures, out / "report.html")
+    report = report.model_copy(update={"figures": write_figures(report, traces, out)})
+    data = report.model_dump(mode="json")
+    (out / "report.json").write_text(json.dumps(data, indent=2, allow_nan=False))
+    write_markdown(report, out / "report.md")
+    write_html(report, out / "report.html")
     return report

@@ -3,8 +3,8 @@ evaluation the thesis could not do.
 
 Everything goes through the code the server uses: the MuJoCo cell and virtual operators, the
 controller and its loop, the recording format, preprocessing, cross-validation, training and the
-learned force source. `run_usecases` returns the report (the `report.json` contract) and the raw
-traces the figures are drawn from.
+learned force source. `run_usecases` returns the typed report (`results.UsecaseReport`, the
+`report.json` contract) and the raw traces the figures are drawn from.
 
 UC1  expert vs naive on whiteboard: per-cycle max forces, ink removed, per impulse, uniformity.
 UC2  the expert on whiteboard and chipboard: per-cycle stats, leave-one-trial-out CV of both feature
@@ -20,11 +20,30 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib.metadata import PackageNotFoundError, version
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from app.usecases.headless import Push, SimSession, make_session, run_autonomous, run_demonstration
+from app.usecases.results import (
+    FEATURE_SETS,
+    SURFACES,
+    UC1,
+    UC2,
+    AutoMeasures,
+    Check,
+    LoopGains,
+    MeanStd,
+    OperatorBlock,
+    PredictorsRmse,
+    ReportMeta,
+    RmseZ,
+    SurfaceBlock,
+    UC3Block,
+    UsecaseReport,
+    mean_of,
+)
 from app.usecases.runfile import to_columns
 from controller.modes import Phase
 from models.artifact import ModelArtifact
@@ -36,8 +55,6 @@ from models.learn import load_trials, train_artifact
 from models.train import TrainSettings
 from sim.ink import InkSpec
 
-SURFACES = ("whiteboard", "chipboard")
-FEATURE_SETS = (FeatureSet.THESIS, FeatureSet.NOCOPY)
 DENSE_ARC_DEG = (45.0, 135.0)
 POLISH, RETRACT = Phase.POLISH.name.lower(), Phase.RETRACT.name.lower()  # as run files name them
 
@@ -117,12 +134,12 @@ class Traces:
 Progress = Callable[[str], None]
 
 
-def mean_std(values: Any) -> list[float] | None:
+def mean_std(values: ArrayLike) -> MeanStd | None:
     a = np.asarray(values, dtype=float)
     a = a[np.isfinite(a)]
     if a.size == 0:
         return None
-    return [float(a.mean()), float(a.std())]
+    return MeanStd(float(a.mean()), float(a.std()))
 
 
 def _finite(x: float) -> float | None:
@@ -206,7 +223,7 @@ def normal_impulse(cols: dict[str, np.ndarray]) -> float:
     return float(np.sum(np.clip(fn, 0.0, None)[in_contact(cols)]) * dt)
 
 
-def auto_measures(run: AutoRun, expert_fenv_n: list[float] | None) -> dict[str, Any]:
+def auto_measures(run: AutoRun, expert_fenv_n: MeanStd | None) -> AutoMeasures:
     """The AUTO block of report.json for one autonomous run."""
     cols, meta = run.cols, run.meta
     phase = np.asarray(cols["phase"])
@@ -226,17 +243,17 @@ def auto_measures(run: AutoRun, expert_fenv_n: list[float] | None) -> dict[str, 
     cx, cy = run.circle.center_xy
     r = np.hypot(np.asarray(cols["pos_x"]) - cx, np.asarray(cols["pos_y"]) - cy)
     path_err = np.abs(r - run.circle.radius_m)[polish]
-    return {
-        "ink_removed": float(meta["ink_removed"]),
-        "contact_fraction": contact_fraction,
-        "fenv_n": mean_std(fn[polish & contact]),
-        "expert_fenv_n": expert_fenv_n,
-        "fdelta_n": mean_std(fdelta[polish]),
-        "alpha": float(meta["alpha"]),
-        "path_error_m": float(path_err.mean()) if path_err.size else None,
-        "cycles": int(math.floor(float(meta["cycles"]) + 1e-6)),
-        "safety_trips": len(meta["safety_events"]),
-    }
+    return AutoMeasures(
+        ink_removed=float(meta["ink_removed"]),
+        contact_fraction=contact_fraction,
+        fenv_n=mean_std(fn[polish & contact]),
+        expert_fenv_n=expert_fenv_n,
+        fdelta_n=mean_std(fdelta[polish]),
+        alpha=float(meta["alpha"]),
+        path_error_m=float(path_err.mean()) if path_err.size else None,
+        cycles=int(math.floor(float(meta["cycles"]) + 1e-6)),
+        safety_trips=len(meta["safety_events"]),
+    )
 
 
 def _in_arc(cols: dict[str, np.ndarray], circle: WorkpieceCircle) -> np.ndarray:
@@ -247,17 +264,17 @@ def _in_arc(cols: dict[str, np.ndarray], circle: WorkpieceCircle) -> np.ndarray:
     return polish & in_contact(cols) & ((ang - a0) % 360.0 <= (a1 - a0) % 360.0)
 
 
-def uc3_measures(alone: AutoRun, pushed: AutoRun, push_n: float) -> dict[str, Any]:
+def uc3_measures(alone: AutoRun, pushed: AutoRun, push_n: float) -> UC3Block:
     """The UC3 block: ink left in the dense arc, and how much of the push reached the surface."""
     fa = -alone.cols["fenv_z"][_in_arc(alone.cols, alone.circle)]
     fp = -pushed.cols["fenv_z"][_in_arc(pushed.cols, pushed.circle)]
     amp = (float(fp.mean()) - float(fa.mean())) / push_n if fa.size and fp.size else math.nan
-    return {
-        "dense_ink_left_alone": _finite(alone.dense_left),
-        "dense_ink_left_with_intervention": _finite(pushed.dense_left),
-        "push_amplification": _finite(amp),
-        "safety_trips": len(alone.meta["safety_events"]) + len(pushed.meta["safety_events"]),
-    }
+    return UC3Block(
+        dense_ink_left_alone=_finite(alone.dense_left),
+        dense_ink_left_with_intervention=_finite(pushed.dense_left),
+        push_amplification=_finite(amp),
+        safety_trips=len(alone.meta["safety_events"]) + len(pushed.meta["safety_events"]),
+    )
 
 
 def _cycle_block(demos: list[Demo]) -> dict[str, np.ndarray]:
@@ -270,19 +287,19 @@ def _cycle_block(demos: list[Demo]) -> dict[str, np.ndarray]:
     return {k: np.concatenate(v) if v else np.zeros(0) for k, v in acc.items()}
 
 
-def uc1_block(demos: list[Demo], stats: dict[str, np.ndarray]) -> dict[str, Any]:
+def uc1_block(demos: list[Demo], stats: dict[str, np.ndarray]) -> OperatorBlock:
     removed = [float(d.meta["ink_removed"]) for d in demos]
     per_impulse = [float(d.meta["ink_removed"]) / max(normal_impulse(d.cols), 1e-9) for d in demos]
-    return {
-        "max_fh_n": mean_std(stats["max_fh_n"]),
-        "max_fh_t": mean_std(stats["max_fh_t"]),
-        "ink_removed": float(np.mean(removed)),
-        "ink_per_impulse": float(np.mean(per_impulse)),
-        "ink_uniformity": float(np.mean([d.ink_uniformity for d in demos])),
-    }
+    return OperatorBlock(
+        max_fh_n=mean_std(stats["max_fh_n"]),
+        max_fh_t=mean_std(stats["max_fh_t"]),
+        ink_removed=float(np.mean(removed)),
+        ink_per_impulse=float(np.mean(per_impulse)),
+        ink_uniformity=float(np.mean([d.ink_uniformity for d in demos])),
+    )
 
 
-def expert_fenv_n(demos: list[Demo]) -> list[float] | None:
+def expert_fenv_n(demos: list[Demo]) -> MeanStd | None:
     """The expert's pressing force on a surface: F_env,n in contact, over all its trials."""
     fn = [-d.cols["fenv_z"][in_contact(d.cols)] for d in demos]
     return mean_std(np.concatenate(fn)) if fn else None
@@ -291,7 +308,7 @@ def expert_fenv_n(demos: list[Demo]) -> list[float] | None:
 # --- the whole job -------------------------------------------------------------------------------
 def run_usecases(
     cfg: UsecaseConfig, progress: Progress | None = None
-) -> tuple[dict[str, Any], Traces]:
+) -> tuple[UsecaseReport, Traces]:
     wall0 = time.perf_counter()
     say = progress or (lambda step: None)
     tr = Traces()
@@ -310,10 +327,10 @@ def run_usecases(
     # UC1
     st_expert_wb = _cycle_block(expert["whiteboard"])
     st_naive = _cycle_block(naive)
-    uc1 = {
-        "expert": uc1_block(expert["whiteboard"], st_expert_wb),
-        "naive": uc1_block(naive, st_naive),
-    }
+    uc1 = UC1(
+        expert=uc1_block(expert["whiteboard"], st_expert_wb),
+        naive=uc1_block(naive, st_naive),
+    )
 
     # UC2: per-cycle statistics, CV, pooled models and autonomous runs.
     pooled = expert["whiteboard"] + expert["chipboard"]
@@ -330,34 +347,35 @@ def run_usecases(
         say(f"pooled model: {fs.value} features on all {len(trials)} trials")
         models[fs] = train_artifact(trials, metas, fs, settings)
 
-    uc2: dict[str, Any] = {"default_features": DEFAULT_FEATURES.value}
+    blocks: dict[str, SurfaceBlock] = {}
     stats = {"whiteboard": st_expert_wb, "chipboard": _cycle_block(expert["chipboard"])}
     tr.cycle_stats = {"expert_whiteboard": st_expert_wb, "naive_whiteboard": st_naive, **stats}
     for s in SURFACES:
         per = cv[FeatureSet.THESIS].per_surface[s]
         ref = expert_fenv_n(expert[s])
-        block: dict[str, Any] = {
-            "max_fh_n": mean_std(stats[s]["max_fh_n"]),
-            "max_fenv_t": mean_std(stats[s]["max_fenv_t"]),
-            "max_speed": mean_std(stats[s]["max_speed"]),
-            "max_mu": mean_std(stats[s]["max_mu"]),
-            "rmse_z": {
-                "thesis": list(per.mlp.z),
-                "nocopy": list(cv[FeatureSet.NOCOPY].per_surface[s].mlp.z),
-                "constant": list(per.constant.z),
-                "replay": list(per.replay.z),
-            },
-            "auto": {},
-        }
+        auto: dict[FeatureSet, AutoMeasures] = {}
         for fs in FEATURE_SETS:
             say(f"autonomous: {fs.value} model on {s}")
             run = _auto(cfg, models[fs], s, f"uc2-{s}-{fs.value}")
             tr.autos.append(run)
-            block["auto"][fs.value] = auto_measures(run, ref)
-        uc2[s] = block
+            auto[fs] = auto_measures(run, ref)
+        blocks[s] = SurfaceBlock(
+            max_fh_n=mean_std(stats[s]["max_fh_n"]),
+            max_fenv_t=mean_std(stats[s]["max_fenv_t"]),
+            max_speed=mean_std(stats[s]["max_speed"]),
+            max_mu=mean_std(stats[s]["max_mu"]),
+            rmse_z=RmseZ(
+                thesis=MeanStd(*per.mlp.z),
+                nocopy=MeanStd(*cv[FeatureSet.NOCOPY].per_surface[s].mlp.z),
+                constant=MeanStd(*per.constant.z),
+                replay=MeanStd(*per.replay.z),
+            ),
+            auto=auto,
+        )
+    uc2 = UC2(default_features=DEFAULT_FEATURES, **blocks)
 
     # UC3
-    uc3: dict[str, Any] = {}
+    uc3: dict[FeatureSet, UC3Block] = {}
     dense = InkSpec(dense_arc_deg=DENSE_ARC_DEG)
     push = Push((0.0, 0.0, -cfg.push_n), 3600.0, DENSE_ARC_DEG)
     for fs in FEATURE_SETS:
@@ -366,93 +384,89 @@ def run_usecases(
         say(f"intervention: {fs.value} model with a {cfg.push_n:g} N push over the dense arc")
         pushed = _auto(cfg, models[fs], "whiteboard", f"uc3-push-{fs.value}", ink=dense, push=push)
         tr.autos += [alone, pushed]
-        uc3[fs.value] = uc3_measures(alone, pushed, cfg.push_n)
+        uc3[fs] = uc3_measures(alone, pushed, cfg.push_n)
 
     try:
         pkg_version = version("polishcell")
     except PackageNotFoundError:
         pkg_version = "unknown"
-    report: dict[str, Any] = {
-        "uc1": uc1,
-        "uc2": uc2,
-        "uc3": uc3,
-        "meta": {
-            "quick": cfg.quick,
-            "cut": cfg.cut,
-            "seed": cfg.seed,
-            "control_hz": cfg.control_hz,
-            "duration_s": time.perf_counter() - wall0,
-            "version": pkg_version,
-            "epochs": cfg.train_epochs,
-            "trials": cfg.trials,
-            "cycles": cfg.cycles,
-            "push_n": cfg.push_n,
-            "dense_arc_deg": list(DENSE_ARC_DEG),
-            "cv": {k.value: v.per_surface_dict() for k, v in cv.items()},
-            # Autonomous runs stopped because they did not finish in three times the expert's time.
-            "timed_out_runs": [a.name for a in tr.autos if a.meta.get("timed_out")],
-            "models": {
-                k.value: {"alpha": m.alpha, "beta": m.beta, "features": m.feature_names}
-                for k, m in models.items()
-            },
+    meta = ReportMeta(
+        quick=cfg.quick,
+        cut=cfg.cut,
+        seed=cfg.seed,
+        control_hz=cfg.control_hz,
+        duration_s=time.perf_counter() - wall0,
+        version=pkg_version,
+        epochs=cfg.train_epochs,
+        trials=cfg.trials,
+        cycles=cfg.cycles,
+        push_n=cfg.push_n,
+        dense_arc_deg=DENSE_ARC_DEG,
+        cv={
+            fs: {s: PredictorsRmse.model_validate(sm.as_dict()) for s, sm in r.per_surface.items()}
+            for fs, r in cv.items()
         },
-    }
-    report["checks"] = checks(report)
-    return report, tr
+        timed_out_runs=[a.name for a in tr.autos if a.meta.get("timed_out")],
+        models={
+            fs: LoopGains(alpha=m.alpha, beta=m.beta, features=m.feature_names)
+            for fs, m in models.items()
+        },
+    )
+    report = UsecaseReport(uc1=uc1, uc2=uc2, uc3=uc3, meta=meta)
+    return report.model_copy(update={"checks": checks(report)}), tr
 
 
 # --- what must come out --------------------------------------------------------------------------
-def _m(v: list[float] | None) -> float:
-    return v[0] if v else math.nan
-
-
 def _fmt(v: float | None) -> str:
     return "—" if v is None else f"{v:.3f}"
 
 
-def checks(report: dict[str, Any]) -> list[dict[str, Any]]:
-    """The relations the issue asks for, each computed from the report: (name, kind, passed)."""
-    out: list[dict[str, Any]] = []
+def checks(report: UsecaseReport) -> list[Check]:
+    """The relations the issue asks for, each computed from the report."""
+    out: list[Check] = []
 
-    def add(name: str, kind: str, ok: bool, detail: str) -> None:
-        out.append({"name": name, "kind": kind, "passed": bool(ok), "detail": detail})
+    def add(name: str, kind: Literal["sign", "result"], ok: bool, detail: str) -> None:
+        out.append(Check(name=name, kind=kind, passed=bool(ok), detail=detail))
 
-    uc1, uc2, uc3 = report["uc1"], report["uc2"], report["uc3"]
-    for key in ("max_fh_n", "max_fh_t"):
-        e, n = _m(uc1["expert"][key]), _m(uc1["naive"][key])
+    uc1, uc2, uc3 = report.uc1, report.uc2, report.uc3
+    for key, expert, naive in (
+        ("max_fh_n", uc1.expert.max_fh_n, uc1.naive.max_fh_n),
+        ("max_fh_t", uc1.expert.max_fh_t, uc1.naive.max_fh_t),
+    ):
+        e, n = mean_of(expert), mean_of(naive)
         add(f"expert {key} below naive", "sign", e < n, f"{e:.2f} N vs {n:.2f} N")
-    wb, cb = uc2["whiteboard"], uc2["chipboard"]
+    wb, cb = uc2.whiteboard, uc2.chipboard
     add(
         "chipboard max F_h,n above whiteboard",
         "sign",
-        _m(cb["max_fh_n"]) > _m(wb["max_fh_n"]),
-        f"{_m(cb['max_fh_n']):.2f} N vs {_m(wb['max_fh_n']):.2f} N",
+        mean_of(cb.max_fh_n) > mean_of(wb.max_fh_n),
+        f"{mean_of(cb.max_fh_n):.2f} N vs {mean_of(wb.max_fh_n):.2f} N",
     )
     add(
         "whiteboard max μ above chipboard",
         "sign",
-        _m(wb["max_mu"]) > _m(cb["max_mu"]),
-        f"{_m(wb['max_mu']):.2f} vs {_m(cb['max_mu']):.2f}",
+        mean_of(wb.max_mu) > mean_of(cb.max_mu),
+        f"{mean_of(wb.max_mu):.2f} vs {mean_of(cb.max_mu):.2f}",
     )
     for s in SURFACES:
-        r = uc2[s]["rmse_z"]
-        t = _m(r["thesis"])
+        r = uc2.surface(s).rmse_z
+        t = r.thesis.mean
         add(
             f"{s}: thesis-feature RMSE z below both baselines",
             "result",
-            t < _m(r["constant"]) and t < _m(r["replay"]),
-            f"{t:.2f} N vs constant {_m(r['constant']):.2f} N, replay {_m(r['replay']):.2f} N",
+            t < r.constant.mean and t < r.replay.mean,
+            f"{t:.2f} N vs constant {r.constant.mean:.2f} N, replay {r.replay.mean:.2f} N",
         )
-    d = uc2["default_features"]
+    d = uc2.default_features
     for s in SURFACES:
-        a = uc2[s]["auto"][d]
-        f, ref = _m(a["fenv_n"]), _m(a["expert_fenv_n"])
-        fd = a["fdelta_n"] or [math.nan, math.nan]
+        a = uc2.surface(s).auto[d]
+        f, ref = mean_of(a.fenv_n), mean_of(a.expert_fenv_n)
+        fd = a.fdelta_n or MeanStd(math.nan, math.nan)
         add(
             f"{s} ({d}): contact ≥ 95 %",
             "result",
-            a["contact_fraction"] >= 0.95,
-            f"{a['contact_fraction'] * 100:.1f} %",
+            a.contact_fraction >= 0.95,
+            f"{a.contact_fraction * 100:.1f} %",
         )
         add(
             f"{s} ({d}): pressing within 20 % of the expert's",
@@ -463,22 +477,22 @@ def checks(report: dict[str, Any]) -> list[dict[str, Any]]:
         add(
             f"{s} ({d}): |mean F_Δ,n| ≤ 0.3 N, std ≤ 1 N",
             "result",
-            abs(fd[0]) <= 0.3 and fd[1] <= 1.0,
-            f"{fd[0]:+.3f} ± {fd[1]:.3f} N",
+            abs(fd.mean) <= 0.3 and fd.std <= 1.0,
+            f"{fd.mean:+.3f} ± {fd.std:.3f} N",
         )
         add(
             f"{s} ({d}): ≥ 90 % of the ink removed",
             "result",
-            a["ink_removed"] >= 0.9,
-            f"{a['ink_removed'] * 100:.1f} %",
+            a.ink_removed >= 0.9,
+            f"{a.ink_removed * 100:.1f} %",
         )
         add(
             f"{s} ({d}): no safety trip",
             "result",
-            a["safety_trips"] == 0,
-            f"{a['safety_trips']} trips",
+            a.safety_trips == 0,
+            f"{a.safety_trips} trips",
         )
-    fa, fw = _m(wb["auto"][d]["fenv_n"]), _m(cb["auto"][d]["fenv_n"])
+    fa, fw = mean_of(wb.auto[d].fenv_n), mean_of(cb.auto[d].fenv_n)
     add(
         f"chipboard pressed harder than whiteboard by the same {d} model",
         "result",
@@ -486,8 +500,8 @@ def checks(report: dict[str, Any]) -> list[dict[str, Any]]:
         f"{fw:.2f} N vs {fa:.2f} N",
     )
     u = uc3[d]
-    left_a, left_p = u["dense_ink_left_alone"], u["dense_ink_left_with_intervention"]
-    amp = u["push_amplification"]
+    left_a, left_p = u.dense_ink_left_alone, u.dense_ink_left_with_intervention
+    amp = u.push_amplification
     add(
         f"UC3 ({d}): the push leaves less ink in the dense arc",
         "result",
@@ -500,7 +514,5 @@ def checks(report: dict[str, Any]) -> list[dict[str, Any]]:
         amp is not None and 0.8 <= amp <= 1.25,
         _fmt(amp),
     )
-    add(
-        f"UC3 ({d}): no safety trip", "result", u["safety_trips"] == 0, f"{u['safety_trips']} trips"
-    )
+    add(f"UC3 ({d}): no safety trip", "result", u.safety_trips == 0, f"{u.safety_trips} trips")
     return out

@@ -6,6 +6,8 @@ import time
 
 import pytest
 
+from app.usecases.results import UsecaseReport
+
 pytestmark = pytest.mark.timeout(600)
 
 
@@ -41,7 +43,8 @@ def test_an_engineer_runs_the_report_in_the_background_and_anyone_reads_it(serve
     assert st["steps_done"] == st["steps_total"] > 0
     base = f"/api/v1/usecase-reports/{job['id']}/files"
     rep = client.get(f"{base}/report.json", headers=viewer)
-    assert rep.status_code == 200 and rep.json()["uc1"]["expert"]["ink_removed"] > 0.5
+    assert rep.status_code == 200
+    assert UsecaseReport.model_validate(rep.json()).uc1.expert.ink_removed > 0.5
     page = client.get(f"{base}/report.html", headers=viewer)
     assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
     png = client.get(f"{base}/fig4_3.png", headers=viewer)

@@ -11,18 +11,21 @@ import pytest
 
 from app.cli import main
 from app.usecases.report import write_report
+from app.usecases.results import UsecaseReport
 from app.usecases.runner import UsecaseConfig
+from models.features import FeatureSet
 
 pytestmark = pytest.mark.timeout(600)
 
 
 @pytest.fixture(scope="module")
-def quick(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+def quick(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, UsecaseReport, dict]:
+    """The directory written, the typed report returned, and report.json as read back."""
     out = tmp_path_factory.mktemp("usecases")
     steps: list[str] = []
-    write_report(out, UsecaseConfig(quick=True), steps.append)
+    report = write_report(out, UsecaseConfig(quick=True), steps.append)
     assert steps[0].startswith("demonstration") and steps[-1] == "figures and report"
-    return out, json.loads((out / "report.json").read_text())
+    return out, report, json.loads((out / "report.json").read_text())
 
 
 def _ms(v) -> None:
@@ -36,7 +39,8 @@ def _fraction(v) -> None:
 
 
 def test_report_json_follows_the_contract(quick) -> None:
-    _, r = quick
+    _, report, r = quick
+    assert r == report.model_dump(mode="json")  # the file is the typed report, nothing else
     for who in ("expert", "naive"):
         b = r["uc1"][who]
         _ms(b["max_fh_n"])
@@ -77,62 +81,62 @@ def test_report_json_follows_the_contract(quick) -> None:
 
 
 def test_sign_checks_of_the_plumbing(quick) -> None:
-    _, r = quick
-    uc1, uc2 = r["uc1"], r["uc2"]
-    assert uc1["expert"]["max_fh_n"][0] < uc1["naive"]["max_fh_n"][0]
-    assert uc1["expert"]["max_fh_t"][0] < uc1["naive"]["max_fh_t"][0]
-    assert uc2["chipboard"]["max_fh_n"][0] > uc2["whiteboard"]["max_fh_n"][0]
-    assert uc2["whiteboard"]["max_mu"][0] > uc2["chipboard"]["max_mu"][0]
+    _, r, _ = quick
+    uc1, uc2 = r.uc1, r.uc2
+    assert uc1.expert.max_fh_n.mean < uc1.naive.max_fh_n.mean
+    assert uc1.expert.max_fh_t.mean < uc1.naive.max_fh_t.mean
+    assert uc2.chipboard.max_fh_n.mean > uc2.whiteboard.max_fh_n.mean
+    assert uc2.whiteboard.max_mu.mean > uc2.chipboard.max_mu.mean
 
 
 def test_the_thesis_features_beat_both_baselines_open_loop(quick) -> None:
-    _, r = quick
+    _, r, _ = quick
     for s in ("whiteboard", "chipboard"):
-        rm = r["uc2"][s]["rmse_z"]
-        assert rm["thesis"][0] < rm["constant"][0]
-        assert rm["thesis"][0] < rm["replay"][0]
+        rm = r.uc2.surface(s).rmse_z
+        assert rm.thesis.mean < rm.constant.mean
+        assert rm.thesis.mean < rm.replay.mean
 
 
 def test_the_default_model_polishes_both_surfaces_like_the_expert(quick) -> None:
-    _, r = quick
-    d = r["uc2"]["default_features"]
+    _, r, _ = quick
+    d = r.uc2.default_features
     pressing = {}
     for s in ("whiteboard", "chipboard"):
-        a = r["uc2"][s]["auto"][d]
-        assert a["contact_fraction"] >= 0.95, (s, a)
-        ref = a["expert_fenv_n"][0]
-        assert abs(a["fenv_n"][0] - ref) <= 0.2 * ref, (s, a)
-        assert abs(a["fdelta_n"][0]) <= 0.3 and a["fdelta_n"][1] <= 1.0, (s, a)
-        assert a["ink_removed"] >= 0.9, (s, a)
-        assert a["safety_trips"] == 0, (s, a)
-        assert a["cycles"] >= 5 and a["path_error_m"] < 0.01, (s, a)
-        pressing[s] = a["fenv_n"][0]
+        a = r.uc2.surface(s).auto[d]
+        assert a.contact_fraction >= 0.95, (s, a)
+        ref = a.expert_fenv_n.mean
+        assert abs(a.fenv_n.mean - ref) <= 0.2 * ref, (s, a)
+        assert abs(a.fdelta_n.mean) <= 0.3 and a.fdelta_n.std <= 1.0, (s, a)
+        assert a.ink_removed >= 0.9, (s, a)
+        assert a.safety_trips == 0, (s, a)
+        assert a.cycles >= 5 and a.path_error_m < 0.01, (s, a)
+        pressing[s] = a.fenv_n.mean
     assert pressing["chipboard"] > pressing["whiteboard"]  # one model, two surfaces
 
 
 def test_a_push_over_the_dense_arc_removes_more_of_it_without_amplification(quick) -> None:
-    _, r = quick
-    u = r["uc3"][r["uc2"]["default_features"]]
-    assert u["dense_ink_left_with_intervention"] < u["dense_ink_left_alone"]
-    assert 0.8 <= u["push_amplification"] <= 1.25
-    assert u["safety_trips"] == 0
+    _, r, _ = quick
+    u = r.uc3[r.uc2.default_features]
+    assert u.dense_ink_left_with_intervention < u.dense_ink_left_alone
+    assert 0.8 <= u.push_amplification <= 1.25
+    assert u.safety_trips == 0
 
 
 def test_the_other_feature_set_is_reported_as_it_is(quick) -> None:
     """The thesis set copies the reaction: its α is near 1 and its closed loop does not hold."""
-    _, r = quick
-    assert r["meta"]["models"]["thesis"]["alpha"] > 0.5
-    a = r["uc2"]["whiteboard"]["auto"]["thesis"]
-    assert a["alpha"] == r["meta"]["models"]["thesis"]["alpha"]
+    _, r, _ = quick
+    assert r.meta.models[FeatureSet.THESIS].alpha > 0.5
+    a = r.uc2.whiteboard.auto[FeatureSet.THESIS]
+    assert a.alpha == r.meta.models[FeatureSet.THESIS].alpha
     # Whatever it shows, the checks list agrees with the numbers above.
-    assert all(c["passed"] for c in r["checks"]), [c for c in r["checks"] if not c["passed"]]
+    assert all(c.passed for c in r.checks), [c for c in r.checks if not c.passed]
 
 
 def test_report_files_and_figures(quick) -> None:
-    out, r = quick
+    out, r, _ = quick
     for f in ("report.html", "report.md"):
         assert (out / f).stat().st_size > 1000
-    figures = set(r["figures"])
+    figures = set(r.figures)
     for f in ("fig3_2a", "fig3_2b", "fig3_3", "fig4_1", "fig4_2", "fig4_3"):
         assert f"{f}.png" in figures
     # An ink map (before and after) for each of the 8 autonomous runs.
