@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from controller import pacing
 from controller.cell import Cell, CellCommand, CellReading
 from controller.commands import (
     Command,
@@ -360,29 +361,30 @@ class ControlLoop:
 
     def start_live(self, wake_s: float = 0.005) -> None:
         """Run in a thread paced to the wall clock."""
-        if self.running:
-            return
-        self._running.set()
-        self._thread = threading.Thread(
-            target=self._live, args=(wake_s,), name="control-loop", daemon=True
-        )
-        self._thread.start()
+        self._start(pacing.run_live, wake_s)
 
     def start_headless(self, idle_sleep_s: float = 0.002, batch: int = 50) -> None:
-        """Run in a thread as fast as the CPU allows while anything happens; sleep when idle.
+        """Run in a thread as fast as the CPU allows while anything happens; sleep when idle."""
+        self._start(pacing.run_headless, idle_sleep_s, batch)
 
-        "Anything" is a run, a fault's motion, a pending tare, a queued command, or a person's push
-        still acting on a simulated cell; otherwise the cell is at rest and cell time stands still.
-        """
+    def _start(self, target: Callable[..., None], *args: Any) -> None:
         if self.running:
             return
         self._running.set()
         self._thread = threading.Thread(
-            target=self._headless, args=(idle_sleep_s, batch), name="control-loop", daemon=True
+            target=target, args=(self, self._running, *args), name="control-loop", daemon=True
         )
         self._thread.start()
 
-    def _busy(self) -> bool:
+    def stop_live(self, timeout_s: float = 2.0) -> None:
+        self._running.clear()
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+            self._thread = None
+
+    def busy(self) -> bool:
+        """Anything to do: a run, a fault's motion, a pending tare, a queued command, or a person's
+        push still acting on a simulated cell; otherwise the cell is at rest."""
         c = self.controller
         snap = self._snapshot
         return (
@@ -392,70 +394,10 @@ class ControlLoop:
             or (snap is not None and snap.truth is not None and snap.truth.pushing)
         )
 
-    def _headless(self, idle_sleep_s: float, batch: int) -> None:
-        while self._running.is_set():
-            self._heartbeat = time.monotonic()
-            try:
-                if self._busy():
-                    for _ in range(batch):
-                        self.tick()
-                else:
-                    time.sleep(idle_sleep_s)
-            except Exception as exc:  # outside a tick: still never die silently
-                self._tick_failed(exc)
-                time.sleep(idle_sleep_s)
+    def beat(self) -> None:
+        """The pacing thread came round (for the health check)."""
+        self._heartbeat = time.monotonic()
 
-    def stop_live(self, timeout_s: float = 2.0) -> None:
-        self._running.clear()
-        if self._thread is not None:
-            self._thread.join(timeout_s)
-            self._thread = None
-
-    def _live(self, wake_s: float) -> None:
-        wall0 = time.perf_counter()
-        sim_start = self._snapshot.t_s if self._snapshot is not None else 0.0
-        ticks = 0
-        simulated = self.cell.info.simulated
-        max_batch = max(1, int(0.05 / self.period_s))  # never try to catch up more than 50 ms
-        while self._running.is_set():
-            self._heartbeat = time.monotonic()
-            try:
-                wall0, ticks = self._live_step(
-                    wall0, ticks, sim_start, simulated, max_batch, wake_s
-                )
-            except Exception as exc:  # outside a tick (pacing, timing): still never die silently
-                self._tick_failed(exc)
-                time.sleep(wake_s)
-
-    def _live_step(
-        self,
-        wall0: float,
-        ticks: int,
-        sim_start: float,
-        simulated: bool,
-        max_batch: int,
-        wake_s: float,
-    ) -> tuple[float, int]:
-        now = time.perf_counter() - wall0
-        due = int(now / self.period_s) - ticks
-        if due > max_batch:
-            # Too far behind to catch up: drop those ticks (counted late) and move the
-            # schedule on, so the lag says how late the loop runs now, not what it once lost.
-            skipped = due - max_batch
-            self.clock.late += skipped
-            wall0 += skipped * self.period_s
-            due = max_batch
-        for _ in range(due):
-            self.tick()
-            ticks += 1
-        snap = self._snapshot
-        if snap is not None:
-            self.clock.lag((time.perf_counter() - wall0) - (snap.t_s - sim_start))
-        if simulated:
-            time.sleep(wake_s)
-        else:
-            next_deadline = wall0 + (ticks + 1) * self.period_s
-            delay = next_deadline - time.perf_counter()
-            if delay > 0:
-                time.sleep(delay)
-        return wall0, ticks
+    def failed_outside_tick(self, exc: BaseException) -> None:
+        """The pacing itself raised: the same guard as a tick's."""
+        self._tick_failed(exc)
