@@ -10,7 +10,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from controller.admittance import AdmittanceParams
-from controller.core import AutonomousPlan
+from controller.config import AutonomousPlan
 from controller.reference import ForceReferenceSource
 from controller.safety import SafetyLimits
 

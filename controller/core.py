@@ -12,15 +12,15 @@ import math
 from typing import NamedTuple
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
 
 from controller.admittance import Admittance, AdmittanceParams, validate_params
 from controller.cell import CellInfo, CellReading
+from controller.config import AutonomousPlan, ControllerConfig
 from controller.errors import ConfigError, ModeError
 from controller.modes import Mode, ModeMachine, Phase
 from controller.reference import ForceReferenceSource, ReferenceInput
 from controller.safety import SafetyEvent, SafetyLimits, SafetyMonitor, TripReason
-from controller.wrench import Wrench, WrenchConfig, WrenchProcessor
+from controller.wrench import Wrench, WrenchProcessor
 
 _ZERO3 = np.zeros(3)
 
@@ -29,58 +29,6 @@ _ZERO3 = np.zeros(3)
 APPROACH_ARRIVED_M = 0.001  # distance to that point that counts as arrived
 APPROACH_AT_REST_M_S = 0.003  # tool speed below which it counts as at rest
 APPROACH_GAIN_PER_S = 3.0  # the servo's velocity per metre of position error
-
-
-class ControllerConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    control_hz: float = Field(default=500.0, ge=125.0, le=1000.0)
-    admittance: AdmittanceParams = AdmittanceParams()
-    wrench: WrenchConfig = WrenchConfig()
-    safety: SafetyLimits = SafetyLimits()
-    contact_stiffness_n_per_m: float = Field(
-        default=2e4, gt=0.0, description="stiffest surface the cell will touch (for validation)"
-    )
-    tare_ticks: int = Field(default=50, ge=1, le=10000)
-
-    @property
-    def period_s(self) -> float:
-        return 1.0 / self.control_hz
-
-
-class AutonomousPlan(BaseModel):
-    """Where and how an autonomous run polishes (world frame)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True, arbitrary_types_allowed=True)
-
-    start_point_m: tuple[float, float, float]  # on the surface: the demonstrations' first contact
-    circle_center_m: tuple[float, float, float]
-    radius_m: float = Field(gt=0.0, le=0.5)
-    direction: int = Field(default=1, description="+1 counter-clockwise seen from above, −1 not")
-    cycles: float = Field(default=5.0, gt=0.0, le=1000.0)
-    approach_height_m: float = Field(default=0.02, gt=0.0, le=0.2)
-    approach_speed_m_s: float = Field(default=0.05, gt=0.0, le=0.2)
-    descent_speed_m_s: float = Field(default=0.02, gt=0.0, le=0.025)
-    touch_force_n: float = Field(default=5.0, gt=0.0, le=30.0)
-    touchdown_s: float = Field(default=0.05, ge=0.0, le=5.0)
-    ramp_s: float = Field(default=0.3, ge=0.0, le=10.0)
-    retract_height_m: float = Field(default=0.02, gt=0.0, le=0.2)
-    retract_speed_m_s: float = Field(default=0.02, gt=0.0, le=0.1)
-    path_stiffness_n_per_m: float = Field(
-        default=500.0,
-        ge=0.0,
-        le=5000.0,
-        description="radial spring holding the pad on the circle while polishing (0: none)",
-    )
-    speed_m_s: float | None = Field(
-        default=None, gt=0.0, le=0.5, description="the demonstrations' mean speed along the path"
-    )
-    speed_gain_n_s_per_m: float = Field(
-        default=100.0,
-        ge=0.0,
-        le=2000.0,
-        description="damper toward that speed along the path while polishing (0: none)",
-    )
 
 
 class TickOutput(NamedTuple):

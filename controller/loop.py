@@ -39,7 +39,8 @@ from controller.commands import (
     Tare,
     Ticket,
 )
-from controller.core import Controller, ControllerConfig, TickOutput
+from controller.config import ControllerConfig
+from controller.core import Controller, TickOutput
 from controller.errors import CellError, ControllerError, ModeError
 from controller.modes import Mode
 from controller.record import COL, N_COLUMNS, TickBuffer, tick_row

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from controller.core import AutonomousPlan
+from controller.config import AutonomousPlan
 from controller.reference import ReferenceInput
 from models.artifact import ModelArtifact
 from models.errors import DataError

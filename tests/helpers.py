@@ -6,7 +6,7 @@ import numpy as np
 
 from app.usecases.headless import Recorder, SimSession, make_session
 from controller.commands import SimPush, StartDemonstration
-from controller.core import ControllerConfig
+from controller.config import ControllerConfig
 from controller.record import COL
 from sim.surfaces import SurfaceSpec
 

@@ -19,7 +19,7 @@ from controller.commands import (
     StartDemonstration,
     Stop,
 )
-from controller.core import ControllerConfig
+from controller.config import ControllerConfig
 from controller.loop import ControlLoop
 from controller.modes import Mode
 from controller.record import COL

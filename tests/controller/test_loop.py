@@ -18,7 +18,7 @@ from controller.commands import (
     Stop,
     Tare,
 )
-from controller.core import AutonomousPlan
+from controller.config import AutonomousPlan
 from controller.errors import CellError, ModeError
 from controller.loop import ControlLoop
 from controller.modes import Mode, Phase

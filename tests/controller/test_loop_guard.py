@@ -9,7 +9,7 @@ import numpy as np
 
 from controller.cell import Cell
 from controller.commands import EStop, Reset, SetSpindle, StartAutonomous, Stop
-from controller.core import AutonomousPlan
+from controller.config import AutonomousPlan
 from controller.loop import ControlLoop
 from controller.modes import Mode
 from controller.reference import ReferenceInput

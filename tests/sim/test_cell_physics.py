@@ -6,7 +6,7 @@ import pytest
 from app.usecases.headless import Recorder, run_demonstration
 from controller.admittance import AdmittanceParams, defaults_for_rate
 from controller.commands import SetSafetyLimits, StartAutonomous, StartDemonstration
-from controller.core import AutonomousPlan, ControllerConfig
+from controller.config import AutonomousPlan, ControllerConfig
 from controller.record import COL
 from controller.reference import ConstantSource
 from controller.safety import SafetyLimits
