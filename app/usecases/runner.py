@@ -18,45 +18,46 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from importlib.metadata import PackageNotFoundError, version
-from typing import Any, Literal
 
 import numpy as np
-from numpy.typing import ArrayLike
 
+from app.usecases.checks import checks
 from app.usecases.headless import Push, SimSession, make_session, run_autonomous, run_demonstration
+from app.usecases.measures import (
+    DENSE_ARC_DEG,
+    auto_measures,
+    cycle_block,
+    expert_fenv_n,
+    mean_std,
+    uc1_block,
+    uc3_measures,
+)
 from app.usecases.results import (
     FEATURE_SETS,
     SURFACES,
     UC1,
     UC2,
     AutoMeasures,
-    Check,
     LoopGains,
     MeanStd,
-    OperatorBlock,
     PredictorsRmse,
     ReportMeta,
     RmseZ,
     SurfaceBlock,
     UC3Block,
     UsecaseReport,
-    mean_of,
 )
 from app.usecases.runfile import to_columns
-from controller.modes import Phase
+from app.usecases.traces import AutoRun, Demo, Traces
 from models.artifact import ModelArtifact
 from models.cv import CVResult, cross_validate
-from models.cycles import cycle_stats
 from models.features import DEFAULT_FEATURES, FeatureSet
 from models.geometry import WorkpieceCircle
 from models.learn import load_trials, train_artifact
 from models.train import TrainSettings
 from sim.ink import InkSpec
-
-DENSE_ARC_DEG = (45.0, 135.0)
-POLISH, RETRACT = Phase.POLISH.name.lower(), Phase.RETRACT.name.lower()  # as run files name them
 
 
 @dataclass(frozen=True)
@@ -90,60 +91,7 @@ class UsecaseConfig:
         )
 
 
-@dataclass
-class Demo:
-    name: str
-    operator: str
-    surface: str
-    seed: int
-    cols: dict[str, np.ndarray]
-    meta: dict[str, Any]
-    circle: WorkpieceCircle
-    ink_before: np.ndarray
-    ink_after: np.ndarray
-    ink_uniformity: float
-
-
-@dataclass
-class AutoRun:
-    name: str
-    surface: str
-    features: FeatureSet
-    cols: dict[str, np.ndarray]
-    meta: dict[str, Any]
-    circle: WorkpieceCircle
-    ink_before: np.ndarray
-    ink_after: np.ndarray
-    dense_left: float
-    push: Push | None = None
-
-
-@dataclass
-class Traces:
-    """What the figures are drawn from (not part of report.json)."""
-
-    demos: list[Demo] = field(default_factory=list)
-    autos: list[AutoRun] = field(default_factory=list)
-    cv_predictions: dict[FeatureSet, list[tuple[str, np.ndarray, np.ndarray]]] = field(
-        default_factory=dict
-    )
-    cycle_stats: dict[str, Any] = field(default_factory=dict)
-    cv_rate_hz: float = 125.0
-
-
 Progress = Callable[[str], None]
-
-
-def mean_std(values: ArrayLike) -> MeanStd | None:
-    a = np.asarray(values, dtype=float)
-    a = a[np.isfinite(a)]
-    if a.size == 0:
-        return None
-    return MeanStd(float(a.mean()), float(a.std()))
-
-
-def _finite(x: float) -> float | None:
-    return float(x) if math.isfinite(x) else None
 
 
 def plan_steps(cfg: UsecaseConfig) -> int:
@@ -208,103 +156,6 @@ def _auto(
     )
 
 
-# --- measures ------------------------------------------------------------------------------------
-def in_contact(cols: dict[str, np.ndarray]) -> np.ndarray:
-    return np.asarray(cols["in_contact"]) > 0.5
-
-
-def normal_impulse(cols: dict[str, np.ndarray]) -> float:
-    """∫ F_env,n dt over the samples in contact (N·s)."""
-    t = np.asarray(cols["t_s"])
-    if t.size < 2:
-        return 0.0
-    dt = float(np.median(np.diff(t)))
-    fn = -np.asarray(cols["fenv_z"])
-    return float(np.sum(np.clip(fn, 0.0, None)[in_contact(cols)]) * dt)
-
-
-def auto_measures(run: AutoRun, expert_fenv_n: MeanStd | None) -> AutoMeasures:
-    """The AUTO block of report.json for one autonomous run."""
-    cols, meta = run.cols, run.meta
-    phase = np.asarray(cols["phase"])
-    contact = in_contact(cols)
-    idx = np.flatnonzero(contact)
-    if idx.size:
-        # From touchdown (first contact) to the start of the retract (or the end of the run).
-        retract = np.flatnonzero(phase == RETRACT)
-        end = int(retract[0]) if retract.size else len(phase)
-        window = contact[idx[0] : max(end, idx[0] + 1)]
-        contact_fraction = float(window.mean())
-    else:
-        contact_fraction = 0.0
-    polish = phase == POLISH
-    fn = -np.asarray(cols["fenv_z"])
-    fdelta = -np.asarray(cols["fdelta_z"])
-    cx, cy = run.circle.center_xy
-    r = np.hypot(np.asarray(cols["pos_x"]) - cx, np.asarray(cols["pos_y"]) - cy)
-    path_err = np.abs(r - run.circle.radius_m)[polish]
-    return AutoMeasures(
-        ink_removed=float(meta["ink_removed"]),
-        contact_fraction=contact_fraction,
-        fenv_n=mean_std(fn[polish & contact]),
-        expert_fenv_n=expert_fenv_n,
-        fdelta_n=mean_std(fdelta[polish]),
-        alpha=float(meta["alpha"]),
-        path_error_m=float(path_err.mean()) if path_err.size else None,
-        cycles=int(math.floor(float(meta["cycles"]) + 1e-6)),
-        safety_trips=len(meta["safety_events"]),
-    )
-
-
-def _in_arc(cols: dict[str, np.ndarray], circle: WorkpieceCircle) -> np.ndarray:
-    cx, cy = circle.center_xy
-    ang = np.degrees(np.arctan2(cols["pos_y"] - cy, cols["pos_x"] - cx)) % 360.0
-    a0, a1 = DENSE_ARC_DEG
-    polish = np.asarray(cols["phase"]) == POLISH
-    return polish & in_contact(cols) & ((ang - a0) % 360.0 <= (a1 - a0) % 360.0)
-
-
-def uc3_measures(alone: AutoRun, pushed: AutoRun, push_n: float) -> UC3Block:
-    """The UC3 block: ink left in the dense arc, and how much of the push reached the surface."""
-    fa = -alone.cols["fenv_z"][_in_arc(alone.cols, alone.circle)]
-    fp = -pushed.cols["fenv_z"][_in_arc(pushed.cols, pushed.circle)]
-    amp = (float(fp.mean()) - float(fa.mean())) / push_n if fa.size and fp.size else math.nan
-    return UC3Block(
-        dense_ink_left_alone=_finite(alone.dense_left),
-        dense_ink_left_with_intervention=_finite(pushed.dense_left),
-        push_amplification=_finite(amp),
-        safety_trips=len(alone.meta["safety_events"]) + len(pushed.meta["safety_events"]),
-    )
-
-
-def _cycle_block(demos: list[Demo]) -> dict[str, np.ndarray]:
-    keys = ("max_fh_n", "max_fh_t", "max_fenv_t", "max_speed", "max_mu")
-    acc: dict[str, list[np.ndarray]] = {k: [] for k in keys}
-    for d in demos:
-        cs = cycle_stats(d.cols, d.circle.center_xy, d.circle.direction)
-        for k in keys:
-            acc[k].append(getattr(cs, k))
-    return {k: np.concatenate(v) if v else np.zeros(0) for k, v in acc.items()}
-
-
-def uc1_block(demos: list[Demo], stats: dict[str, np.ndarray]) -> OperatorBlock:
-    removed = [float(d.meta["ink_removed"]) for d in demos]
-    per_impulse = [float(d.meta["ink_removed"]) / max(normal_impulse(d.cols), 1e-9) for d in demos]
-    return OperatorBlock(
-        max_fh_n=mean_std(stats["max_fh_n"]),
-        max_fh_t=mean_std(stats["max_fh_t"]),
-        ink_removed=float(np.mean(removed)),
-        ink_per_impulse=float(np.mean(per_impulse)),
-        ink_uniformity=float(np.mean([d.ink_uniformity for d in demos])),
-    )
-
-
-def expert_fenv_n(demos: list[Demo]) -> MeanStd | None:
-    """The expert's pressing force on a surface: F_env,n in contact, over all its trials."""
-    fn = [-d.cols["fenv_z"][in_contact(d.cols)] for d in demos]
-    return mean_std(np.concatenate(fn)) if fn else None
-
-
 # --- the whole job -------------------------------------------------------------------------------
 def run_usecases(
     cfg: UsecaseConfig, progress: Progress | None = None
@@ -325,8 +176,8 @@ def run_usecases(
     tr.demos = expert["whiteboard"] + naive + expert["chipboard"]
 
     # UC1
-    st_expert_wb = _cycle_block(expert["whiteboard"])
-    st_naive = _cycle_block(naive)
+    st_expert_wb = cycle_block(expert["whiteboard"])
+    st_naive = cycle_block(naive)
     uc1 = UC1(
         expert=uc1_block(expert["whiteboard"], st_expert_wb),
         naive=uc1_block(naive, st_naive),
@@ -348,7 +199,7 @@ def run_usecases(
         models[fs] = train_artifact(trials, metas, fs, settings)
 
     blocks: dict[str, SurfaceBlock] = {}
-    stats = {"whiteboard": st_expert_wb, "chipboard": _cycle_block(expert["chipboard"])}
+    stats = {"whiteboard": st_expert_wb, "chipboard": cycle_block(expert["chipboard"])}
     tr.cycle_stats = {"expert_whiteboard": st_expert_wb, "naive_whiteboard": st_naive, **stats}
     for s in SURFACES:
         per = cv[FeatureSet.THESIS].per_surface[s]
@@ -414,105 +265,3 @@ def run_usecases(
     )
     report = UsecaseReport(uc1=uc1, uc2=uc2, uc3=uc3, meta=meta)
     return report.model_copy(update={"checks": checks(report)}), tr
-
-
-# --- what must come out --------------------------------------------------------------------------
-def _fmt(v: float | None) -> str:
-    return "—" if v is None else f"{v:.3f}"
-
-
-def checks(report: UsecaseReport) -> list[Check]:
-    """The relations the issue asks for, each computed from the report."""
-    out: list[Check] = []
-
-    def add(name: str, kind: Literal["sign", "result"], ok: bool, detail: str) -> None:
-        out.append(Check(name=name, kind=kind, passed=bool(ok), detail=detail))
-
-    uc1, uc2, uc3 = report.uc1, report.uc2, report.uc3
-    for key, expert, naive in (
-        ("max_fh_n", uc1.expert.max_fh_n, uc1.naive.max_fh_n),
-        ("max_fh_t", uc1.expert.max_fh_t, uc1.naive.max_fh_t),
-    ):
-        e, n = mean_of(expert), mean_of(naive)
-        add(f"expert {key} below naive", "sign", e < n, f"{e:.2f} N vs {n:.2f} N")
-    wb, cb = uc2.whiteboard, uc2.chipboard
-    add(
-        "chipboard max F_h,n above whiteboard",
-        "sign",
-        mean_of(cb.max_fh_n) > mean_of(wb.max_fh_n),
-        f"{mean_of(cb.max_fh_n):.2f} N vs {mean_of(wb.max_fh_n):.2f} N",
-    )
-    add(
-        "whiteboard max μ above chipboard",
-        "sign",
-        mean_of(wb.max_mu) > mean_of(cb.max_mu),
-        f"{mean_of(wb.max_mu):.2f} vs {mean_of(cb.max_mu):.2f}",
-    )
-    for s in SURFACES:
-        r = uc2.surface(s).rmse_z
-        t = r.thesis.mean
-        add(
-            f"{s}: thesis-feature RMSE z below both baselines",
-            "result",
-            t < r.constant.mean and t < r.replay.mean,
-            f"{t:.2f} N vs constant {r.constant.mean:.2f} N, replay {r.replay.mean:.2f} N",
-        )
-    d = uc2.default_features
-    for s in SURFACES:
-        a = uc2.surface(s).auto[d]
-        f, ref = mean_of(a.fenv_n), mean_of(a.expert_fenv_n)
-        fd = a.fdelta_n or MeanStd(math.nan, math.nan)
-        add(
-            f"{s} ({d}): contact ≥ 95 %",
-            "result",
-            a.contact_fraction >= 0.95,
-            f"{a.contact_fraction * 100:.1f} %",
-        )
-        add(
-            f"{s} ({d}): pressing within 20 % of the expert's",
-            "result",
-            abs(f - ref) <= 0.2 * ref,
-            f"{f:.2f} N vs {ref:.2f} N",
-        )
-        add(
-            f"{s} ({d}): |mean F_Δ,n| ≤ 0.3 N, std ≤ 1 N",
-            "result",
-            abs(fd.mean) <= 0.3 and fd.std <= 1.0,
-            f"{fd.mean:+.3f} ± {fd.std:.3f} N",
-        )
-        add(
-            f"{s} ({d}): ≥ 90 % of the ink removed",
-            "result",
-            a.ink_removed >= 0.9,
-            f"{a.ink_removed * 100:.1f} %",
-        )
-        add(
-            f"{s} ({d}): no safety trip",
-            "result",
-            a.safety_trips == 0,
-            f"{a.safety_trips} trips",
-        )
-    fa, fw = mean_of(wb.auto[d].fenv_n), mean_of(cb.auto[d].fenv_n)
-    add(
-        f"chipboard pressed harder than whiteboard by the same {d} model",
-        "result",
-        fa < fw,
-        f"{fw:.2f} N vs {fa:.2f} N",
-    )
-    u = uc3[d]
-    left_a, left_p = u.dense_ink_left_alone, u.dense_ink_left_with_intervention
-    amp = u.push_amplification
-    add(
-        f"UC3 ({d}): the push leaves less ink in the dense arc",
-        "result",
-        left_a is not None and left_p is not None and left_p < left_a,
-        f"{_fmt(left_p)} left with the push vs {_fmt(left_a)} alone",
-    )
-    add(
-        f"UC3 ({d}): push amplification in [0.8, 1.25]",
-        "result",
-        amp is not None and 0.8 <= amp <= 1.25,
-        _fmt(amp),
-    )
-    add(f"UC3 ({d}): no safety trip", "result", u.safety_trips == 0, f"{u.safety_trips} trips")
-    return out
