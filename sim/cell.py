@@ -27,6 +27,7 @@ from sim import scene
 from sim.ink import InkMap, InkSpec
 from sim.operators import OPERATORS, Circle, HumanPush, OperatorPhase, ToolState, VirtualOperator
 from sim.sensors import FTSensor, FTSensorSpec
+from sim.servo import effective_mass, tune_servo, wrap_angles
 from sim.surfaces import WHITEBOARD, FrictionField, SurfaceSpec
 
 _HOME_SEED_Q = np.array([3.1, -1.4, 2.1, -2.25, -1.5708, -1.6])
@@ -78,9 +79,9 @@ class MujocoCell:
         )
         start = self.circle_center_world + np.array([self.config.ink.radius_m, 0.0, 0.0])
         self.home_tcp = start + np.array([0.0, 0.0, self.config.home_height_m])
-        self.home_q = _wrap(scene.solve_home_pose_seeded(m, self.home_tcp, _HOME_SEED_Q))
-        self.effective_mass_kg = _effective_mass(m, self.home_q, self._polisher_body)
-        _tune_servo(
+        self.home_q = wrap_angles(scene.solve_home_pose_seeded(m, self.home_tcp, _HOME_SEED_Q))
+        self.effective_mass_kg = effective_mass(m, self.home_q, self._polisher_body)
+        tune_servo(
             m,
             self.home_q,
             self.config.servo_bandwidth_rad_s,
@@ -447,45 +448,3 @@ class MujocoCell:
             dt_s,
             self.surface.ink_removal_per_pa,
         )
-
-
-def _effective_mass(model: mujoco.MjModel, q: np.ndarray, body: int) -> float:
-    """1 / MuJoCo's translational inverse weight of a body, evaluated at pose q (not qpos0)."""
-    d = mujoco.MjData(model)
-    d.qpos[:6] = q
-    mujoco.mj_forward(model, d)
-    jp = np.zeros((3, model.nv))
-    mujoco.mj_jacBodyCom(model, d, jp, None, body)
-    x = np.zeros((3, model.nv))
-    mujoco.mj_solveM(model, d, x, jp)
-    a = jp @ x.T
-    return 1.0 / (float(np.trace(a)) / 3.0)
-
-
-def _tune_servo(
-    model: mujoco.MjModel,
-    q: np.ndarray,
-    bandwidth_rad_s: float,
-    damping_ratio: float,
-    feedforward: bool,
-) -> None:
-    """Set each joint servo's stiffness and damping from the joint's inertia at pose q."""
-    d = mujoco.MjData(model)
-    d.qpos[:6] = q
-    mujoco.mj_forward(model, d)
-    full = np.zeros((model.nv, model.nv))
-    mujoco.mj_fullM(model, d, full)
-    for i in range(6):
-        inertia = float(full[i, i])
-        kp = bandwidth_rad_s**2 * inertia
-        kv = 2.0 * damping_ratio * bandwidth_rad_s * inertia
-        model.actuator_gainprm[i, 0] = kp
-        model.actuator_biasprm[i, 1] = -kp
-        # With feed-forward the damping acts on the velocity error, else on the velocity itself.
-        model.actuator_biasprm[i, 2] = 0.0 if feedforward else -kv
-        model.actuator_gainprm[6 + i, 0] = kv if feedforward else 0.0
-        model.actuator_biasprm[6 + i, 2] = -kv if feedforward else 0.0
-
-
-def _wrap(q: np.ndarray) -> np.ndarray:
-    return (q + np.pi) % (2 * np.pi) - np.pi
