@@ -20,6 +20,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from importlib.metadata import PackageNotFoundError, version
+from typing import Any
 
 import numpy as np
 
@@ -50,7 +51,7 @@ from app.usecases.results import (
     UsecaseReport,
 )
 from app.usecases.runfile import to_columns
-from app.usecases.traces import AutoRun, Demo, Traces
+from app.usecases.traces import AutoRun, Demo, Recording, Traces
 from models.artifact import ModelArtifact
 from models.cv import CVResult, cross_validate
 from models.features import DEFAULT_FEATURES, FeatureSet
@@ -103,24 +104,40 @@ def plan_steps(cfg: UsecaseConfig) -> int:
 
 
 # --- runs --------------------------------------------------------------------------------------
+RunOn = Callable[[SimSession], tuple[np.ndarray, dict[str, Any]]]  # (record rows, metadata)
+
+
+def _record(session: SimSession, name: str, surface: str, what: str, run: RunOn) -> Recording:
+    """Run on the session's workpiece; keep its columns, metadata, circle and ink maps."""
+    before = session.cell.ink.thickness_grid()
+    rows, meta = run(session)
+    return Recording(
+        name=name,
+        surface=surface,
+        cols=to_columns(rows),
+        meta=meta,
+        circle=WorkpieceCircle.from_meta(meta, f"{what} {name}"),
+        ink_before=before,
+        ink_after=session.cell.ink.thickness_grid(),
+    )
+
+
 def _demo(cfg: UsecaseConfig, operator: str, surface: str, trial: int) -> Demo:
     seed = cfg.seed + 1 + trial
     session = make_session(surface, seed=seed, control_hz=cfg.control_hz)
-    before = session.cell.ink.thickness_grid()
-    rows, meta = run_demonstration(session, operator, cfg.cycles, seed)
-    ink = session.cell.ink
     name = f"{operator}-{surface}-{trial + 1}"
+    rec = _record(
+        session,
+        name,
+        surface,
+        "demonstration",
+        lambda s: run_demonstration(s, operator, cfg.cycles, seed),
+    )
     return Demo(
-        name=name,
+        **vars(rec),
         operator=operator,
-        surface=surface,
         seed=seed,
-        cols=to_columns(rows),
-        meta=meta,
-        circle=WorkpieceCircle.from_meta(meta, f"demonstration {name}"),
-        ink_before=before,
-        ink_after=ink.thickness_grid(),
-        ink_uniformity=ink.left_uniformity(),
+        ink_uniformity=session.cell.ink.left_uniformity(),
     )
 
 
@@ -136,21 +153,19 @@ def _auto(
     session: SimSession = make_session(
         surface, seed=cfg.seed + 100, control_hz=cfg.control_hz, ink=ink
     )
-    before = session.cell.ink.thickness_grid()
     # Five cycles at the expert's pace take ~35 s; a stalled run is stopped after three times that.
-    rows, meta = run_autonomous(
-        session, artifact, float(cfg.cycles), push=push, timeout_s=30.0 + 21.0 * cfg.cycles
+    timeout_s = 30.0 + 21.0 * cfg.cycles
+    rec = _record(
+        session,
+        name,
+        surface,
+        "autonomous run",
+        lambda s: run_autonomous(s, artifact, float(cfg.cycles), push=push, timeout_s=timeout_s),
     )
     q = session.cell.ink.quality()
     return AutoRun(
-        name=name,
-        surface=surface,
+        **vars(rec),
         features=artifact.features,
-        cols=to_columns(rows),
-        meta=meta,
-        circle=WorkpieceCircle.from_meta(meta, f"autonomous run {name}"),
-        ink_before=before,
-        ink_after=session.cell.ink.thickness_grid(),
         dense_left=1.0 - q.dense if math.isfinite(q.dense) else math.nan,
         push=push,
     )

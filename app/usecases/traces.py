@@ -14,30 +14,30 @@ from models.geometry import WorkpieceCircle
 
 
 @dataclass
-class Demo:
+class Recording:
+    """One run on a freshly marked workpiece: its ticks as named columns, its metadata, the circle
+    it went round, and the ink map (µm, 1 mm cells) before and after."""
+
     name: str
-    operator: str
     surface: str
-    seed: int
     cols: dict[str, np.ndarray]
     meta: dict[str, Any]
     circle: WorkpieceCircle
     ink_before: np.ndarray
     ink_after: np.ndarray
+
+
+@dataclass
+class Demo(Recording):
+    operator: str
+    seed: int
     ink_uniformity: float
 
 
 @dataclass
-class AutoRun:
-    name: str
-    surface: str
+class AutoRun(Recording):
     features: FeatureSet
-    cols: dict[str, np.ndarray]
-    meta: dict[str, Any]
-    circle: WorkpieceCircle
-    ink_before: np.ndarray
-    ink_after: np.ndarray
-    dense_left: float
+    dense_left: float  # fraction of the dense arc's ink left, NaN without a dense arc
     push: Push | None = None
 
 
