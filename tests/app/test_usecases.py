@@ -126,8 +126,13 @@ def test_the_other_feature_set_is_reported_as_it_is(quick) -> None:
     """The thesis set copies the reaction: its α is near 1 and its closed loop does not hold."""
     _, r, _ = quick
     assert r.meta.models[FeatureSet.THESIS].alpha > 0.5
-    a = r.uc2.whiteboard.auto[FeatureSet.THESIS]
-    assert a.alpha == r.meta.models[FeatureSet.THESIS].alpha
+    # Each run's α against what its feature set implies, not against the same figure read twice:
+    # the thesis set is fed F_env (and the depth it presses), so F̂_h,n follows F_env,n about one to
+    # one; nocopy is fed nothing the closed loop feeds back, so its α is exactly 0.
+    for s in ("whiteboard", "chipboard"):
+        auto = r.uc2.surface(s).auto
+        assert abs(auto[FeatureSet.THESIS].alpha - 1.0) <= 0.2, (s, auto[FeatureSet.THESIS])
+        assert auto[FeatureSet.NOCOPY].alpha == 0.0, (s, auto[FeatureSet.NOCOPY])
     # Whatever it shows, the checks list agrees with the numbers above.
     assert all(c.passed for c in r.checks), [c for c in r.checks if not c.passed]
 
