@@ -7,6 +7,7 @@ Keys are random 32-byte tokens, so a SHA-256 digest is a sufficient hash. A requ
 
 from __future__ import annotations
 
+import asyncio
 import hashlib
 import secrets
 import threading
@@ -89,32 +90,39 @@ class KeyCache:
     """API keys checked against the database off the event loop, and trusted for `ttl_s` after.
 
     The lookups have a small thread pool of their own, so a request that only needs its key
-    checked (the e-stop) never queues behind the database work of other requests."""
+    checked (the e-stop) never queues behind the database work of other requests; requests that
+    arrive together with the same key share one lookup. Use from the event loop only."""
 
-    def __init__(self, engine: Engine, ttl_s: float, threads: int = 1) -> None:
+    def __init__(self, engine: Engine, ttl_s: float, threads: int = 2) -> None:
         self.engine = engine
         self.ttl_s = ttl_s
         self._limiter = anyio.CapacityLimiter(threads)
         self._known: dict[str, _Grant] = {}
-        self._lock = threading.Lock()
+        self._inflight: dict[str, asyncio.Future[Role | None]] = {}
 
     async def role(self, key: str) -> Role | None:
         if not key or len(key) > 200:
             return None
         digest = hash_key(key)
-        now = time.monotonic()
-        with self._lock:
-            g = self._known.get(digest)
-        if g is not None and g.expires > now:
+        g = self._known.get(digest)
+        if g is not None and g.expires > time.monotonic():
             return g.role
+        lookup = self._inflight.get(digest)
+        if lookup is None:
+            lookup = asyncio.ensure_future(self._lookup(digest))
+            self._inflight[digest] = lookup
+            lookup.add_done_callback(lambda _: self._inflight.pop(digest, None))
+        return await asyncio.shield(lookup)
+
+    async def _lookup(self, digest: str) -> Role | None:
+        now = time.monotonic()
         role = await anyio.to_thread.run_sync(
             _role_of_digest, self.engine, digest, limiter=self._limiter
         )
-        with self._lock:
-            if role is None:
-                self._known.pop(digest, None)
-            elif self.ttl_s > 0:
-                if len(self._known) > 10_000:
-                    self._known.clear()
-                self._known[digest] = _Grant(role, now + self.ttl_s)
+        if role is None:
+            self._known.pop(digest, None)
+        elif self.ttl_s > 0:
+            if len(self._known) > 10_000:
+                self._known.clear()
+            self._known[digest] = _Grant(role, now + self.ttl_s)
         return role
