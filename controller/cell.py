@@ -38,6 +38,7 @@ class SceneView(NamedTuple):
     ink_xy: np.ndarray  # (n, 2) ring cells, workpiece frame
     ink_left: np.ndarray  # (n,) fraction of each cell's ink left
     workpiece_origin: np.ndarray  # (3,)
+    ink_cell_m: float  # side of one square ink cell (the grid's resolution)
 
 
 class SimTruth(NamedTuple):

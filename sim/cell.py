@@ -298,6 +298,7 @@ class MujocoCell:
                 ink_xy=ink.ring_xy,
                 ink_left=ink.left_fraction(),
                 workpiece_origin=self.workpiece_origin,
+                ink_cell_m=ink.cell_m,
             )
         return self._view
 
@@ -368,6 +369,7 @@ class MujocoCell:
             surface, scene.WORKPIECE_HALF_M, placement_m=(placement[0], placement[1])
         )
         self.ink = InkMap(ink or self.config.ink, scene.WORKPIECE_HALF_M)
+        self._view_count = 0  # the next reading's scene shows the new part's ink
         self.recipe = scene.contact_recipe(
             surface.contact_stiffness_n_per_m, self.effective_mass_kg, n_contacts=4
         )

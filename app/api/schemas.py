@@ -160,6 +160,14 @@ class CellState(BaseModel):
     viewer_url: str | None
 
 
+class InkMapPublic(BaseModel):
+    t_s: float = Field(description="cell time the ink was read at")
+    resolution_m: float = Field(description="side of one square ink cell")
+    x_m: list[float] = Field(description="the marked cells' centres, workpiece frame")
+    y_m: list[float]
+    left: list[float] = Field(description="fraction of each cell's ink still there (0..1)")
+
+
 class Message(BaseModel):
     detail: str
 

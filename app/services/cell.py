@@ -23,6 +23,7 @@ from app.services.runs import surface_named, surface_spec
 from app.settings import PacingSetting, Settings
 from app.tables import Run, RunKind, RunStatus, Surface
 from app.usecases.headless import SimSession, make_session
+from controller.cell import SceneView
 from controller.commands import (
     Command,
     SetSpindle,
@@ -39,6 +40,7 @@ from controller.modes import Mode
 from sim.surfaces import PRESETS
 
 STOP_WAIT_S = 5.0  # how long a stop waits for the recorder to write the run's end
+SCENE_WAIT_S = 1.0  # how long a reader waits for the simulated cell's first scene
 
 
 async def await_ticket(ticket: Ticket, timeout_s: float = 5.0) -> Any:
@@ -122,6 +124,24 @@ class CellService:
 
     def submit(self, cmd: Command) -> Ticket:
         return self.loop.submit(cmd)
+
+    async def scene(self, wait_s: float = SCENE_WAIT_S) -> SceneView:
+        """The simulated cell's latest scene (body poses, the ink left) from the loop's snapshot,
+        refreshed about 30 times a second; waits briefly for the first. Conflict, with the reason,
+        on a cell that has none (hardware)."""
+        info = self.loop.cell.info
+        if not info.simulated:
+            raise Conflict(f"the {info.backend} cell has no ink map: only a simulation models ink")
+        deadline = time.monotonic() + wait_s
+        while True:
+            snap = self.loop.snapshot
+            scene = None if snap is None or snap.truth is None else snap.truth.scene
+            if scene is not None:
+                return scene
+            if time.monotonic() > deadline:
+                why = "the control loop has not ticked yet" if snap is None else "none published"
+                raise Conflict(f"the simulated cell has no ink map yet ({why}): try again shortly")
+            await asyncio.sleep(0.02)
 
     @property
     def active_run(self) -> int | None:

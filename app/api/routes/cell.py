@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 from typing import Annotated, Any
 
+import numpy as np
 from fastapi import APIRouter, HTTPException, Query, Request
 from fastapi.responses import JSONResponse
 from sqlmodel import col, select
@@ -16,6 +17,7 @@ from app.api.schemas import (
     ControllerParams,
     Health,
     HumanForce,
+    InkMapPublic,
     LoopState,
     Message,
     SafetyEventPublic,
@@ -85,6 +87,21 @@ async def cell(svc: Service, request: Request, _: Viewer) -> CellState:
         lag_p99_ms=snap.timing.lag_p99_ms,
         late_ticks=snap.timing.late_ticks,
         viewer_url=_viewer_url(request),
+    )
+
+
+@router.get("/cell/ink", response_model=InkMapPublic, responses=ERRORS)
+async def ink_map(svc: Service, _: Viewer) -> InkMapPublic:
+    """The current workpiece's marked cells and the fraction of ink left on each, from the loop's
+    latest snapshot (about 30 times a second of cell time); 409 on a cell without an ink map."""
+    scene = await svc.scene()
+    xy = np.round(scene.ink_xy, 6)
+    return InkMapPublic(
+        t_s=scene.t_s,
+        resolution_m=scene.ink_cell_m,
+        x_m=xy[:, 0].tolist(),
+        y_m=xy[:, 1].tolist(),
+        left=np.round(np.clip(scene.ink_left, 0.0, 1.0), 3).tolist(),
     )
 
 

@@ -12,6 +12,7 @@ PUBLIC = {("GET", "/api/v1/health"), ("POST", "/api/v1/session")}
 V, OP, E = Role.VIEWER, Role.OPERATOR, Role.ENGINEER
 REQUIRED: dict[tuple[str, str], Role] = {
     ("GET", "/api/v1/cell"): V,
+    ("GET", "/api/v1/cell/ink"): V,
     ("GET", "/api/v1/surfaces"): V,
     ("POST", "/api/v1/surfaces"): E,
     ("PATCH", "/api/v1/surfaces/{surface_id}"): E,
