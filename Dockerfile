@@ -16,5 +16,5 @@ COPY sim ./sim
 COPY frontend ./frontend
 RUN pip install -e .
 
-EXPOSE 8000 8080
+EXPOSE 8000
 CMD ["polishcell", "serve"]

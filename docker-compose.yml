@@ -24,13 +24,11 @@ services:
     environment:
       POLISHCELL_DATABASE_URL: postgresql+psycopg://polishcell:polishcell@db:5432/polishcell
       POLISHCELL_HOST: 0.0.0.0
-      POLISHCELL_VIEWER_HOST: 0.0.0.0
       POLISHCELL_DATA_DIR: /data
     volumes:
       - celldata:/data
     ports:
-      - "8000:8000"   # dashboard, REST API (/docs), websockets
-      - "8080:8080"   # the viser 3D view
+      - "8000:8000"   # dashboard, REST API (/docs), websockets, the 3D view (/viewer/)
 
 volumes:
   pgdata:

@@ -20,6 +20,7 @@ from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 from sqlalchemy import Engine
 
+from app.api import viewer_proxy
 from app.api.routes import cell, learning, orders, reports, runs, session, surfaces
 from app.api.ws import router as ws_router
 from app.db import bound_threads, make_engine, run_blocking, upgrade
@@ -109,12 +110,18 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     gc.collect()
     gc.freeze()
     viewer = None
+    upstream = None
     if settings.viewer:
         from app.services.viewer import Viewer
 
-        viewer = Viewer(service.loop, settings.viewer_host, settings.viewer_port)
+        # Building the view starts viser's thread and waits for its port: not on the event loop.
+        viewer = await run_blocking(
+            Viewer, service.loop, settings.viewer_host, settings.viewer_port
+        )
         await run_blocking(viewer.start)
+        upstream = await run_blocking(viewer_proxy.Upstream, viewer.port)
     app.state.viewer = viewer
+    app.state.viewer_upstream = upstream  # the proxy's way to viser's port (/viewer/)
     try:
         yield
     finally:
@@ -125,6 +132,8 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
             watcher.cancel()
             await dispatcher.stop()
             await hub.stop()
+            if upstream is not None:
+                await upstream.aclose()
             if viewer is not None:
                 await run_blocking(viewer.stop)
             await run_blocking(training.close)
@@ -138,6 +147,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     for module in (cell, surfaces, runs, session, learning, orders, reports):
         app.include_router(module.router)
     app.include_router(ws_router)
+    app.include_router(viewer_proxy.router)  # /viewer/: before the frontend's catch-all mount
 
     # The services' errors, answered with their message: routes need not translate them.
     @app.exception_handler(NotFound)
@@ -178,4 +188,5 @@ def serve(settings: Settings | None = None) -> None:
         # On SIGTERM, open connections (websockets, a slow download) get this long, then the
         # lifespan's shutdown stops the cell: the process ends within a few seconds.
         timeout_graceful_shutdown=settings.shutdown_grace_s,
+        ws_max_size=viewer_proxy.WS_MAX_BYTES,  # viser's messages, through /viewer
     )

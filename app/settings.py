@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import enum
 from pathlib import Path
+from urllib.parse import urlsplit
 
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+VIEWER_HOST = "127.0.0.1"  # viser's port: loopback only, reached through the app's proxy
 
 
 class PacingSetting(enum.StrEnum):
@@ -30,9 +33,18 @@ class Settings(BaseSettings):
     chunk_s: float = Field(default=0.25, gt=0.0, le=5.0, description="sample chunk length")
     session_ttl_s: float = Field(default=12 * 3600, gt=0)
     auth: bool = Field(default=True, description="off only for a local demo without keys")
-    viewer: bool = Field(default=True, description="serve the viser 3D view")
-    viewer_host: str = "127.0.0.1"
+    viewer: bool = Field(default=True, description="serve the viser 3D view under /viewer/")
+    viewer_host: str = Field(
+        default=VIEWER_HOST,
+        description="viser's own port has no authentication: it binds 127.0.0.1 only, and "
+        "browsers reach the view through the app under /viewer/",
+    )
     viewer_port: int = Field(default=8080, ge=1, le=65535)
+    allowed_origins: list[str] = Field(
+        default_factory=list,
+        description="browser origins (scheme://host[:port]) whose pages may open the 3D view's "
+        "websocket; empty: only pages served by the app itself (the request's own host)",
+    )
     db_threads: int = Field(
         default=4,
         ge=1,
@@ -59,6 +71,30 @@ class Settings(BaseSettings):
                 f"control rate must give a whole number of 1 ms physics steps per tick, got {v}"
             )
         return v
+
+    @field_validator("viewer_host")
+    @classmethod
+    def _viewer_on_loopback(cls, v: str) -> str:
+        if v != VIEWER_HOST:
+            raise ValueError(
+                f"the 3D view's own port has no authentication and binds {VIEWER_HOST} only "
+                f"(browsers reach it through the app under /viewer/), got {v!r}"
+            )
+        return v
+
+    @field_validator("allowed_origins")
+    @classmethod
+    def _origins(cls, v: list[str]) -> list[str]:
+        out = []
+        for origin in v:
+            o = origin.strip().lower().rstrip("/")
+            parts = urlsplit(o)
+            if parts.scheme not in ("http", "https") or not parts.netloc or parts.path:
+                raise ValueError(
+                    f"an origin is scheme://host[:port] (http or https), got {origin!r}"
+                )
+            out.append(o)
+        return out
 
     def db_url(self) -> str:
         if self.database_url:

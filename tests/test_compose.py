@@ -28,6 +28,9 @@ def test_compose_runs_the_cell_on_postgres_with_real_settings() -> None:
     # The settings the compose file gives are valid ones.
     s = Settings(**{k.removeprefix("POLISHCELL_").lower(): v for k, v in env.items()})
     assert s.db_url() == url
+    # Only the app's port is published: the 3D view is proxied under /viewer/, viser's own port
+    # (no authentication) stays on the container's loopback.
+    assert [p.split(":")[-1].split()[0] for p in cell["ports"]] == [str(s.port)]
     # The image installs the CPU torch first and then the project that the server imports.
     docker = (ROOT / "Dockerfile").read_text()
     assert docker.index("torch==2.13.0") < docker.index("pip install -e .")

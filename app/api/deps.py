@@ -12,6 +12,7 @@ from fastapi import Path as FastPath
 from pydantic import Field
 from sqlalchemy import Engine
 from sqlmodel import Session
+from starlette.requests import HTTPConnection
 
 from app.jobs.reports import ReportManager
 from app.jobs.training import TrainingManager
@@ -59,7 +60,8 @@ def get_reports(request: Request) -> ReportManager:
 
 
 # --- who is calling ------------------------------------------------------------------------------
-async def caller_role(request: Request) -> Role | None:
+async def caller_role(request: HTTPConnection) -> Role | None:
+    """The role of a request or a websocket, or None without a valid key or session."""
     if not request.app.state.settings.auth:
         return Role.ADMIN
     key = request.headers.get("x-api-key")

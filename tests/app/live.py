@@ -11,6 +11,7 @@ from pathlib import Path
 
 import uvicorn
 
+from app.api.viewer_proxy import WS_MAX_BYTES
 from app.db import make_engine, upgrade
 from app.main import create_app
 from app.services.auth import create_key
@@ -25,16 +26,33 @@ def free_port() -> int:
 
 
 @contextmanager
-def live_server(data: Path) -> Iterator[tuple[str, dict[str, str]]]:
-    """The server (simulated cell, headless pacing, SQLite in `data`) and a key per role."""
+def live_server(
+    data: Path, *, viewer_port: int | None = None, session_ttl_s: float | None = None
+) -> Iterator[tuple[str, dict[str, str]]]:
+    """The server (simulated cell, headless pacing, SQLite in `data`) and a key per role; with
+    `viewer_port`, the 3D view on that port (proxied under /viewer/)."""
     port = free_port()
-    cfg = Settings(data_dir=data, pacing="headless", port=port, viewer=False)
+    cfg = Settings(
+        data_dir=data,
+        pacing="headless",
+        port=port,
+        viewer=viewer_port is not None,
+        viewer_port=viewer_port or 8080,
+    )
+    if session_ttl_s is not None:
+        cfg = cfg.model_copy(update={"session_ttl_s": session_ttl_s})
     upgrade(cfg.db_url())
     engine = make_engine(cfg.db_url())
     keys = {r.name.lower(): create_key(engine, r, r.name.lower()) for r in Role}
     engine.dispose()
     server = uvicorn.Server(
-        uvicorn.Config(create_app(cfg), host="127.0.0.1", port=port, log_level="warning")
+        uvicorn.Config(
+            create_app(cfg),
+            host="127.0.0.1",
+            port=port,
+            log_level="warning",
+            ws_max_size=WS_MAX_BYTES,  # as `polishcell serve` runs it: viser's messages
+        )
     )
     thread = threading.Thread(target=server.run, daemon=True)
     thread.start()

@@ -106,11 +106,9 @@ async def ink_map(svc: Service, _: Viewer) -> InkMapPublic:
 
 
 def _viewer_url(request: Request) -> str | None:
-    viewer = getattr(request.app.state, "viewer", None)
-    if viewer is None:
-        return None
-    host = request.app.state.settings.viewer_host
-    return f"http://{host}:{viewer.port}/"
+    # The view is proxied on the app's own origin (app/api/viewer_proxy.py); viser's own port
+    # is loopback only.
+    return "/viewer/" if getattr(request.app.state, "viewer", None) is not None else None
 
 
 def _finite(values: Any) -> list[float]:

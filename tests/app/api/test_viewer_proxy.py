@@ -1,0 +1,270 @@
+"""The 3D view through the app's own origin (`/viewer/`), against a real server with the view on:
+the session it asks for, viser's page and bytes as viser sent them, the websocket with viser's
+subprotocol, the Origin check, both ends closing together, and viser's own port on loopback."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import httpx
+import msgpack
+import msgspec
+import pydantic
+import pytest
+import viser
+import websockets
+import zstandard
+
+from app.api.viewer_proxy import SESSION_CHECK_S, SESSION_ENDED, forwarded, origin_allowed
+from app.settings import Settings
+from tests.app.live import free_port, live_server
+
+SUBPROTOCOL = f"viser-v{viser.__version__}"
+PROC_TCP = (Path("/proc/net/tcp"), Path("/proc/net/tcp6"))
+LISTEN, ESTABLISHED = "0A", "01"
+
+
+class View:
+    def __init__(self, base: str, keys: dict[str, str], viewer_port: int) -> None:
+        self.base, self.keys, self.viewer_port = base, keys, viewer_port
+        self.ws = base.replace("http://", "ws://")
+
+    @contextmanager
+    def signed_in(self, role: str = "viewer") -> Iterator[httpx.Client]:
+        """A browser's way in: a key exchanged for the session cookie."""
+        with httpx.Client(base_url=self.base, timeout=10) as client:
+            r = client.post("/api/v1/session", json={"api_key": self.keys[role]})
+            assert r.status_code == 200, r.text
+            yield client
+
+
+def _cookie(client: httpx.Client) -> dict[str, str]:
+    return {"Cookie": "; ".join(f"{k}={v}" for k, v in client.cookies.items())}
+
+
+@pytest.fixture(scope="module")
+def view(tmp_path_factory: pytest.TempPathFactory) -> Iterator[View]:
+    port = free_port()
+    with live_server(Path(tmp_path_factory.mktemp("view")), viewer_port=port) as (base, keys):
+        yield View(base, keys, port)
+
+
+def _messages(frame: bytes) -> list[dict[str, Any]]:
+    """viser's wire format: two sizes, zstd-compressed msgpack, then raw binary buffers."""
+    size = int.from_bytes(frame[:8], "little")
+    packed = int.from_bytes(frame[8:16], "little")
+    inner = zstandard.ZstdDecompressor().decompress(frame[16 : 16 + packed], max_output_size=size)
+    return list(msgspec.msgpack.decode(inner)["messages"])
+
+
+async def _receive(ws: Any, seconds: float) -> list[dict[str, Any]]:
+    out: list[dict[str, Any]] = []
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        try:
+            frame = await asyncio.wait_for(ws.recv(), timeout=0.5)
+        except TimeoutError:
+            continue
+        out.extend(_messages(frame))
+    return out
+
+
+def _tcp(port: int, state: str, side: str) -> list[str]:
+    """Addresses (hex, as /proc shows them) of sockets in `state` whose `side` port is `port`."""
+    if not PROC_TCP[0].exists():
+        pytest.skip("needs Linux's /proc/net/tcp")
+    found = []
+    for table in PROC_TCP:
+        if not table.exists():
+            continue
+        for line in table.read_text().splitlines()[1:]:
+            f = line.split()
+            local, remote = f[1], f[2]
+            addr, p = (local if side == "local" else remote).split(":")
+            if f[3] == state and int(p, 16) == port:
+                found.append(addr)
+    return found
+
+
+def _upstream_sockets(view: View) -> int:
+    return len(_tcp(view.viewer_port, ESTABLISHED, "remote"))
+
+
+def _wait(cond: Any, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(0.05)
+    return bool(cond())
+
+
+def test_the_page_needs_a_session_and_comes_as_viser_sent_it(view: View) -> None:
+    anonymous = httpx.get(f"{view.base}/viewer/", timeout=10)
+    assert anonymous.status_code == 401
+    assert httpx.get(f"{view.base}/viewer", timeout=10).status_code == 401
+    with view.signed_in() as client:
+        assert client.get("/api/v1/cell").json()["viewer_url"] == "/viewer/"
+        slash = client.get("/viewer", follow_redirects=False)
+        assert slash.status_code == 307 and slash.headers["location"] == "/viewer/"
+        page = client.get("/viewer/")
+        assert page.status_code == 200 and "<title>Viser</title>" in page.text
+        assert page.headers["x-frame-options"] == "SAMEORIGIN"
+        own_url = f"http://127.0.0.1:{view.viewer_port}/"
+        for encoding, expect in (("gzip, deflate, br", "gzip"), ("identity", "identity")):
+            asked = {"Accept-Encoding": encoding}
+            # The bytes, encoding and length viser's own port answers with: never re-encoded.
+            with client.stream("GET", "/viewer/", headers=asked) as proxied:
+                body = b"".join(proxied.iter_raw())
+                headers = proxied.headers
+            with httpx.stream("GET", own_url, headers=asked, timeout=10) as own:
+                assert body == b"".join(own.iter_raw())
+                for h in ("content-encoding", "content-length", "content-type"):
+                    assert headers[h] == own.headers[h], h
+            assert headers["content-encoding"] == expect
+            assert int(headers["content-length"]) == len(body)
+        assert client.get("/viewer/no-such-file.js").status_code == 404  # viser's own answer
+
+
+def test_the_socket_needs_a_session_and_speaks_viser(view: View) -> None:
+    async def run() -> None:
+        with pytest.raises(websockets.InvalidStatus) as refused:
+            async with websockets.connect(f"{view.ws}/viewer", subprotocols=[SUBPROTOCOL]):
+                pass
+        assert refused.value.response.status_code == 401
+        with view.signed_in() as client:
+            # The client's own address for a page at /viewer/ is /viewer (slash cut off).
+            for path in ("/viewer", "/viewer/"):
+                async with websockets.connect(
+                    view.ws + path,
+                    subprotocols=[SUBPROTOCOL],
+                    additional_headers={**_cookie(client), "Origin": view.base},
+                    max_size=None,
+                ) as ws:
+                    assert ws.subprotocol == SUBPROTOCOL
+                    messages = await _receive(ws, 2.0)
+                types = {m["type"] for m in messages}
+                assert "ReplayDoneMessage" in types  # the whole scene was replayed
+                assert {"SetCameraPositionMessage", "SetCameraLookAtMessage"} <= types
+                names = {m.get("name") for m in messages}
+                assert {"/cell/path", "/cell/ink", "/cell/forces/f_h", "/cell/robot/arm"} <= names
+                assert "/cell/forces/f_env" in names
+
+    asyncio.run(run())
+
+
+def test_pages_of_other_origins_are_refused(view: View) -> None:
+    async def status(origin: str) -> int:
+        with view.signed_in() as client:
+            try:
+                async with websockets.connect(
+                    f"{view.ws}/viewer",
+                    subprotocols=[SUBPROTOCOL],
+                    additional_headers={**_cookie(client), "Origin": origin},
+                ):
+                    return 101
+            except websockets.InvalidStatus as exc:
+                return exc.response.status_code
+
+    async def run() -> None:
+        assert await status("http://evil.example") == 403
+        # Another port of the same host is another origin (viser's own page, for one).
+        assert await status(f"http://127.0.0.1:{view.viewer_port}") == 403
+        assert await status("null") == 403
+        assert await status(view.base) == 101
+
+    asyncio.run(run())
+
+
+def test_either_end_closing_closes_the_other(view: View) -> None:
+    async def run() -> None:
+        with view.signed_in() as client:
+            before = _upstream_sockets(view)
+            ws = await websockets.connect(
+                f"{view.ws}/viewer",
+                subprotocols=[SUBPROTOCOL],
+                additional_headers=_cookie(client),
+                max_size=None,
+            )
+            await _receive(ws, 0.5)
+            assert _upstream_sockets(view) == before + 1
+            await ws.close()
+            assert await asyncio.to_thread(_wait, lambda: _upstream_sockets(view) == before, 5)
+            # viser closing (it refuses a client of another version with 1002) reaches the
+            # browser with viser's code and reason.
+            async with websockets.connect(
+                f"{view.ws}/viewer",
+                subprotocols=["viser-v0.0.0"],
+                additional_headers=_cookie(client),
+            ) as old:
+                with pytest.raises(websockets.ConnectionClosed):
+                    await asyncio.wait_for(old.recv(), timeout=10)
+            assert old.close_code == 1002 and "Version mismatch" in (old.close_reason or "")
+            assert await asyncio.to_thread(_wait, lambda: _upstream_sockets(view) == before, 5)
+
+    asyncio.run(run())
+
+
+def test_the_socket_goes_when_its_session_ends(tmp_path: Path) -> None:
+    ttl_s = 2.0
+    port = free_port()
+    with live_server(tmp_path, viewer_port=port, session_ttl_s=ttl_s) as (base, keys):
+        view = View(base, keys, port)
+
+        async def run() -> float:
+            with view.signed_in() as client:
+                t0 = time.monotonic()
+                async with websockets.connect(
+                    f"{view.ws}/viewer",
+                    subprotocols=[SUBPROTOCOL],
+                    additional_headers=_cookie(client),
+                    max_size=None,
+                ) as ws:
+                    with pytest.raises(websockets.ConnectionClosed):
+                        while True:
+                            await asyncio.wait_for(ws.recv(), timeout=ttl_s + 3 * SESSION_CHECK_S)
+                assert ws.close_code == SESSION_ENDED
+                return time.monotonic() - t0
+
+        lived = asyncio.run(run())
+        assert ttl_s <= lived <= ttl_s + SESSION_CHECK_S + 2.0
+        assert _wait(lambda: _upstream_sockets(view) == 0, 5)
+
+
+def test_viser_listens_on_loopback_only(view: View) -> None:
+    listening = _tcp(view.viewer_port, LISTEN, "local")
+    assert listening == ["0100007F"]  # 127.0.0.1, and nothing on IPv6 or other addresses
+    with pytest.raises(pydantic.ValidationError, match="binds 127.0.0.1 only"):
+        Settings(viewer_host="0.0.0.0")
+
+
+def test_only_the_camera_reaches_viser() -> None:
+    camera = msgpack.packb({"type": "ViewerCameraMessage", "wxyz": [1, 0, 0, 0]})
+    assert forwarded(camera)
+    assert not forwarded(msgpack.packb({"type": "ShareUrlRequest"}))  # a public tunnel
+    assert not forwarded(msgpack.packb({"type": "GuiUpdateMessage", "uuid": "x", "updates": {}}))
+    assert not forwarded(b"\xc1 not msgpack")
+    assert not forwarded(msgpack.packb([1, 2, 3]))
+    huge = msgpack.packb({"type": "ViewerCameraMessage", "pad": b"\0" * 100_000})
+    assert not forwarded(huge)
+
+
+def test_origins() -> None:
+    host = "cell-7.plant:8000"
+    assert origin_allowed(None, host, [])  # not a browser
+    assert origin_allowed("http://cell-7.plant:8000", host, [])
+    assert origin_allowed("HTTP://Cell-7.Plant:8000/", host, [])
+    assert origin_allowed("https://cell-7.plant", "cell-7.plant:443", [])
+    assert not origin_allowed("http://cell-7.plant:8080", host, [])
+    assert not origin_allowed("http://evil.example", host, [])
+    assert not origin_allowed("null", host, [])
+    assert not origin_allowed("http://cell-7.plant:8000", None, [])
+    allowed = Settings(allowed_origins=["https://HMI.plant/"]).allowed_origins
+    assert origin_allowed("https://hmi.plant", host, allowed)
+    with pytest.raises(pydantic.ValidationError, match="scheme://host"):
+        Settings(allowed_origins=["hmi.plant"])
