@@ -1,0 +1,110 @@
+// REST calls with the session cookie, and their errors in words.
+
+const WHAT = {
+  0: "no answer from the server",
+  400: "malformed request",
+  401: "not signed in",
+  403: "not allowed",
+  404: "not found",
+  409: "refused",
+  422: "invalid input",
+  503: "the cell is not answering",
+};
+
+/** The API's reason, word for word where it gives one. */
+export function words(status, data) {
+  const d = data && data.detail;
+  if (status === 404 && (d === "Not Found" || d === undefined)) {
+    return "this server has no such route yet (404)";
+  }
+  let text = "";
+  if (typeof d === "string") text = d;
+  else if (Array.isArray(d)) {
+    text = d.map((e) => {
+      const loc = (e.loc || []).filter((x) => x !== "body").join(".");
+      return loc ? `${loc}: ${e.msg}` : e.msg;
+    }).join("; ");
+  }
+  const head = WHAT[status] || `error ${status}`;
+  return text ? text : head;
+}
+
+/** fetch with JSON in and out; never throws. */
+export async function call(method, path, body) {
+  const opt = { method, headers: {}, credentials: "same-origin" };
+  if (body !== undefined) {
+    opt.headers["Content-Type"] = "application/json";
+    opt.body = JSON.stringify(body);
+  }
+  let r;
+  try {
+    r = await fetch(path, opt);
+  } catch (e) {
+    return { ok: false, status: 0, data: null, error: `no answer from the server (${e.message})` };
+  }
+  let data = null;
+  if ((r.headers.get("content-type") || "").includes("json")) {
+    data = await r.json().catch(() => null);
+  }
+  return { ok: r.ok, status: r.status, data, error: r.ok ? "" : words(r.status, data) };
+}
+
+export const get = (path) => call("GET", path);
+export const post = (path, body) => call("POST", path, body === undefined ? {} : body);
+export const patch = (path, body) => call("PATCH", path, body);
+
+/** Show an answer next to the control that caused it. */
+export function say(el, res, okText) {
+  if (!el) return;
+  el.classList.remove("ok", "err");
+  if (res.ok) {
+    el.classList.add("ok");
+    el.textContent = okText !== undefined ? okText : (res.data && res.data.detail) || "done";
+  } else {
+    el.classList.add("err");
+    el.textContent = `${res.status ? `${res.status} ` : ""}${res.error}`;
+  }
+}
+
+/** Run an action from a button: the button is busy meanwhile, the answer goes to `out`. */
+export async function act(button, out, fn, okText) {
+  if (button) button.setAttribute("aria-busy", "true");
+  try {
+    const res = await fn();
+    say(out, res, typeof okText === "function" ? (res.ok ? okText(res) : undefined) : okText);
+    return res;
+  } finally {
+    if (button) button.removeAttribute("aria-busy");
+  }
+}
+
+export const esc = (t) => String(t).replace(/[&<>"']/g, (c) => `&#${c.charCodeAt(0)};`);
+
+/** Server datetimes are UTC, sometimes without a zone. */
+export function parseTime(s) {
+  if (!s) return null;
+  const z = /[zZ]|[+-]\d\d:?\d\d$/.test(s) ? s : `${s}Z`;
+  const t = Date.parse(z);
+  return Number.isFinite(t) ? new Date(t) : null;
+}
+
+export function clock(d) {
+  return d ? d.toLocaleTimeString([], { hour12: false }) : "—";
+}
+
+// The routes this server has, from its OpenAPI document (public): a control whose route is
+// missing says so instead of calling it and logging a 404.
+let routeSet = null;
+
+export async function loadRoutes() {
+  const r = await get("/openapi.json");
+  if (!r.ok || !r.data || !r.data.paths) return; // unknown: call and see
+  routeSet = new Set();
+  for (const [p, ops] of Object.entries(r.data.paths)) {
+    for (const m of Object.keys(ops)) routeSet.add(`${m.toUpperCase()} ${p}`);
+  }
+}
+
+export function hasRoute(method, path) {
+  return routeSet === null || routeSet.has(`${method} ${path}`);
+}

@@ -1,0 +1,208 @@
+// Every operator action, and the rules that disable a control with the reason: the role it needs,
+// the mode that forbids it, who has control. The server checks everything again; a 409 or 422 it
+// gives appears next to the control that caused it, in its own words.
+
+import { act, get, hasRoute, patch, post, say } from "./api.js";
+import { activeModel, roleRank, store, update } from "./state.js";
+
+const $ = (id) => document.getElementById(id);
+const num = (id) => Number($(id).value);
+
+const MODE_FIRST = {
+  demonstration: "stop the demonstration first",
+  autonomous: "stop the autonomous run first",
+  fault: "reset the stop first",
+};
+
+/** Each rule gives null when the control may be used, else the reason in words. */
+const RULES = {
+  sim: (c) => (c.simulated ? null : "simulation only: this cell is real hardware"),
+  idle: (c) => (c.mode === "idle" ? null : MODE_FIRST[c.mode] || `the cell is ${c.mode}`),
+  fault: (c) => (c.mode === "fault" ? null : "nothing to reset: no stop is latched"),
+  moving: (c) => (c.mode === "demonstration" || c.mode === "autonomous" ? null
+    : c.mode === "fault" ? "reset the stop first" : "start a demonstration or an autonomous run first"),
+  run: (c) => (c.active_run ? null : "no run is recording"),
+  model: () => {
+    const s = store.chosenSurface;
+    return activeModel(s) ? null : `no active model for ${s || "this surface"}: an engineer activates one`;
+  },
+  "route:control": () => (hasRoute("POST", "/api/v1/control") ? null
+    : "no control-location route on this server"),
+  control: () => {
+    const ctl = store.control;
+    if (!ctl || ctl.missing) return null; // a server without control locations enforces none
+    return ctl.location === "local" ? null : "Remote (the MES) has control: take control first";
+  },
+};
+
+function reason(rules) {
+  const c = store.cell;
+  for (const r of rules) {
+    if (!r) continue;
+    if (r.startsWith("role:")) {
+      const need = r.slice(5);
+      if (!store.role) return `needs the ${need} role; sign in again to show yours`;
+      if (roleRank(store.role) < roleRank(need)) return `needs the ${need} role; you are ${store.role}`;
+      continue;
+    }
+    if (!c && r !== "route:control") return "waiting for the cell's state";
+    const why = RULES[r] ? RULES[r](c) : null;
+    if (why) return why;
+  }
+  return null;
+}
+
+/** Enable or disable every gated control, with its reason beside it. */
+export function gate() {
+  for (const el of document.querySelectorAll("[data-gate]")) {
+    const rules = el.dataset.gate.split(/\s+/).filter(Boolean);
+    const why = reason(rules);
+    el.disabled = Boolean(why);
+    el.title = why || "";
+    const note = $(`why-${el.id}`);
+    if (note) note.textContent = why || "";
+  }
+}
+
+function chosenSurfaceRow() {
+  return store.surfaces.find((s) => s.name === store.chosenSurface) || null;
+}
+
+export function renderSurfaces() {
+  const sel = $("surface-select");
+  const names = store.surfaces.map((s) => s.name);
+  if (!store.chosenSurface || !names.includes(store.chosenSurface)) {
+    const cur = store.cell && store.cell.surface;
+    store.chosenSurface = names.includes(cur) ? cur : names[0] || null;
+  }
+  const want = names.join("|");
+  if (sel.dataset.names !== want) {
+    sel.dataset.names = want;
+    sel.innerHTML = "";
+    for (const s of store.surfaces) {
+      const o = document.createElement("option");
+      o.value = s.name;
+      o.textContent = s.label ? `${s.name} — ${s.label}` : s.name;
+      sel.append(o);
+    }
+  }
+  sel.value = store.chosenSurface || "";
+  const m = activeModel(store.chosenSurface);
+  const onCell = store.cell && store.cell.surface === store.chosenSurface;
+  $("surface-model").textContent = `${onCell ? "on the cell" : "not on the cell"} · ${m ? `active model ${m.id} (${m.features})` : "no active model"}`;
+  $("auto-model").textContent = m ? `model ${m.id} (${m.features}, α ${m.alpha.toFixed(2)})` : "model: none active";
+  const row = chosenSurfaceRow();
+  const label = $("surface-label");
+  if (row && document.activeElement !== label && label.dataset.for !== row.name) {
+    label.value = row.label || "";
+    label.dataset.for = row.name;
+  }
+}
+
+export async function loadSurfacesAndModels() {
+  const [s, m] = await Promise.all([get("/api/v1/surfaces"), get("/api/v1/models")]);
+  const patchState = {};
+  if (s.ok) patchState.surfaces = s.data;
+  if (m.ok) patchState.models = m.data;
+  update(patchState);
+}
+
+async function loadParams() {
+  const r = await get("/api/v1/controller/params");
+  if (!r.ok) {
+    say($("params-msg"), r);
+    return;
+  }
+  ["x", "y", "z"].forEach((ax, i) => {
+    $(`m-${ax}`).value = r.data.mass_kg[i];
+    $(`b-${ax}`).value = r.data.damping_n_s_per_m[i];
+  });
+}
+
+function sector() {
+  return $("push-sector").checked ? [num("sector-from"), num("sector-to")] : undefined;
+}
+
+async function push(force, button) {
+  const body = { force, duration_s: num("push-duration") };
+  const sec = sector();
+  if (sec) body.sector_deg = sec;
+  await act(button, $("push-msg"), () => post("/api/v1/sim/human-force", body));
+}
+
+export function wireControls(refresh) {
+  $("surface-select").addEventListener("change", (ev) => {
+    update({ chosenSurface: ev.target.value });
+  });
+  $("workpiece").addEventListener("click", async (ev) => {
+    const body = { surface: store.chosenSurface };
+    if ($("dense-arc").checked) body.dense_arc_deg = [num("arc-from"), num("arc-to")];
+    await act(ev.currentTarget, $("workpiece-msg"), () => post("/api/v1/sim/workpiece", body));
+    refresh();
+  });
+  $("surface-label-save").addEventListener("click", async (ev) => {
+    const row = chosenSurfaceRow();
+    if (!row) return;
+    const res = await act(ev.currentTarget, $("label-msg"), () => patch(`/api/v1/surfaces/${row.id}`, { label: $("surface-label").value }),
+      `label of ${row.name} saved`);
+    if (res.ok) loadSurfacesAndModels();
+  });
+  $("surface-create").addEventListener("click", async (ev) => {
+    const body = {
+      name: $("new-name").value.trim(),
+      label: $("new-label").value,
+      friction_mean: num("new-mu"),
+      ink_removal_per_pa: Number($("new-k").value),
+    };
+    const res = await act(ev.currentTarget, $("create-msg"), () => post("/api/v1/surfaces", body),
+      (r) => `surface ${r.data.name} created`);
+    if (res.ok) {
+      store.chosenSurface = res.data.name;
+      loadSurfacesAndModels();
+    }
+  });
+  $("tare").addEventListener("click", (ev) => act(ev.currentTarget, $("tare-msg"), () => post("/api/v1/sensors/tare")));
+  $("demo-start").addEventListener("click", async (ev) => {
+    const who = document.querySelector("input[name=vop]:checked").value;
+    const seed = Math.floor(Math.random() * 100000);
+    const body = {
+      surface: store.chosenSurface,
+      operator_label: $("demo-label").value,
+      virtual_operator: who === "hand" ? null : who,
+      cycles: num("demo-cycles"),
+      seed,
+    };
+    const res = await act(ev.currentTarget, $("demo-msg"), () => post("/api/v1/demonstrations", body),
+      (r) => `demonstration ${r.data.id} recording${who === "hand" ? ": the push controls below are your hand" : ` (virtual ${who}, seed ${seed})`}`);
+    if (res.ok) refresh();
+  });
+  $("auto-start").addEventListener("click", async (ev) => {
+    const body = { surface: store.chosenSurface, cycles: num("auto-cycles") };
+    const res = await act(ev.currentTarget, $("auto-msg"), () => post("/api/v1/autonomous", body),
+      (r) => `autonomous run ${r.data.id} started`);
+    if (res.ok) refresh();
+  });
+  $("run-stop").addEventListener("click", async (ev) => {
+    const id = store.cell && store.cell.active_run;
+    if (!id) return;
+    await act(ev.currentTarget, $("runstop-msg"), () => post(`/api/v1/runs/${id}/stop`), (r) => `run ${r.data.id}: ${r.data.status}`);
+    refresh();
+  });
+  for (const b of document.querySelectorAll("[data-push]")) {
+    b.addEventListener("click", (ev) => {
+      const f = num("push-force");
+      const dir = ev.currentTarget.dataset.push.split(",").map(Number);
+      push(dir.map((d) => d * f), ev.currentTarget);
+    });
+  }
+  $("push-vector").addEventListener("click", (ev) => push([num("push-x"), num("push-y"), num("push-z")], ev.currentTarget));
+  $("params-load").addEventListener("click", loadParams);
+  $("params-apply").addEventListener("click", async (ev) => {
+    const body = {
+      mass_kg: ["x", "y", "z"].map((a) => num(`m-${a}`)),
+      damping_n_s_per_m: ["x", "y", "z"].map((a) => num(`b-${a}`)),
+    };
+    await act(ev.currentTarget, $("params-msg"), () => patch("/api/v1/controller/params", body), "applied");
+  });
+  loadParams();
+}

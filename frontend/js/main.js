@@ -1,0 +1,342 @@
+// The console: sign-in, then the status bar, the views, the sockets and one animation loop.
+
+import { get, hasRoute, loadRoutes } from "./api.js";
+import { wireAlarms, loadAlarms, renderAlarms } from "./alarms.js";
+import { ForceMap } from "./colormap.js";
+import { gate, loadSurfacesAndModels, renderSurfaces, wireControls } from "./controls.js";
+import { Diagnostics } from "./diagnostics.js";
+import { LIMITS, Trends } from "./plots.js";
+import { loadReports } from "./reports.js";
+import { Ring } from "./ring.js";
+import { loadRuns, wireRuns } from "./runs.js";
+import { forget, signIn, storedRole } from "./session.js";
+import { pollCell, pollControl, renderStatus, setDiagnostics, wireStatus } from "./status.js";
+import { store, subscribe, update } from "./state.js";
+import { FrameStats, Socket, frameRows } from "./telemetry.js";
+import { showViewer } from "./viewer3d.js";
+
+const $ = (id) => document.getElementById(id);
+
+// --- theme: light by default, dark as an option, remembered -------------------------------------
+const THEME_KEY = "polishcell.theme";
+function applyTheme(t) {
+  document.documentElement.dataset.theme = t;
+  $("theme").textContent = t === "dark" ? "Light theme" : "Dark theme";
+}
+applyTheme(localStorage.getItem(THEME_KEY) === "dark" ? "dark" : "light");
+
+// --- the data the page keeps: 65,536 ticks (over 60 s at 1 kHz) of the channels it draws -------
+const CHANNELS = ["t_s", "pos_x", "pos_y", "vel_x", "vel_y", "vel_z", "fh_x", "fh_y", "fh_z",
+  "fint_x", "fint_y", "fint_z", "fenv_x", "fenv_y", "fenv_z", "mu", "in_contact", "mode", "cycles"];
+const ring = new Ring(CHANNELS, 1 << 16);
+const stats = new FrameStats();
+
+// --- the trends' normal bands, and where each comes from ----------------------------------------
+function demos() {
+  const s = store.cell && store.cell.surface;
+  return (store.runs || []).filter((r) => r.kind === "demonstration" && r.status === "completed" &&
+    r.surface === s && r.meta && Number.isFinite(r.meta.mean_fenv_n));
+}
+const bandCtx = {
+  band: {
+    fenvN: () => {
+      const d = demos();
+      if (!d.length) return null;
+      const f = d.map((r) => r.meta.mean_fenv_n);
+      return [0.75 * Math.min(...f), 1.25 * Math.max(...f)];
+    },
+    speed: () => {
+      const v = demos().filter((r) => r.meta.circle_radius_m && r.meta.duration_s > 0)
+        .map((r) => (2 * Math.PI * r.meta.circle_radius_m * r.meta.cycles_done) / r.meta.duration_s);
+      if (!v.length) return null;
+      return [0.7 * Math.min(...v), 1.3 * Math.max(...v)];
+    },
+    mu: () => {
+      const s = store.surfaces.find((x) => store.cell && x.name === store.cell.surface);
+      if (!s) return null;
+      const w = Math.max(3 * s.friction_std, 0.1 * s.friction_mean);
+      return [Math.max(0, s.friction_mean - w), s.friction_mean + w];
+    },
+  },
+  notes: {
+    fenvN: () => {
+      const n = demos().length;
+      return `limit ${LIMITS.force_n} N (safety limit, controller/safety.py default; no route serves it) · ` +
+        (n ? `band: mean pressing force of the ${n} completed demonstration(s) here, −25 %/+25 %` : "band: after a first completed demonstration on this surface");
+    },
+    speed: () => `limit ${LIMITS.speed_m_s} m/s (commanded speed, controller/safety.py default) · ` +
+      (demos().length ? "band: the demonstrations' mean speed along the circle, ±30 %" : "band: after a first demonstration"),
+    mu: () => "band: the surface's friction, mean ± max(3σ, 10 %)",
+  },
+};
+
+const trends = new Trends($("plots"), ring, bandCtx);
+const diag = new Diagnostics(stats, trends, ring);
+setDiagnostics(diag);
+const liveMap = new ForceMap($("live-map"), { limitN: LIMITS.force_n });
+window.__console = { ring, stats, trends, liveMap, diag, store };
+
+// --- views -------------------------------------------------------------------------------------
+let current = "operate";
+function showView(name) {
+  current = name;
+  for (const tab of document.querySelectorAll(".tab")) tab.setAttribute("aria-selected", String(tab.dataset.view === name));
+  for (const v of document.querySelectorAll(".view")) v.hidden = v.id !== `view-${name}`;
+  if (name === "runs") loadRuns();
+  if (name === "alarms") loadAlarms();
+  if (name === "viewer3d") showViewer();
+  if (name === "diagnostics") diag.render();
+  if (name === "reports") loadReports();
+  if (name === "operate") trends.resize();
+}
+for (const tab of document.querySelectorAll(".tab")) tab.addEventListener("click", () => showView(tab.dataset.view));
+
+// --- telemetry into the ring, the trends and the live map ---------------------------------------
+let mapRun = null;
+function onTelemetry(msg) {
+  const fr = frameRows(msg);
+  if (!fr || !fr.n) return;
+  const w = fr.columns.length;
+  const it = fr.columns.indexOf("t_s");
+  const firstT = fr.rows[it];
+  if (ring.size && firstT < ring.last() - 1) ring.clear(); // the cell's clock started again
+  ring.push(fr.rows, fr.n, fr.columns);
+  stats.note(fr, fr.rows[(fr.n - 1) * w + it]);
+  const ix = fr.columns.indexOf("pos_x");
+  const iy = fr.columns.indexOf("pos_y");
+  const iz = fr.columns.indexOf("fenv_z");
+  const ic = fr.columns.indexOf("in_contact");
+  for (let i = 0; i < fr.n; i++) {
+    const o = i * w;
+    if (fr.rows[o + ic] > 0) liveMap.addPoint(fr.rows[o + ix], fr.rows[o + iy], -fr.rows[o + iz]);
+  }
+  trends.touch();
+}
+
+function onTelemetryState(s) {
+  update({ telemetry: { ...store.telemetry, ...s } });
+  if (s.state === "signed-out") signedOut("the session has ended: sign in again");
+}
+
+function onEvent(msg) {
+  switch (msg.type) {
+    case "mode":
+    case "safety":
+      pollCell();
+      loadAlarms();
+      break;
+    case "run":
+      pollCell();
+      loadRuns();
+      loadSurfacesAndModels();
+      break;
+    case "alarm":
+      loadAlarms();
+      break;
+    case "control":
+      pollControl();
+      break;
+    case "training":
+      loadSurfacesAndModels();
+      break;
+    default:
+      break;
+  }
+}
+
+// --- the ink map under the live path ------------------------------------------------------------
+let inkMissing = false;
+let inkFramed = false;
+let inkBusy = false;
+async function loadInk() {
+  if (inkBusy) return;
+  inkBusy = true;
+  try {
+    if (!hasRoute("GET", "/api/v1/cell/ink")) {
+      inkMissing = true;
+      $("live-map-note").textContent = "The path coloured by F_env,n. The ink map is not drawn: this server has no ink-map route yet (GET /api/v1/cell/ink).";
+      return;
+    }
+    const r = await get("/api/v1/cell/ink");
+    if (r.status === 404) {
+      inkMissing = true;
+      $("live-map-note").textContent = "The path coloured by F_env,n. The ink map is not drawn: this server has no ink-map route yet (GET /api/v1/cell/ink answered 404).";
+      return;
+    }
+    if (!r.ok) {
+      if (r.status !== 401) $("live-map-note").textContent = `The path coloured by F_env,n. Ink map: ${r.error}.`;
+      return;
+    }
+    const m = r.data;
+    if (!inkFramed && m.x_m && m.x_m.length) {
+      let x0 = Infinity; let x1 = -Infinity; let y0 = Infinity; let y1 = -Infinity;
+      for (let i = 0; i < m.x_m.length; i++) {
+        x0 = Math.min(x0, m.x_m[i]); x1 = Math.max(x1, m.x_m[i]);
+        y0 = Math.min(y0, m.y_m[i]); y1 = Math.max(y1, m.y_m[i]);
+      }
+      inkFramed = true;
+      liveMap.frameOn((x0 + x1) / 2, (y0 + y1) / 2, Math.max(x1 - x0, y1 - y0) / 2 + 0.035);
+    }
+    liveMap.setInk(m);
+    const left = m.left.length ? m.left.reduce((a, b) => a + b, 0) / m.left.length : NaN;
+    $("live-map-note").textContent = `The path coloured by F_env,n over the workpiece's ink (darker: more ink left; ${Number.isFinite(left) ? `${(100 * left).toFixed(0)} % of the marked ink left` : "no ink"}).`;
+  } finally {
+    inkBusy = false;
+  }
+}
+
+// --- state → screen ------------------------------------------------------------------------------
+let lastRun = undefined;
+let lastSurface = undefined;
+let lastRuns = null;
+subscribe(() => {
+  if (store.runs !== lastRuns) {
+    lastRuns = store.runs;
+    trends.refreshNotes();
+  }
+  const c = store.cell;
+  if (c) {
+    if (c.active_run !== lastRun) {
+      if (c.active_run && c.active_run !== mapRun) {
+        mapRun = c.active_run;
+        liveMap.clearPath();
+      }
+      lastRun = c.active_run;
+      loadInk();
+    }
+    if (c.surface !== lastSurface) {
+      lastSurface = c.surface;
+      trends.refreshNotes();
+      loadInk();
+    }
+  }
+  renderStatus();
+  renderSurfaces();
+  renderAlarms();
+  gate();
+});
+
+// --- sign-in and start --------------------------------------------------------------------------
+let started = false;
+const sockets = [];
+
+function signedOut(why) {
+  for (const s of sockets) s.stop();
+  sockets.length = 0;
+  started = false;
+  $("app").hidden = true;
+  $("signin-view").hidden = false;
+  $("signin-msg").textContent = why || "";
+  $("signin-msg").className = why ? "msg err" : "msg";
+  $("key").focus();
+}
+
+let wired = false;
+function wireOnce() {
+  if (wired) return;
+  wired = true;
+  wireStatus(showView);
+  wireControls(() => { pollCell(); loadInk(); });
+  wireAlarms();
+  wireRuns();
+  $("theme").addEventListener("click", () => {
+    const t = document.documentElement.dataset.theme === "dark" ? "light" : "dark";
+    localStorage.setItem(THEME_KEY, t);
+    applyTheme(t);
+    trends.build();
+    if (liveMap.inkMap) liveMap.setInk(liveMap.inkMap);
+    liveMap.dirty = true;
+  });
+  $("change-key").addEventListener("click", () => signedOut(""));
+  $("window").addEventListener("change", (ev) => trends.setWindow(Number(ev.target.value)));
+  $("pause").addEventListener("click", () => {
+    if (trends.paused) trends.resume(); else trends.pause();
+    $("pause").textContent = trends.paused ? "Resume live" : "Pause";
+    $("scrub").disabled = !trends.paused;
+    $("scrub").value = 1000;
+  });
+  $("scrub").addEventListener("input", (ev) => trends.scrub(Number(ev.target.value) / 1000));
+  const selection = () => {
+    const src = [...document.querySelectorAll("[data-sig]:checked")].map((e) => e.dataset.sig);
+    const ax = [...document.querySelectorAll("[data-axis]:checked")].map((e) => e.dataset.axis);
+    trends.setSelection(src, ax);
+  };
+  for (const el of document.querySelectorAll("[data-sig], [data-axis]")) el.addEventListener("change", selection);
+}
+
+async function start() {
+  if (started) return;
+  started = true;
+  $("signin-view").hidden = true;
+  $("app").hidden = false;
+  wireOnce();
+  update({ role: storedRole() });
+  trends.resize();
+  await Promise.all([pollControl(), loadSurfacesAndModels(), loadRuns(), loadAlarms()]);
+  const tele = new Socket("/ws/telemetry", onTelemetry, onTelemetryState);
+  const events = new Socket("/ws/events", onEvent, () => {});
+  sockets.push(tele, events);
+  tele.start();
+  events.start();
+}
+
+$("signin").addEventListener("submit", async (ev) => {
+  ev.preventDefault();
+  const res = await signIn($("key").value);
+  const msg = $("signin-msg");
+  msg.textContent = res.ok ? `${res.data.detail}` : `${res.error}`;
+  msg.className = res.ok ? "msg ok" : "msg err";
+  if (res.ok) {
+    $("key").value = "";
+    update({ role: res.role });
+    if ((await pollCell()) === "ok") start();
+  }
+});
+
+// --- timers and the one animation loop ----------------------------------------------------------
+setInterval(async () => {
+  if (!started) return;
+  if ((await pollCell()) === "signed-out") {
+    forget();
+    signedOut("the session has ended: sign in again");
+  }
+}, 250);
+setInterval(() => { if (started) pollControl(); }, 2000);
+setInterval(() => { if (started) { loadSurfacesAndModels(); loadAlarms(); } }, 5000);
+setInterval(() => {
+  if (!started || inkMissing) return;
+  if (store.cell && store.cell.active_run) loadInk();
+}, 1000);
+setInterval(() => { if (started && current === "reports") loadReports(); }, 5000);
+setInterval(() => { if (started) { renderStatus(); if (current === "diagnostics") diag.render(); } }, 1000);
+
+function animate() {
+  if (started && current === "operate") {
+    trends.frame();
+    liveMap.draw();
+    if (trends.paused) {
+      const [lo, hi] = trends.scrubRange();
+      const behind = hi - trends.viewEnd;
+      $("paused-note").textContent = `Paused at t = ${trends.viewEnd.toFixed(1)} s, ${behind.toFixed(1)} s behind live; data keeps arriving (${(hi - lo).toFixed(0)} s to scrub).`;
+    } else {
+      $("paused-note").textContent = "";
+    }
+  }
+  requestAnimationFrame(animate);
+}
+requestAnimationFrame(animate);
+
+// First look: signed in already (the cookie), or the sign-in page.
+(async () => {
+  await loadRoutes();
+  // Never signed in from this browser: the sign-in page, without asking (and logging) a 401.
+  if (!storedRole()) {
+    signedOut("");
+    return;
+  }
+  const state = await pollCell();
+  if (state === "signed-out") signedOut("");
+  else if (state === "ok") start();
+  else signedOut(store.cellError);
+})();
+

@@ -1,0 +1,328 @@
+// Live trends at the full control rate. Every tick the frames carry is in the ring; each pixel
+// column is drawn as the min/max envelope of its ticks (two uPlot series and a band between them),
+// so a one-tick spike survives without drawing tens of thousands of points. Limit lines and the
+// normal band are drawn on the plot; the legend gives units and the value under the cursor.
+
+import uPlot from "../vendor/uplot-1.6.32/uPlot.esm.js";
+
+// The safety limits are not served by any route: these are the defaults of
+// controller/safety.py's SafetyLimits (max_force_n, max_speed_m_s), which the server runs with.
+export const LIMITS = {
+  force_n: 80,
+  speed_m_s: 0.2,
+  source: "the cell's safety limits (controller/safety.py defaults: |F| 80 N, commanded speed 0.2 m/s)",
+};
+
+const SRC = {
+  fh: { label: "F_h", hue: "--tr-fh" },
+  fint: { label: "F_int", hue: "--tr-fint" },
+  fenv: { label: "F_env", hue: "--tr-fenv" },
+};
+const DASH = { x: [], y: [8, 4], z: [2, 3] };
+const PALETTE = {
+  light: { fh: "#2f5d9a", fint: "#6a6a6a", fenv: "#8a5a1c", one: "#33476a" },
+  dark: { fh: "#8fb0e0", fint: "#b0b0ac", fenv: "#d9a866", one: "#b8c8e6" },
+};
+
+const css = (name) => getComputedStyle(document.documentElement).getPropertyValue(name).trim();
+const theme = () => (document.documentElement.dataset.theme === "dark" ? "dark" : "light");
+const fmt = (v, d) => (v === null || v === undefined || !Number.isFinite(v) ? "—" : v.toFixed(d));
+
+const speed = (d, p) => Math.hypot(d.vel_x[p], d.vel_y[p], d.vel_z[p]);
+const fenvN = (d, p) => -d.fenv_z[p];
+
+/** One trend chart: signals, unit, limits, a normal band. */
+class Trend {
+  constructor(parent, spec, ring) {
+    this.spec = spec;
+    this.ring = ring;
+    this.env = null;
+    this.t0 = 0;
+    this.t1 = 1;
+    this.el = document.createElement("div");
+    this.el.className = "plot-wrap";
+    this.el.id = `plot-${spec.id}`;
+    this.title = document.createElement("div");
+    this.title.className = "plot-title";
+    this.legend = document.createElement("div");
+    this.legend.className = "plot-legend";
+    this.box = document.createElement("div");
+    this.el.append(this.title, this.box, this.legend);
+    parent.append(this.el);
+    this.cursorIdx = null;
+    this._build();
+  }
+
+  destroy() {
+    if (this.u) this.u.destroy();
+    this.el.remove();
+  }
+
+  _build() {
+    const s = this.spec;
+    const pal = PALETTE[theme()];
+    const axisColor = css("--plot-axis");
+    const grid = css("--plot-grid");
+    const series = [{}];
+    const bands = [];
+    s.signals.forEach((sig, i) => {
+      const color = pal[sig.color] || pal.one;
+      const base = { stroke: color, width: 1.5, dash: sig.dash || [], points: { show: false }, spanGaps: false };
+      series.push({ ...base, label: `${sig.label} max` });
+      series.push({ ...base, label: `${sig.label} min` });
+      bands.push({ series: [1 + 2 * i, 2 + 2 * i], fill: `${color}55` });
+    });
+    const self = this;
+    const width = Math.max(200, this.el.clientWidth - 14);
+    const opts = {
+      width,
+      height: s.height || 150,
+      legend: { show: false },
+      cursor: { sync: { key: "trends" }, drag: { x: false, y: false }, points: { show: false } },
+      scales: {
+        x: { time: false, auto: false, range: () => [self.t0, self.t1] },
+        y: { auto: true, range: s.yRange },
+      },
+      axes: [
+        { stroke: axisColor, grid: { stroke: grid, width: 1 }, ticks: { stroke: grid }, size: 34,
+          values: (u, vals) => vals.map((v) => v.toFixed(v % 1 ? 1 : 0)) },
+        { stroke: axisColor, grid: { stroke: grid, width: 1 }, ticks: { stroke: grid }, size: 56,
+          label: s.unit, labelSize: 18 },
+      ],
+      series,
+      bands,
+      hooks: {
+        drawAxes: [(u) => self._drawBand(u)],
+        draw: [(u) => self._drawLimits(u)],
+        setCursor: [(u) => { self.cursorIdx = u.cursor.idx; self._legend(); }],
+      },
+    };
+    const empty = [[0], ...s.signals.flatMap(() => [[null], [null]])];
+    this.u = new uPlot(opts, empty, this.box);
+    this._touch();
+    this._legend();
+  }
+
+  _touch() {
+    // uPlot follows the mouse; a touch screen moves the same cursor.
+    const over = this.u.over;
+    const move = (ev) => {
+      const t = ev.touches[0];
+      if (!t) return;
+      const r = over.getBoundingClientRect();
+      this.u.setCursor({ left: t.clientX - r.left, top: t.clientY - r.top });
+      ev.preventDefault();
+    };
+    over.addEventListener("touchstart", move, { passive: false });
+    over.addEventListener("touchmove", move, { passive: false });
+  }
+
+  resize(width) {
+    this.u.setSize({ width: Math.max(200, width), height: this.spec.height || 150 });
+  }
+
+  get bins() {
+    return Math.max(50, Math.round(this.u.bbox.width / (window.devicePixelRatio || 1)));
+  }
+
+  render(t0, t1) {
+    this.t0 = t0;
+    this.t1 = t1;
+    const sigs = this.spec.signals.map((x) => x.value);
+    this.env = this.ring.envelope(sigs, t0, t1, this.bins, this.env);
+    const data = [this.env.x];
+    for (let i = 0; i < sigs.length; i++) data.push(this.env.hi[i], this.env.lo[i]);
+    this.u.setData(data, true);
+    this._legend();
+  }
+
+  /** The latest non-empty column, or the one under the cursor. */
+  _col() {
+    if (!this.env) return -1;
+    if (this.cursorIdx !== null && this.cursorIdx !== undefined && this.cursorIdx >= 0) return this.cursorIdx;
+    const hi = this.env.hi[0];
+    for (let b = hi.length - 1; b >= 0; b--) if (hi[b] !== null) return b;
+    return -1;
+  }
+
+  _legend() {
+    const s = this.spec;
+    const b = this._col();
+    const pal = PALETTE[theme()];
+    const at = b >= 0 && this.env ? this.env.x[b] : null;
+    let over = false;
+    const parts = s.signals.map((sig, i) => {
+      const lo = b >= 0 && this.env ? this.env.lo[i][b] : null;
+      const hi = b >= 0 && this.env ? this.env.hi[i][b] : null;
+      if (s.limit !== undefined && hi !== null && Math.abs(hi) > s.limit) over = true;
+      if (s.limit !== undefined && lo !== null && Math.abs(lo) > s.limit) over = true;
+      const val = lo === null ? "—" : Math.abs(hi - lo) < 10 ** -s.digits ? fmt(hi, s.digits) : `${fmt(lo, s.digits)} … ${fmt(hi, s.digits)}`;
+      const color = pal[sig.color] || pal.one;
+      const dash = (sig.dash || []).length ? `border-top:3px ${sig.dash[0] > 4 ? "dashed" : "dotted"} ${color};height:0` : `background:${color}`;
+      return `<span><span class="sw" style="${dash}"></span>${sig.label} <b>${val}</b> ${s.unit}</span>`;
+    });
+    const when = at === null ? "" : `<span>${this.cursorIdx !== null && this.cursorIdx >= 0 ? "at" : "now"} t = ${at.toFixed(2)} s</span>`;
+    this.legend.innerHTML = parts.join("") + when;
+    const flag = over ? ` <span class="abn-high over-limit">OVER LIMIT</span>` : "";
+    this.title.innerHTML = `<b>${s.title}</b>${flag}<span class="small">${s.note || ""}</span>`;
+  }
+
+  _drawBand(u) {
+    const band = this.spec.band && this.spec.band();
+    if (!band) return;
+    const ctx = u.ctx;
+    const y0 = u.valToPos(band[0], "y", true);
+    const y1 = u.valToPos(band[1], "y", true);
+    ctx.save();
+    ctx.fillStyle = css("--band");
+    ctx.fillRect(u.bbox.left, Math.min(y0, y1), u.bbox.width, Math.abs(y1 - y0));
+    ctx.restore();
+  }
+
+  _drawLimits(u) {
+    const lim = this.spec.limit;
+    if (lim === undefined) return;
+    const ctx = u.ctx;
+    const dpr = window.devicePixelRatio || 1;
+    const [ymin, ymax] = [u.scales.y.min, u.scales.y.max];
+    ctx.save();
+    ctx.strokeStyle = css("--limit");
+    ctx.fillStyle = css("--limit");
+    ctx.lineWidth = 2 * dpr;
+    ctx.setLineDash([10 * dpr, 5 * dpr]);
+    ctx.font = `${14 * dpr}px system-ui, sans-serif`;
+    ctx.textAlign = "left";
+    ctx.textBaseline = "alphabetic";
+    for (const v of this.spec.symmetric ? [lim, -lim] : [lim]) {
+      if (v < ymin || v > ymax) continue;
+      const y = u.valToPos(v, "y", true);
+      ctx.beginPath();
+      ctx.moveTo(u.bbox.left, y);
+      ctx.lineTo(u.bbox.left + u.bbox.width, y);
+      ctx.stroke();
+      ctx.fillText(`limit ${v} ${this.spec.unit}`, u.bbox.left + 6 * dpr, y + (v > 0 ? 16 : -6) * dpr);
+    }
+    ctx.restore();
+  }
+}
+
+/** The set of trends, the window, pause and scrub. */
+export class Trends {
+  constructor(root, ring, ctx) {
+    this.root = root;
+    this.ring = ring;
+    this.ctx = ctx; // {band: {fenvN: () => [lo, hi] | null, mu: ..., speed: ...}, notes}
+    this.windowS = 10;
+    this.paused = false;
+    this.viewEnd = 0;
+    this.sources = ["fh", "fenv"];
+    this.axes = ["x", "z"];
+    this.charts = [];
+    this.dirty = true;
+    this.lastRender = 0;
+    this.renderMs = [];
+    this.build();
+    new ResizeObserver(() => this.resize()).observe(root);
+  }
+
+  specs() {
+    const forces = [];
+    for (const src of this.sources) {
+      for (const ax of this.axes) {
+        forces.push({ label: `${SRC[src].label},${ax}`, value: `${src}_${ax}`, color: src, dash: DASH[ax] });
+      }
+    }
+    const b = this.ctx.band;
+    const specs = [];
+    if (forces.length) {
+      specs.push({ id: "forces", title: "Forces per axis", unit: "N", digits: 1, signals: forces, limit: LIMITS.force_n,
+        symmetric: true, note: `limits ±${LIMITS.force_n} N (when on scale)`, height: 170 });
+    }
+    specs.push({ id: "fenvn", title: "Pressing force F_env,n", unit: "N", digits: 1,
+      signals: [{ label: "F_env,n", value: fenvN, color: "fenv" }], limit: LIMITS.force_n,
+      yRange: (u, min, max) => [Math.min(0, min), Math.max(LIMITS.force_n * 1.1, max)],
+      band: b.fenvN, note: this.ctx.notes.fenvN(), height: 150 });
+    specs.push({ id: "speed", title: "Speed |v|", unit: "m/s", digits: 3,
+      signals: [{ label: "|v|", value: speed, color: "one" }], limit: LIMITS.speed_m_s,
+      yRange: (u, min, max) => [0, Math.max(LIMITS.speed_m_s * 1.1, max)],
+      band: b.speed, note: this.ctx.notes.speed(), height: 120 });
+    specs.push({ id: "mu", title: "Friction μ", unit: "", digits: 2,
+      signals: [{ label: "μ", value: "mu", color: "one" }],
+      yRange: (u, min, max) => [0, Math.max(1.5, max)], band: b.mu, note: this.ctx.notes.mu(), height: 120 });
+    return specs;
+  }
+
+  build() {
+    for (const c of this.charts) c.destroy();
+    this.charts = this.specs().map((s) => new Trend(this.root, s, this.ring));
+    this.dirty = true;
+  }
+
+  resize() {
+    const w = this.root.clientWidth - 14;
+    for (const c of this.charts) c.resize(w);
+    this.dirty = true;
+  }
+
+  setSelection(sources, axes) {
+    this.sources = sources;
+    this.axes = axes;
+    this.build();
+  }
+
+  setWindow(s) {
+    this.windowS = s;
+    this.dirty = true;
+  }
+
+  pause() {
+    this.paused = true;
+    this.viewEnd = this.ring.last();
+    this.dirty = true;
+  }
+
+  resume() {
+    this.paused = false;
+    this.dirty = true;
+  }
+
+  /** Scrub while paused: f in [0, 1] over what the ring still holds. */
+  scrub(f) {
+    const [lo, hi] = this.scrubRange();
+    this.viewEnd = lo + f * (hi - lo);
+    this.dirty = true;
+  }
+
+  scrubRange() {
+    const first = this.ring.first();
+    const last = this.ring.last();
+    return [Math.min(last, first + this.windowS), last];
+  }
+
+  /** Called every animation frame. */
+  frame() {
+    if (!this.dirty || !this.ring.size) return false;
+    const t0 = performance.now();
+    const end = this.paused ? this.viewEnd : this.ring.last();
+    for (const c of this.charts) c.render(end - this.windowS, end);
+    this.dirty = false;
+    this.renderMs.push(performance.now() - t0);
+    if (this.renderMs.length > 300) this.renderMs.shift();
+    return true;
+  }
+
+  /** New data arrived; the charts follow it unless paused. */
+  touch() {
+    if (!this.paused) this.dirty = true;
+  }
+
+  /** Notes and bands changed (a new surface, new demonstrations). */
+  refreshNotes() {
+    const specs = this.specs();
+    for (const c of this.charts) {
+      const s = specs.find((x) => x.id === c.spec.id);
+      if (s) c.spec.note = s.note;
+    }
+    this.dirty = true;
+  }
+}
