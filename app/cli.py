@@ -182,6 +182,8 @@ def _cmd_cv(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
+    if args.seconds is None:
+        args.seconds = 60.0 if args.what == "dashboard" else 20.0
     if args.what == "sim":
         from bench.sim import run as bench_sim
 
@@ -198,6 +200,12 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from bench.server import run as bench_server
 
         report = bench_server(seconds=args.seconds, db_rps=args.db_rps)
+        print(json.dumps(report, indent=2) if args.json else report["text"])
+        return 0
+    if args.what == "dashboard":
+        from bench.dashboard import run as bench_dashboard
+
+        report = bench_dashboard(seconds=args.seconds)
         print(json.dumps(report, indent=2) if args.json else report["text"])
         return 0
     if args.what == "inference":
@@ -343,9 +351,11 @@ def build_parser() -> argparse.ArgumentParser:
     kc.set_defaults(fn=_cmd_keys)
 
     bench = sub.add_parser("bench", help="benchmarks that print figures")
-    bench.add_argument("what", choices=["sim", "train", "inference", "server"])
+    bench.add_argument("what", choices=["sim", "train", "inference", "server", "dashboard"])
     bench.add_argument("--control-hz", type=_control_hz, default=500.0)
-    bench.add_argument("--seconds", type=float, default=20.0, help="simulated seconds")
+    bench.add_argument(
+        "--seconds", type=float, default=None, help="simulated seconds (20); dashboard: wall (60)"
+    )
     bench.add_argument("--repeats", type=_positive_int, default=3)
     bench.add_argument(
         "--db-rps",

@@ -74,7 +74,29 @@ const trends = new Trends($("plots"), ring, bandCtx);
 const diag = new Diagnostics(stats, trends, ring);
 setDiagnostics(diag);
 const liveMap = new ForceMap($("live-map"), { limitN: LIMITS.force_n });
-window.__console = { ring, stats, trends, liveMap, diag, store };
+// Main-thread work per animation frame: the telemetry handlers since the last frame plus the
+// frame's own drawing (bounded; the diagnostics view and `polishcell bench dashboard` read it).
+const perf = {
+  work: [], // ms of script per animation frame
+  interval: [], // ms between animation frames
+  pending: 0,
+  last: 0,
+  take() {
+    const out = { work: this.work, interval: this.interval };
+    this.work = [];
+    this.interval = [];
+    return out;
+  },
+};
+const timed = (fn) => (...a) => {
+  const t0 = performance.now();
+  try {
+    return fn(...a);
+  } finally {
+    perf.pending += performance.now() - t0;
+  }
+};
+window.__console = { ring, stats, trends, liveMap, diag, store, perf };
 
 // --- views -------------------------------------------------------------------------------------
 let current = "operate";
@@ -273,7 +295,7 @@ async function start() {
   update({ role: storedRole() });
   trends.resize();
   await Promise.all([pollControl(), loadSurfacesAndModels(), loadRuns(), loadAlarms()]);
-  const tele = new Socket("/ws/telemetry", onTelemetry, onTelemetryState);
+  const tele = new Socket("/ws/telemetry", timed(onTelemetry), onTelemetryState);
   const events = new Socket("/ws/events", onEvent, () => {});
   sockets.push(tele, events);
   tele.start();
@@ -310,7 +332,8 @@ setInterval(() => {
 setInterval(() => { if (started && current === "reports") loadReports(); }, 5000);
 setInterval(() => { if (started) { renderStatus(); if (current === "diagnostics") diag.render(); } }, 1000);
 
-function animate() {
+function animate(now) {
+  const t0 = performance.now();
   if (started && current === "operate") {
     trends.frame();
     liveMap.draw();
@@ -322,6 +345,13 @@ function animate() {
       $("paused-note").textContent = "";
     }
   }
+  if (started) {
+    perf.work.push(perf.pending + performance.now() - t0);
+    if (perf.last) perf.interval.push(now - perf.last);
+    if (perf.work.length > 20000) perf.take();
+  }
+  perf.pending = 0;
+  perf.last = now;
   requestAnimationFrame(animate);
 }
 requestAnimationFrame(animate);
