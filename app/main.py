@@ -21,7 +21,7 @@ from fastapi.staticfiles import StaticFiles
 from sqlalchemy import Engine
 
 from app.api import viewer_proxy
-from app.api.routes import cell, learning, orders, reports, runs, session, surfaces
+from app.api.routes import cell, control, learning, orders, reports, runs, session, surfaces
 from app.api.ws import router as ws_router
 from app.db import bound_threads, make_engine, run_blocking, upgrade
 from app.jobs.reports import ReportManager
@@ -144,7 +144,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
 def create_app(settings: Settings | None = None) -> FastAPI:
     app = FastAPI(title="polishcell", version="0.1.0", lifespan=lifespan)
     app.state.settings = settings or Settings()
-    for module in (cell, surfaces, runs, session, learning, orders, reports):
+    for module in (cell, control, surfaces, runs, session, learning, orders, reports):
         app.include_router(module.router)
     app.include_router(ws_router)
     app.include_router(viewer_proxy.router)  # /viewer/: before the frontend's catch-all mount

@@ -18,6 +18,7 @@ from app.jobs.reports import ReportManager
 from app.jobs.training import TrainingManager
 from app.services import CellService, await_ticket
 from app.services.auth import KeyCache, TokenStore
+from app.services.control import Location
 from app.services.dispatcher import Dispatcher
 from app.services.errors import NotFound
 from app.tables import Role
@@ -93,6 +94,35 @@ def require(role: Role) -> Callable[..., Awaitable[Role]]:
     return dep
 
 
+def _api_key(request: Request) -> str | None:
+    key = request.headers.get("x-api-key")
+    auth = request.headers.get("authorization", "")
+    if not key and auth.lower().startswith("bearer "):
+        key = auth[7:].strip()
+    return key or None
+
+
+def caller_location(request: Request) -> Location | None:
+    """Where a caller is, by how it signed in: an API key is Remote (the MES), the session cookie
+    Local (the cell's screen); None without authentication (a local demo), which holds control."""
+    if not request.app.state.settings.auth:
+        return None
+    return Location.REMOTE if _api_key(request) else Location.LOCAL
+
+
+def require_control(role: Role) -> Callable[..., Awaitable[Role]]:
+    """The role, then control: a motion command from the location without it is refused (409)."""
+    check_role = require(role)
+
+    async def dep(request: Request) -> Role:
+        got = await check_role(request)
+        svc: CellService = request.app.state.service
+        svc.control.check(caller_location(request))
+        return got
+
+    return dep
+
+
 Service = Annotated[CellService, Depends(get_service)]
 DbEngine = Annotated[Engine, Depends(get_engine)]
 Db = Annotated[Session, Depends(get_db)]
@@ -102,6 +132,9 @@ Reports = Annotated[ReportManager, Depends(get_reports)]
 Viewer = Annotated[Role, Depends(require(Role.VIEWER))]
 Operator = Annotated[Role, Depends(require(Role.OPERATOR))]
 Engineer = Annotated[Role, Depends(require(Role.ENGINEER))]
+# Motion commands: the role, and the caller's location must hold control.
+OperatorInControl = Annotated[Role, Depends(require_control(Role.OPERATOR))]
+EngineerInControl = Annotated[Role, Depends(require_control(Role.ENGINEER))]
 
 # --- typed parameters ----------------------------------------------------------------------------
 Id = Annotated[int, FastPath(ge=1, le=2**31 - 1)]

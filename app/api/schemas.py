@@ -158,6 +158,7 @@ class CellState(BaseModel):
     lag_p99_ms: float
     late_ticks: int
     viewer_url: str | None
+    control: Literal["local", "remote"] = Field(description="who may move the robot")
 
 
 class InkMapPublic(BaseModel):
@@ -166,6 +167,20 @@ class InkMapPublic(BaseModel):
     x_m: list[float] = Field(description="the marked cells' centres, workpiece frame")
     y_m: list[float]
     left: list[float] = Field(description="fraction of each cell's ink still there (0..1)")
+
+
+class ControlPublic(BaseModel):
+    location: Literal["local", "remote"] = Field(
+        description="local: the cell's screen (session cookie); remote: the MES (API key)"
+    )
+    changed_at: datetime
+    changed_by: str = Field(description="the role that handed control over")
+
+
+class ControlChange(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    location: Literal["local", "remote"]
 
 
 class Message(BaseModel):

@@ -17,6 +17,7 @@ from sqlalchemy import Engine
 from sqlmodel import Session, select
 
 from app.db import run_blocking
+from app.services.control import Control
 from app.services.errors import Conflict
 from app.services.recorder import Recorder
 from app.services.runs import surface_named, surface_spec
@@ -81,6 +82,7 @@ class CellService:
         self.loop = self.session.loop
         self.listeners: list[Any] = []  # called with event dicts, from any thread
         self.recorder = Recorder(engine, self.loop, settings.chunk_s, self._emit)
+        self.control = Control(self._emit)  # who may move the robot: Local or Remote
         self._owner: asyncio.Lock | None = None
 
     def _emit(self, msg: dict[str, Any]) -> None:

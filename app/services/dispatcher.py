@@ -1,7 +1,8 @@
 """Work orders from the MES: a queue of autonomous jobs, each run with its surface's active model.
 
-The dispatcher starts the oldest waiting order whenever the cell is idle and free, and copies the
-run's outcome into the order when the run ends.
+The dispatcher starts the oldest waiting order whenever the cell is idle and free and Remote (the
+MES) has control; while the cell's screen has it, orders wait. It copies the run's outcome into the
+order when the run ends.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from sqlmodel import Session, col, select
 from app.db import run_blocking
 from app.jobs.training import artifact_from_blob
 from app.services import CellService, Conflict, NotFound
+from app.services.control import Location
 from app.services.runs import surface_named
 from app.tables import ModelRow, OrderState, Run, RunStatus, Surface, WorkOrder
 from controller.modes import Mode
@@ -78,8 +80,10 @@ class Dispatcher:
                 return
             if snap.mode is not Mode.IDLE or self.svc.owner.locked():
                 return
+            if self.svc.control.location is not Location.REMOTE:
+                return  # the cell's screen has control: orders wait
             nxt = await run_blocking(self._next, self.svc.engine)
-            if nxt is None:
+            if nxt is None or self.svc.control.location is not Location.REMOTE:
                 return
             order_pk, surface, model_id, artifact = nxt
             try:

@@ -11,7 +11,15 @@ from fastapi import APIRouter, HTTPException, Query, Request
 from fastapi.responses import JSONResponse
 from sqlmodel import col, select
 
-from app.api.deps import ERRORS, Db, Engineer, Operator, Service, Viewer, command
+from app.api.deps import (
+    ERRORS,
+    Db,
+    EngineerInControl,
+    OperatorInControl,
+    Service,
+    Viewer,
+    command,
+)
 from app.api.schemas import (
     CellState,
     ControllerParams,
@@ -87,6 +95,7 @@ async def cell(svc: Service, request: Request, _: Viewer) -> CellState:
         lag_p99_ms=snap.timing.lag_p99_ms,
         late_ticks=snap.timing.late_ticks,
         viewer_url=_viewer_url(request),
+        control=svc.control.location.value,
     )
 
 
@@ -116,7 +125,7 @@ def _finite(values: Any) -> list[float]:
 
 
 @router.post("/sim/human-force", response_model=Message, responses=ERRORS)
-async def human_force(body: HumanForce, svc: Service, _: Operator) -> Message:
+async def human_force(body: HumanForce, svc: Service, _: OperatorInControl) -> Message:
     f = (body.force[0], body.force[1], body.force[2])
     sector = None if body.sector_deg is None else (body.sector_deg[0], body.sector_deg[1])
     await command(svc, SimPush(f, body.duration_s, sector))
@@ -124,7 +133,7 @@ async def human_force(body: HumanForce, svc: Service, _: Operator) -> Message:
 
 
 @router.post("/sim/workpiece", response_model=Message, responses=ERRORS)
-async def set_workpiece(body: Workpiece, svc: Service, _: Operator) -> Message:
+async def set_workpiece(body: Workpiece, svc: Service, _: OperatorInControl) -> Message:
     arc = None if body.dense_arc_deg is None else (body.dense_arc_deg[0], body.dense_arc_deg[1])
     row = await svc.set_workpiece(body.surface, InkSpec(dense_arc_deg=arc))
     return Message(detail=f"workpiece: {row.name}, freshly marked")
@@ -137,7 +146,9 @@ async def get_params(svc: Service, _: Viewer) -> ControllerParams:
 
 
 @router.patch("/controller/params", response_model=ControllerParams, responses=ERRORS)
-async def set_params(body: ControllerParams, svc: Service, _: Engineer) -> ControllerParams:
+async def set_params(
+    body: ControllerParams, svc: Service, _: EngineerInControl
+) -> ControllerParams:
     m, b = body.mass_kg, body.damping_n_s_per_m
     params = AdmittanceParams(mass_kg=(m[0], m[1], m[2]), damping_n_s_per_m=(b[0], b[1], b[2]))
     try:
@@ -149,7 +160,7 @@ async def set_params(body: ControllerParams, svc: Service, _: Engineer) -> Contr
 
 
 @router.post("/sensors/tare", response_model=Message, responses=ERRORS)
-async def tare(svc: Service, _: Operator) -> Message:
+async def tare(svc: Service, _: OperatorInControl) -> Message:
     await command(svc, Tare())
     return Message(detail="taring: hands off for a moment")
 
@@ -162,7 +173,7 @@ async def estop(svc: Service, _: Viewer) -> Message:
 
 
 @router.post("/safety/reset", response_model=Message, responses=ERRORS)
-async def reset(svc: Service, _: Operator) -> Message:
+async def reset(svc: Service, _: OperatorInControl) -> Message:
     await command(svc, Reset())
     return Message(detail="reset: the cell is idle")
 

@@ -12,7 +12,7 @@ from app.api.deps import (
     DbEngine,
     Engineer,
     Id,
-    Operator,
+    OperatorInControl,
     Service,
     Training,
     Viewer,
@@ -103,7 +103,7 @@ def activate_model(
 
 @router.post("/autonomous", response_model=RunPublic, status_code=201, responses=ERRORS)
 async def start_autonomous(
-    body: AutonomousCreate, engine: DbEngine, svc: Service, _: Operator
+    body: AutonomousCreate, engine: DbEngine, svc: Service, _: OperatorInControl
 ) -> RunPublic:
     surface, model_id, artifact = await run_blocking(
         in_session, engine, learning.driving_model, svc, body.surface, body.model_id

@@ -8,7 +8,18 @@ from typing import Annotated, Any, Literal
 from fastapi import APIRouter, Query, Response
 from sqlmodel import Session, col, select
 
-from app.api.deps import ERRORS, Db, DbEngine, Id, Operator, Service, Viewer, get_or_404, in_session
+from app.api.deps import (
+    ERRORS,
+    Db,
+    DbEngine,
+    Id,
+    Operator,
+    OperatorInControl,
+    Service,
+    Viewer,
+    get_or_404,
+    in_session,
+)
 from app.api.schemas import DemonstrationCreate, RunPublic, RunUpdate, Samples, run_public
 from app.db import run_blocking
 from app.services import load_rows
@@ -22,7 +33,7 @@ router = APIRouter(prefix="/api/v1")
 
 @router.post("/demonstrations", response_model=RunPublic, status_code=201, responses=ERRORS)
 async def start_demonstration(
-    body: DemonstrationCreate, engine: DbEngine, svc: Service, _: Operator
+    body: DemonstrationCreate, engine: DbEngine, svc: Service, _: OperatorInControl
 ) -> RunPublic:
     run = await svc.start_demonstration(
         body.surface, body.operator_label, body.virtual_operator, body.cycles, body.seed

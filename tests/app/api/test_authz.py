@@ -13,6 +13,8 @@ V, OP, E = Role.VIEWER, Role.OPERATOR, Role.ENGINEER
 REQUIRED: dict[tuple[str, str], Role] = {
     ("GET", "/api/v1/cell"): V,
     ("GET", "/api/v1/cell/ink"): V,
+    ("GET", "/api/v1/control"): V,
+    ("POST", "/api/v1/control"): OP,
     ("GET", "/api/v1/surfaces"): V,
     ("POST", "/api/v1/surfaces"): E,
     ("PATCH", "/api/v1/surfaces/{surface_id}"): E,
