@@ -24,6 +24,7 @@ ARROW_MIN_N = 0.5  # a force below this shows no arrow (a zero-length arrow is d
 F_H_RGB = (220, 60, 40)
 F_ENV_RGB = (40, 110, 200)
 PATH_SEGMENTS = 512  # the ring: ~1.5 m of path, over two circles of the marker ring
+PATH_CHUNK = 32  # segments per scene node: an update sends only the chunks that changed
 PATH_STEP_M = 0.003  # a new segment once the pad has moved this far
 PATH_JUMP_M = 0.1  # a step longer than this is a new start (a new workpiece), not a segment
 PATH_SEND_S = 0.1  # the path goes to the browsers at most this often
@@ -76,13 +77,27 @@ def _quat_z_to(direction: np.ndarray) -> np.ndarray:
 class PathRing:
     """The pad's recent path as a fixed number of line segments, each coloured by the pressing
     force where it was drawn; the oldest segment is overwritten first. Unused segments have zero
-    length (invisible)."""
+    length (invisible). The ring is cut in chunks of `chunk` segments, one scene node each, and
+    remembers which chunks changed since `take_dirty`."""
 
-    def __init__(self, n: int = PATH_SEGMENTS) -> None:
+    def __init__(self, n: int = PATH_SEGMENTS, chunk: int = PATH_CHUNK) -> None:
+        if n % chunk:
+            raise ValueError(f"the ring's {n} segments must be whole chunks of {chunk}")
+        self.chunk = chunk
         self.points = np.zeros((n, 2, 3), dtype=np.float32)  # (n, 2, 3) world, m
         self.colors = np.zeros((n, 2, 3), dtype=np.uint8)  # (n, 2, 3)
         self.added = 0
         self._last: np.ndarray | None = None
+        self._dirty: set[int] = set()
+
+    @property
+    def chunks(self) -> int:
+        return len(self.points) // self.chunk
+
+    def take_dirty(self) -> list[int]:
+        """The chunks changed since the last call (and forget them)."""
+        out, self._dirty = sorted(self._dirty), set()
+        return out
 
     def add(self, pos_m: np.ndarray, f_env_n: float, in_contact: bool) -> bool:
         """The pad is at `pos_m` now; True if a segment was added."""
@@ -93,6 +108,7 @@ class PathRing:
         if self._last is None:
             self.points[:] = p  # every segment collapsed onto the first point: nothing shows
             self._last = p
+            self._dirty = set(range(self.chunks))
             return False
         step = float(np.linalg.norm(p - self._last))
         if step < PATH_STEP_M:
@@ -103,6 +119,7 @@ class PathRing:
         i = self.added % len(self.points)
         self.points[i] = (last, p)
         self.colors[i] = force_rgb(f_env_n, in_contact)[0]
+        self._dirty.add(i // self.chunk)
         self.added += 1
         return True
 
@@ -130,9 +147,8 @@ class Viewer:
         self._ink_stamp = -1.0
         self._f_h: Any = None
         self._f_env: Any = None
-        self._path_nodes: Any = None
+        self._path_nodes: list[Any] = []
         self.path = PathRing()
-        self._path_sent = 0
         self._path_stamp = 0.0
         self._label: Any = None
         self.updates = 0
@@ -216,9 +232,16 @@ class Viewer:
             point_size=0.002,
             precision="float32",
         )
-        self._path_nodes = s.add_line_segments(
-            "/cell/path", points=self.path.points, colors=self.path.colors, thickness=0.004
-        )
+        c = self.path.chunk
+        self._path_nodes = [
+            s.add_line_segments(
+                f"/cell/path/{k:02d}",
+                points=self.path.points[k * c : (k + 1) * c],
+                colors=self.path.colors[k * c : (k + 1) * c],
+                thickness=0.004,
+            )
+            for k in range(self.path.chunks)
+        ]
         still = np.zeros((1, 2, 3), dtype=np.float32)
         self._f_h, self._f_env = (
             s.add_arrows(
@@ -268,11 +291,14 @@ class Viewer:
                 left = np.clip(scene.ink_left, 0.0, 1.0)
                 shade = (255 * (1.0 - left)).astype(np.uint8)
                 self._ink.colors = np.stack([shade, shade, shade], axis=1)
-            # The ring goes whole (viser replaces a node's arrays), so at most every PATH_SEND_S.
-            if self.path.added != self._path_sent and now - self._path_stamp >= PATH_SEND_S:
-                self._path_sent, self._path_stamp = self.path.added, now
-                self._path_nodes.points = self.path.points.copy()
-                self._path_nodes.colors = self.path.colors.copy()
+            # viser sends a node's arrays whole: only the chunks that changed, at most every
+            # PATH_SEND_S (about one chunk, ~1 kB).
+            if now - self._path_stamp >= PATH_SEND_S:
+                self._path_stamp = now
+                c = self.path.chunk
+                for k in self.path.take_dirty():
+                    self._path_nodes[k].points = self.path.points[k * c : (k + 1) * c].copy()
+                    self._path_nodes[k].colors = self.path.colors[k * c : (k + 1) * c].copy()
             self._arrow(self._f_h, scene.xpos[self._handle_index], snap.f_h)
             self._arrow(self._f_env, snap.pos_m, snap.f_env)
             self._label.text = (

@@ -152,8 +152,8 @@ def test_the_socket_needs_a_session_and_speaks_viser(view: View) -> None:
                 assert "ReplayDoneMessage" in types  # the whole scene was replayed
                 assert {"SetCameraPositionMessage", "SetCameraLookAtMessage"} <= types
                 names = {m.get("name") for m in messages}
-                assert {"/cell/path", "/cell/ink", "/cell/forces/f_h", "/cell/robot/arm"} <= names
-                assert "/cell/forces/f_env" in names
+                assert {"/cell/path/00", "/cell/ink", "/cell/robot/arm"} <= names
+                assert {"/cell/forces/f_h", "/cell/forces/f_env"} <= names
 
     asyncio.run(run())
 

@@ -56,9 +56,14 @@ def test_view_opens_on_the_cell_and_cannot_publish_it() -> None:
 
 
 def test_path_is_a_bounded_ring_coloured_by_force() -> None:
-    ring = PathRing(n=8)
+    ring = PathRing(n=8, chunk=4)
     ring.add(np.zeros(3), 0.0, False)
     assert ring.added == 0 and np.all(ring.points[:, 0] == ring.points[:, 1])  # zero length
+    assert ring.take_dirty() == [0, 1]
+    ring.add(np.array([2 * PATH_STEP_M, 0.0, 0.0]), 3.0, True)
+    assert ring.take_dirty() == [0] and ring.take_dirty() == []  # only the chunk written to
+    ring = PathRing(n=8, chunk=4)
+    ring.add(np.zeros(3), 0.0, False)
     for i in range(1, 21):
         assert ring.add(np.array([i * 2 * PATH_STEP_M, 0.0, 0.0]), 3.0 * i, True)
     assert ring.added == 20 and ring.points.shape == (8, 2, 3)  # the oldest were overwritten
