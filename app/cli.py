@@ -202,6 +202,12 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         report = bench_server(seconds=args.seconds, db_rps=args.db_rps)
         print(json.dumps(report, indent=2) if args.json else report["text"])
         return 0
+    if args.what == "viewer":
+        from bench.viewer import run as bench_viewer
+
+        report = bench_viewer(seconds=args.seconds)
+        print(json.dumps(report, indent=2) if args.json else report["text"])
+        return 0
     if args.what == "dashboard":
         from bench.dashboard import run as bench_dashboard
 
@@ -351,7 +357,9 @@ def build_parser() -> argparse.ArgumentParser:
     kc.set_defaults(fn=_cmd_keys)
 
     bench = sub.add_parser("bench", help="benchmarks that print figures")
-    bench.add_argument("what", choices=["sim", "train", "inference", "server", "dashboard"])
+    bench.add_argument(
+        "what", choices=["sim", "train", "inference", "server", "viewer", "dashboard"]
+    )
     bench.add_argument("--control-hz", type=_control_hz, default=500.0)
     bench.add_argument(
         "--seconds", type=float, default=None, help="simulated seconds (20); dashboard: wall (60)"
