@@ -21,12 +21,13 @@ from fastapi.staticfiles import StaticFiles
 from sqlalchemy import Engine
 
 from app.api import viewer_proxy
-from app.api.routes import cell, control, learning, orders, reports, runs, session, surfaces
+from app.api.routes import alarms, cell, control, learning, orders, reports, runs, session, surfaces
 from app.api.ws import router as ws_router
 from app.db import bound_threads, make_engine, run_blocking, upgrade
 from app.jobs.reports import ReportManager
 from app.jobs.training import TrainingManager
 from app.services import CellService, Conflict, NotFound, mark_interrupted, seed_surfaces
+from app.services.alarms import clear_left_active
 from app.services.auth import KeyCache, TokenStore
 from app.services.dispatcher import Dispatcher
 from app.services.learning import activation
@@ -60,6 +61,7 @@ def _open(settings: Settings) -> _Parts:
     interrupted = mark_interrupted(engine)
     if interrupted:
         print(f"marked {interrupted} run(s) interrupted by the last shutdown")
+    clear_left_active(engine)  # a new controller has no latched trip: no alarm stays active
     return _Parts(
         engine=engine,
         service=CellService(settings, engine),
@@ -144,7 +146,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
 def create_app(settings: Settings | None = None) -> FastAPI:
     app = FastAPI(title="polishcell", version="0.1.0", lifespan=lifespan)
     app.state.settings = settings or Settings()
-    for module in (cell, control, surfaces, runs, session, learning, orders, reports):
+    for module in (cell, control, alarms, surfaces, runs, session, learning, orders, reports):
         app.include_router(module.router)
     app.include_router(ws_router)
     app.include_router(viewer_proxy.router)  # /viewer/: before the frontend's catch-all mount

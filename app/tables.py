@@ -81,6 +81,9 @@ class SampleChunk(SQLModel, table=True):
 
 
 class SafetyEventRow(SQLModel, table=True):
+    """A trip of the safety monitor, and the alarm it raises: acknowledged by an operator, cleared
+    by the reset that ended its trip (or by a restart)."""
+
     __tablename__ = "safety_event"
 
     id: int | None = Field(default=None, primary_key=True)
@@ -90,6 +93,10 @@ class SafetyEventRow(SQLModel, table=True):
     detail: str
     backoff: bool = False
     run_id: int | None = Field(default=None, foreign_key="run.id")
+    acknowledged_at: datetime | None = None
+    acknowledged_by: str | None = Field(default=None, max_length=100)
+    cleared_at: datetime | None = Field(default=None, index=True)  # one value per reset
+    cleared_by: str | None = Field(default=None, max_length=100)
 
 
 class ApiKey(SQLModel, table=True):

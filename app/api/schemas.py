@@ -135,6 +135,23 @@ class SafetyEventPublic(BaseModel):
     run_id: int | None
 
 
+class AlarmPublic(BaseModel):
+    id: int = Field(description="the safety event's id")
+    priority: Literal["high", "medium", "low"] = Field(
+        description="e-stop: medium (a deliberate stop); every other trip: high"
+    )
+    raised_at: datetime
+    cell_t_s: float
+    reason: str
+    text: str
+    run_id: int | None
+    first_out: bool = Field(description="the first alarm of its trip (since the previous reset)")
+    active: bool = Field(description="its trip has not been reset")
+    acknowledged: bool
+    acknowledged_at: datetime | None
+    acknowledged_by: str | None
+
+
 class CellState(BaseModel):
     backend: str
     simulated: bool

@@ -27,6 +27,7 @@ from app.usecases.headless import SimSession, make_session
 from controller.cell import SceneView
 from controller.commands import (
     Command,
+    Reset,
     SetSpindle,
     SimAttachOperator,
     SimDetachOperator,
@@ -278,6 +279,17 @@ class CellService:
                 },
             )
             return await self._start(surface, [StartAutonomous(plan, source)], run)
+
+    async def reset(self, by: str) -> int | None:
+        """Reset a fault (none to reset: the cell refuses, a ControllerError) and clear the alarms
+        of the trip it ended. How many were cleared; None if the database did not answer in time
+        (the recorder clears them once it does). Never waits for the owner."""
+        await await_ticket(self.submit(Reset()))
+        done = self.recorder.clear_alarms(by)
+        try:
+            return await asyncio.wait_for(asyncio.wrap_future(done), STOP_WAIT_S)
+        except TimeoutError:
+            return None
 
     async def stop_run(self, run_id: int) -> RunStatus:
         """Stop run `run_id` and wait until its end is written. Never waits for the owner."""

@@ -1,4 +1,4 @@
-"""The recorder: the one writer of a run's samples and of safety events.
+"""The recorder: the one writer of a run's samples and of safety events and their clearing.
 
 A thread of its own. It alone owns the read cursor into the loop's tick buffer and the chunk
 numbers of the run it records, so no chunk is written twice or skipped (the database refuses a
@@ -7,24 +7,33 @@ start command to the first tick in another mode (which ends it, and is kept). Th
 how a run ended from that tick: a fault, a stop someone asked for, the virtual operator done, or
 the end of the plan; and writes the run's facts.
 
-Other threads talk to it only through `begin`, `request_end` and `close`; none of them blocks on
-the database.
+Safety events reach it in the order the loop raised them, each with the trip it belongs to (the
+monitor's first latched event at that moment). A reset's clearing comes through the same queue
+(`clear_alarms`), after every event the reset ended, and clears every stored event but those of the
+trip latched then: a trip that began right after the reset stays active. Each stored event is
+announced as an alarm.
+
+Other threads talk to it only through `begin`, `request_end`, `clear_alarms` and `close`; none of
+them blocks on the database.
 """
 
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import queue
 import threading
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from datetime import UTC, datetime
 from typing import Any
 
 import numpy as np
 from sqlalchemy import Engine
 from sqlmodel import Session
 
+from app.services.alarms import alarm_event, clear
 from app.services.runs import finish_run
 from app.tables import Run, RunStatus, SafetyEventRow, SampleChunk
 from app.usecases.headless import operator_done
@@ -35,6 +44,18 @@ from controller.record import COL
 from controller.safety import SafetyEvent
 
 Emit = Callable[[dict[str, Any]], None]
+
+
+@dataclass(frozen=True)
+class ClearAlarms:
+    """A reset happened: clear the alarms of the trips it ended."""
+
+    at: datetime
+    by: str
+    done: concurrent.futures.Future[int]  # how many alarms it cleared, once stored
+
+
+Trip = SafetyEvent | None  # a trip is known by its first event
 
 
 @dataclass(eq=False)
@@ -59,14 +80,17 @@ class Recorder:
         self.emit = emit
         self._lock = threading.Lock()  # guards `_active` hand-over; never held across I/O
         self._active: _Active | None = None
-        self._events: queue.SimpleQueue[SafetyEvent] = queue.SimpleQueue()
-        self._unsaved_events: list[tuple[SafetyEvent, int | None]] = []
+        self._events: queue.SimpleQueue[tuple[SafetyEvent, Trip] | ClearAlarms] = (
+            queue.SimpleQueue()
+        )
+        self._unsaved_events: list[tuple[SafetyEvent, Trip, int | None] | ClearAlarms] = []
+        self._uncleared: list[tuple[int, Trip]] = []  # stored events not yet cleared, by id
         self._wake = threading.Event()
         self._closing = threading.Event()
         self._thread: threading.Thread | None = None
         self.errors = 0  # database errors survived (each retried)
         self.chunks_written = 0
-        loop.on_safety_event(self._events.put)  # one queue for the server's life: none lost
+        loop.on_safety_event(self._on_safety_event)  # one queue for the server's life: none lost
 
     # --- from any thread ---------------------------------------------------------------------
     @property
@@ -101,6 +125,18 @@ class Recorder:
 
     def wake(self) -> None:
         self._wake.set()
+
+    def _on_safety_event(self, event: SafetyEvent) -> None:
+        # In the loop's thread as the event is raised, so the latched trip is the event's own.
+        self._events.put((event, self.loop.controller.safety.tripped))
+
+    def clear_alarms(self, by: str) -> concurrent.futures.Future[int]:
+        """Call after a reset: clear the alarms of the trips it ended. A future of how many were
+        cleared, set once stored."""
+        done: concurrent.futures.Future[int] = concurrent.futures.Future()
+        self._events.put(ClearAlarms(datetime.now(UTC), by, done))
+        self._wake.set()
+        return done
 
     def start(self) -> None:
         self._thread = threading.Thread(target=self._run, name="recorder", daemon=True)
@@ -241,22 +277,44 @@ class Recorder:
         run_id = self.active_run
         while True:
             try:
-                e = self._events.get_nowait()
+                item = self._events.get_nowait()
             except queue.Empty:
                 break
-            self._unsaved_events.append((e, run_id))
+            self._unsaved_events.append(
+                item if isinstance(item, ClearAlarms) else (item[0], item[1], run_id)
+            )
         if not self._unsaved_events:
             return
+        uncleared = list(self._uncleared)
+        raised: list[dict[str, Any]] = []
+        cleared: list[tuple[ClearAlarms, int]] = []
         with Session(self.engine) as s:
-            for e, rid in self._unsaved_events:
-                s.add(
-                    SafetyEventRow(
-                        cell_t_s=e.t_s,
-                        reason=e.reason.value,
-                        detail=e.detail,
-                        backoff=e.backoff,
-                        run_id=rid,
-                    )
+            for entry in self._unsaved_events:
+                if isinstance(entry, ClearAlarms):
+                    latched = self.loop.controller.safety.tripped
+                    ids = {i for i, trip in uncleared if trip is None or trip is not latched}
+                    clear(s, sorted(ids), entry.at, entry.by)
+                    uncleared = [(i, trip) for i, trip in uncleared if i not in ids]
+                    cleared.append((entry, len(ids)))
+                    continue
+                e, trip, rid = entry
+                row = SafetyEventRow(
+                    cell_t_s=e.t_s,
+                    reason=e.reason.value,
+                    detail=e.detail,
+                    backoff=e.backoff,
+                    run_id=rid,
                 )
+                s.add(row)
+                s.flush()  # its id, for the alarm
+                uncleared.append((int(row.id or 0), trip))
+                raised.append(alarm_event(row, first_out=trip is e))
             s.commit()
+        # Only once stored: a failed write keeps everything, in order, for the next try.
+        self._uncleared = uncleared
         self._unsaved_events = []
+        for c, n in cleared:
+            with contextlib.suppress(concurrent.futures.InvalidStateError):  # gave up waiting
+                c.done.set_result(n)
+        for msg in raised:
+            self.emit(msg)

@@ -34,7 +34,7 @@ from app.api.schemas import (
 from app.services import await_ticket
 from app.tables import SafetyEventRow
 from controller.admittance import AdmittanceParams
-from controller.commands import EStop, Reset, SetAdmittance, SimPush, Tare
+from controller.commands import EStop, SetAdmittance, SimPush, Tare
 from sim.ink import InkSpec
 
 router = APIRouter(prefix="/api/v1")
@@ -173,9 +173,10 @@ async def estop(svc: Service, _: Viewer) -> Message:
 
 
 @router.post("/safety/reset", response_model=Message, responses=ERRORS)
-async def reset(svc: Service, _: OperatorInControl) -> Message:
-    await command(svc, Reset())
-    return Message(detail="reset: the cell is idle")
+async def reset(svc: Service, role: OperatorInControl) -> Message:
+    cleared = await svc.reset(role.name.lower())
+    alarms = f"{cleared} alarm(s) cleared" if cleared is not None else "alarms cleared once stored"
+    return Message(detail=f"reset: the cell is idle; {alarms}")
 
 
 @router.get("/safety/events", response_model=list[SafetyEventPublic], responses=ERRORS)

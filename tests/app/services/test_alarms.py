@@ -1,0 +1,142 @@
+"""Alarms: one per stored safety event, with a priority, the first out of its trip, acknowledged
+(once) by an operator, and cleared by the reset that ends the trip."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import msgpack
+import pytest
+from alembic import command
+from fastapi.testclient import TestClient
+from sqlalchemy import text
+
+from app.db import alembic_config, make_engine, upgrade
+from app.main import create_app
+from app.services.auth import create_key
+from app.settings import Settings
+from app.tables import Role
+from controller.commands import EStop, Reset
+from tests.app.waits import wait_mode
+
+
+def _alarms(client: TestClient, headers: dict[str, str], n: int, **params) -> list[dict]:
+    """The alarms once at least `n` are stored (the recorder stores events every 250 ms)."""
+    deadline = time.monotonic() + 10
+    while True:
+        got = client.get("/api/v1/alarms", params=params, headers=headers)
+        assert got.status_code == 200, got.text
+        if len(got.json()) >= n or time.monotonic() > deadline:
+            return got.json()
+        time.sleep(0.05)
+
+
+def test_three_estops_three_alarms_acknowledged_once_and_cleared_by_the_reset(server) -> None:
+    client, keys, _ = server
+    op, viewer = keys["operator"], keys["viewer"]
+    assert client.get("/api/v1/alarms", headers=viewer).json() == []
+    for _ in range(3):  # three STOPs in a row, one trip
+        assert client.post("/api/v1/safety/estop", headers=viewer).status_code == 200
+        wait_mode(client, viewer, "fault")
+    alarms = _alarms(client, viewer, 3)
+    assert len(alarms) == 3 and [a["id"] for a in alarms] == sorted(a["id"] for a in alarms)[::-1]
+    for a in alarms:
+        assert a["priority"] == "medium" and a["reason"] == "estop" and a["active"], a
+        assert a["text"] == "E-stop: e-stop pressed" and a["run_id"] is None
+        assert not a["acknowledged"] and a["acknowledged_at"] is None
+    assert [a["first_out"] for a in alarms] == [False, False, True]  # the oldest
+    assert client.get("/api/v1/alarms", params={"active": True}, headers=viewer).json() == alarms
+    # Acknowledged once; again changes nothing.
+    newest = alarms[0]["id"]
+    acked = client.post(f"/api/v1/alarms/{newest}/ack", headers=op).json()
+    assert acked["acknowledged"] and acked["acknowledged_by"] == "operator" and acked["active"]
+    time.sleep(0.01)
+    again = client.post(f"/api/v1/alarms/{newest}/ack", headers=keys["admin"]).json()
+    assert again == acked
+    r = client.post("/api/v1/alarms/999999/ack", headers=op)
+    assert r.status_code == 404 and "no alarm 999999" in r.json()["detail"]
+    # The reset clears the trip's alarms before it answers.
+    r = client.post("/api/v1/safety/reset", headers=op)
+    assert r.status_code == 200 and "3 alarm(s) cleared" in r.json()["detail"], r.text
+    cleared = client.get("/api/v1/alarms", headers=viewer).json()
+    assert [a["id"] for a in cleared] == [a["id"] for a in alarms]
+    assert not any(a["active"] for a in cleared)
+    assert [a["first_out"] for a in cleared] == [False, False, True]
+    assert cleared[0]["acknowledged_at"] == acked["acknowledged_at"]
+    assert client.get("/api/v1/alarms", params={"active": True}, headers=viewer).json() == []
+    assert len(client.get("/api/v1/alarms", params={"active": False}, headers=viewer).json()) == 3
+    r = client.post("/api/v1/safety/reset", headers=op)
+    assert r.status_code == 409 and "nothing to reset" in r.json()["detail"]
+    # A person yanks the handle during a demonstration: a new trip, high priority, first out.
+    body = {"surface": "whiteboard", "operator_label": "tester"}
+    run = client.post("/api/v1/demonstrations", json=body, headers=op).json()
+    push = {"force": [0, 0, -150], "duration_s": 1.0}
+    assert client.post("/api/v1/sim/human-force", json=push, headers=op).status_code == 200
+    wait_mode(client, viewer, "fault")
+    alarms = _alarms(client, viewer, 4)
+    limit = alarms[0]
+    assert limit["reason"] == "force_limit" and limit["priority"] == "high", limit
+    assert limit["first_out"] and limit["active"] and limit["run_id"] == run["id"]
+    assert limit["text"].startswith("Force limit: |") and "over 80 N" in limit["text"]
+    assert [a["active"] for a in alarms[1:]] == [False, False, False]
+    assert client.get("/api/v1/alarms", params={"limit": 1}, headers=viewer).json() == [limit]
+
+
+def test_a_trip_that_begins_right_after_a_reset_stays_active(server) -> None:
+    """The reset's clearing follows every event it ended, and spares the trip latched by then."""
+    client, keys, _ = server
+    viewer = keys["viewer"]
+    svc = client.app.state.service  # type: ignore[attr-defined]
+    assert client.post("/api/v1/safety/estop", headers=viewer).status_code == 200
+    wait_mode(client, viewer, "fault")
+    # A reset, and a new STOP before the reset's clearing reaches the recorder.
+    svc.loop.submit(Reset()).wait()
+    svc.loop.submit(EStop()).wait()
+    assert svc.recorder.clear_alarms("operator").result(10) == 1
+    old, new = sorted(_alarms(client, viewer, 2), key=lambda a: a["id"])
+    assert not old["active"] and old["first_out"]
+    assert new["active"] and new["first_out"]
+    assert client.get("/api/v1/cell", headers=viewer).json()["mode"] == "fault"
+
+
+def test_an_alarm_is_announced_on_the_events_socket(server) -> None:
+    client, keys, _ = server
+    viewer = keys["viewer"]
+    ticket = client.post("/api/v1/ws-ticket", headers=viewer).json()["ticket"]
+    with client.websocket_connect(f"/ws/events?ticket={ticket}") as events:
+        assert client.post("/api/v1/safety/estop", headers=viewer).status_code == 200
+        for _ in range(20):  # mode and safety events come too
+            msg = msgpack.unpackb(events.receive_bytes())
+            if msg.get("type") == "alarm":
+                break
+    (stored,) = _alarms(client, viewer, 1)
+    assert msg == {"type": "alarm", **stored}
+    assert msg["priority"] == "medium" and msg["first_out"] and msg["active"]
+
+
+def test_an_older_database_migrates_and_alarms_left_active_are_cleared_at_start(
+    tmp_path: Path,
+) -> None:
+    """A database of the schema before alarms keeps its events; the server's start clears them
+    (no trip is latched in a new controller)."""
+    settings = Settings(data_dir=tmp_path, pacing="headless", viewer=False)
+    url = settings.db_url()
+    command.upgrade(alembic_config(url), "0004")
+    engine = make_engine(url)
+    with engine.begin() as conn:
+        conn.execute(
+            text(
+                "INSERT INTO safety_event (at, cell_t_s, reason, detail, backoff) VALUES "
+                "('2026-12-01 10:00:00.000000', 12.5, 'force_limit', '|F_h| = 90.0 N over 80 N', 1)"
+            )
+        )
+    upgrade(url)
+    key = {"X-API-Key": create_key(engine, Role.VIEWER)}
+    engine.dispose()
+    with TestClient(create_app(settings)) as client:
+        (alarm,) = client.get("/api/v1/alarms", headers=key).json()
+    assert alarm["reason"] == "force_limit" and alarm["priority"] == "high"
+    assert alarm["first_out"] and not alarm["active"] and not alarm["acknowledged"]
+    assert alarm["raised_at"].startswith("2026-12-01T10:00:00")
+    assert alarm["cell_t_s"] == pytest.approx(12.5)
