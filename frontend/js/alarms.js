@@ -26,8 +26,14 @@ export async function loadAlarms() {
   }
 }
 
+let shown = "";
+
 export function renderAlarms() {
   const a = store.alarms;
+  // Rebuild only what changed: a button replaced under a finger loses its press.
+  const key = `${store.role}|${JSON.stringify(a)}`;
+  if (key === shown) return;
+  shown = key;
   const body = document.querySelector("#alarms-table tbody");
   const msg = $("alarms-msg");
   const count = $("alarm-count");

@@ -342,7 +342,7 @@ function animate(now) {
       const behind = hi - trends.viewEnd;
       $("paused-note").textContent = `Paused at t = ${trends.viewEnd.toFixed(1)} s, ${behind.toFixed(1)} s behind live; data keeps arriving (${(hi - lo).toFixed(0)} s to scrub).`;
     } else {
-      $("paused-note").textContent = "";
+      $("paused-note").textContent = ring.size ? "" : "No ticks received yet: the trends fill while the cell's loop streams.";
     }
   }
   if (started) {

@@ -17,7 +17,7 @@ export async function loadRuns() {
     return;
   }
   update({ runs: r.data });
-  const rows = [...r.data].reverse();
+  const rows = [...r.data].reverse().slice(0, 100); // the newest hundred
   const body = document.querySelector("#runs-table tbody");
   body.innerHTML = rows.length ? rows.map((run) => `<tr>
       <td class="num">${run.id}</td><td>${esc(run.kind)}${run.virtual_operator ? ` (${esc(run.virtual_operator)})` : ""}</td>
@@ -55,7 +55,7 @@ export async function openRun(id, n) {
     drawn++;
   }
   map.draw();
-  $("run-map-note").textContent = `${drawn} points in contact (every ${every}. sample), max F_env,n ${maxF.toFixed(1)} N. ` +
+  $("run-map-note").textContent = `${drawn} points in contact (${every > 1 ? `one sample in ${every}` : "every sample"}), max F_env,n ${maxF.toFixed(1)} N. ` +
     "The ink under it is not drawn: the server serves only the current workpiece's ink map.";
 }
 

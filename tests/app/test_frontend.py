@@ -5,6 +5,7 @@ answers of 400 and above it got, and a test fails on any it did not provoke on p
 
 from __future__ import annotations
 
+import re
 import shutil
 import time
 from collections.abc import Collection, Iterator
@@ -15,7 +16,8 @@ from typing import Any
 import httpx
 import pytest
 
-from tests.app.live import live_server
+from tests.app.live import free_port, live_server
+from tests.app.waits import wait_mode, wait_status
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 ARTIFACTS = Path(__file__).resolve().parents[2] / "artifacts"
@@ -36,8 +38,42 @@ def browser() -> Iterator[Any]:
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, dict[str, str]]]:
-    with live_server(Path(tmp_path_factory.mktemp("front"))) as s:
+    with live_server(Path(tmp_path_factory.mktemp("front")), viewer_port=free_port()) as s:
         yield s
+
+
+def api(base: str, key: str) -> httpx.Client:
+    return httpx.Client(base_url=base, headers={"X-API-Key": key}, timeout=30)
+
+
+@pytest.fixture(scope="module")
+def model(server) -> int:
+    """A small model trained through the API (three expert demonstrations, 40 epochs), active
+    for the whiteboard. The MES does it: Remote takes control first."""
+    base, keys = server
+    with api(base, keys["operator"]) as op, api(base, keys["engineer"]) as eng:
+        assert op.post("/api/v1/control", json={"location": "remote"}).status_code == 200
+        wait_mode(op, {}, "idle", timeout_s=60)
+        run_ids = []
+        for seed in (1, 2, 3):
+            body = {"surface": "whiteboard", "virtual_operator": "expert", "cycles": 2}
+            body["seed"] = seed
+            r = op.post("/api/v1/demonstrations", json=body)
+            assert r.status_code == 201, r.text
+            assert wait_status(op, r.json()["id"], {}, timeout_s=120)["status"] == "completed"
+            run_ids.append(r.json()["id"])
+        r = eng.post("/api/v1/training-runs", json={"run_ids": run_ids, "epochs": 40})
+        assert r.status_code == 202, r.text
+        deadline = time.monotonic() + 240
+        while time.monotonic() < deadline:
+            tr = eng.get(f"/api/v1/training-runs/{r.json()['id']}").json()
+            if tr["status"] not in ("queued", "running"):
+                break
+            time.sleep(0.5)
+        assert tr["status"] == "completed", tr
+        r = eng.post(f"/api/v1/models/{tr['model_id']}/activate", json={"surface": "whiteboard"})
+        assert r.status_code == 200, r.text
+        return int(tr["model_id"])
 
 
 @dataclass
@@ -104,6 +140,240 @@ def test_the_page_asks_for_a_key_then_shows_the_cell(browser, server) -> None:
     assert page.evaluate("document.cookie") == ""
     assert any(c["httpOnly"] for c in page.context.cookies())
     w.check({(401, "api/v1/session")})
+    page.close()
+
+
+def take_control(page: Any) -> None:
+    """This screen takes control (Local), as an operator does before starting anything."""
+    page.wait_for_function("document.getElementById('control').textContent !== '—'")
+    if page.inner_text("#control") != "Local":
+        page.click("#take-control")
+        page.wait_for_function("document.getElementById('control').textContent === 'Local'")
+
+
+def console(page: Any, expr: str) -> Any:
+    return page.evaluate(f"(() => {{ const c = window.__console; return {expr}; }})()")
+
+
+def test_a_virtual_expert_demonstration_starts_streams_and_stops_from_the_page(
+    browser, server
+) -> None:
+    base, keys = server
+    w = open_page(browser)
+    page = w.page
+    sign_in(page, base, keys["operator"])
+    take_control(page)
+    page.fill("#demo-label", "browser test")
+    page.fill("#demo-cycles", "100")
+    page.check("input[name=vop][value=expert]")
+    page.click("#demo-start")
+    page.wait_for_selector("#demo-msg.ok")
+    assert "recording (virtual expert" in page.inner_text("#demo-msg")
+    page.wait_for_function("document.getElementById('mode').textContent === 'DEMONSTRATION'")
+    # The mode now forbids a second start, and says so.
+    assert page.is_disabled("#demo-start")
+    assert page.inner_text("#why-f-demo") == "stop the demonstration first"
+    # The trends' data grow, tick by tick, and the colormap fills.
+    page.wait_for_function("window.__console.liveMap.points > 50", timeout=30000)
+    ticks0 = console(page, "c.ring.written")
+    points0 = console(page, "c.liveMap.points")
+    page.wait_for_timeout(1500)
+    assert console(page, "c.ring.written") > ticks0
+    assert console(page, "c.liveMap.points") > points0
+    assert console(page, "c.trends.charts.every((t) => t.env && t.env.ticks > 0)")
+    assert console(page, "c.stats.lost") == 0
+    legend = page.inner_text("#plot-fenvn")
+    assert "F_env,n" in legend and " N" in legend and "limit 80 N" in legend
+    run_id = int(re.search(r"demonstration (\d+) recording", page.inner_text("#demo-msg"))[1])
+    page.click("#run-stop")
+    page.wait_for_selector("#runstop-msg.ok")
+    page.wait_for_function("document.getElementById('mode').textContent === 'IDLE'")
+    with api(base, keys["operator"]) as op:
+        run = wait_status(op, run_id, {})
+    assert run["status"] == "stopped" and run["operator_label"] == "browser test"
+    assert f"run {run_id}: stopped" in page.inner_text("#runstop-msg")
+    w.check()
+    page.close()
+
+
+def test_my_own_hand_pushes_from_the_page_and_the_push_is_recorded(browser, server) -> None:
+    base, keys = server
+    w = open_page(browser)
+    page = w.page
+    sign_in(page, base, keys["operator"])
+    take_control(page)
+    page.check("input[name=vop][value=hand]")
+    page.fill("#demo-cycles", "1")
+    page.click("#demo-start")
+    page.wait_for_selector("#demo-msg.ok")
+    assert "the push controls below are your hand" in page.inner_text("#demo-msg")
+    page.wait_for_function("document.getElementById('mode').textContent === 'DEMONSTRATION'")
+    # A force the API refuses shows next to the push, in the API's words.
+    page.fill("#push-force", "500")
+    page.click("#push-px")
+    page.wait_for_selector("#push-msg.err")
+    assert "422" in page.inner_text("#push-msg") and "200" in page.inner_text("#push-msg")
+    page.fill("#push-force", "10")
+    page.fill("#push-duration", "1")
+    page.click("#push-px")
+    page.wait_for_selector("#push-msg.ok")
+    assert "pushing [10.0, 0.0, 0.0] N for 1 s" in page.inner_text("#push-msg")
+    run_id = int(re.search(r"demonstration (\d+) recording", page.inner_text("#demo-msg"))[1])
+    with api(base, keys["operator"]) as op:
+        time.sleep(1.0)  # headless pacing: a simulated second is far less than that
+        page.click("#run-stop")
+        assert wait_status(op, run_id, {})["status"] == "stopped"
+        samples = op.get(f"/api/v1/runs/{run_id}/samples").json()
+    fh_x = [r[samples["columns"].index("fh_x")] for r in samples["rows"]]
+    assert max(v for v in fh_x if v is not None) > 8.0, max(fh_x)
+    w.check({(422, "api/v1/sim/human-force")})
+    page.close()
+
+
+def test_the_active_model_polishes_from_the_page_and_a_push_gets_in(browser, server, model) -> None:
+    base, keys = server
+    w = open_page(browser)
+    page = w.page
+    sign_in(page, base, keys["operator"])
+    take_control(page)
+    page.wait_for_function(f"document.getElementById('model').textContent.includes('{model}')")
+    assert page.is_enabled("#auto-start")
+    page.fill("#auto-cycles", "20")
+    page.click("#auto-start")
+    page.wait_for_selector("#auto-msg.ok")
+    run_id = int(re.search(r"autonomous run (\d+) started", page.inner_text("#auto-msg"))[1])
+    page.wait_for_function("document.getElementById('mode').textContent === 'AUTONOMOUS'")
+    page.wait_for_function(
+        "document.getElementById('phase').textContent === 'phase: polish'", timeout=60000
+    )
+    page.fill("#push-force", "8")
+    page.fill("#push-duration", "2")
+    page.click("#push-py")
+    page.wait_for_selector("#push-msg.ok")
+    time.sleep(1.0)
+    page.click("#run-stop")
+    with api(base, keys["operator"]) as op:
+        run = wait_status(op, run_id, {}, timeout_s=60)
+        samples = op.get(f"/api/v1/runs/{run_id}/samples?every=2").json()
+    assert run["kind"] == "autonomous" and run["status"] == "stopped", run
+    hand_y = [r[samples["columns"].index("hand_y")] for r in samples["rows"]]
+    assert max(v for v in hand_y if v is not None) > 7.0
+    w.check()
+    page.close()
+
+
+def test_stop_latches_reset_needs_a_confirmation_and_control_is_local(browser, server) -> None:
+    base, keys = server
+    w = open_page(browser)
+    page = w.page
+    sign_in(page, base, keys["engineer"])
+    take_control(page)
+    assert "ISO 13850" in page.inner_text("#stop") and "Esc" in page.inner_text("#stop")
+    page.keyboard.press("Escape")
+    with api(base, keys["viewer"]) as viewer:
+        cell = wait_mode(viewer, {}, "fault")
+        assert cell["tripped"]
+        page.wait_for_function("document.getElementById('mode').textContent === 'STOPPED'")
+        assert cell["tripped"] in page.inner_text("#tripped")
+        # The alarm, its priority in a word and its first-out, acknowledged from the page.
+        page.click(".tab[data-view=alarms]")
+        if "/api/v1/alarms" in httpx.get(f"{base}/openapi.json").json()["paths"]:
+            row = page.wait_for_selector("#alarms-table tr[data-alarm]")
+            text = row.inner_text()
+            assert "Medium" in text and "FIRST OUT" in text and "unacknowledged" in text
+            row.query_selector("button[data-ack]").click()
+            page.wait_for_function(
+                "document.querySelector('#alarms-table tr[data-alarm]').textContent"
+                ".includes('acknowledged by')"
+            )
+        else:  # a server without the alarms route: the view says so, and calls nothing
+            page.wait_for_selector("#alarms-msg.missing")
+            assert "no alarms route" in page.inner_text("#alarms-msg")
+        # Reset asks first; cancelling keeps the stop latched.
+        page.click("#reset")
+        assert page.is_visible("#reset-dialog")
+        page.click("#reset-cancel")
+        assert viewer.get("/api/v1/cell").json()["mode"] == "fault"
+        page.click("#reset")
+        page.click("#reset-confirm")
+        wait_mode(viewer, {}, "idle")
+    page.wait_for_function("document.getElementById('mode').textContent === 'IDLE'")
+    # The validator's refusal of unstable parameters, word for word, next to Apply.
+    page.click(".tab[data-view=operate]")
+    page.fill("#m-x", "0.05")
+    page.click("#params-apply")
+    page.wait_for_selector("#params-msg.err")
+    assert page.inner_text("#params-msg").startswith("409 ")
+    page.click("#params-load")
+    # Local has control: the MES's start is refused, naming who has it.
+    with api(base, keys["operator"]) as mes:
+        r = mes.post(
+            "/api/v1/demonstrations", json={"surface": "whiteboard", "virtual_operator": "expert"}
+        )
+    assert r.status_code == 409 and "Local" in r.json()["detail"], r.text
+    w.check({(409, "api/v1/controller/params")})
+    page.close()
+
+
+def test_the_3d_view_comes_from_the_app_s_origin_behind_the_session(browser, server) -> None:
+    base, keys = server
+    w = open_page(browser)
+    page = w.page
+    sign_in(page, base, keys["viewer"])
+    page.click(".tab[data-view=viewer3d]")
+    page.wait_for_selector("#viewer-frame", state="visible")
+    assert page.get_attribute("#viewer-frame", "src") == "/viewer/"
+    page.wait_for_function(
+        "(() => { const d = document.getElementById('viewer-frame').contentDocument;"
+        " return d && d.location.pathname === '/viewer/' && d.readyState === 'complete'; })()"
+    )
+    frame = next(f for f in page.frames if f.url.endswith("/viewer/"))
+    assert frame.url == f"{base}/viewer/"
+    frame.wait_for_selector("canvas", timeout=30000)  # viser's scene, drawn in the page
+    assert "through this app" in page.inner_text("#viewer-note")
+    assert httpx.get(f"{base}/viewer/").status_code == 401
+    w.check()
+    page.close()
+
+
+VIEWS = ["operate", "alarms", "runs", "viewer3d", "diagnostics", "reports"]
+
+
+@pytest.mark.parametrize("size", [(1280, 800), (1920, 1080)])
+def test_every_view_fits_the_screen_and_is_photographed(browser, server, size) -> None:
+    base, keys = server
+    width, height = size
+    ARTIFACTS.mkdir(exist_ok=True)
+    w = open_page(browser, width, height)
+    page = w.page
+    sign_in(page, base, keys["operator"])
+    take_control(page)
+    with api(base, keys["operator"]) as op:
+        runs = op.get("/api/v1/runs").json()
+    for view in VIEWS:
+        page.click(f".tab[data-view={view}]")
+        if view == "runs" and runs:
+            page.click(f"button[data-open='{runs[0]['id']}']")
+            page.wait_for_function(
+                "document.getElementById('run-map-note').textContent.includes('points')"
+            )
+        page.wait_for_timeout(800)
+        assert page.evaluate("document.documentElement.scrollWidth") <= width, view
+        page.screenshot(path=str(ARTIFACTS / f"console-{view}-{width}x{height}.png"))
+    page.click("#theme")
+    page.click(".tab[data-view=operate]")
+    page.wait_for_timeout(500)
+    page.screenshot(path=str(ARTIFACTS / f"console-operate-dark-{width}x{height}.png"))
+    assert page.evaluate("localStorage.getItem('polishcell.theme')") == "dark"
+    page.click("#theme")
+    # Targets for gloved hands: every button at least 15 mm (57 CSS px) high and wide.
+    small = page.eval_on_selector_all(
+        "#view-operate button, #stop, #reset",
+        "els => els.filter(e => e.offsetParent).map(e => [e.id || e.textContent.trim(),"
+        " e.offsetWidth, e.offsetHeight]).filter(([, w, h]) => w < 57 || h < 57)",
+    )
+    assert small == [], small
+    w.check()
     page.close()
 
 
