@@ -61,14 +61,20 @@ def get_reports(request: Request) -> ReportManager:
 
 
 # --- who is calling ------------------------------------------------------------------------------
-async def caller_role(request: HTTPConnection) -> Role | None:
-    """The role of a request or a websocket, or None without a valid key or session."""
-    if not request.app.state.settings.auth:
-        return Role.ADMIN
+def _api_key(request: HTTPConnection) -> str | None:
+    """The API key a caller sent (X-API-Key, or Bearer); a key wins over a session cookie."""
     key = request.headers.get("x-api-key")
     auth = request.headers.get("authorization", "")
     if not key and auth.lower().startswith("bearer "):
         key = auth[7:].strip()
+    return key or None
+
+
+async def caller_role(request: HTTPConnection) -> Role | None:
+    """The role of a request or a websocket, or None without a valid key or session."""
+    if not request.app.state.settings.auth:
+        return Role.ADMIN
+    key = _api_key(request)
     if key:
         keys: KeyCache = request.app.state.keys
         return await keys.role(key)
@@ -94,17 +100,10 @@ def require(role: Role) -> Callable[..., Awaitable[Role]]:
     return dep
 
 
-def _api_key(request: Request) -> str | None:
-    key = request.headers.get("x-api-key")
-    auth = request.headers.get("authorization", "")
-    if not key and auth.lower().startswith("bearer "):
-        key = auth[7:].strip()
-    return key or None
-
-
 def caller_location(request: Request) -> Location | None:
-    """Where a caller is, by how it signed in: an API key is Remote (the MES), the session cookie
-    Local (the cell's screen); None without authentication (a local demo), which holds control."""
+    """Where a caller is, by how it signed in (the same key-first rule as its role): an API key is
+    Remote (the MES), the session cookie Local (the cell's screen); None without authentication
+    (a local demo), which holds control."""
     if not request.app.state.settings.auth:
         return None
     return Location.REMOTE if _api_key(request) else Location.LOCAL
