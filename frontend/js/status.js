@@ -130,7 +130,18 @@ export function renderStatus() {
   $("role").textContent = store.role ? `signed in as ${store.role}` : "role unknown: sign in again to see it";
 }
 
+// A confirmation in the status bar fades after a while; a refusal stays until the next action.
+let clearTimer = null;
+function fadeOk() {
+  clearTimeout(clearTimer);
+  clearTimer = setTimeout(() => {
+    const out = $("status-msg");
+    if (out.classList.contains("ok")) { out.textContent = ""; out.className = "msg"; }
+  }, 10000);
+}
+
 export function wireStatus(showView) {
+  new MutationObserver(fadeOk).observe($("status-msg"), { childList: true, characterData: true, subtree: true });
   const stop = () => {
     const out = $("status-msg");
     // Straight to the API, no confirmation: a stop is always allowed.
@@ -138,7 +149,7 @@ export function wireStatus(showView) {
   };
   $("stop").addEventListener("click", stop);
   document.addEventListener("keydown", (ev) => {
-    if (ev.key === "Escape" && !ev.repeat) {
+    if (ev.key === "Escape" && !ev.repeat && !$("app").hidden) {
       ev.preventDefault();
       stop();
     }

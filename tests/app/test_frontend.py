@@ -327,8 +327,8 @@ def test_the_3d_view_comes_from_the_app_s_origin_behind_the_session(browser, ser
         "(() => { const d = document.getElementById('viewer-frame').contentDocument;"
         " return d && d.location.pathname === '/viewer/' && d.readyState === 'complete'; })()"
     )
-    frame = next(f for f in page.frames if f.url.endswith("/viewer/"))
-    assert frame.url == f"{base}/viewer/"
+    frame = page.query_selector("#viewer-frame").content_frame()
+    assert frame.url.startswith(f"{base}/viewer/"), frame.url  # viser may add a query
     frame.wait_for_selector("canvas", timeout=30000)  # viser's scene, drawn in the page
     assert "through this app" in page.inner_text("#viewer-note")
     assert httpx.get(f"{base}/viewer/").status_code == 401
