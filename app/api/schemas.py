@@ -125,6 +125,20 @@ class ControllerParams(BaseModel):
     damping_n_s_per_m: list[Positive] = Field(min_length=3, max_length=3)
 
 
+class SafetyLimitsPublic(BaseModel):
+    """The limits the controller's safety monitor trips on (controller/safety.py SafetyLimits)."""
+
+    max_force_n: float = Field(description="|F_h|, |F_int|, |F_env| trip above this")
+    max_speed_m_s: float = Field(description="commanded TCP speed limit")
+    overspeed_factor: float = Field(description="measured speed above limit × this trips")
+    workspace_min_m: list[float] = Field(min_length=3, max_length=3)
+    workspace_max_m: list[float] = Field(min_length=3, max_length=3)
+    max_travel_below_contact_m: float
+    watchdog_periods: float = Field(description="missed sensor samples before a trip")
+    backoff_m: float
+    backoff_speed_m_s: float
+
+
 class SafetyEventPublic(BaseModel):
     id: int
     at: datetime

@@ -58,6 +58,13 @@ export class ForceMap {
     scale.append(lo, bar, hi);
   }
 
+  /** A new pressing-force limit (N): the red rings and the scale's words follow it. */
+  setLimit(n) {
+    this.limitN = n;
+    this._scale();
+    this.dirty = true;
+  }
+
   /** World (workpiece frame, m) to canvas pixels. */
   px(x, y) {
     const s = this.size / (2 * this.half);

@@ -5,7 +5,7 @@ import { wireAlarms, loadAlarms, renderAlarms } from "./alarms.js";
 import { ForceMap } from "./colormap.js";
 import { gate, loadSurfacesAndModels, renderSurfaces, wireControls } from "./controls.js";
 import { Diagnostics } from "./diagnostics.js";
-import { LIMITS, Trends } from "./plots.js";
+import { LIMITS, Trends, setLimits } from "./plots.js";
 import { loadReports } from "./reports.js";
 import { Ring } from "./ring.js";
 import { loadRuns, wireRuns } from "./runs.js";
@@ -61,10 +61,10 @@ const bandCtx = {
   notes: {
     fenvN: () => {
       const n = demos().length;
-      return `limit ${LIMITS.force_n} N (safety limit, controller/safety.py default; no route serves it) · ` +
+      return `limit ${LIMITS.force_n} N (safety limit, ${LIMITS.source}) · ` +
         (n ? `band: mean pressing force of the ${n} completed demonstration(s) here, −25 %/+25 %` : "band: after a first completed demonstration on this surface");
     },
-    speed: () => `limit ${LIMITS.speed_m_s} m/s (commanded speed, controller/safety.py default) · ` +
+    speed: () => `limit ${LIMITS.speed_m_s} m/s (commanded speed, ${LIMITS.source}) · ` +
       (demos().length ? "band: the demonstrations' mean speed along the circle, ±30 %" : "band: after a first demonstration"),
     mu: () => "band: the surface's friction, mean ± max(3σ, 10 %)",
   },
@@ -207,6 +207,15 @@ async function loadInk() {
   }
 }
 
+// --- the safety limits the trends and the map draw, from the server ------------------------------
+async function loadLimits() {
+  if (!hasRoute("GET", "/api/v1/safety/limits")) return; // the fallback stays, and its notes say so
+  const r = await get("/api/v1/safety/limits");
+  if (!r.ok || !setLimits(r.data)) return;
+  trends.build();
+  liveMap.setLimit(LIMITS.force_n);
+}
+
 // --- state → screen ------------------------------------------------------------------------------
 let lastRun = undefined;
 let lastSurface = undefined;
@@ -294,7 +303,7 @@ async function start() {
   wireOnce();
   update({ role: storedRole() });
   trends.resize();
-  await Promise.all([pollControl(), loadSurfacesAndModels(), loadRuns(), loadAlarms()]);
+  await Promise.all([pollControl(), loadSurfacesAndModels(), loadRuns(), loadAlarms(), loadLimits()]);
   const tele = new Socket("/ws/telemetry", timed(onTelemetry), onTelemetryState);
   const events = new Socket("/ws/events", onEvent, () => {});
   sockets.push(tele, events);

@@ -5,13 +5,25 @@
 
 import uPlot from "../vendor/uplot-1.6.32/uPlot.esm.js";
 
-// The safety limits are not served by any route: these are the defaults of
-// controller/safety.py's SafetyLimits (max_force_n, max_speed_m_s), which the server runs with.
+// The safety limits the controller runs with, from GET /api/v1/safety/limits once signed in
+// (main.js calls setLimits with its answer). Until it answers, or on a server without the route,
+// the defaults of controller/safety.py's SafetyLimits (max_force_n, max_speed_m_s) stand in.
 export const LIMITS = {
   force_n: 80,
   speed_m_s: 0.2,
-  source: "the cell's safety limits (controller/safety.py defaults: |F| 80 N, commanded speed 0.2 m/s)",
+  served: false, // true once the route has answered
+  source: "controller/safety.py defaults until GET /api/v1/safety/limits answers",
 };
+
+/** The route's answer ({max_force_n, max_speed_m_s, ...}) replaces the fallback. */
+export function setLimits(data) {
+  if (!data || !Number.isFinite(data.max_force_n) || !Number.isFinite(data.max_speed_m_s)) return false;
+  LIMITS.force_n = data.max_force_n;
+  LIMITS.speed_m_s = data.max_speed_m_s;
+  LIMITS.served = true;
+  LIMITS.source = "GET /api/v1/safety/limits";
+  return true;
+}
 
 const SRC = {
   fh: { label: "F_h", hue: "--tr-fh" },

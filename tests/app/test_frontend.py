@@ -131,6 +131,14 @@ def test_the_page_asks_for_a_key_then_shows_the_cell(browser, server) -> None:
     sign_in(page, base, keys["viewer"])
     assert page.inner_text("#mode") == "IDLE"
     assert page.inner_text("#role") == "signed in as viewer"
+    # The limit lines come from the server's safety limits, and the notes name the route.
+    page.wait_for_function(
+        "document.getElementById('plot-fenvn').textContent.includes('GET /api/v1/safety/limits')"
+    )
+    for plot, limit in (("#plot-fenvn", "limit 80 N"), ("#plot-speed", "limit 0.2 m/s")):
+        text = page.inner_text(plot)
+        assert limit in text and "GET /api/v1/safety/limits" in text, text
+    assert "until" not in page.inner_text("#plot-fenvn")
     # A viewer may stop the cell but not start anything: the controls say why.
     assert page.is_enabled("#stop")
     assert page.is_disabled("#demo-start")

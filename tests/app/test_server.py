@@ -18,6 +18,7 @@ from app.services import seed_surfaces
 from app.services.auth import create_key
 from app.settings import Settings
 from app.tables import Role, Run, RunStatus
+from controller.safety import SafetyLimits
 from tests.app.waits import wait_mode, wait_status
 
 
@@ -160,6 +161,18 @@ def test_stop_estop_reset_and_safety_events(server) -> None:
         events = client.get("/api/v1/safety/events", headers=op).json()
         time.sleep(0.05)
     assert events and events[0]["reason"] == "estop"
+
+
+def test_the_safety_limits_are_the_controller_s(server) -> None:
+    client, keys, _ = server
+    assert client.get("/api/v1/safety/limits").status_code == 401
+    r = client.get("/api/v1/safety/limits", headers=keys["viewer"])
+    assert r.status_code == 200
+    d = SafetyLimits()
+    got = r.json()
+    assert got["max_force_n"] == d.max_force_n == 80.0
+    assert got["max_speed_m_s"] == d.max_speed_m_s == 0.2
+    assert got == {k: list(v) if isinstance(v, tuple) else v for k, v in d.model_dump().items()}
 
 
 def test_controller_params_are_validated_with_the_reason(server) -> None:

@@ -29,6 +29,7 @@ from app.api.schemas import (
     LoopState,
     Message,
     SafetyEventPublic,
+    SafetyLimitsPublic,
     Workpiece,
 )
 from app.services import await_ticket
@@ -177,6 +178,12 @@ async def reset(svc: Service, role: OperatorInControl) -> Message:
     cleared = await svc.reset(role.name.lower())
     alarms = f"{cleared} alarm(s) cleared" if cleared is not None else "alarms cleared once stored"
     return Message(detail=f"reset: the cell is idle; {alarms}")
+
+
+@router.get("/safety/limits", response_model=SafetyLimitsPublic, responses=ERRORS)
+async def safety_limits(svc: Service, _: Viewer) -> SafetyLimitsPublic:
+    """The limits the controller runs with now (force, speed, workspace, watchdogs)."""
+    return SafetyLimitsPublic.model_validate(svc.loop.controller.safety.limits.model_dump())
 
 
 @router.get("/safety/events", response_model=list[SafetyEventPublic], responses=ERRORS)

@@ -34,6 +34,7 @@ REQUIRED: dict[tuple[str, str], Role] = {
     ("POST", "/api/v1/safety/estop"): V,  # anyone who can see the cell may stop it
     ("POST", "/api/v1/safety/reset"): OP,
     ("GET", "/api/v1/safety/events"): V,
+    ("GET", "/api/v1/safety/limits"): V,
     ("GET", "/api/v1/alarms"): V,
     ("POST", "/api/v1/alarms/{alarm_id}/ack"): OP,
     ("POST", "/api/v1/ws-ticket"): V,
