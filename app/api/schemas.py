@@ -223,6 +223,12 @@ class Ticket(BaseModel):
     expires_in_s: float
 
 
+class SessionPublic(BaseModel):
+    role: Literal["viewer", "operator", "engineer", "admin"] = Field(
+        description="the role of the caller's key or session cookie"
+    )
+
+
 class SessionCreate(BaseModel):
     model_config = ConfigDict(extra="forbid")
 

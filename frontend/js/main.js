@@ -9,7 +9,7 @@ import { LIMITS, Trends, setLimits } from "./plots.js";
 import { loadReports } from "./reports.js";
 import { Ring } from "./ring.js";
 import { loadRuns, wireRuns } from "./runs.js";
-import { forget, signIn, storedRole } from "./session.js";
+import { forget, signIn, storedRole, whoAmI } from "./session.js";
 import { pollCell, pollControl, renderStatus, setDiagnostics, wireStatus } from "./status.js";
 import { store, subscribe, update } from "./state.js";
 import { FrameStats, Socket, frameRows } from "./telemetry.js";
@@ -301,7 +301,15 @@ async function start() {
   $("signin-view").hidden = true;
   $("app").hidden = false;
   wireOnce();
-  update({ role: storedRole() });
+  // The role from the server, not from what this browser remembers.
+  update({ role: null });
+  const me = await whoAmI();
+  if (me.state === "signed-out") {
+    forget();
+    signedOut("the session has ended: sign in again");
+    return;
+  }
+  update({ role: me.state === "ok" ? me.role : null });
   trends.resize();
   await Promise.all([pollControl(), loadSurfacesAndModels(), loadRuns(), loadAlarms(), loadLimits()]);
   const tele = new Socket("/ws/telemetry", timed(onTelemetry), onTelemetryState);

@@ -1,8 +1,9 @@
-// Signing in: an API key becomes the HttpOnly session cookie (POST /api/v1/session). The role is
-// in the answer ("signed in as operator"); the page keeps it to gate its controls (the server
-// checks every call anyway).
+// Signing in: an API key becomes the HttpOnly session cookie (POST /api/v1/session). The role the
+// page gates its controls with (the server checks every call anyway) is the server's answer to
+// GET /api/v1/session at start; localStorage only remembers that this browser signed in, to show
+// the sign-in page first otherwise.
 
-import { post } from "./api.js";
+import { get, hasRoute, post } from "./api.js";
 
 const ROLE_KEY = "polishcell.role";
 
@@ -19,6 +20,19 @@ export async function signIn(apiKey) {
     res.role = role;
   }
   return res;
+}
+
+/**
+ * Who the server says this browser is: {state: "ok", role} | {state: "signed-out"} |
+ * {state: "error", error}. A server without the route: the remembered role, as before.
+ */
+export async function whoAmI() {
+  if (!hasRoute("GET", "/api/v1/session")) return { state: "ok", role: storedRole() };
+  const r = await get("/api/v1/session");
+  if (r.status === 401) return { state: "signed-out" };
+  if (!r.ok || !r.data || !r.data.role) return { state: "error", error: r.error };
+  localStorage.setItem(ROLE_KEY, r.data.role);
+  return { state: "ok", role: r.data.role };
 }
 
 export function forget() {

@@ -147,6 +147,15 @@ def test_the_page_asks_for_a_key_then_shows_the_cell(browser, server) -> None:
     # The session cookie is HttpOnly: the page's scripts cannot read it.
     assert page.evaluate("document.cookie") == ""
     assert any(c["httpOnly"] for c in page.context.cookies())
+    # The role is the server's (GET /api/v1/session), not what the browser remembers.
+    page.evaluate("localStorage.setItem('polishcell.role', 'admin')")
+    page.reload()
+    page.wait_for_selector("#app", state="visible", timeout=10000)
+    page.wait_for_function(
+        "document.getElementById('role').textContent === 'signed in as viewer'", timeout=10000
+    )
+    assert page.evaluate("localStorage.getItem('polishcell.role')") == "viewer"
+    assert page.is_disabled("#demo-start")
     w.check({(401, "api/v1/session")})
     page.close()
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 from fastapi import APIRouter, HTTPException, Request, Response
 
-from app.api.deps import ERRORS, SESSION_COOKIE, Viewer
-from app.api.schemas import Message, SessionCreate, Ticket
+from app.api.deps import ERRORS, SESSION_COOKIE, Viewer, caller_role
+from app.api.schemas import Message, SessionCreate, SessionPublic, Ticket
 from app.services.auth import KeyCache, TokenStore
 
 router = APIRouter(prefix="/api/v1")
@@ -17,6 +17,15 @@ async def ws_ticket(request: Request, role: Viewer) -> Ticket:
     """A single-use ticket for a websocket (`?ticket=…`), valid for 30 s."""
     tokens: TokenStore = request.app.state.tokens
     return Ticket(ticket=tokens.issue(role, 30.0), expires_in_s=30.0)
+
+
+@router.get("/session", response_model=SessionPublic, responses=ERRORS)
+async def read_session(request: Request) -> SessionPublic:
+    """Who the caller is: the role of its API key or session cookie (any role; 401 without)."""
+    role = await caller_role(request)
+    if role is None:
+        raise HTTPException(401, "an API key (X-API-Key or Bearer) or a session is required")
+    return SessionPublic.model_validate({"role": role.name.lower()})
 
 
 @router.post("/session", response_model=Message, responses=ERRORS)

@@ -38,6 +38,7 @@ REQUIRED: dict[tuple[str, str], Role] = {
     ("GET", "/api/v1/alarms"): V,
     ("POST", "/api/v1/alarms/{alarm_id}/ack"): OP,
     ("POST", "/api/v1/ws-ticket"): V,
+    ("GET", "/api/v1/session"): V,  # any role: who the caller is
     ("GET", "/api/v1/training-runs"): V,
     ("POST", "/api/v1/training-runs"): E,
     ("GET", "/api/v1/training-runs/{tr_id}"): V,
@@ -89,6 +90,14 @@ def test_every_route_for_every_role(server, who: str) -> None:
     assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "api_key"]
     r = client.post("/api/v1/session", json={"api_key": "pc_not-a-key"})
     assert r.status_code == 401 and "unknown" in r.json()["detail"]
+    # The caller's own role, by its key; 401 without one.
+    r = client.get("/api/v1/session", headers=headers)
+    if have is None:
+        assert r.status_code == 401, r.text
+    else:
+        assert r.status_code == 200 and r.json() == {"role": who}, r.text
     if have is not None:
         r = client.post("/api/v1/session", json={"api_key": headers["X-API-Key"]})
         assert r.status_code == 200 and r.json()["detail"] == f"signed in as {who}"
+        # ...and by the session cookie the sign-in left in the client.
+        assert client.get("/api/v1/session").json() == {"role": who}
