@@ -96,7 +96,9 @@ const timed = (fn) => (...a) => {
     perf.pending += performance.now() - t0;
   }
 };
-window.__console = { ring, stats, trends, liveMap, diag, store, perf };
+// A debug hook for tests and the browser's console; `telemetry` is the telemetry socket (a
+// Socket from telemetry.js) once signed in.
+window.__console = { ring, stats, trends, liveMap, diag, store, perf, telemetry: null };
 
 // --- views -------------------------------------------------------------------------------------
 let current = "operate";
@@ -315,6 +317,7 @@ async function start() {
   const tele = new Socket("/ws/telemetry", timed(onTelemetry), onTelemetryState);
   const events = new Socket("/ws/events", onEvent, () => {});
   sockets.push(tele, events);
+  window.__console.telemetry = tele;
   tele.start();
   events.start();
 }

@@ -172,6 +172,61 @@ def console(page: Any, expr: str) -> Any:
     return page.evaluate(f"(() => {{ const c = window.__console; return {expr}; }})()")
 
 
+def test_a_lost_telemetry_socket_shows_and_reconnects_with_a_fresh_ticket(browser, server) -> None:
+    base, keys = server
+    w = open_page(browser)
+    page = w.page
+    tickets: list[str] = []
+
+    def request(r: Any) -> None:
+        if r.method == "POST" and r.url.endswith("/api/v1/ws-ticket"):
+            tickets.append(r.url)
+
+    page.on("request", request)
+    sign_in(page, base, keys["viewer"])
+    live = "document.getElementById('connection').textContent === 'live'"
+    page.wait_for_function(live, timeout=10000)
+    # Frames stream while the cell moves (an idle headless cell does not tick): the MES starts a
+    # demonstration.
+    op = api(base, keys["operator"])
+    assert op.post("/api/v1/control", json={"location": "remote"}).status_code == 200
+    wait_mode(op, {}, "idle", timeout_s=60)
+    body = {"surface": "whiteboard", "virtual_operator": "expert", "cycles": 100}
+    r = op.post("/api/v1/demonstrations", json=body)
+    assert r.status_code == 201, r.text
+    run_id = r.json()["id"]
+    page.wait_for_function("window.__console.stats.frames > 0", timeout=10000)
+    before = len(tickets)
+    # The socket drops (closed from the page's side): the status bar says so at once.
+    page.evaluate(
+        """(() => {
+        const el = document.getElementById('connection');
+        window.__seen = [];
+        new MutationObserver(() => window.__seen.push(el.textContent))
+          .observe(el, { childList: true, characterData: true, subtree: true });
+        window.__oldWs = window.__console.telemetry.ws;
+        window.__oldWs.close();
+    })()"""
+    )
+    page.wait_for_function(
+        "document.getElementById('connection').textContent.startsWith('LOST')", timeout=5000
+    )
+    assert "abn-high" in page.get_attribute("#connection", "class")
+    # ...then it is live again by itself, on a new socket with a fresh ticket, and frames arrive.
+    page.wait_for_function(live, timeout=15000)
+    assert page.evaluate("window.__console.telemetry.ws !== window.__oldWs")
+    assert len(tickets) > before, tickets
+    frames = console(page, "c.stats.frames")
+    page.wait_for_function(f"window.__console.stats.frames > {frames}", timeout=10000)
+    seen = page.evaluate("window.__seen")
+    assert any(t.startswith("LOST · retry") for t in seen) and seen[-1] == "live", seen
+    assert op.post(f"/api/v1/runs/{run_id}/stop").status_code == 200
+    assert wait_status(op, run_id, {})["status"] == "stopped"
+    op.close()
+    w.check()
+    page.close()
+
+
 def test_a_virtual_expert_demonstration_starts_streams_and_stops_from_the_page(
     browser, server
 ) -> None:
