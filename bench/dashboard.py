@@ -18,15 +18,13 @@ from __future__ import annotations
 
 import os
 import shutil
-import socket
-import subprocess
-import sys
-import tempfile
 import threading
 import time
 from typing import Any
 
 import numpy as np
+
+from bench.serving import free_port, served
 
 # No `--use-angle=swiftshader` here: it puts 2D canvases on SwiftShader's software GL, which
 # measured ~600 ms per animation frame on this 2-core machine against ~17 ms with Skia's own
@@ -44,54 +42,6 @@ try {
   }).observe({ type: "long-animation-frame", buffered: true });
 } catch (e) { window.__loaf = null; }
 """
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _start_server(data: str) -> tuple[subprocess.Popen[str], str, str]:
-    port = _free_port()
-    env = {
-        **os.environ,
-        "POLISHCELL_DATA_DIR": data,
-        "POLISHCELL_PORT": str(port),
-        "POLISHCELL_VIEWER_PORT": str(_free_port()),
-    }
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "app.cli", "serve", "--dev-admin-key"],
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.DEVNULL,
-        text=True,
-    )
-    assert proc.stdout is not None
-    key = ""
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline and not key:
-        line = proc.stdout.readline()
-        if not line and proc.poll() is not None:
-            raise RuntimeError("the server exited before it printed its key")
-        if "admin key" in line:
-            key = line.rsplit(":", 1)[1].strip()
-    # Keep reading what the server prints (its access log): a full pipe would block it.
-    threading.Thread(target=proc.stdout.read, daemon=True).start()
-    return proc, f"http://127.0.0.1:{port}", key
-
-
-def _wait_healthy(base: str, deadline: float) -> None:
-    import httpx
-
-    while time.monotonic() < deadline:
-        try:
-            if httpx.get(f"{base}/api/v1/health", timeout=1).status_code == 200:
-                return
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.2)
-    raise RuntimeError("the server did not become healthy")
 
 
 def _keep_demonstrating(base: str, key: str, stop: threading.Event, starts: list[int]) -> None:
@@ -122,12 +72,11 @@ def run(seconds: float = 60.0, chromium: str | None = None) -> dict[str, Any]:
     exe = chromium or shutil.which("chromium") or "/usr/bin/chromium"
     if not os.path.exists(exe):
         raise RuntimeError(f"no chromium at {exe}: apt-get install chromium")
-    with tempfile.TemporaryDirectory() as tmp:
-        proc, base, key = _start_server(tmp)
+    with served(viewer_port=str(free_port())) as srv:
+        base, key = srv.base, srv.key
         stop = threading.Event()
         starts: list[int] = []
         try:
-            _wait_healthy(base, time.monotonic() + 60)
             demo = threading.Thread(
                 target=_keep_demonstrating, args=(base, key, stop, starts), daemon=True
             )
@@ -179,8 +128,6 @@ def run(seconds: float = 60.0, chromium: str | None = None) -> dict[str, Any]:
                 browser.close()
         finally:
             stop.set()
-            proc.terminate()
-            proc.wait(10)
     loaf = s1["loaf"]
     long_frames = loaf[s0["loaf"] :] if loaf is not None and s0["loaf"] >= 0 else None
     res: dict[str, Any] = {

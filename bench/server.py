@@ -11,22 +11,12 @@ factor) are read from the server at the end of the same run.
 from __future__ import annotations
 
 import asyncio
-import os
-import socket
-import subprocess
-import sys
-import tempfile
-import threading
 import time
 from typing import Any
 
 import numpy as np
 
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+from bench.serving import served
 
 
 async def _load(
@@ -171,39 +161,8 @@ async def _load(
 def run(
     seconds: float = 20.0, rps: float = 50.0, n_ws: int = 10, db_rps: float = 10.0
 ) -> dict[str, Any]:
-    port = _free_port()
-    with tempfile.TemporaryDirectory() as tmp:
-        env = {**os.environ, "POLISHCELL_DATA_DIR": tmp, "POLISHCELL_PORT": str(port)}
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "app.cli", "serve", "--dev-admin-key"],
-            env=env,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.DEVNULL,
-            text=True,
-        )
-        try:
-            key = ""
-            assert proc.stdout is not None
-            deadline = time.monotonic() + 60
-            while time.monotonic() < deadline and not key:
-                line = proc.stdout.readline()
-                if "admin key" in line:
-                    key = line.rsplit(":", 1)[1].strip()
-            # Keep reading what the server prints (its access log): a full pipe would block it.
-            threading.Thread(target=proc.stdout.read, daemon=True).start()
-            base = f"http://127.0.0.1:{port}"
-            import httpx
-
-            while time.monotonic() < deadline:
-                try:
-                    if httpx.get(f"{base}/api/v1/health", timeout=1).status_code == 200:
-                        break
-                except httpx.HTTPError:
-                    time.sleep(0.2)
-            res = asyncio.run(_load(base, key, seconds, rps, n_ws, db_rps))
-        finally:
-            proc.terminate()
-            proc.wait(10)
+    with served() as srv:
+        res = asyncio.run(_load(srv.base, srv.key, seconds, rps, n_ws, db_rps))
     fps = res["ws_fps"]
     lag = res["lag_sampled_ms"]
     res["text"] = "\n".join(

@@ -16,9 +16,6 @@ from __future__ import annotations
 import asyncio
 import os
 import shutil
-import subprocess
-import sys
-import tempfile
 import threading
 import time
 from pathlib import Path
@@ -26,17 +23,11 @@ from typing import Any
 
 import numpy as np
 
+from bench.serving import free_port, served
+
 CONTROL_HZ = 500.0
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"]
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _cpu_s(pid: int) -> float:
@@ -228,49 +219,9 @@ async def _measure(base: str, key: str, pid: int, seconds: float, n: int, browse
 def run(seconds: float = 20.0, n_views: int = 3, browsers: bool = False) -> dict[str, Any]:
     if browsers and not Path(CHROMIUM).exists():
         raise RuntimeError(f"no {CHROMIUM}: install Debian's chromium, or measure with websockets")
-    port, viewer_port = _free_port(), _free_port()
-    with tempfile.TemporaryDirectory() as tmp:
-        env = {
-            **os.environ,
-            "POLISHCELL_DATA_DIR": tmp,
-            "POLISHCELL_PORT": str(port),
-            "POLISHCELL_PACING": "live",
-            "POLISHCELL_CONTROL_HZ": str(CONTROL_HZ),
-            "POLISHCELL_VIEWER": "true",
-            "POLISHCELL_VIEWER_PORT": str(viewer_port),
-        }
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "app.cli", "serve", "--dev-admin-key"],
-            env=env,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.DEVNULL,
-            text=True,
-        )
-        try:
-            key = ""
-            assert proc.stdout is not None
-            deadline = time.monotonic() + 60
-            while time.monotonic() < deadline and not key:
-                line = proc.stdout.readline()
-                if not line and proc.poll() is not None:
-                    raise RuntimeError(f"the server exited with {proc.returncode}")
-                if "admin key" in line:
-                    key = line.rsplit(":", 1)[1].strip()
-            # Keep reading what the server prints (its access log): a full pipe would block it.
-            threading.Thread(target=proc.stdout.read, daemon=True).start()
-            base = f"http://127.0.0.1:{port}"
-            import httpx
-
-            while time.monotonic() < deadline:
-                try:
-                    if httpx.get(f"{base}/api/v1/health", timeout=1).status_code == 200:
-                        break
-                except httpx.HTTPError:
-                    time.sleep(0.2)
-            phases = asyncio.run(_measure(base, key, proc.pid, seconds, n_views, browsers))
-        finally:
-            proc.terminate()
-            proc.wait(10)
+    settings = {"pacing": "live", "control_hz": str(CONTROL_HZ), "viewer": "true"}
+    with served(**settings, viewer_port=str(free_port())) as srv:
+        phases = asyncio.run(_measure(srv.base, srv.key, srv.pid, seconds, n_views, browsers))
     kind = "headless Chromium pages" if browsers else "viser websocket clients"
     lines = [
         f"server live at {CONTROL_HZ:g} Hz, a virtual expert polishing; {n_views} {kind} "
