@@ -8,7 +8,6 @@ velocity, let the period pass, record the tick, publish an immutable snapshot. P
 
 from __future__ import annotations
 
-import enum
 import math
 import queue
 import threading
@@ -47,11 +46,6 @@ from controller.record import COL, N_COLUMNS, TickBuffer, tick_row
 from controller.safety import SafetyEvent, TripReason
 from controller.snapshot import LoopHealth, Snapshot
 from controller.timing import SECTIONS, CycleTimer
-
-
-class Pacing(enum.Enum):
-    LIVE = "live"
-    HEADLESS = "headless"
 
 
 class ControlLoop:

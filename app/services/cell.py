@@ -115,11 +115,6 @@ class CellService:
         await run_blocking(self.recorder.close)
         await run_blocking(self.loop.stop_live)
 
-    def close(self) -> None:
-        """Synchronous last resort (the loop and the recorder, no waiting for commands)."""
-        self.recorder.close()
-        self.loop.stop_live()
-
     def surface_changed(self, row: Surface) -> None:
         """A surface was renamed: the cell's state names its workpiece anew."""
         if row.id == self.surface_id:

@@ -88,8 +88,6 @@ class Recorder:
         self._wake = threading.Event()
         self._closing = threading.Event()
         self._thread: threading.Thread | None = None
-        self.errors = 0  # database errors survived (each retried)
-        self.chunks_written = 0
         loop.on_safety_event(self._on_safety_event)  # one queue for the server's life: none lost
 
     # --- from any thread ---------------------------------------------------------------------
@@ -167,7 +165,6 @@ class Recorder:
         try:
             self.step(final)
         except Exception:  # the database is down or refused: keep everything, retry next time
-            self.errors += 1
             traceback.print_exc()
 
     def step(self, final: bool = False) -> None:
@@ -250,7 +247,6 @@ class Recorder:
         # Only once stored: a failed write keeps the rows and the number for the next try.
         a.pending = []
         a.seq += 1
-        self.chunks_written += 1
 
     def _end(self, a: _Active) -> None:
         assert a.ended is not None
