@@ -58,12 +58,15 @@ export function renderAlarms() {
   body.innerHTML = a.map((x) => {
     const p = PRIORITY[x.priority] || PRIORITY.low;
     const raised = parseTime(x.raised_at);
+    // Cleared and acknowledged: nothing is left to do, so it loses its priority colour (ISA-18.2's
+    // "normal" state) and keeps its shape and word.
+    const done = !x.active && x.acknowledged;
     const state = `${x.active ? "<b>Active</b>" : "Cleared"} · ${x.acknowledged
       ? `acknowledged${x.acknowledged_by ? ` by ${esc(x.acknowledged_by)}` : ""}${x.acknowledged_at ? ` at ${clock(parseTime(x.acknowledged_at))}` : ""}`
       : "<b>unacknowledged</b>"}`;
     const why = !mayAck ? "needs the operator role" : x.acknowledged ? "already acknowledged" : "";
-    return `<tr data-alarm="${x.id}">
-      <td><span class="${p.cls}" style="padding:0 6px">${p.cls ? "" : p.shape + " "}${p.word}</span></td>
+    return `<tr data-alarm="${x.id}"${done ? ' class="done"' : ""}>
+      <td>${done ? `<span class="alarm-done">${p.shape} ${p.word}</span>` : `<span class="${p.cls}" style="padding:0 6px">${p.cls ? "" : p.shape + " "}${p.word}</span>`}</td>
       <td class="num">${clock(raised)}<br><small>cell t ${Number(x.cell_t_s).toFixed(2)} s</small></td>
       <td>${x.first_out ? '<span class="badge">FIRST OUT</span>' : ""}</td>
       <td>${esc(x.text || x.reason)}${x.run_id ? ` <small>(run ${x.run_id})</small>` : ""}</td>
