@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import time
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -46,6 +47,8 @@ class Client:
 
 
 def pack_frame(seq: int, rows: np.ndarray, dropped_ticks: int = 0) -> bytes:
+    """One frame; `sent_ms` is the server's wall clock (Unix ms) as it leaves the hub, so a client
+    on a synchronised clock measures the frame's latency itself."""
     block = np.ascontiguousarray(rows, dtype="<f4")
     packed: bytes = msgpack.packb(
         {
@@ -55,6 +58,7 @@ def pack_frame(seq: int, rows: np.ndarray, dropped_ticks: int = 0) -> bytes:
             "columns": list(COLUMNS),
             "dtype": "<f4",
             "dropped_ticks": dropped_ticks,
+            "sent_ms": time.time() * 1000.0,
             "data": block.tobytes(),
         }
     )

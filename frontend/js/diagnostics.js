@@ -59,14 +59,24 @@ export class Diagnostics {
       ["Ticks dropped by the server", `${this.stats.droppedTicks}`, null],
       ["Longest gap between frames", `${f(r.gapMs, 0)} ms (last 10 s; frames come every ~33 ms)`,
         r.gapMs > 500 ? `telemetry stalled ${f(r.gapMs, 0)} ms` : null],
-      ["Frame latency", `${f(r.latency)} ms above the quickest frame of the last 2 s`,
-        r.latency > 250 ? `frame latency ${f(r.latency, 0)} ms` : null],
+      this.latencyRow(r),
       ["Drawing the trends", `p50 ${f(pct(draw, 0.5))} ms, p95 ${f(pct(draw, 0.95))} ms per redraw`,
         pct(draw, 0.95) > 16 ? `trend drawing p95 ${f(pct(draw, 0.95), 0)} ms` : null],
       ["Ticks kept for the trends", `${this.ring.size} of ${this.ring.capacity} (ring buffer)`, null],
     ];
     if (store.telemetry.state !== "live") rows.unshift(["Telemetry", store.telemetry.state, `telemetry ${store.telemetry.state}`]);
     return rows;
+  }
+
+  /** Measured from the frames' send time where the clocks agree, else estimated. */
+  latencyRow(r) {
+    const t = this.stats.transitStats();
+    if (t) {
+      return ["Frame latency", `p50 ${f(t.p50)} ms, p95 ${f(t.p95)} ms, max ${f(t.max)} ms from the server's send to this page (${t.n} frames, last 10 s)`,
+        t.p95 > 250 ? `frame latency p95 ${f(t.p95, 0)} ms` : null];
+    }
+    return ["Frame latency", `${f(r.latency)} ms above the quickest frame of the last 2 s (estimated: the clocks of the server and this screen differ)`,
+      r.latency > 250 ? `frame latency ${f(r.latency, 0)} ms` : null];
   }
 
   issues() {

@@ -102,6 +102,7 @@ export function frameRows(msg) {
     columns: msg.columns,
     rows: new Float32Array(copy.buffer, 0, msg.n * msg.columns.length),
     droppedTicks: msg.dropped_ticks || 0,
+    sentMs: Number.isFinite(msg.sent_ms) ? msg.sent_ms : null, // the server's wall clock at send
   };
 }
 
@@ -115,6 +116,7 @@ export class FrameStats {
     this.lastSeq = null;
     this.recent = []; // [wall ms, ticks, latency ms] of the last frames
     this.minOffset = Infinity;
+    this.transit = []; // [wall ms, ms from the server's send to this handler] of the last 10 s
   }
 
   note(frame, lastT) {
@@ -134,6 +136,22 @@ export class FrameStats {
       if (this.recent[i][2] < min) min = this.recent[i][2];
     }
     this.minOffset = min;
+    // Measured latency, where the frame says when it left the server: Date.now() and the server's
+    // clock agree on one machine (or under NTP); an answer far outside [−50 ms, 60 s] means they
+    // do not, and the estimate above stands in.
+    if (frame.sentMs !== null) {
+      const d = Date.now() - frame.sentMs;
+      if (d > -50 && d < 60000) this.transit.push([now, Math.max(0, d)]);
+      while (this.transit.length && now - this.transit[0][0] > 10000) this.transit.shift();
+    }
+  }
+
+  /** p50/p95/max of the measured send-to-handler latency over the last 10 s, or null. */
+  transitStats() {
+    if (!this.transit.length) return null;
+    const d = this.transit.map((x) => x[1]).sort((a, b) => a - b);
+    const q = (p) => d[Math.min(d.length - 1, Math.floor(p * d.length))];
+    return { p50: q(0.5), p95: q(0.95), max: d[d.length - 1], n: d.length };
   }
 
   /** Frames/s, ticks/s and the latency (ms above the quickest) over the last 10 s. */
