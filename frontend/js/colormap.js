@@ -134,7 +134,7 @@ export class ForceMap {
 
   /** Draw the layers onto the visible canvas (once per animation frame at most). */
   draw() {
-    if (!this.dirty) return;
+    if (!this.dirty) return false;
     const g = this.canvas.getContext("2d");
     g.fillStyle = css("--plot-bg") || "#f7f7f5";
     g.fillRect(0, 0, this.size, this.size);
@@ -156,5 +156,6 @@ export class ForceMap {
     g.font = "24px system-ui, sans-serif";
     g.fillText("grid 5 cm · x →, y ↑ (workpiece frame)", 12, this.size - 14);
     this.dirty = false;
+    return true;
   }
 }

@@ -39,6 +39,15 @@ function demos() {
 }
 const bandCtx = {
   band: {
+    // Per axis: the largest human force, normal or tangential, of any cycle the completed
+    // demonstrations here recorded, +25 %: the region the expert's own hand kept to.
+    forces: () => {
+      const m = demos().flatMap((r) => [...((r.cycle_stats || {}).max_fh_n || []), ...((r.cycle_stats || {}).max_fh_t || [])])
+        .filter(Number.isFinite);
+      if (!m.length) return null;
+      const hi = 1.25 * Math.max(...m);
+      return [-hi, hi];
+    },
     fenvN: () => {
       const d = demos();
       if (!d.length) return null;
@@ -59,6 +68,9 @@ const bandCtx = {
     },
   },
   notes: {
+    forces: () => `limits ±${LIMITS.force_n} N (when on scale) · ` + (demos().length
+      ? `band: ±125 % of the largest per-cycle human force (normal or tangential) in the ${demos().length} completed demonstration(s) here`
+      : "band: after a first completed demonstration on this surface"),
     fenvN: () => {
       const n = demos().length;
       return `limit ${LIMITS.force_n} N (safety limit, ${LIMITS.source}) · ` +
@@ -352,18 +364,26 @@ setInterval(() => {
 setInterval(() => { if (started && current === "reports") loadReports(); }, 5000);
 setInterval(() => { if (started) { renderStatus(); if (current === "diagnostics") diag.render(); } }, 1000);
 
+let slot = 0;
 function animate(now) {
   const t0 = performance.now();
   if (started && current === "operate") {
-    trends.frame();
-    liveMap.draw();
+    // One drawing per animation frame: a trend chart, or the live map (every fifth frame at
+    // least, when it has new points, and whenever no chart is behind).
+    slot = (slot + 1) % 5;
+    const drew = slot === 0 && liveMap.draw();
+    if (!drew && !trends.frame()) liveMap.draw();
+    let note;
     if (trends.paused) {
       const [lo, hi] = trends.scrubRange();
       const behind = hi - trends.viewEnd;
-      $("paused-note").textContent = `Paused at t = ${trends.viewEnd.toFixed(1)} s, ${behind.toFixed(1)} s behind live; data keeps arriving (${(hi - lo).toFixed(0)} s to scrub).`;
+      note = `Paused at t = ${trends.viewEnd.toFixed(1)} s, ${behind.toFixed(1)} s behind live; data keeps arriving (${(hi - lo).toFixed(0)} s to scrub).`;
     } else {
-      $("paused-note").textContent = ring.size ? "" : "No ticks received yet: the trends fill while the cell's loop streams.";
+      note = ring.size ? "" : "No ticks received yet: the trends fill while the cell's loop streams.";
     }
+    // Only a change is written: an unchanged write would still force a style pass each frame.
+    const el = $("paused-note");
+    if (el.textContent !== note) el.textContent = note;
   }
   if (started) {
     perf.work.push(perf.pending + performance.now() - t0);

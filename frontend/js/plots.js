@@ -174,9 +174,13 @@ class Trend {
       return `<span><span class="sw" style="${dash}"></span>${sig.label} <b>${val}</b> ${s.unit}</span>`;
     });
     const when = at === null ? "" : `<span>${this.cursorIdx !== null && this.cursorIdx >= 0 ? "at" : "now"} t = ${at.toFixed(2)} s</span>`;
-    this.legend.innerHTML = parts.join("") + when;
+    // Written only when they change: an unchanged innerHTML still costs a parse, a style pass
+    // and a layout, on every redraw.
+    const legend = parts.join("") + when;
+    if (legend !== this._legendHtml) { this.legend.innerHTML = legend; this._legendHtml = legend; }
     const flag = over ? ` <span class="abn-high over-limit">OVER LIMIT</span>` : "";
-    this.title.innerHTML = `<b>${s.title}</b>${flag}<span class="small">${s.note || ""}</span>`;
+    const title = `<b>${s.title}</b>${flag}<span class="small">${s.note || ""}</span>`;
+    if (title !== this._titleHtml) { this.title.innerHTML = title; this._titleHtml = title; }
   }
 
   _drawBand(u) {
@@ -185,9 +189,13 @@ class Trend {
     const ctx = u.ctx;
     const y0 = u.valToPos(band[0], "y", true);
     const y1 = u.valToPos(band[1], "y", true);
+    // Clipped to the plotting area: a band wider than the scale must not paint over the axes.
+    const top = Math.max(u.bbox.top, Math.min(y0, y1));
+    const bottom = Math.min(u.bbox.top + u.bbox.height, Math.max(y0, y1));
+    if (bottom <= top) return;
     ctx.save();
     ctx.fillStyle = css("--band");
-    ctx.fillRect(u.bbox.left, Math.min(y0, y1), u.bbox.width, Math.abs(y1 - y0));
+    ctx.fillRect(u.bbox.left, top, u.bbox.width, bottom - top);
     ctx.restore();
   }
 
@@ -230,6 +238,7 @@ export class Trends {
     this.sources = ["fh", "fenv"];
     this.axes = ["x", "z"];
     this.charts = [];
+    this.next = 0; // the chart to redraw first on the next animation frame
     this.dirty = true;
     this.lastRender = 0;
     this.renderMs = [];
@@ -248,7 +257,7 @@ export class Trends {
     const specs = [];
     if (forces.length) {
       specs.push({ id: "forces", title: "Forces per axis", unit: "N", digits: 1, signals: forces, limit: LIMITS.force_n,
-        symmetric: true, note: `limits ±${LIMITS.force_n} N (when on scale)`, height: 170 });
+        symmetric: true, band: b.forces, note: this.ctx.notes.forces(), height: 170 });
     }
     specs.push({ id: "fenvn", title: "Pressing force F_env,n", unit: "N", digits: 1,
       signals: [{ label: "F_env,n", value: fenvN, color: "fenv" }], limit: LIMITS.force_n,
@@ -311,16 +320,38 @@ export class Trends {
     return [Math.min(last, first + this.windowS), last];
   }
 
-  /** Called every animation frame. */
+  /** Called every animation frame: redraws at most one chart, the next one behind in turn, and
+   * says whether it drew. Drawing every chart in one frame costs their script and, heavier on a
+   * machine without a GPU, the raster of all their canvases at that frame's commit; one per frame
+   * keeps each frame short while every chart still follows the data several times a second. */
   frame() {
     if (!this.dirty || !this.ring.size) return false;
-    const t0 = performance.now();
-    const end = this.paused ? this.viewEnd : this.ring.last();
-    for (const c of this.charts) c.render(end - this.windowS, end);
-    this.dirty = false;
-    this.renderMs.push(performance.now() - t0);
-    if (this.renderMs.length > 300) this.renderMs.shift();
-    return true;
+    const n = this.charts.length;
+    for (let k = 0; k < n; k++) {
+      const i = (this.next + k) % n;
+      const c = this.charts[i];
+      if (!c.stale) continue;
+      const t0 = performance.now();
+      const end = this.paused ? this.viewEnd : this.ring.last();
+      c.render(end - this.windowS, end);
+      c.stale = false;
+      this.next = (i + 1) % n;
+      this.renderMs.push(performance.now() - t0);
+      if (this.renderMs.length > 300) this.renderMs.shift();
+      this._dirty = this.charts.some((x) => x.stale);
+      return true;
+    }
+    this._dirty = false;
+    return false;
+  }
+
+  set dirty(v) {
+    this._dirty = v;
+    if (v) for (const c of this.charts || []) c.stale = true;
+  }
+
+  get dirty() {
+    return this._dirty;
   }
 
   /** New data arrived; the charts follow it unless paused. */
