@@ -12,6 +12,11 @@ page's Performance API gives, for `seconds`:
 - frames lost: gaps in the telemetry frames' `seq` numbers, and ticks the server dropped;
 - the JS heap over the run (after a forced collection at the start and at the end, and sampled
   every 5 s without one): flat when the ring buffers are bounded.
+
+After that, a Chromium trace (CDP tracing, a third of `seconds`, at most 20 s) gives the
+main thread's whole time per animation frame: every task on the renderer's main thread between
+two BeginMainThreadFrame events, so style, layout, paint and the compositor commit count beside
+the script. The issue's target (p95 <= 16 ms) is read on this figure.
 """
 
 from __future__ import annotations
@@ -62,11 +67,72 @@ def _keep_demonstrating(base: str, key: str, stop: threading.Event, starts: list
             stop.wait(2.0)
 
 
+TRACE_CATEGORIES = [
+    "toplevel",
+    "devtools.timeline",
+    "disabled-by-default-devtools.timeline",
+    "disabled-by-default-devtools.timeline.frame",
+]
+
+
+def main_thread_frames(trace: bytes | str) -> dict[str, Any]:
+    """Main-thread time per animation frame from a Chromium trace: every top-level task on the
+    renderer's main thread (CrRendererMain) is clipped to the frames it spans, a frame running
+    from one BeginMainThreadFrame to the next, so script, style, layout, paint and the commit all
+    count, not only our own script."""
+    import json
+
+    doc = json.loads(trace)
+    events = doc["traceEvents"] if isinstance(doc, dict) else doc
+    mains = {
+        (e["pid"], e["tid"])
+        for e in events
+        if e.get("name") == "thread_name" and e.get("args", {}).get("name") == "CrRendererMain"
+    }
+    busiest: dict[tuple[int, int], list[tuple[float, float]]] = {m: [] for m in mains}
+    frames: dict[tuple[int, int], list[float]] = {m: [] for m in mains}
+    for e in events:
+        where = (e.get("pid"), e.get("tid"))
+        if where not in busiest:
+            continue
+        if e.get("name") == "ThreadControllerImpl::RunTask" and e.get("ph") == "X":
+            busiest[where].append((float(e["ts"]), float(e["ts"]) + float(e.get("dur", 0))))
+        elif e.get("name") == "BeginMainThreadFrame":
+            frames[where].append(float(e["ts"]))
+    # The page's renderer is the main thread that drew the most frames.
+    main = max(frames, key=lambda m: len(frames[m]), default=None)
+    if main is None or len(frames[main]) < 2:
+        return {"frames": 0}
+    ts = np.array(sorted(busiest[main]) or [(0.0, 0.0)])
+    edges = np.array(sorted(frames[main]))
+    busy = np.array(
+        [
+            float((np.clip(ts[:, 1], a, b) - np.clip(ts[:, 0], a, b)).sum()) / 1000.0
+            for a, b in zip(edges[:-1], edges[1:], strict=True)
+        ]
+    )
+    interval = np.diff(edges) / 1000.0
+    return {
+        "frames": int(busy.size),
+        "busy_p50_ms": float(np.percentile(busy, 50)),
+        "busy_p95_ms": float(np.percentile(busy, 95)),
+        "busy_max_ms": float(busy.max()),
+        "interval_p50_ms": float(np.percentile(interval, 50)),
+        "interval_p95_ms": float(np.percentile(interval, 95)),
+        "busy_fraction": float(busy.sum() / interval.sum()),
+        "seconds": float((edges[-1] - edges[0]) / 1e6),
+    }
+
+
 def _pct(a: list[float], q: float) -> float:
     return float(np.percentile(a, q)) if a else float("nan")
 
 
-def run(seconds: float = 60.0, chromium: str | None = None) -> dict[str, Any]:
+def run(
+    seconds: float = 60.0, chromium: str | None = None, trace_s: float | None = None
+) -> dict[str, Any]:
+    """`trace_s`: how long the Chromium trace runs after the measurement (default a third of it,
+    at most 20 s; 0 for none). The trace's own overhead is in what it measures."""
     from playwright.sync_api import sync_playwright
 
     exe = chromium or shutil.which("chromium") or "/usr/bin/chromium"
@@ -125,6 +191,12 @@ def run(seconds: float = 60.0, chromium: str | None = None) -> dict[str, Any]:
                 )
                 heap1 = heap(True)
                 cell = page.evaluate("fetch('/api/v1/cell').then((r) => r.json())")
+                tr_s = min(20.0, seconds / 3) if trace_s is None else trace_s
+                traced: dict[str, Any] = {"frames": 0}
+                if tr_s > 0:
+                    browser.start_tracing(page=page, categories=TRACE_CATEGORIES)
+                    time.sleep(tr_s)
+                    traced = main_thread_frames(browser.stop_tracing())
                 browser.close()
         finally:
             stop.set()
@@ -154,6 +226,7 @@ def run(seconds: float = 60.0, chromium: str | None = None) -> dict[str, Any]:
         "loop_hz": cell.get("loop_hz"),
         "rtf": cell.get("rtf"),
         "lag_p99_ms": cell.get("lag_p99_ms"),
+        "trace": traced,
     }
     lf = "n/a" if res["long_frames"] is None else str(res["long_frames"])
     res["text"] = "\n".join(
@@ -172,9 +245,22 @@ def run(seconds: float = 60.0, chromium: str | None = None) -> dict[str, Any]:
             f"JS heap after collection: {heap0:.1f} MB at the start, {heap1:.1f} MB at the end; "
             f"sampled every {SAMPLE_S:g} s: {res['heap_mb_min']:.1f}-{res['heap_mb_max']:.1f} MB "
             f"(ring buffer: {res['ring_ticks']} ticks kept)",
+            _trace_line(traced),
             f"server loop at the end: {res['loop_hz']:.0f} Hz, real-time factor "
             f"{res['rtf']:.3f}, lag p99 {res['lag_p99_ms']:.1f} ms; page errors: "
             f"{len(errors)}",
         ]
     )
     return res
+
+
+def _trace_line(t: dict[str, Any]) -> str:
+    if not t.get("frames"):
+        return "main-thread time per animation frame (trace): not traced"
+    return (
+        f"main-thread time per animation frame, all of it (a {t['seconds']:.0f} s Chromium trace: "
+        f"script, style, layout, paint, commit): p50 {t['busy_p50_ms']:.2f} ms, "
+        f"p95 {t['busy_p95_ms']:.2f} ms (target p95 <= 16 ms), max {t['busy_max_ms']:.1f} ms "
+        f"over {t['frames']} frames; frame interval p50 {t['interval_p50_ms']:.1f} ms, "
+        f"p95 {t['interval_p95_ms']:.1f} ms; main thread busy {100 * t['busy_fraction']:.0f} %"
+    )
