@@ -46,12 +46,13 @@ export async function call(method, path, body) {
   if ((r.headers.get("content-type") || "").includes("json")) {
     data = await r.json().catch(() => null);
   }
-  return { ok: r.ok, status: r.status, data, error: r.ok ? "" : words(r.status, data) };
+  return { ok: r.ok, status: r.status, data, headers: r.headers, error: r.ok ? "" : words(r.status, data) };
 }
 
 export const get = (path) => call("GET", path);
 export const post = (path, body) => call("POST", path, body === undefined ? {} : body);
 export const patch = (path, body) => call("PATCH", path, body);
+export const del = (path) => call("DELETE", path);
 
 /** Show an answer next to the control that caused it. */
 export function say(el, res, okText) {

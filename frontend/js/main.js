@@ -6,9 +6,14 @@ import { ForceMap } from "./colormap.js";
 import { gate, loadSurfacesAndModels, renderSurfaces, wireControls } from "./controls.js";
 import { Diagnostics } from "./diagnostics.js";
 import { LIMITS, Trends, setLimits } from "./plots.js";
-import { loadReports } from "./reports.js";
 import { Ring } from "./ring.js";
-import { loadRuns, wireRuns } from "./runs.js";
+import { loadFacets, loadRunsTable, onSelection, wireRunsTable } from "./workspace/runs.js";
+import { loadTrainingRuns, onTrainingEvent, renderTrainingForm, wireTraining } from "./workspace/training.js";
+import { loadActivations, renderModels, wireModels } from "./workspace/models.js";
+import { renderAnalysis, wireAnalysis } from "./workspace/analysis.js";
+import { loadOrders, wireOrders } from "./workspace/orders.js";
+import { loadEvents, wireEvents } from "./workspace/events.js";
+import { loadReports, wireReports } from "./reports.js";
 import { forget, signIn, storedRole, whoAmI } from "./session.js";
 import { pollCell, pollControl, renderStatus, setDiagnostics, wireStatus } from "./status.js";
 import { store, subscribe, update } from "./state.js";
@@ -118,7 +123,12 @@ function showView(name) {
   current = name;
   for (const tab of document.querySelectorAll(".tab")) tab.setAttribute("aria-selected", String(tab.dataset.view === name));
   for (const v of document.querySelectorAll(".view")) v.hidden = v.id !== `view-${name}`;
-  if (name === "runs") loadRuns();
+  if (name === "runs") { loadFacets(); loadRunsTable(); }
+  if (name === "training") { renderTrainingForm(); loadTrainingRuns(); }
+  if (name === "models") { loadSurfacesAndModels().then(() => { renderModels(); loadActivations(); }); }
+  if (name === "analysis") renderAnalysis();
+  if (name === "orders") loadOrders();
+  if (name === "events") loadEvents();
   if (name === "alarms") loadAlarms();
   if (name === "viewer3d") showViewer();
   if (name === "diagnostics") diag.render();
@@ -165,6 +175,9 @@ function onEvent(msg) {
       pollCell();
       loadRuns();
       loadSurfacesAndModels();
+      if (current === "runs") loadRunsTable();
+      if (current === "orders") loadOrders();
+      if (current === "events") loadEvents();
       break;
     case "alarm":
       loadAlarms();
@@ -173,11 +186,21 @@ function onEvent(msg) {
       pollControl();
       break;
     case "training":
-      loadSurfacesAndModels();
+      onTrainingEvent(msg);
+      if (msg.status !== "running" && msg.status !== "queued") loadSurfacesAndModels();
       break;
     default:
       break;
   }
+}
+
+// --- the runs the trends' bands come from: the current surface's completed demonstrations -------
+async function loadRuns() {
+  const surface = store.cell && store.cell.surface;
+  if (!surface) return;
+  const q = new URLSearchParams({ surface, kind: "demonstration", status: "completed", order: "desc", limit: "50" });
+  const r = await get(`/api/v1/runs?${q}`);
+  if (r.ok) update({ runs: r.data });
 }
 
 // --- the ink map under the live path ------------------------------------------------------------
@@ -251,6 +274,7 @@ subscribe(() => {
     }
     if (c.surface !== lastSurface) {
       lastSurface = c.surface;
+      loadRuns();
       trends.refreshNotes();
       loadInk();
     }
@@ -258,6 +282,8 @@ subscribe(() => {
   renderStatus();
   renderSurfaces();
   renderAlarms();
+  if (current === "models") renderModels();
+  if (current === "training") renderTrainingForm();
   gate();
 });
 
@@ -283,7 +309,14 @@ function wireOnce() {
   wireStatus(showView);
   wireControls(() => { pollCell(); loadInk(); });
   wireAlarms();
-  wireRuns();
+  wireRunsTable();
+  wireTraining();
+  wireModels(loadSurfacesAndModels);
+  wireAnalysis();
+  wireOrders();
+  wireEvents();
+  wireReports();
+  onSelection(() => renderTrainingForm());
   $("theme").addEventListener("click", () => {
     const t = document.documentElement.dataset.theme === "dark" ? "light" : "dark";
     localStorage.setItem(THEME_KEY, t);
@@ -361,7 +394,8 @@ setInterval(() => {
   if (!started || inkMissing) return;
   if (store.cell && store.cell.active_run) loadInk();
 }, 1000);
-setInterval(() => { if (started && current === "reports") loadReports(); }, 5000);
+setInterval(() => { if (started && current === "reports") loadReports(); }, 3000);
+setInterval(() => { if (started && current === "orders") loadOrders(); }, 2000);
 setInterval(() => { if (started) { renderStatus(); if (current === "diagnostics") diag.render(); } }, 1000);
 
 let slot = 0;

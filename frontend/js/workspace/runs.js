@@ -1,0 +1,288 @@
+// Runs: the table (filters and paging done by the server), and a run opened: its summary, per-cycle
+// statistics, relabel, delete and export, its plots from the server's min/max decimation (drag to
+// zoom down to the full rate), its force colormap and the ink map before and after it.
+
+import { act, call, clock, esc, get, parseTime, say } from "../api.js";
+import { Chart } from "../chart.js";
+import { ForceMap } from "../colormap.js";
+import { roleRank, store, update } from "../state.js";
+
+const $ = (id) => document.getElementById(id);
+const PAGE = 25;
+const BUCKETS = 900;
+
+export const selection = new Set(); // run ids ticked in the table (training and analysis use them)
+const listeners = new Set();
+export const onSelection = (fn) => listeners.add(fn);
+const changed = () => { for (const fn of listeners) fn(selection); };
+
+const state = { offset: 0, total: 0, rows: [], open: null, range: [null, null] };
+let charts = null;
+let pathMap = null;
+let inkBefore = null;
+let inkAfter = null;
+
+const num = (v, d = 1) => (Number.isFinite(v) ? v.toFixed(d) : "—");
+const maxOf = (a) => (Array.isArray(a) && a.length ? Math.max(...a.filter(Number.isFinite)) : NaN);
+
+function filters() {
+  const q = new URLSearchParams();
+  for (const [id, key] of [["rf-surface", "surface"], ["rf-operator", "operator"], ["rf-kind", "kind"], ["rf-status", "status"]]) {
+    const v = $(id).value;
+    if (v) q.set(key, v);
+  }
+  const since = $("rf-since").value;
+  const until = $("rf-until").value;
+  if (since) q.set("since", new Date(`${since}T00:00:00`).toISOString());
+  if (until) q.set("until", new Date(`${until}T23:59:59.999`).toISOString());
+  return q;
+}
+
+function fillSelect(el, values, all) {
+  const want = values.join("|");
+  if (el.dataset.values === want) return;
+  const cur = el.value;
+  el.dataset.values = want;
+  el.innerHTML = `<option value="">${all}</option>` + values.map((v) => `<option value="${esc(v)}">${esc(v || "(no label)")}</option>`).join("");
+  if (values.includes(cur)) el.value = cur;
+}
+
+export async function loadFacets() {
+  const r = await get("/api/v1/runs/facets");
+  if (!r.ok) return;
+  fillSelect($("rf-surface"), r.data.surfaces, "every surface");
+  fillSelect($("rf-operator"), r.data.operators, "every operator");
+  fillSelect($("rf-kind"), r.data.kinds, "every kind");
+  fillSelect($("rf-status"), r.data.statuses, "every status");
+}
+
+/** The page of runs the filters select, newest first. */
+export async function loadRunsTable() {
+  const q = filters();
+  q.set("order", "desc");
+  q.set("limit", String(PAGE));
+  q.set("offset", String(state.offset));
+  const r = await call("GET", `/api/v1/runs?${q}`);
+  if (!r.ok) {
+    say($("runs-msg"), r);
+    return;
+  }
+  state.rows = r.data;
+  const total = Number(r.headers && r.headers.get("x-total-count"));
+  state.total = Number.isFinite(total) ? total : r.data.length;
+  renderTable();
+}
+
+function renderTable() {
+  const body = document.querySelector("#runs-table tbody");
+  const rows = state.rows;
+  body.innerHTML = rows.length ? rows.map((run) => {
+    const st = run.cycle_stats || {};
+    const bad = run.status === "faulted" || run.status === "interrupted";
+    return `<tr data-run="${run.id}"${state.open && state.open.id === run.id ? ' class="open"' : ""}>
+      <td><label class="check"><input type="checkbox" data-pick="${run.id}" ${selection.has(run.id) ? "checked" : ""} aria-label="select run ${run.id}"></label></td>
+      <td class="num">${run.id}</td>
+      <td>${esc(run.kind)}${run.virtual_operator ? ` <small>(${esc(run.virtual_operator)})</small>` : ""}</td>
+      <td>${esc(run.surface)}</td><td>${esc(run.operator_label || "—")}</td>
+      <td>${bad ? `<span class="abn-med">${esc(run.status)}</span>` : esc(run.status)}</td>
+      <td class="num">${started(run)}</td>
+      <td class="num">${num(run.meta && run.meta.duration_s, 1)} s</td>
+      <td class="num">${num(run.meta && run.meta.mean_fenv_n)} N</td>
+      <td class="num">${num(maxOf(st.max_fh_n))} N</td>
+      <td><button type="button" data-open="${run.id}">Open</button></td></tr>`;
+  }).join("") : `<tr><td colspan="11">no runs match</td></tr>`;
+  const last = Math.min(state.total, state.offset + rows.length);
+  $("runs-page").textContent = state.total ? `${state.offset + 1}–${last} of ${state.total}` : "0 runs";
+  $("runs-prev").disabled = state.offset === 0;
+  $("runs-next").disabled = state.offset + PAGE >= state.total;
+  $("runs-picked").textContent = selection.size ? `${selection.size} selected: ${[...selection].sort((a, b) => a - b).join(", ")}` : "none selected";
+}
+
+function started(run) {
+  const d = parseTime(run.started_at);
+  return d ? `${d.toLocaleDateString()} ${clock(d)}` : "—";
+}
+
+// --- one run ---------------------------------------------------------------------------------------
+
+export async function openRun(id) {
+  const r = await get(`/api/v1/runs/${id}`);
+  if (!r.ok) {
+    say($("run-msg"), r);
+    return;
+  }
+  state.open = r.data;
+  state.range = [null, null];
+  $("run-detail").hidden = false;
+  $("run-msg").textContent = "";
+  renderSummary();
+  renderTable();
+  await Promise.all([drawPlots(), drawPath(), drawInk()]);
+}
+
+function renderSummary() {
+  const run = state.open;
+  const m = run.meta || {};
+  $("run-title").textContent = `Run ${run.id}: ${run.kind}${run.virtual_operator ? ` (${run.virtual_operator})` : ""} on ${run.surface}`;
+  $("run-facts").innerHTML = [
+    ["Status", esc(run.status)],
+    ["Started", started(run)],
+    ["Duration", `${num(m.duration_s)} s`],
+    ["Samples", `${run.n_samples} at ${num(run.sample_rate_hz, 0)} Hz`],
+    ["Cycles", num(m.cycles_done, 1)],
+    ["Ink removed", Number.isFinite(m.ink_removed) ? `${(100 * m.ink_removed).toFixed(1)} %` : "—"],
+    ["Mean F_env,n", `${num(m.mean_fenv_n)} N`],
+  ].map(([k, v]) => `<div><span class="k">${k}</span> <b>${v}</b></div>`).join("");
+  $("run-label").value = run.operator_label || "";
+  $("run-csv").href = `/api/v1/runs/${run.id}/samples?format=csv`;
+  $("run-parquet").href = `/api/v1/runs/${run.id}/samples?format=parquet`;
+  const mayLabel = store.role && roleRank(store.role) >= roleRank("operator");
+  const mayDelete = store.role && roleRank(store.role) >= roleRank("engineer");
+  const recording = run.status === "recording";
+  $("run-relabel").disabled = !mayLabel;
+  $("why-run-relabel").textContent = mayLabel ? "" : "needs the operator role";
+  $("run-delete").disabled = !mayDelete || recording;
+  $("why-run-delete").textContent = !mayDelete ? "needs the engineer role" : recording ? "stop the run first" : "";
+  const st = run.cycle_stats || {};
+  const n = (st.max_fh_n || []).length;
+  const body = document.querySelector("#cycle-table tbody");
+  body.innerHTML = n ? Array.from({ length: n }, (_, i) => `<tr><td class="num">${i + 1}</td>
+      <td class="num">${num(st.max_fh_n[i])}</td><td class="num">${num((st.max_fh_t || [])[i])}</td>
+      <td class="num">${num((st.max_mu || [])[i], 2)}</td>
+      <td class="num">${num((st.mean_speed || [])[i] * 1000, 0)}</td><td class="num">${num((st.max_speed || [])[i] * 1000, 0)}</td>
+      <td class="num">${Number.isFinite((st.ink_removed || [])[i]) ? (100 * st.ink_removed[i]).toFixed(2) : "—"}</td></tr>`).join("")
+    : `<tr><td colspan="7">no complete cycle recorded</td></tr>`;
+}
+
+const PLOTS = [
+  { id: "run-fn", title: "Normal forces", unit: "N", cols: [["fh_n", "F_h,n"], ["fenv_n", "F_env,n"], ["fint_n", "F_int,n"]] },
+  { id: "run-ft", title: "Tangential human force", unit: "N", cols: [["fh_t", "F_h,t"]] },
+  { id: "run-speed", title: "Speed |v|", unit: "m/s", digits: 3, cols: [["speed", "|v|"]] },
+  { id: "run-mu", title: "Friction μ", unit: "", digits: 2, cols: [["mu", "μ"]] },
+];
+
+async function drawPlots() {
+  const run = state.open;
+  const root = $("run-plots");
+  if (!charts) {
+    charts = PLOTS.map((p) => new Chart(root, { id: p.id, title: p.title, unit: p.unit, digits: p.digits || 1,
+      height: 170, zoom: (a, b) => zoom(a, b) }));
+  }
+  const [t0, t1] = state.range;
+  const q = new URLSearchParams({ buckets: String(BUCKETS), columns: "fh_n,fenv_n,fint_z,fh_t,speed,mu" });
+  if (t0 !== null) q.set("t0", String(Math.max(0, t0)));
+  if (t1 !== null) q.set("t1", String(Math.max(0, t1)));
+  for (const c of charts) c.setStatus("loading…");
+  const r = await get(`/api/v1/runs/${run.id}/envelope?${q}`);
+  if (!r.ok) {
+    for (const c of charts) c.setStatus("");
+    say($("run-msg"), r);
+    return;
+  }
+  const e = r.data;
+  // F_int,n = −F_int,z: the minimum of one is minus the maximum of the other.
+  e.min.fint_n = e.max.fint_z.map((v) => (v === null ? null : -v));
+  e.max.fint_n = e.min.fint_z.map((v) => (v === null ? null : -v));
+  const how = e.full_rate ? `every sample (${e.rows_in_range}), full rate` : `${e.rows_in_range} samples as min/max of ${e.buckets} buckets`;
+  PLOTS.forEach((p, i) => {
+    charts[i].set(e.t, p.cols.map(([c, label]) => ({ label, lo: e.min[c], hi: e.max[c] })));
+    charts[i].setStatus(`t ${num(e.t0, 2)}–${num(e.t1, 2)} s · ${how} · drag across to zoom`);
+  });
+}
+
+function zoom(a, b) {
+  state.range = a === null ? [null, null] : [Math.min(a, b), Math.max(a, b)];
+  drawPlots();
+}
+
+async function drawPath() {
+  const run = state.open;
+  if (!pathMap) pathMap = new ForceMap($("run-map"));
+  $("run-map-note").textContent = "loading its path…";
+  pathMap.frameOn(0, 0, 0.15);
+  const r = await get(`/api/v1/runs/${run.id}/path?buckets=6000`);
+  if (!r.ok) {
+    say($("run-map-note"), r);
+    return;
+  }
+  const p = r.data;
+  for (let i = 0; i < p.x_m.length; i++) pathMap.addPoint(p.x_m[i], p.y_m[i], p.fenv_n[i]);
+  pathMap.draw();
+  const mx = p.fenv_n.length ? Math.max(...p.fenv_n) : NaN;
+  $("run-map-note").textContent = `${p.x_m.length} points of ${p.n_contact} in contact (the largest F_env,n of each stretch, so spikes show), max F_env,n ${num(mx)} N.`;
+}
+
+async function drawInk() {
+  const run = state.open;
+  if (!inkBefore) inkBefore = new ForceMap($("ink-before"));
+  if (!inkAfter) inkAfter = new ForceMap($("ink-after"));
+  for (const [m, when, note] of [[inkBefore, "before", "ink-before-note"], [inkAfter, "after", "ink-after-note"]]) {
+    const r = await get(`/api/v1/runs/${run.id}/ink?when=${when}`);
+    m.frameOn(0, 0, 0.15);
+    if (!r.ok) {
+      m.setInk(null);
+      m.draw();
+      $(note).textContent = r.status === 404 ? r.error : `${r.status} ${r.error}`;
+      continue;
+    }
+    m.setInk(r.data);
+    m.draw();
+    const left = r.data.left || [];
+    const mean = left.length ? left.reduce((a, b) => a + b, 0) / left.length : NaN;
+    $(note).textContent = `${when} the run: ${Number.isFinite(mean) ? (100 * mean).toFixed(1) : "—"} % of the marked ink left (mean over ${left.length} cells)`;
+  }
+}
+
+// --- wiring -------------------------------------------------------------------------------------------
+
+export function wireRunsTable() {
+  for (const id of ["rf-surface", "rf-operator", "rf-kind", "rf-status", "rf-since", "rf-until"]) {
+    $(id).addEventListener("change", () => { state.offset = 0; loadRunsTable(); });
+  }
+  $("runs-prev").addEventListener("click", () => { state.offset = Math.max(0, state.offset - PAGE); loadRunsTable(); });
+  $("runs-next").addEventListener("click", () => { state.offset += PAGE; loadRunsTable(); });
+  $("runs-clear").addEventListener("click", () => { selection.clear(); changed(); renderTable(); });
+  document.querySelector("#runs-table").addEventListener("click", (ev) => {
+    const b = ev.target.closest("button[data-open]");
+    if (b) openRun(Number(b.dataset.open));
+  });
+  document.querySelector("#runs-table").addEventListener("change", (ev) => {
+    const c = ev.target.closest("input[data-pick]");
+    if (!c) return;
+    const id = Number(c.dataset.pick);
+    if (c.checked) selection.add(id); else selection.delete(id);
+    changed();
+    renderTable();
+  });
+  $("run-relabel").addEventListener("click", async (ev) => {
+    const run = state.open;
+    const res = await act(ev.currentTarget, $("run-msg"),
+      () => call("PATCH", `/api/v1/runs/${run.id}`, { operator_label: $("run-label").value }), "label saved");
+    if (res.ok) { state.open = res.data; renderSummary(); loadRunsTable(); loadFacets(); }
+  });
+  $("run-delete").addEventListener("click", async (ev) => {
+    const run = state.open;
+    if (!window.confirm(`Delete run ${run.id} and its ${run.n_samples} samples? This cannot be undone.`)) return;
+    const res = await act(ev.currentTarget, $("run-msg"), () => call("DELETE", `/api/v1/runs/${run.id}`), `run ${run.id} deleted`);
+    if (res.ok) {
+      selection.delete(run.id);
+      changed();
+      state.open = null;
+      $("run-detail").hidden = true;
+      loadRunsTable();
+      update({});
+    }
+  });
+}
+
+/** For other views: the runs ticked, with what the table knows of them (fetched where not shown). */
+export async function selectedRuns() {
+  const out = [];
+  for (const id of [...selection].sort((a, b) => a - b)) {
+    const known = state.rows.find((r) => r.id === id);
+    if (known) { out.push(known); continue; }
+    const r = await get(`/api/v1/runs/${id}`);
+    if (r.ok) out.push(r.data);
+  }
+  return out;
+}
