@@ -159,7 +159,7 @@ export class Chart {
       axes: [
         { stroke: axis, grid: { stroke: grid, width: 1 }, ticks: { stroke: grid }, size: 40,
           label: `${spec.xLabel}${spec.xUnit ? ` (${spec.xUnit})` : ""}`, labelSize: 20,
-          values: spec.xValues },
+          values: spec.xValues, incrs: spec.xIncrs },
         { stroke: axis, grid: { stroke: grid, width: 1 }, ticks: { stroke: grid }, size: 60,
           label: spec.unit, labelSize: 20 },
       ],

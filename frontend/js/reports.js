@@ -26,7 +26,7 @@ export async function loadReports() {
     const bar = j.steps_total ? ` <progress max="${j.steps_total}" value="${j.steps_done}"></progress>` : "";
     if (j.status === "completed") {
       const base = `/api/v1/usecase-reports/${j.id}/files`;
-      return `<li><a href="${base}/report.html" target="_blank" rel="noopener">${what}</a>, ${j.checks_passed} of ` +
+      return `<li><a href="${base}/report.html">${what}</a>, ${j.checks_passed} of ` +
         `${j.checks_total} checks hold (<a href="${base}/report.json">report.json</a>) ` +
         `<button type="button" data-checks="${j.id}">Show checks</button></li>`;
     }

@@ -55,7 +55,7 @@ function maxForces() {
   const pad = (a) => x.map((_, i) => (a && Number.isFinite(a[i]) ? a[i] : null));
   for (const [key, label] of [["max_fh_n", "F_h,n"], ["max_fh_t", "F_h,t"]]) {
     const c = new Chart(root, { id: `fig32b-${key}`, title: `Max ${label} per cycle (Fig. 3.2b)`, unit: "N", xLabel: "cycle", xUnit: "",
-      height: 190, points: true, note: "expert against naive: tick both kinds of run" });
+      height: 190, points: true, xIncrs: [1, 2, 5, 10, 20, 50], note: "expert against naive: tick both kinds of run" });
     c.set(x, runs.map((r) => ({ label: who(r), y: pad((r.cycle_stats || {})[key]) })));
     charts.push(c);
   }
@@ -73,7 +73,7 @@ function surfaces() {
     ["fig41-mu", "Friction μ, mean of the cycles' max", "", (r) => mean((r.cycle_stats || {}).max_mu), 2],
   ];
   for (const [id, title, unit, f, digits] of specs) {
-    const c = new Chart(root, { id, title: `${title} (Fig. 4.1)`, unit, xLabel: "surface", xUnit: "", kind: "bars", height: 170, digits,
+    const c = new Chart(root, { id, title: `${title} (Fig. 4.1)`, unit, xLabel: "surface", xUnit: "", kind: "bars", height: 170, digits, xIncrs: [1],
       xValues: (u, vals) => vals.map((v) => (Number.isInteger(v) && names[v - 1] ? names[v - 1] : "")),
       note: `${names.length} surface(s)` });
     c.set(x, [{ label: title.split(",")[0], y: per(f) }]);

@@ -129,7 +129,7 @@ function renderSummary() {
     ["Started", started(run)],
     ["Duration", `${num(m.duration_s)} s`],
     ["Samples", `${run.n_samples} at ${num(run.sample_rate_hz, 0)} Hz`],
-    ["Cycles", num(m.cycles_done, 1)],
+    ["Cycles", `${((run.cycle_stats || {}).max_fh_n || []).length} complete`],
     ["Ink removed", Number.isFinite(m.ink_removed) ? `${(100 * m.ink_removed).toFixed(1)} %` : "—"],
     ["Mean F_env,n", `${num(m.mean_fenv_n)} N`],
   ].map(([k, v]) => `<div><span class="k">${k}</span> <b>${v}</b></div>`).join("");

@@ -98,7 +98,9 @@ function renderProgress(p, status) {
   bar.value = frac;
   const parts = [`training run ${current ? current.id : "?"}: ${status}`];
   if (p.stage) parts.push(p.stage);
-  if (Number.isFinite(p.fold) && Number.isFinite(p.folds)) parts.push(`fold ${p.fold + 1 > p.folds ? p.folds : p.fold + 1} of ${p.folds}`);
+  // The folds of the cross-validation train together (fold is null then): name their number.
+  if (Number.isFinite(p.fold) && p.folds) parts.push(`fold ${p.fold} of ${p.folds}`);
+  else if (p.folds && p.stage === "cross-validation") parts.push(`${p.folds} folds together`);
   if (Number.isFinite(p.epoch) && Number.isFinite(p.epochs)) parts.push(`epoch ${p.epoch} of ${p.epochs}`);
   parts.push(`${Math.round(100 * frac)} %`);
   if (ACTIVE.includes(status)) parts.push(secs(p.eta_s));
@@ -133,7 +135,7 @@ function renderResults(t, pending) {
   table.innerHTML = folds.length ? folds.map((f) => {
     const rm = f.rmse || {};
     const model = Array.isArray(rm) ? rm : rm.model;
-    return `<tr><td class="num">${f.fold + 1}</td><td>${(f.held_out || []).join(", ")}</td>
+    return `<tr><td class="num">${f.fold}</td><td>${(f.held_out || []).join(", ")}</td>
       <td class="num">${(model || []).map((x) => num(x)).join(" / ")}</td>
       <td class="num">${(rm.constant || []).map((x) => num(x)).join(" / ") || "—"}</td>
       <td class="num">${(rm.replay || []).map((x) => num(x)).join(" / ") || "—"}</td></tr>`;
@@ -151,7 +153,7 @@ async function drawFig(t) {
   if (!current || current.id !== t.id) return;
   for (const c of fig) c.destroy();
   fig = r.data.trials.map((trial) => {
-    const c = new Chart(root, { id: `fig42-tr${t.id}-run${trial.run_id}`, title: `Run ${trial.run_id} held out (fold ${trial.fold + 1})`,
+    const c = new Chart(root, { id: `fig42-tr${t.id}-run${trial.run_id}`, title: `Run ${trial.run_id} held out (fold ${trial.fold})`,
       note: "F_h,n measured against predicted", unit: "N", height: 160 });
     c.set(trial.t_s, [{ label: "measured F_h,n", y: trial.measured_fh_n }, { label: "predicted F_h,n", y: trial.predicted_fh_n }]);
     return c;
