@@ -21,6 +21,7 @@ from fastapi.staticfiles import StaticFiles
 from sqlalchemy import Engine
 
 from app.api import viewer_proxy
+from app.api.limits import RequestGate, guarded_routes
 from app.api.routes import alarms, cell, control, learning, orders, reports, runs, session, surfaces
 from app.api.ws import router as ws_router
 from app.db import bound_threads, make_engine, run_blocking, upgrade
@@ -28,7 +29,7 @@ from app.jobs.reports import ReportManager
 from app.jobs.training import TrainingManager
 from app.services import CellService, Conflict, NotFound, mark_interrupted, seed_surfaces
 from app.services.alarms import clear_left_active
-from app.services.auth import KeyCache, TokenStore
+from app.services.auth import FailureThrottle, KeyCache, TokenStore
 from app.services.dispatcher import Dispatcher
 from app.services.learning import activation
 from app.services.telemetry import TelemetryHub
@@ -97,6 +98,13 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     app.state.service = service
     app.state.tokens = TokenStore()
     app.state.keys = KeyCache(engine, settings.key_cache_s)
+    app.state.auth_throttle = FailureThrottle(
+        free=settings.auth_free_failures,
+        window_s=settings.auth_failure_window_s,
+        delay_s=settings.auth_delay_s,
+        max_delay_s=settings.auth_delay_max_s,
+        capacity=settings.auth_clients_tracked,
+    )
     service.start()
     hub = TelemetryHub(service.loop)
     app.state.hub = hub
@@ -145,11 +153,18 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
 
 def create_app(settings: Settings | None = None) -> FastAPI:
     app = FastAPI(title="polishcell", version="0.1.0", lifespan=lifespan)
-    app.state.settings = settings or Settings()
+    settings = app.state.settings = settings or Settings()
     for module in (cell, control, alarms, surfaces, runs, session, learning, orders, reports):
         app.include_router(module.router)
     app.include_router(ws_router)
     app.include_router(viewer_proxy.router)  # /viewer/: before the frontend's catch-all mount
+    # Bodies over the limit, and keyless requests to routes that need a role, are refused before
+    # their bodies are read.
+    app.add_middleware(
+        RequestGate,
+        max_body_bytes=settings.max_body_bytes,
+        guarded=guarded_routes(app) if settings.auth else (),
+    )
 
     # The services' errors, answered with their message: routes need not translate them.
     @app.exception_handler(NotFound)
@@ -191,4 +206,7 @@ def serve(settings: Settings | None = None) -> None:
         # lifespan's shutdown stops the cell: the process ends within a few seconds.
         timeout_graceful_shutdown=settings.shutdown_grace_s,
         ws_max_size=viewer_proxy.WS_MAX_BYTES,  # viser's messages, through /viewer
+        # uvicorn would take X-Forwarded-For from any peer on 127.0.0.1 as the client's address;
+        # the app reads it itself, only from POLISHCELL_TRUSTED_PROXIES.
+        proxy_headers=False,
     )

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import enum
+from ipaddress import ip_network
 from pathlib import Path
 from urllib.parse import urlsplit
 
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 VIEWER_HOST = "127.0.0.1"  # viser's port: loopback only, reached through the app's proxy
@@ -62,6 +63,52 @@ class Settings(BaseSettings):
     shutdown_grace_s: int = Field(
         default=2, ge=1, le=30, description="seconds open connections get on SIGTERM"
     )
+    max_body_bytes: int = Field(
+        default=1024 * 1024,
+        ge=1024,
+        le=1024**3,
+        description="largest request body accepted; a larger one is answered 413 before it is "
+        "read (by its Content-Length) or as soon as it streams past the limit",
+    )
+    cookie_secure: bool = Field(
+        default=False,
+        description="mark the session cookie Secure (browsers send it over HTTPS only): on for "
+        "a deployment behind TLS",
+    )
+    trusted_proxies: list[str] = Field(
+        default_factory=list,
+        description="reverse proxies (IP addresses or CIDR networks) whose X-Forwarded-For names "
+        "the client; from any other peer the header is ignored and the peer is the client",
+    )
+    auth_free_failures: int = Field(
+        default=5,
+        ge=1,
+        le=1000,
+        description="failed authentications from one client address within auth_failure_window_s "
+        "answered at once; each further one waits before its 401",
+    )
+    auth_failure_window_s: float = Field(
+        default=60.0,
+        gt=0.0,
+        le=86400.0,
+        description="a client address's failures are forgotten this long after its last one",
+    )
+    auth_delay_s: float = Field(
+        default=0.25, gt=0.0, le=60.0, description="the wait of the first slowed failure"
+    )
+    auth_delay_max_s: float = Field(
+        default=5.0,
+        gt=0.0,
+        le=60.0,
+        description="the longest wait (each slowed failure waits twice the one before, up to this)",
+    )
+    auth_clients_tracked: int = Field(
+        default=10_000,
+        ge=16,
+        le=1_000_000,
+        description="client addresses whose failures are remembered (the least recent are "
+        "forgotten first)",
+    )
 
     @field_validator("control_hz")
     @classmethod
@@ -95,6 +142,28 @@ class Settings(BaseSettings):
                 )
             out.append(o)
         return out
+
+    @field_validator("trusted_proxies")
+    @classmethod
+    def _proxies(cls, v: list[str]) -> list[str]:
+        out = []
+        for proxy in v:
+            try:
+                out.append(str(ip_network(proxy.strip(), strict=False)))
+            except ValueError:
+                raise ValueError(
+                    f"a trusted proxy is an IP address or a CIDR network, got {proxy!r}"
+                ) from None
+        return out
+
+    @model_validator(mode="after")
+    def _delays(self) -> Settings:
+        if self.auth_delay_max_s < self.auth_delay_s:
+            raise ValueError(
+                f"auth_delay_max_s ({self.auth_delay_max_s:g} s) is below auth_delay_s "
+                f"({self.auth_delay_s:g} s)"
+            )
+        return self
 
     def db_url(self) -> str:
         if self.database_url:

@@ -4,11 +4,16 @@ loop)."""
 
 from __future__ import annotations
 
-from collections.abc import Awaitable, Callable, Iterator
-from typing import Annotated, Any, TypeVar
+import asyncio
+import math
+from collections.abc import Awaitable, Callable, Iterator, Sequence
+from typing import Annotated, Any, NamedTuple, TypeVar
+from urllib.parse import urlsplit
 
-from fastapi import Depends, HTTPException, Request
+from fastapi import Depends, HTTPException, Request, WebSocket
 from fastapi import Path as FastPath
+from fastapi.dependencies.models import Dependant
+from fastapi.responses import JSONResponse
 from pydantic import Field
 from sqlalchemy import Engine
 from sqlmodel import Session
@@ -17,7 +22,7 @@ from starlette.requests import HTTPConnection
 from app.jobs.reports import ReportManager
 from app.jobs.training import TrainingManager
 from app.services import CellService, await_ticket
-from app.services.auth import KeyCache, TokenStore
+from app.services.auth import FailureThrottle, KeyCache, TokenStore, client_address
 from app.services.control import Location
 from app.services.dispatcher import Dispatcher
 from app.services.errors import NotFound
@@ -61,6 +66,9 @@ def get_reports(request: Request) -> ReportManager:
 
 
 # --- who is calling ------------------------------------------------------------------------------
+NOT_AUTHENTICATED = "an API key (X-API-Key or Bearer) or a session is required"
+
+
 def _api_key(request: HTTPConnection) -> str | None:
     """The API key a caller sent (X-API-Key, or Bearer); a key wins over a session cookie."""
     key = request.headers.get("x-api-key")
@@ -70,34 +78,136 @@ def _api_key(request: HTTPConnection) -> str | None:
     return key or None
 
 
+def has_credential(conn: HTTPConnection) -> bool:
+    """Did the caller send anything to authenticate by (valid or not)?"""
+    return _api_key(conn) is not None or bool(conn.cookies.get(SESSION_COOKIE))
+
+
+class Caller(NamedTuple):
+    role: Role | None  # None: not authenticated
+    delay_s: float = 0.0  # how long this refusal was held (repeated failures are slowed)
+
+
+def client_of(conn: HTTPConnection) -> str:
+    """The caller's address: the socket's peer, or what a trusted proxy says it forwarded."""
+    settings = conn.app.state.settings
+    peer = conn.client.host if conn.client is not None else None
+    return client_address(peer, conn.headers.get("x-forwarded-for"), settings.trusted_proxies)
+
+
+async def settle(conn: HTTPConnection, role: Role | None, *, slow: bool = True) -> Caller:
+    """The outcome of a credential the caller sent: a success clears its address's failures; a
+    failure is counted and, after the first few, held (asyncio.sleep: the event loop runs on)."""
+    throttle: FailureThrottle = conn.app.state.auth_throttle
+    client = client_of(conn)
+    if role is not None:
+        throttle.succeeded(client)
+        return Caller(role)
+    if not slow:
+        return Caller(None)
+    delay = throttle.failed(client)
+    if delay > 0:
+        await asyncio.sleep(delay)
+    return Caller(None, delay)
+
+
+async def identify(conn: HTTPConnection, *, slow: bool = True) -> Caller:
+    """Who a request or a websocket is, by its API key or session cookie (the key first). Without
+    any credential nothing was guessed: no failure is counted."""
+    if not conn.app.state.settings.auth:
+        return Caller(Role.ADMIN)
+    key = _api_key(conn)
+    if key:
+        keys: KeyCache = conn.app.state.keys
+        return await settle(conn, await keys.role(key), slow=slow)
+    cookie = conn.cookies.get(SESSION_COOKIE)
+    if cookie:
+        tokens: TokenStore = conn.app.state.tokens
+        return await settle(conn, tokens.role(cookie), slow=slow)
+    return Caller(None)
+
+
+def not_authenticated(caller: Caller, detail: str = NOT_AUTHENTICATED) -> HTTPException:
+    """The 401 for a caller; a slowed one says how long it was held."""
+    headers = None
+    if caller.delay_s > 0:
+        headers = {
+            "Retry-After": str(max(1, math.ceil(caller.delay_s))),
+            "X-Auth-Delay-Ms": str(round(caller.delay_s * 1000)),
+        }
+    return HTTPException(401, detail, headers=headers)
+
+
 async def caller_role(request: HTTPConnection) -> Role | None:
     """The role of a request or a websocket, or None without a valid key or session."""
-    if not request.app.state.settings.auth:
-        return Role.ADMIN
-    key = _api_key(request)
-    if key:
-        keys: KeyCache = request.app.state.keys
-        return await keys.role(key)
-    cookie = request.cookies.get(SESSION_COOKIE)
-    if cookie:
-        tokens: TokenStore = request.app.state.tokens
-        return tokens.role(cookie)
-    return None
+    return (await identify(request)).role
+
+
+_ROLE_CHECKS: set[Callable[..., Any]] = set()  # the dependencies that refuse a caller without one
 
 
 def require(role: Role) -> Callable[..., Awaitable[Role]]:
     # Async, so that checking a key never takes a worker thread from the pool the database uses.
     async def dep(request: Request) -> Role:
-        got = await caller_role(request)
-        if got is None:
-            raise HTTPException(401, "an API key (X-API-Key or Bearer) or a session is required")
-        if got < role:
+        caller = await identify(request)
+        if caller.role is None:
+            raise not_authenticated(caller)
+        if caller.role < role:
             raise HTTPException(
-                403, f"this needs the {role.name.lower()} role; the key has {got.name.lower()}"
+                403,
+                f"this needs the {role.name.lower()} role; the key has {caller.role.name.lower()}",
             )
-        return got
+        return caller.role
 
+    _ROLE_CHECKS.add(dep)
     return dep
+
+
+def needs_role(dependant: Dependant) -> bool:
+    """Does a route (by its dependencies) refuse a caller without a role?"""
+    return any(d.call in _ROLE_CHECKS or needs_role(d) for d in dependant.dependencies)
+
+
+# --- where a browser's websocket comes from ------------------------------------------------------
+def _host_port(scheme: str, netloc: str) -> str:
+    netloc = netloc.lower()
+    default = {"http": ":80", "https": ":443"}.get(scheme, "")
+    return netloc[: -len(default)] if default and netloc.endswith(default) else netloc
+
+
+def origin_allowed(origin: str | None, host: str | None, allowed: Sequence[str]) -> bool:
+    """May a page from `origin` open a websocket on `host` (the request's Host header)?
+
+    No Origin: not a browser (a browser always sends one), so no page can be riding on a
+    visitor's cookie. Otherwise the origin must be one of `allowed` (normalized by Settings) or,
+    by default, the request's own host: the app's own pages."""
+    if origin is None:
+        return True
+    o = origin.strip().lower().rstrip("/")
+    if o in allowed:
+        return True
+    parts = urlsplit(o)
+    if parts.scheme not in ("http", "https") or not parts.netloc or not host:
+        return False
+    return _host_port(parts.scheme, parts.netloc) == _host_port(parts.scheme, host)
+
+
+def foreign_origin(ws: WebSocket) -> str | None:
+    """The Origin of a websocket opened by a page the app did not serve (nor allowed_origins
+    names), or None where the socket may open. Checked before its credentials: a page elsewhere
+    must not ride on a visitor's session cookie."""
+    origin = ws.headers.get("origin")
+    allowed = ws.app.state.settings.allowed_origins
+    return None if origin_allowed(origin, ws.headers.get("host"), allowed) else origin
+
+
+async def refuse_socket(ws: WebSocket, status: int, detail: str, close_code: int) -> None:
+    """Refuse a websocket before accepting it: in HTTP (status and detail) where the server can,
+    else by closing it with `close_code`."""
+    if "websocket.http.response" in ws.scope.get("extensions", {}):
+        await ws.send_denial_response(JSONResponse({"detail": detail}, status_code=status))
+    else:
+        await ws.close(code=close_code, reason=detail.encode()[:120].decode(errors="ignore"))
 
 
 def caller_location(request: Request) -> Location | None:
@@ -119,6 +229,7 @@ def require_control(role: Role) -> Callable[..., Awaitable[Role]]:
         svc.control.check(caller_location(request))
         return got
 
+    _ROLE_CHECKS.add(dep)
     return dep
 
 
@@ -149,6 +260,7 @@ ERRORS: dict[int | str, dict[str, Any]] = {
     403: {"description": "role too low"},
     404: {"description": "not found"},
     409: {"description": "does not fit the cell's state"},
+    413: {"description": "request body over the limit (POLISHCELL_MAX_BODY_BYTES)"},
     422: {"description": "invalid input"},
 }
 

@@ -2,8 +2,9 @@
 
 viser's own port binds 127.0.0.1 and has no authentication. Here every request needs a session
 cookie or an API key (viewer role and up), a browser's websocket must come from a page of the app
-itself (its `Origin` is the request's own host) or from one of `allowed_origins`, and a socket is
-dropped within `SESSION_CHECK_S` of its session ending. What viser 1.1.1 asks of a proxy:
+itself (its `Origin` is the request's own host) or from one of `allowed_origins` (`deps`'s check,
+as for /ws/*), and a socket is dropped within `SESSION_CHECK_S` of its session ending. What viser
+1.1.1 asks of a proxy:
 
 - its client builds the websocket URL from the page's address with the trailing slash cut off, so
   the page at `/viewer/` connects to `/viewer`: both paths take the socket;
@@ -20,20 +21,19 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-from collections.abc import Sequence
 from typing import cast
-from urllib.parse import quote, urlsplit
+from urllib.parse import quote
 
 import httpx
 import msgpack
 import websockets
 from fastapi import APIRouter, HTTPException, Request, Response, WebSocket
-from fastapi.responses import JSONResponse, RedirectResponse
+from fastapi.responses import RedirectResponse
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 from websockets.asyncio.client import ClientConnection
 from websockets.typing import Subprotocol
 
-from app.api.deps import Viewer, caller_role
+from app.api.deps import Viewer, caller_role, foreign_origin, identify, refuse_socket
 from app.settings import VIEWER_HOST
 
 WS_MAX_BYTES = 50 * 1024 * 1024  # viser's own message limit; uvicorn's ws_max_size must match
@@ -102,29 +102,6 @@ async def viewer_page(path: str, request: Request, _: Viewer) -> Response:
 
 
 # --- websocket -----------------------------------------------------------------------------------
-def _host_port(scheme: str, netloc: str) -> str:
-    netloc = netloc.lower()
-    default = {"http": ":80", "https": ":443"}.get(scheme, "")
-    return netloc[: -len(default)] if default and netloc.endswith(default) else netloc
-
-
-def origin_allowed(origin: str | None, host: str | None, allowed: Sequence[str]) -> bool:
-    """May a page from `origin` open the view's websocket on `host` (the request's Host header)?
-
-    No Origin: not a browser (a browser always sends one), so no page can be riding on a
-    visitor's cookie. Otherwise the origin must be one of `allowed` (normalized by Settings) or,
-    by default, the request's own host: the app's own pages."""
-    if origin is None:
-        return True
-    o = origin.strip().lower().rstrip("/")
-    if o in allowed:
-        return True
-    parts = urlsplit(o)
-    if parts.scheme not in ("http", "https") or not parts.netloc or not host:
-        return False
-    return _host_port(parts.scheme, parts.netloc) == _host_port(parts.scheme, host)
-
-
 def forwarded(message: bytes) -> bool:
     """Is this message from a browser one that viser may see (the camera's pose)?"""
     if len(message) > CLIENT_MESSAGE_MAX_BYTES:
@@ -137,21 +114,18 @@ def forwarded(message: bytes) -> bool:
 
 
 async def _refuse(ws: WebSocket, status: int, detail: str) -> None:
-    if "websocket.http.response" in ws.scope.get("extensions", {}):
-        await ws.send_denial_response(JSONResponse({"detail": detail}, status_code=status))
-    else:
-        await ws.close(code=4000 + status, reason=detail)
+    await refuse_socket(ws, status, detail, 4000 + status)
 
 
 @router.websocket("/viewer")
 @router.websocket("/viewer/{path:path}")
 async def viewer_socket(ws: WebSocket) -> None:
+    origin = foreign_origin(ws)
+    if origin is not None:
+        await refuse_socket(ws, 403, f"pages from {origin} may not open the 3D view", 1008)
+        return
     if await caller_role(ws) is None:
         await _refuse(ws, 401, "a session (sign in) or an API key is required for the 3D view")
-        return
-    origin = ws.headers.get("origin")
-    if not origin_allowed(origin, ws.headers.get("host"), ws.app.state.settings.allowed_origins):
-        await _refuse(ws, 403, f"pages from {origin} may not open the 3D view")
         return
     up = _upstream(ws)
     if up is None:
@@ -196,7 +170,8 @@ async def _relay(ws: WebSocket, upstream: ClientConnection) -> None:
     async def session() -> None:
         while True:
             await asyncio.sleep(SESSION_CHECK_S)
-            if await caller_role(ws) is None:
+            # A session that ended is no guess: not counted as a failed authentication.
+            if (await identify(ws, slow=False)).role is None:
                 return
 
     tasks = {

@@ -1,5 +1,7 @@
 """Websocket routes. Browsers cannot set headers on a websocket: they authenticate by the session
-cookie or by a short-lived, single-use ticket in the query string (`POST /api/v1/ws-ticket`)."""
+cookie or by a short-lived, single-use ticket in the query string (`POST /api/v1/ws-ticket`); other
+clients may send an API key. A browser's socket must come from the app's own pages (or
+`allowed_origins`): a page elsewhere is refused even with the visitor's cookie."""
 
 from __future__ import annotations
 
@@ -8,34 +10,33 @@ import contextlib
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
-from app.api.deps import SESSION_COOKIE
-from app.services.auth import KeyCache, TokenStore
+from app.api.deps import foreign_origin, identify, refuse_socket, settle
+from app.services.auth import TokenStore
 from app.services.telemetry import QUEUE_EVENTS, QUEUE_FRAMES, Client, TelemetryHub
 from app.tables import Role
 
 router = APIRouter()
 
 
-async def _ws_role(ws: WebSocket) -> Role | None:
-    app = ws.app
-    if not app.state.settings.auth:
+async def _ws_role(ws: WebSocket, ticket: str | None, ticket_role: Role | None) -> Role | None:
+    if not ws.app.state.settings.auth:
         return Role.ADMIN
-    tokens: TokenStore = app.state.tokens
-    ticket = ws.query_params.get("ticket")
     if ticket:
-        return tokens.role(ticket, consume=True)
-    cookie = ws.cookies.get(SESSION_COOKIE)
-    if cookie:
-        return tokens.role(cookie)
-    key = ws.headers.get("x-api-key")
-    if key:
-        keys: KeyCache = app.state.keys
-        return await keys.role(key)
-    return None
+        return (await settle(ws, ticket_role)).role
+    return (await identify(ws)).role
 
 
 async def _serve(ws: WebSocket, clients: set[Client], queue_size: int) -> None:
-    if await _ws_role(ws) is None:
+    # A ticket is spent as it arrives, whatever comes of the socket: the server's log names the
+    # path with its query string.
+    ticket = ws.query_params.get("ticket")
+    tokens: TokenStore = ws.app.state.tokens
+    ticket_role = tokens.role(ticket, consume=True) if ticket else None
+    origin = foreign_origin(ws)
+    if origin is not None:
+        await refuse_socket(ws, 403, f"pages from {origin} may not open this socket", 1008)
+        return
+    if await _ws_role(ws, ticket, ticket_role) is None:
         await ws.close(code=4401, reason="a ticket, session cookie or API key is required")
         return
     await ws.accept()

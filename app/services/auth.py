@@ -2,7 +2,8 @@
 
 Keys are random 32-byte tokens, so a SHA-256 digest is a sufficient hash. A request authenticates by
 `X-API-Key`, `Authorization: Bearer`, or the HttpOnly session cookie a browser gets from
-`POST /api/v1/session`; websockets also accept a short-lived ticket in the query string.
+`POST /api/v1/session`; websockets also accept a short-lived ticket in the query string. Repeated
+failures from one client address are slowed (`FailureThrottle`).
 """
 
 from __future__ import annotations
@@ -12,7 +13,10 @@ import hashlib
 import secrets
 import threading
 import time
+from collections import OrderedDict
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from ipaddress import IPv4Address, IPv6Address, ip_address, ip_network
 
 import anyio
 import anyio.to_thread
@@ -126,3 +130,88 @@ class KeyCache:
                 self._known.clear()
             self._known[digest] = _Grant(role, now + self.ttl_s)
         return role
+
+
+# --- slowing repeated failures -------------------------------------------------------------------
+@dataclass
+class _Failures:
+    count: int
+    last: float
+
+
+class FailureThrottle:
+    """Failed authentications per client address: the first `free` within a window are answered
+    at once, each further one waits `delay_s`, twice that the next time, up to `max_delay_s`. A
+    success from the address forgets its failures; so does `window_s` without one. At most
+    `capacity` addresses are remembered (the least recently failing are forgotten first).
+
+    It slows one client that guesses in sequence; a client's requests in parallel each wait their
+    own delay. Use from the event loop only."""
+
+    def __init__(
+        self,
+        *,
+        free: int,
+        window_s: float,
+        delay_s: float,
+        max_delay_s: float,
+        capacity: int,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.free = free
+        self.window_s = window_s
+        self.delay_s = delay_s
+        self.max_delay_s = max_delay_s
+        self.capacity = capacity
+        self._clock = clock
+        self._table: OrderedDict[str, _Failures] = OrderedDict()
+
+    def __len__(self) -> int:
+        return len(self._table)
+
+    def failed(self, client: str) -> float:
+        """Count a failure from `client`; the seconds its answer is to wait (0 while free)."""
+        now = self._clock()
+        entry = self._table.pop(client, None)
+        if entry is None or now - entry.last > self.window_s:
+            entry = _Failures(0, now)
+        entry.count += 1
+        entry.last = now
+        self._table[client] = entry  # the most recent last
+        while len(self._table) > self.capacity:
+            self._table.popitem(last=False)
+        over = entry.count - self.free
+        if over <= 0:
+            return 0.0
+        return min(self.delay_s * 2.0 ** min(over - 1, 64), self.max_delay_s)
+
+    def succeeded(self, client: str) -> None:
+        self._table.pop(client, None)
+
+
+def client_address(peer: str | None, forwarded_for: str | None, trusted: Sequence[str]) -> str:
+    """Who a request comes from: the socket's peer, unless the peer is one of the `trusted` proxies
+    (addresses or networks); then X-Forwarded-For is read from the right, past every trusted hop,
+    to the first that is not (a client cannot spoof the hops a trusted proxy appended)."""
+    if peer is None:
+        return "unknown"
+    if not trusted or not forwarded_for:
+        return peer
+    networks = [ip_network(t) for t in trusted]
+
+    def is_trusted(addr: str) -> bool:
+        try:
+            ip: IPv4Address | IPv6Address = ip_address(addr)
+        except ValueError:
+            return False
+        return any(ip in net for net in networks)
+
+    client = peer
+    for hop in reversed(forwarded_for.split(",")):
+        if not is_trusted(client):
+            break
+        try:
+            client = str(ip_address(hop.strip()))
+        except ValueError:  # not an address: what stands to its right is the last one known
+            break
+    return client

@@ -3,9 +3,9 @@ gets a short-lived ticket."""
 
 from __future__ import annotations
 
-from fastapi import APIRouter, HTTPException, Request, Response
+from fastapi import APIRouter, Request, Response
 
-from app.api.deps import ERRORS, SESSION_COOKIE, Viewer, caller_role
+from app.api.deps import ERRORS, SESSION_COOKIE, Viewer, identify, not_authenticated, settle
 from app.api.schemas import Message, SessionCreate, SessionPublic, Ticket
 from app.services.auth import KeyCache, TokenStore
 
@@ -22,21 +22,28 @@ async def ws_ticket(request: Request, role: Viewer) -> Ticket:
 @router.get("/session", response_model=SessionPublic, responses=ERRORS)
 async def read_session(request: Request) -> SessionPublic:
     """Who the caller is: the role of its API key or session cookie (any role; 401 without)."""
-    role = await caller_role(request)
-    if role is None:
-        raise HTTPException(401, "an API key (X-API-Key or Bearer) or a session is required")
-    return SessionPublic.model_validate({"role": role.name.lower()})
+    caller = await identify(request)
+    if caller.role is None:
+        raise not_authenticated(caller)
+    return SessionPublic.model_validate({"role": caller.role.name.lower()})
 
 
 @router.post("/session", response_model=Message, responses=ERRORS)
 async def create_session(body: SessionCreate, request: Request, response: Response) -> Message:
     keys: KeyCache = request.app.state.keys
-    role = await keys.role(body.api_key)
-    if role is None:
-        raise HTTPException(401, "unknown or revoked API key")
+    caller = await settle(request, await keys.role(body.api_key))
+    if caller.role is None:
+        raise not_authenticated(caller, "unknown or revoked API key")
+    role = caller.role
     tokens: TokenStore = request.app.state.tokens
-    ttl = request.app.state.settings.session_ttl_s
+    settings = request.app.state.settings
+    ttl = settings.session_ttl_s
     response.set_cookie(
-        SESSION_COOKIE, tokens.issue(role, ttl), httponly=True, samesite="strict", max_age=int(ttl)
+        SESSION_COOKIE,
+        tokens.issue(role, ttl),
+        httponly=True,
+        samesite="strict",
+        secure=settings.cookie_secure,  # behind TLS: never sent over plain HTTP
+        max_age=int(ttl),
     )
     return Message(detail=f"signed in as {role.name.lower()}")

@@ -20,7 +20,8 @@ import viser
 import websockets
 import zstandard
 
-from app.api.viewer_proxy import SESSION_CHECK_S, SESSION_ENDED, forwarded, origin_allowed
+from app.api.deps import origin_allowed
+from app.api.viewer_proxy import SESSION_CHECK_S, SESSION_ENDED, forwarded
 from app.settings import Settings
 from tests.app.live import free_port, live_server
 
