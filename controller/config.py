@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from controller.admittance import AdmittanceParams
+from controller.admittance import AdmittanceLimits, AdmittanceParams
 from controller.safety import SafetyLimits
 from controller.wrench import WrenchConfig
 
@@ -15,6 +15,7 @@ class ControllerConfig(BaseModel):
 
     control_hz: float = Field(default=500.0, ge=125.0, le=1000.0)
     admittance: AdmittanceParams = AdmittanceParams()
+    admittance_limits: AdmittanceLimits = AdmittanceLimits()  # what the validator holds it to
     wrench: WrenchConfig = WrenchConfig()
     safety: SafetyLimits = SafetyLimits()
     contact_stiffness_n_per_m: float = Field(

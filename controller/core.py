@@ -63,6 +63,7 @@ class Controller:
             payload_kg=info.payload_flange_kg,
             contact_stiffness_n_per_m=config.contact_stiffness_n_per_m,
             period_s=period,
+            limits=config.admittance_limits,
         )
         self.period_s = period
         self.admittance = Admittance(config.admittance, period)
@@ -101,6 +102,7 @@ class Controller:
             payload_kg=self.info.payload_flange_kg,
             contact_stiffness_n_per_m=self.config.contact_stiffness_n_per_m,
             period_s=self.period_s,
+            limits=self.config.admittance_limits,
         )
         self.admittance.set_params(params)
 

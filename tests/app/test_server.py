@@ -43,7 +43,7 @@ def test_roles_gate_what_moves_the_robot_and_what_changes_the_controller(server)
     body = {"surface": "whiteboard", "virtual_operator": "expert", "cycles": 1}
     r = client.post("/api/v1/demonstrations", json=body, headers=keys["viewer"])
     assert r.status_code == 403 and "operator" in r.json()["detail"]
-    params = {"mass_kg": [3, 3, 10], "damping_n_s_per_m": [30, 30, 400]}
+    params = {"mass_kg": [3, 3, 10], "damping_n_s_per_m": [60, 60, 400]}
     assert (
         client.patch("/api/v1/controller/params", json=params, headers=keys["operator"]).status_code
         == 403

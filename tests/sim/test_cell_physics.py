@@ -28,9 +28,9 @@ def _fit_time_constant(t: np.ndarray, v: np.ndarray, v_ss: float) -> float:
     [
         # z: 25 mm/s; τ = 55 ms. (With the default m_z = 10 kg, τ = 30 ms comes out ~3 % long:
         # about 1 ms of sensing and servo delay in the inertia the flange sensor feeds back.)
-        (2, AdmittanceParams(mass_kg=(3.0, 3.0, 20.0), damping_n_s_per_m=(30.0, 30.0, 400.0))),
+        (2, AdmittanceParams(mass_kg=(3.0, 3.0, 20.0), damping_n_s_per_m=(60.0, 60.0, 400.0))),
         # x: 0.1 m/s within the speed limit; τ = 69 ms.
-        (0, AdmittanceParams(mass_kg=(5.0, 3.0, 10.0), damping_n_s_per_m=(100.0, 30.0, 400.0))),
+        (0, AdmittanceParams(mass_kg=(5.0, 3.0, 10.0), damping_n_s_per_m=(100.0, 60.0, 400.0))),
     ],
 )
 def test_free_space_push_gives_f_over_b_and_the_loaded_time_constant(axis, params) -> None:
@@ -157,7 +157,8 @@ def test_touchdown_at_25_mm_s_then_a_10_n_press_settles_without_rebound(hz: int)
     descent = rows[(t > t[i0] - 0.1) & (t < t[i0] - 0.01)]
     assert float(np.mean(col(descent, "vel_z"))) == pytest.approx(-0.025, abs=0.001)
     assert np.all(fn[i0:] > 0.5), "the pad lost contact after touchdown (rebound)"
-    settled = fn[t >= t[i0] + 0.1]
+    # m/b ≥ 4 periods: at 125 Hz the normal time constant is at least 32 ms.
+    settled = fn[t >= t[i0] + max(0.1, 16 / hz)]
     assert float(np.max(np.abs(settled - 10.0))) <= 0.5
     assert not s.loop.events
 

@@ -497,3 +497,34 @@ def test_without_authentication_nothing_is_refused_before_the_route() -> None:
     paths = {(r.path, tuple(sorted(r.methods))) for r in guarded.kwargs["guarded"]}
     assert ("/api/v1/cell", ("GET",)) in paths and ("/api/v1/safety/estop", ("POST",)) in paths
     assert not any(p in ("/api/v1/health", "/api/v1/session") for p, _ in paths)
+
+
+def test_controller_damping_that_would_let_the_tool_drift_is_refused_with_the_rule(
+    app: App,
+) -> None:
+    eng = app.keys["engineer"]
+    before = app.client.get("/api/v1/controller/params", headers=eng).json()
+    for axis, b in ((0, 1e-3), (1, 1e-300)):
+        damping = [100.0, 100.0, 400.0]
+        damping[axis] = b
+        body = {"mass_kg": [3, 3, 10], "damping_n_s_per_m": damping}
+        r = app.client.patch("/api/v1/controller/params", json=body, headers=eng)
+        assert r.status_code == 409
+        assert r.json()["detail"] == (
+            f"{'xy'[axis]}: damping {b:g} N·s/m is below 50 N·s/m (b ≥ F_res / v_drift: a "
+            "residual force of 0.5 N would drift the tool faster than 10 mm/s)"
+        )
+    body = {"mass_kg": [3, 3, 3], "damping_n_s_per_m": [100, 100, 400]}
+    r = app.client.patch("/api/v1/controller/params", json=body, headers=eng)
+    assert r.status_code == 409 and r.json()["detail"].startswith(
+        "z: time constant m/b = 7.5 ms is below 8 ms (m/b ≥ 4·T at a 2 ms period)"
+    )
+    # Nothing refused was applied; what the schema refuses is a 422, as before.
+    assert app.client.get("/api/v1/controller/params", headers=eng).json() == before
+    body = {"mass_kg": [3, 3, 10], "damping_n_s_per_m": [0, 100, 400]}
+    assert app.client.patch("/api/v1/controller/params", json=body, headers=eng).status_code == 422
+    # At the bound it is taken.
+    body = {"mass_kg": [3, 3, 10], "damping_n_s_per_m": [50, 50, 400]}
+    assert app.client.patch("/api/v1/controller/params", json=body, headers=eng).status_code == 200
+    r = app.client.patch("/api/v1/controller/params", json=before, headers=eng)
+    assert r.status_code == 200
