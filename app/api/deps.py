@@ -152,6 +152,9 @@ def require(role: Role) -> Callable[..., Awaitable[Role]]:
         caller = await identify(request)
         if caller.role is None:
             raise not_authenticated(caller)
+        origin = cross_site_command(request)
+        if origin is not None:
+            raise HTTPException(403, f"pages from {origin} may not send commands with this session")
         if caller.role < role:
             raise HTTPException(
                 403,
@@ -192,13 +195,25 @@ def origin_allowed(origin: str | None, host: str | None, allowed: Sequence[str])
     return _host_port(parts.scheme, parts.netloc) == _host_port(parts.scheme, host)
 
 
-def foreign_origin(ws: WebSocket) -> str | None:
-    """The Origin of a websocket opened by a page the app did not serve (nor allowed_origins
-    names), or None where the socket may open. Checked before its credentials: a page elsewhere
-    must not ride on a visitor's session cookie."""
-    origin = ws.headers.get("origin")
-    allowed = ws.app.state.settings.allowed_origins
-    return None if origin_allowed(origin, ws.headers.get("host"), allowed) else origin
+def foreign_origin(conn: HTTPConnection) -> str | None:
+    """The Origin of a websocket or request from a page the app did not serve (nor allowed_origins
+    names), or None. A websocket is checked before its credentials: a page elsewhere must not ride
+    on a visitor's session cookie."""
+    origin = conn.headers.get("origin")
+    allowed = conn.app.state.settings.allowed_origins
+    return None if origin_allowed(origin, conn.headers.get("host"), allowed) else origin
+
+
+SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
+
+
+def cross_site_command(request: Request) -> str | None:
+    """The foreign Origin of a request that changes something on the strength of the session
+    cookie alone, or None. The cookie is SameSite=Strict, but a page on another port of the same
+    host is the same site to a browser; an API key is never sent by a browser on its own."""
+    if request.method in SAFE_METHODS or _api_key(request) is not None:
+        return None
+    return foreign_origin(request)
 
 
 async def refuse_socket(ws: WebSocket, status: int, detail: str, close_code: int) -> None:

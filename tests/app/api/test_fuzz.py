@@ -30,6 +30,9 @@ def test_api_never_fails_and_keeps_its_schema(live_server: tuple[str, str]) -> N
         @settings(max_examples=12, deadline=None, suppress_health_check=list(HealthCheck))
         @given(case=op.as_strategy())
         def run(case) -> None:  # type: ignore[no-untyped-def]
+            # No checks named and none excluded: every check schemathesis 4 enables by default
+            # runs, which is all of its built-in ones (among them ignored_auth, which sends the
+            # case again without the key and expects it refused).
             case.call_and_validate(headers={"X-API-Key": key})
 
         try:

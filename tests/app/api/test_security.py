@@ -528,3 +528,33 @@ def test_controller_damping_that_would_let_the_tool_drift_is_refused_with_the_ru
     assert app.client.patch("/api/v1/controller/params", json=body, headers=eng).status_code == 200
     r = app.client.patch("/api/v1/controller/params", json=before, headers=eng)
     assert r.status_code == 200
+
+
+def test_a_command_riding_on_the_session_cookie_must_come_from_the_app_s_pages(app: App) -> None:
+    key = app.keys["viewer"]["X-API-Key"]
+    assert app.client.post("/api/v1/session", json={"api_key": key}).status_code == 200
+    try:
+        # A page on another port of the same host is the same site: the cookie goes with it.
+        for origin in ("http://evil.example", "http://testserver:8081", "null"):
+            r = app.client.post("/api/v1/ws-ticket", headers={"Origin": origin})
+            assert r.status_code == 403, origin
+            assert (
+                r.json()["detail"] == f"pages from {origin} may not send commands with this session"
+            )
+        # The app's own page (its Host), or no Origin (not a browser), or only reading: as before.
+        assert (
+            app.client.post(
+                "/api/v1/ws-ticket", headers={"Origin": "http://testserver"}
+            ).status_code
+            == 200
+        )
+        assert app.client.post("/api/v1/ws-ticket").status_code == 200
+        assert (
+            app.client.get("/api/v1/cell", headers={"Origin": "http://evil.example"}).status_code
+            == 200
+        )
+    finally:
+        app.client.cookies.clear()
+    # An API key is no ambient credential: a browser never sends one by itself.
+    headers = {**app.keys["viewer"], "Origin": "http://evil.example"}
+    assert app.client.post("/api/v1/ws-ticket", headers=headers).status_code == 200
