@@ -55,7 +55,7 @@ class Run(SQLModel, table=True):
     operator_label: str = Field(default="", index=True, max_length=100)
     virtual_operator: str | None = None
     status: str = Field(index=True)
-    started_at: datetime = Field(default_factory=utcnow)
+    started_at: datetime = Field(default_factory=utcnow, index=True)
     ended_at: datetime | None = None
     sample_rate_hz: float
     n_samples: int = 0
@@ -92,11 +92,33 @@ class SafetyEventRow(SQLModel, table=True):
     reason: str = Field(index=True)
     detail: str
     backoff: bool = False
-    run_id: int | None = Field(default=None, foreign_key="run.id")
+    run_id: int | None = Field(default=None, foreign_key="run.id", index=True)
     acknowledged_at: datetime | None = None
     acknowledged_by: str | None = Field(default=None, max_length=100)
     cleared_at: datetime | None = Field(default=None, index=True)  # one value per reset
     cleared_by: str | None = Field(default=None, max_length=100)
+
+
+class InkWhen(enum.StrEnum):
+    BEFORE = "before"  # as the run started
+    AFTER = "after"  # as it ended
+
+
+class RunInk(SQLModel, table=True):
+    """The workpiece's ink map as a run started or ended, compact: the marked cells' centres in
+    micrometres (int32) and the ink left on each in thousandths (uint16), zlib-compressed
+    (`app.services.runs.encode_ink`)."""
+
+    __tablename__ = "run_ink"
+    __table_args__ = (UniqueConstraint("run_id", "when", name="uq_run_ink_run_when"),)
+
+    id: int | None = Field(default=None, primary_key=True)
+    run_id: int = Field(foreign_key="run.id")  # looked up by the unique (run_id, when)
+    when: str = Field(max_length=8)
+    t_s: float  # cell time the map was read at
+    resolution_m: float
+    n_cells: int
+    data: bytes = Field(sa_column=Column(LargeBinary, nullable=False))
 
 
 class ApiKey(SQLModel, table=True):
@@ -129,6 +151,9 @@ class TrainingRun(SQLModel, table=True):
     run_ids: list[int] = Field(default_factory=list, sa_column=Column(JSON))
     progress: dict[str, Any] = Field(default_factory=dict, sa_column=Column(JSON))
     cv: dict[str, Any] = Field(default_factory=dict, sa_column=Column(JSON))
+    # Predicted against measured F_h,n per held-out trial (GET .../predictions); large, so the
+    # listing queries leave it unloaded.
+    predictions: dict[str, Any] | None = Field(default=None, sa_column=Column(JSON))
     error: str = ""
     model_id: int | None = Field(default=None, foreign_key="model.id")
     created_at: datetime = Field(default_factory=utcnow)
@@ -143,6 +168,27 @@ class ModelRow(SQLModel, table=True):
     meta: dict[str, Any] = Field(default_factory=dict, sa_column=Column(JSON))
     artifact: bytes = Field(sa_column=Column(LargeBinary, nullable=False))
     created_at: datetime = Field(default_factory=utcnow)
+
+
+class ActivationAction(enum.StrEnum):
+    ACTIVATE = "activate"
+    DEACTIVATE = "deactivate"
+    ROLLBACK = "rollback"
+
+
+class ModelActivation(SQLModel, table=True):
+    """A change of a surface's active model: which model is active after it (None after a
+    deactivation), which was before, who changed it and when."""
+
+    __tablename__ = "model_activation"
+
+    id: int | None = Field(default=None, primary_key=True)
+    surface_id: int = Field(foreign_key="surface.id", index=True)
+    model_id: int | None = Field(default=None, foreign_key="model.id")
+    previous_model_id: int | None = Field(default=None, foreign_key="model.id")
+    action: str = Field(max_length=16)
+    by: str = Field(max_length=200)
+    at: datetime = Field(default_factory=utcnow, index=True)
 
 
 class OrderState(enum.StrEnum):
