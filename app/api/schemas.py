@@ -90,6 +90,15 @@ class RunPublic(BaseModel):
     cycle_stats: dict[str, Any]
 
 
+class RunFacets(BaseModel):
+    """The distinct values the runs hold, for the runs table's filters."""
+
+    surfaces: list[str] = Field(description="names of the surfaces runs were recorded on")
+    operators: list[str] = Field(description="operator labels given (blank ones left out)")
+    kinds: list[str]
+    statuses: list[str]
+
+
 class RunUpdate(BaseModel):
     model_config = ConfigDict(extra="forbid")
 

@@ -5,14 +5,14 @@ thread, never from the event loop."""
 from __future__ import annotations
 
 from datetime import UTC, datetime, timedelta
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from sqlalchemy import Engine, func
 from sqlmodel import Session, col, select
 
 from app.services.errors import Conflict, NotFound
-from app.tables import Run, RunStatus, SafetyEventRow, SampleChunk, Surface
+from app.tables import Run, RunKind, RunStatus, SafetyEventRow, SampleChunk, Surface
 from app.usecases.runfile import to_columns
 from controller.record import COL, N_COLUMNS
 from models.cycles import cycle_stats
@@ -47,6 +47,69 @@ def surface_named(s: Session, name: str) -> Surface:
     if row is None:
         raise NotFound(f"no surface named {name!r}")
     return row
+
+
+def utc(dt: datetime) -> datetime:
+    """A datetime as UTC; a naive one is taken to be UTC already. One beyond the calendar's ends
+    once shifted to UTC is held at the end it passed."""
+    if dt.tzinfo is None:
+        return dt.replace(tzinfo=UTC)
+    try:
+        return dt.astimezone(UTC)
+    except OverflowError:
+        return (datetime.min if dt.year == datetime.min.year else datetime.max).replace(tzinfo=UTC)
+
+
+def list_runs(
+    s: Session,
+    *,
+    surface: str | None = None,
+    operator: str | None = None,
+    kind: RunKind | None = None,
+    status: RunStatus | None = None,
+    since: datetime | None = None,
+    until: datetime | None = None,
+    limit: int = 1000,
+    offset: int = 0,
+    order: Literal["asc", "desc"] = "asc",
+) -> tuple[list[Run], int]:
+    """One page of the runs matching every filter given (by id, `order`), and how many match in
+    all. `since` and `until` bound `started_at`, both inclusive."""
+    where: list[Any] = []
+    if surface is not None:
+        where.append(Run.surface_id == surface_named(s, surface).id)
+    if operator is not None:
+        where.append(Run.operator_label == operator)
+    if kind is not None:
+        where.append(Run.kind == kind.value)
+    if status is not None:
+        where.append(Run.status == status.value)
+    if since is not None:
+        where.append(col(Run.started_at) >= utc(since))
+    if until is not None:
+        where.append(col(Run.started_at) <= utc(until))
+    total = s.exec(select(func.count()).select_from(Run).where(*where)).one()
+    by_id = col(Run.id).desc() if order == "desc" else col(Run.id)
+    page = s.exec(select(Run).where(*where).order_by(by_id).offset(offset).limit(limit)).all()
+    return list(page), int(total)
+
+
+def run_facets(s: Session) -> dict[str, list[str]]:
+    """The distinct values the runs hold, to filter by: surfaces (by name), operators (the
+    labels given, blank ones left out), kinds and statuses; each sorted."""
+
+    def distinct(column: Any, *where: Any) -> list[str]:
+        q = select(column).where(*where).distinct().order_by(column)
+        return [str(v) for v in s.exec(q).all()]
+
+    return {
+        "surfaces": distinct(
+            col(Surface.name), col(Surface.id).in_(select(Run.surface_id).distinct())
+        ),
+        "operators": distinct(col(Run.operator_label), col(Run.operator_label) != ""),
+        "kinds": distinct(col(Run.kind)),
+        "statuses": distinct(col(Run.status)),
+    }
 
 
 def delete_run(s: Session, run_id: int) -> None:

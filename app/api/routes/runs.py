@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import math
+from datetime import datetime
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Query, Response
-from sqlmodel import Session, col, select
+from sqlmodel import Session
 
 from app.api.deps import (
     ERRORS,
@@ -20,12 +21,19 @@ from app.api.deps import (
     get_or_404,
     in_session,
 )
-from app.api.schemas import DemonstrationCreate, RunPublic, RunUpdate, Samples, run_public
+from app.api.schemas import (
+    DemonstrationCreate,
+    RunFacets,
+    RunPublic,
+    RunUpdate,
+    Samples,
+    run_public,
+)
 from app.db import run_blocking
 from app.services import load_rows
+from app.services import runs as records
 from app.services.runs import delete_run as delete_run_record
-from app.services.runs import surface_named
-from app.tables import Run, RunKind
+from app.tables import Run, RunKind, RunStatus
 from controller.record import COLUMNS
 
 router = APIRouter(prefix="/api/v1")
@@ -41,22 +49,55 @@ async def start_demonstration(
     return await run_blocking(in_session, engine, run_public, run)
 
 
-@router.get("/runs", response_model=list[RunPublic], responses=ERRORS)
+TOTAL_COUNT = {
+    "X-Total-Count": {
+        "description": "how many match the filters, before paging",
+        "schema": {"type": "integer"},
+    }
+}
+
+
+@router.get(
+    "/runs",
+    response_model=list[RunPublic],
+    responses={**ERRORS, 200: {"headers": TOTAL_COUNT}},
+)
 def list_runs(
     db: Db,
+    response: Response,
     _: Viewer,
     surface: str | None = None,
     operator: str | None = None,
     kind: Literal["demonstration", "autonomous"] | None = None,
+    status: RunStatus | None = None,
+    since: Annotated[datetime | None, Query(description="started at or after (ISO)")] = None,
+    until: Annotated[datetime | None, Query(description="started at or before (ISO)")] = None,
+    limit: Annotated[int, Query(ge=1, le=1000)] = 1000,
+    offset: Annotated[int, Query(ge=0, le=2**31 - 1)] = 0,
+    order: Literal["asc", "desc"] = "asc",
 ) -> list[RunPublic]:
-    q = select(Run).order_by(col(Run.id))
-    if surface is not None:
-        q = q.where(Run.surface_id == surface_named(db, surface).id)
-    if operator is not None:
-        q = q.where(Run.operator_label == operator)
-    if kind is not None:
-        q = q.where(Run.kind == RunKind(kind).value)
-    return [run_public(db, r) for r in db.exec(q).all()]
+    """The runs matching every filter given, a page of them by id; `X-Total-Count` says how many
+    match in all. A naive datetime is UTC."""
+    page, total = records.list_runs(
+        db,
+        surface=surface,
+        operator=operator,
+        kind=None if kind is None else RunKind(kind),
+        status=status,
+        since=since,
+        until=until,
+        limit=limit,
+        offset=offset,
+        order=order,
+    )
+    response.headers["X-Total-Count"] = str(total)
+    return [run_public(db, r) for r in page]
+
+
+@router.get("/runs/facets", response_model=RunFacets, responses=ERRORS)
+def run_facets(db: Db, _: Viewer) -> RunFacets:
+    """The distinct surfaces, operators, kinds and statuses the runs hold."""
+    return RunFacets(**records.run_facets(db))
 
 
 def _get_run(db: Session, run_id: int) -> Run:

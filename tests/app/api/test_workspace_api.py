@@ -5,16 +5,47 @@ and after a run, training results, models and their activation history, events, 
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from datetime import UTC, datetime, timedelta, timezone
 from pathlib import Path
 
 import pytest
 from alembic import command
+from fastapi.testclient import TestClient
 from sqlalchemy import text
-from sqlmodel import Session
+from sqlmodel import Session, col, select
 
 from app.db import alembic_config, make_engine, upgrade
-from app.tables import ModelActivation, RunInk
+from app.main import create_app
+from app.services.auth import create_key
+from app.settings import Settings
+from app.tables import ModelActivation, Role, Run, RunInk
 from tests.app.conftest import _postgres_url
+
+Client = tuple[TestClient, dict[str, dict[str, str]], Settings]
+
+
+@pytest.fixture
+def sqlite_server(tmp_path: Path) -> Iterator[Client]:
+    """The server on the simulated cell (headless) with a real SQLite file, a key per role."""
+    settings = Settings(data_dir=tmp_path, pacing="headless", viewer=False)
+    upgrade(settings.db_url())
+    engine = make_engine(settings.db_url())
+    keys = {
+        r.name.lower(): {"X-API-Key": create_key(engine, r, f"{r.name.lower()}-key")} for r in Role
+    }
+    engine.dispose()
+    with TestClient(create_app(settings)) as client:
+        yield client, keys, settings
+
+
+def _session(settings: Settings) -> Iterator[Session]:
+    engine = make_engine(settings.db_url())
+    try:
+        with Session(engine) as s:
+            yield s
+    finally:
+        engine.dispose()
 
 
 def _url(backend: str, tmp_path: Path, name: str) -> str:
@@ -69,3 +100,107 @@ def test_migration_0006_applies_on_a_database_with_data(backend: str, tmp_path: 
         upgrade(url)
     finally:
         engine.dispose()
+
+
+# --- 1. the runs table, paged by the server ------------------------------------------------------
+T0 = datetime(2026, 12, 1, 8, 0, tzinfo=UTC)
+KINDS = ("demonstration", "autonomous")
+STATUSES = ("completed", "stopped", "faulted", "interrupted")
+OPERATORS = ("ann", "bob", "", "cy")
+
+
+def _insert_runs(settings: Settings, n: int) -> list[dict]:
+    """n runs straight into the database, one a minute from T0; what each is, for the checks."""
+    facts = []
+    for i in range(n):
+        facts.append(
+            {
+                "kind": KINDS[i % 2],
+                "surface_id": 1 + (i // 2) % 2,  # whiteboard, chipboard (seeded in that order)
+                "operator_label": OPERATORS[i % 4],
+                "status": STATUSES[i % 3],
+                "started_at": T0 + timedelta(minutes=i),
+            }
+        )
+    for s in _session(settings):
+        s.add_all([Run(sample_rate_hz=500.0, **f) for f in facts])
+        s.commit()
+        ids = [int(i or 0) for i in s.exec(select(Run.id).order_by(col(Run.id))).all()]
+    for f, run_id in zip(facts, ids, strict=True):
+        f["id"] = run_id
+    return facts
+
+
+def _page(client: TestClient, key: dict[str, str], **params: object) -> tuple[list[int], int]:
+    r = client.get("/api/v1/runs", params=params, headers=key)
+    assert r.status_code == 200, r.text
+    return [run["id"] for run in r.json()], int(r.headers["X-Total-Count"])
+
+
+def test_runs_are_paged_and_filtered_by_the_server_with_the_total(server) -> None:
+    client, keys, settings = server
+    viewer = keys["viewer"]
+    facts = _insert_runs(settings, 1000)
+    ids = [f["id"] for f in facts]
+    assert _page(client, viewer) == (ids, 1000)  # the default page holds them all
+    assert _page(client, viewer, limit=50, offset=100) == (ids[100:150], 1000)
+    assert _page(client, viewer, limit=10, order="desc") == (ids[::-1][:10], 1000)
+    assert _page(client, viewer, offset=995, limit=20) == (ids[995:], 1000)
+    assert _page(client, viewer, offset=5000) == ([], 1000)
+    # Filters combine, the total counts them before paging.
+    since, until = T0 + timedelta(minutes=100), T0 + timedelta(minutes=700)
+    want = [
+        f["id"]
+        for f in facts
+        if f["kind"] == "autonomous"
+        and f["status"] == "faulted"
+        and f["surface_id"] == 2
+        and since <= f["started_at"] <= until
+    ]
+    assert len(want) > 20
+    got = _page(
+        client,
+        viewer,
+        kind="autonomous",
+        status="faulted",
+        surface="chipboard",
+        since=since.isoformat(),
+        until=until.isoformat(),
+        limit=10,
+        offset=5,
+        order="desc",
+    )
+    assert got == (want[::-1][5:15], len(want))
+    # The same instant written in another zone, and naive (taken as UTC), bound the same.
+    local = since.astimezone(timezone(timedelta(hours=2))).isoformat()
+    naive = since.replace(tzinfo=None).isoformat()
+    n_since = sum(f["started_at"] >= since for f in facts)
+    assert _page(client, viewer, since=local, limit=1)[1] == n_since
+    assert _page(client, viewer, since=naive, limit=1)[1] == n_since
+    # Instants past the calendar's ends once in UTC are held there, not an error.
+    assert _page(client, viewer, since="0001-01-01T00:00:00+05:00", limit=1)[1] == 1000
+    assert _page(client, viewer, until="9999-12-31T23:00:00-05:00", limit=1)[1] == 1000
+    want_op = [f["id"] for f in facts if f["operator_label"] == "bob" and f["status"] == "stopped"]
+    assert _page(client, viewer, operator="bob", status="stopped") == (want_op, len(want_op))
+    # The facets: what the runs hold, blank operator labels left out.
+    facets = client.get("/api/v1/runs/facets", headers=viewer).json()
+    assert facets == {
+        "surfaces": ["chipboard", "whiteboard"],
+        "operators": ["ann", "bob", "cy"],
+        "kinds": ["autonomous", "demonstration"],
+        "statuses": ["completed", "faulted", "stopped"],
+    }
+    # Bad input: 422 naming the parameter; an unknown surface: 404 naming it.
+    bad_params: list[dict[str, object]] = [
+        {"status": "lost"},
+        {"limit": 0},
+        {"limit": 1001},
+        {"offset": -1},
+        {"order": "up"},
+        {"since": "yesterday"},
+    ]
+    for bad in bad_params:
+        r = client.get("/api/v1/runs", params=bad, headers=viewer)
+        assert r.status_code == 422 and next(iter(bad)) in str(r.json()["detail"]), (bad, r.text)
+    r = client.get("/api/v1/runs", params={"surface": "glass"}, headers=viewer)
+    assert r.status_code == 404 and "glass" in r.json()["detail"]
