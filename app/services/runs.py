@@ -4,6 +4,7 @@ thread, never from the event loop."""
 
 from __future__ import annotations
 
+import math
 from datetime import UTC, datetime, timedelta
 from typing import Any, Literal
 
@@ -189,7 +190,10 @@ def _stats(rows: np.ndarray, meta: dict[str, Any]) -> dict[str, Any]:
         return {}
     circle = WorkpieceCircle.from_meta(meta, "the run's metadata")
     st = cycle_stats(to_columns(rows), circle.center_xy, circle.direction)
-    return {k: getattr(st, k).tolist() for k in st._fields}
+    # JSON has no NaN: a value the run cannot give (no ink model) is null.
+    return {
+        k: [v if math.isfinite(v) else None for v in getattr(st, k).tolist()] for k in st._fields
+    }
 
 
 def mark_interrupted(engine: Engine) -> int:

@@ -3,6 +3,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from models.cycles import cycle_stats
 
@@ -31,6 +32,41 @@ def test_cycle_segmentation_by_angle_and_per_cycle_maxima() -> None:
     np.testing.assert_allclose(st.max_mu, [0.2, 0.3, 0.4])
     np.testing.assert_allclose(st.max_fh_t, 2.0)
     np.testing.assert_allclose(st.max_speed, 0.1)
+    np.testing.assert_allclose(st.mean_speed, 0.1)
+    assert np.isnan(st.ink_removed).all() and len(st.ink_removed) == 3  # no ink column
+
+
+def test_per_cycle_mean_speed_and_the_ink_each_cycle_removed() -> None:
+    # Cycles count from the first contact: the sample at angle 0.
+    ang = np.concatenate(
+        [np.linspace(-0.3, 0, 50, endpoint=False), np.linspace(0, 6.4 * math.pi, 6000)]
+    )
+    n = ang.size
+    cycle = np.floor(ang / (2 * math.pi))
+    # Off the surface before it; ink removed only in contact, 2 % in the first turn, 3 % in the
+    # second, 4 % in the third (cumulative, as the recorder stores it).
+    contact = ang >= 0.0
+    rate = np.array([0.0, 0.02, 0.03, 0.04, 0.05])[cycle.astype(int) + 1]
+    removed = np.cumsum(np.where(contact, rate * np.gradient(ang) / (2 * math.pi), 0.0))
+    speed = 0.05 + 0.05 * np.maximum(cycle, 0)  # 0.05, 0.10, 0.15 m/s along +y
+    cols = {
+        "in_contact": contact,
+        "pos_x": 0.1 * np.cos(ang),
+        "pos_y": 0.1 * np.sin(ang),
+        "fh_x": np.zeros(n),
+        "fh_y": np.zeros(n),
+        "fh_z": np.full(n, -5.0),
+        "fenv_x": np.zeros(n),
+        "fenv_y": np.zeros(n),
+        "vel_x": np.zeros(n),
+        "vel_y": speed,
+        "mu": np.full(n, 0.5),
+        "ink_removed": 0.1 + removed,  # 10 % was gone before this run
+    }
+    st = cycle_stats(cols, (0.0, 0.0))
+    np.testing.assert_allclose(st.mean_speed, [0.05, 0.10, 0.15])
+    np.testing.assert_allclose(st.ink_removed, [0.02, 0.03, 0.04], rtol=2e-3)
+    assert st.max_speed.tolist() == pytest.approx([0.05, 0.10, 0.15])
 
 
 def test_the_control_loop_and_the_learned_source_do_not_import_torch() -> None:
