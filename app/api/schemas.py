@@ -110,6 +110,35 @@ class Samples(BaseModel):
     rows: list[list[float | None]]
 
 
+class EnvelopePublic(BaseModel):
+    """A run's samples decimated for a plot: per equal time bucket, each column's least and
+    greatest sample (never every n-th sample), or the samples themselves at full rate."""
+
+    run_id: int
+    columns: list[str]
+    t0: float = Field(description="cell time (s) the buckets start at")
+    t1: float = Field(description="cell time (s) the buckets end at")
+    buckets: int = Field(description="buckets asked for")
+    rows_in_range: int = Field(description="samples with t0 ≤ t_s ≤ t1")
+    full_rate: bool = Field(
+        description="no more samples than buckets: t, min and max are the samples (min == max)"
+    )
+    t: list[float] = Field(description="each bucket's start, or each sample's time at full rate")
+    min: dict[str, list[float | None]] = Field(description="per column; null for an empty bucket")
+    max: dict[str, list[float | None]]
+
+
+class ContactPathPublic(BaseModel):
+    """The in-contact samples thinned for the colormap: from each of `buckets` consecutive groups,
+    the sample with the largest pressing force."""
+
+    run_id: int
+    n_contact: int = Field(description="in-contact samples in the run")
+    x_m: list[float] = Field(description="workpiece frame, as the console's live map")
+    y_m: list[float]
+    fenv_n: list[float | None] = Field(description="pressing force F_env,n (N) at each point")
+
+
 class HumanForce(BaseModel):
     model_config = ConfigDict(extra="forbid")
 

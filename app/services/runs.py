@@ -130,14 +130,43 @@ def delete_run(s: Session, run_id: int) -> None:
 
 
 def load_rows(s: Session, run_id: int) -> np.ndarray:
+    """Every row of a run, in tick order (the chunks' bytes, not ORM objects)."""
     chunks = s.exec(
-        select(SampleChunk).where(SampleChunk.run_id == run_id).order_by(col(SampleChunk.seq))
+        select(SampleChunk.n_rows, SampleChunk.n_cols, SampleChunk.data)
+        .where(SampleChunk.run_id == run_id)
+        .order_by(col(SampleChunk.seq))
     ).all()
     if not chunks:
         return np.zeros((0, N_COLUMNS))
-    return np.concatenate(
-        [np.frombuffer(c.data, dtype="<f8").reshape(c.n_rows, c.n_cols) for c in chunks]
-    )
+    return np.concatenate([np.frombuffer(d, dtype="<f8").reshape(n, m) for n, m, d in chunks])
+
+
+def sample_span(s: Session, run_id: int) -> tuple[float, float] | None:
+    """The cell times of a run's first and last sample; None without samples."""
+    t0, t1 = s.exec(
+        select(func.min(SampleChunk.t0_s), func.max(SampleChunk.t1_s)).where(
+            SampleChunk.run_id == run_id
+        )
+    ).one()
+    return None if t0 is None else (float(t0), float(t1))
+
+
+def load_rows_between(s: Session, run_id: int, t0: float, t1: float) -> np.ndarray:
+    """A run's rows with t0 ≤ t_s ≤ t1, reading only the chunks that overlap (their bytes, not
+    ORM objects)."""
+    chunks = s.exec(
+        select(SampleChunk.n_rows, SampleChunk.n_cols, SampleChunk.data)
+        .where(SampleChunk.run_id == run_id)
+        .where(col(SampleChunk.t1_s) >= t0)
+        .where(col(SampleChunk.t0_s) <= t1)
+        .order_by(col(SampleChunk.seq))
+    ).all()
+    if not chunks:
+        return np.zeros((0, N_COLUMNS))
+    rows = np.concatenate([np.frombuffer(d, dtype="<f8").reshape(n, m) for n, m, d in chunks])
+    t = rows[:, COL["t_s"]]
+    # In tick order: the range is one slice (a view).
+    return rows[int(np.searchsorted(t, t0, "left")) : int(np.searchsorted(t, t1, "right"))]
 
 
 def finish_run(

@@ -6,7 +6,7 @@ import math
 from datetime import datetime
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, Query, Response
+from fastapi import APIRouter, HTTPException, Query, Response
 from sqlmodel import Session
 
 from app.api.deps import (
@@ -23,6 +23,7 @@ from app.api.deps import (
 )
 from app.api.schemas import (
     DemonstrationCreate,
+    EnvelopePublic,
     RunFacets,
     RunPublic,
     RunUpdate,
@@ -30,7 +31,7 @@ from app.api.schemas import (
     run_public,
 )
 from app.db import run_blocking
-from app.services import load_rows
+from app.services import load_rows, samples
 from app.services import runs as records
 from app.services.runs import delete_run as delete_run_record
 from app.tables import Run, RunKind, RunStatus
@@ -169,3 +170,53 @@ def run_samples(
 
     data, media = write_run_bytes(rows, dict(run.meta or {}), format)
     return Response(content=data, media_type=media)
+
+
+CellTime = Annotated[float | None, Query(ge=0.0, le=1e7, description="cell time (s)")]
+ColumnList = Annotated[
+    str | None,
+    Query(max_length=2000, description="comma list of column names; default: every stored one"),
+]
+
+
+def _columns(text: str | None, derived: bool) -> list[str]:
+    try:
+        return samples.parse_columns(text, derived)
+    except samples.ColumnError as exc:
+        raise HTTPException(422, str(exc)) from None
+
+
+@router.get("/runs/{run_id}/envelope", response_model=EnvelopePublic, responses=ERRORS)
+def run_envelope(
+    run_id: Id,
+    db: Db,
+    _: Viewer,
+    t0: CellTime = None,
+    t1: CellTime = None,
+    buckets: Annotated[int, Query(ge=1, le=5000)] = 600,
+    columns: ColumnList = None,
+) -> EnvelopePublic:
+    """Min and max per equal time bucket of [t0, t1] (default: the run's whole span) for each
+    column: stored ones (controller/record.py) and the derived fenv_n (−fenv_z), fh_n (−fh_z),
+    fh_t (|(fh_x, fh_y)|) and speed (|v|)."""
+    names = _columns(columns, derived=True)
+    _get_run(db, run_id)
+    if t0 is not None and t1 is not None and t1 < t0:
+        raise HTTPException(422, f"t1 = {t1:g} s is before t0 = {t0:g} s")
+    span = records.sample_span(db, run_id) or (0.0, 0.0)
+    lo = span[0] if t0 is None else t0
+    hi = max(span[1], lo) if t1 is None else t1
+    rows = records.load_rows_between(db, run_id, lo, hi)
+    env = samples.envelope(rows, names, lo, hi, buckets)
+    return EnvelopePublic(
+        run_id=run_id,
+        columns=names,
+        t0=env.t0,
+        t1=env.t1,
+        buckets=env.buckets,
+        rows_in_range=env.rows_in_range,
+        full_rate=env.full_rate,
+        t=env.t_s.tolist(),
+        min={c: samples.finite_list(v) for c, v in env.lo.items()},
+        max={c: samples.finite_list(v) for c, v in env.hi.items()},
+    )

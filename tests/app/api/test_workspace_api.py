@@ -9,6 +9,7 @@ from collections.abc import Iterator
 from datetime import UTC, datetime, timedelta, timezone
 from pathlib import Path
 
+import numpy as np
 import pytest
 from alembic import command
 from fastapi.testclient import TestClient
@@ -19,7 +20,8 @@ from app.db import alembic_config, make_engine, upgrade
 from app.main import create_app
 from app.services.auth import create_key
 from app.settings import Settings
-from app.tables import ModelActivation, Role, Run, RunInk
+from app.tables import ModelActivation, Role, Run, RunInk, SampleChunk
+from controller.record import COL, COLUMNS, N_COLUMNS
 from tests.app.conftest import _postgres_url
 
 Client = tuple[TestClient, dict[str, dict[str, str]], Settings]
@@ -204,3 +206,132 @@ def test_runs_are_paged_and_filtered_by_the_server_with_the_total(server) -> Non
         assert r.status_code == 422 and next(iter(bad)) in str(r.json()["detail"]), (bad, r.text)
     r = client.get("/api/v1/runs", params={"surface": "glass"}, headers=viewer)
     assert r.status_code == 404 and "glass" in r.json()["detail"]
+
+
+# --- samples: synthetic runs stored as the recorder stores them -----------------------------------
+def _rows(n: int, t0: float = 10.0, rate_hz: float = 500.0) -> np.ndarray:
+    """n recorded ticks: smooth forces, in contact from the 100th on, ink rising."""
+    rng = np.random.default_rng(3)
+    rows = np.zeros((n, N_COLUMNS))
+    t = t0 + np.arange(n) / rate_hz
+    rows[:, COL["t_s"]] = t
+    ang = 2 * np.pi * 0.2 * (t - t0)
+    rows[:, COL["pos_x"]] = 0.1 * np.cos(ang)
+    rows[:, COL["pos_y"]] = 0.1 * np.sin(ang)
+    rows[:, COL["vel_x"]] = -0.1 * np.sin(ang)
+    rows[:, COL["vel_y"]] = 0.1 * np.cos(ang)
+    rows[:, COL["fh_x"]] = 2.0 + 0.1 * rng.standard_normal(n)
+    rows[:, COL["fh_y"]] = 1.0
+    rows[:, COL["fh_z"]] = -10.0 - np.sin(ang)
+    rows[:, COL["fenv_z"]] = -8.0 - np.sin(ang)
+    rows[:, COL["in_contact"]] = np.arange(n) >= 100
+    rows[:, COL["ink_removed"]] = np.linspace(0.0, 0.5, n)
+    rows[:, COL["rel_x"]] = np.nan  # before the first contact, as recorded
+    return rows
+
+
+def _store_run(settings: Settings, rows: np.ndarray, chunk: int = 125, **fields: object) -> int:
+    for s in _session(settings):
+        run = Run(
+            kind=str(fields.pop("kind", "demonstration")),
+            surface_id=1,
+            status=str(fields.pop("status", "completed")),
+            sample_rate_hz=500.0,
+            n_samples=len(rows),
+            **fields,  # type: ignore[arg-type]
+        )
+        s.add(run)
+        s.commit()
+        s.refresh(run)
+        for seq, i in enumerate(range(0, len(rows), chunk)):
+            part = rows[i : i + chunk]
+            s.add(
+                SampleChunk(
+                    run_id=run.id,
+                    seq=seq,
+                    t0_s=float(part[0, 0]),
+                    t1_s=float(part[-1, 0]),
+                    n_rows=len(part),
+                    n_cols=part.shape[1],
+                    data=np.ascontiguousarray(part, dtype="<f8").tobytes(),
+                )
+            )
+        s.commit()
+        return int(run.id or 0)
+    raise AssertionError("no session")
+
+
+# --- 3. decimated samples ---------------------------------------------------------------------
+def test_the_envelope_keeps_a_one_sample_spike_in_coarse_buckets(sqlite_server: Client) -> None:
+    client, keys, settings = sqlite_server
+    viewer = keys["viewer"]
+    rows = _rows(20_000)
+    spike = 12_345
+    rows[spike, COL["fh_z"]] = -75.0  # one tick of a hard push: fh_n 75 N
+    rows[spike + 7, COL["fh_z"]] = np.nan  # a NaN sample is skipped, not spread
+    run_id = _store_run(settings, rows)
+    url = f"/api/v1/runs/{run_id}/envelope"
+    r = client.get(url, params={"buckets": 7, "columns": "fh_n,fh_z,speed"}, headers=viewer)
+    assert r.status_code == 200, r.text
+    env = r.json()
+    t = rows[:, COL["t_s"]]
+    assert env["run_id"] == run_id and env["columns"] == ["fh_n", "fh_z", "speed"]
+    assert env["t0"] == t[0] and env["t1"] == t[-1] and env["buckets"] == 7
+    assert env["rows_in_range"] == 20_000 and not env["full_rate"]
+    width = (t[-1] - t[0]) / 7
+    np.testing.assert_allclose(env["t"], t[0] + width * np.arange(7))
+    b = int((t[spike] - t[0]) // width)
+    assert env["max"]["fh_n"][b] == 75.0 and env["min"]["fh_z"][b] == -75.0
+    others = [v for i, v in enumerate(env["max"]["fh_n"]) if i != b]
+    assert max(others) <= 11.0  # the spike is in its bucket only
+    # Against numpy, bucket by bucket.
+    idx = np.minimum(((t - t[0]) / width).astype(int), 6)
+    fh_n = -rows[:, COL["fh_z"]]
+    for i in range(7):
+        assert env["max"]["fh_n"][i] == np.nanmax(fh_n[idx == i])
+        assert env["min"]["fh_n"][i] == np.nanmin(fh_n[idx == i])
+    speed = np.linalg.norm(rows[:, COL["vel_x"] : COL["vel_z"] + 1], axis=1)
+    assert env["max"]["speed"][0] == pytest.approx(speed[idx == 0].max())
+    # A window past the run's end: only its samples, empty buckets null, NaN samples null; the
+    # default columns are the stored ones.
+    w0, w1 = float(t[-1] - 1.0), float(t[-1] + 1.0)
+    r = client.get(url, params={"t0": w0, "t1": w1, "buckets": 400}, headers=viewer)
+    env = r.json()
+    assert env["columns"] == list(COLUMNS) and env["rows_in_range"] == 501
+    assert not env["full_rate"] and len(env["t"]) == 400
+    filled = [v is not None for v in env["max"]["fh_z"]]
+    assert filled == [True] * 201 + [False] * 199  # the last sample starts bucket 200
+    assert env["min"]["rel_x"] == [None] * 400  # NaN in every sample
+    w0, w1 = float(t[1000]), float(t[1000] + 1.0)
+    # No more samples than buckets: the samples themselves, min == max.
+    r = client.get(
+        url, params={"t0": w0, "t1": w1, "buckets": 600, "columns": "fh_z"}, headers=viewer
+    )
+    env = r.json()
+    assert env["full_rate"] and env["rows_in_range"] == 501
+    assert env["t"] == t[1000:1501].tolist()
+    assert env["min"]["fh_z"] == env["max"]["fh_z"] == rows[1000:1501, COL["fh_z"]].tolist()
+
+
+def test_the_envelope_refuses_what_it_cannot_answer_with_the_reason(
+    sqlite_server: Client,
+) -> None:
+    client, keys, settings = sqlite_server
+    viewer = keys["viewer"]
+    run_id = _store_run(settings, _rows(300))
+    url = f"/api/v1/runs/{run_id}/envelope"
+    r = client.get(url, params={"columns": "fh_z,torque_q"}, headers=viewer)
+    assert r.status_code == 422 and "torque_q" in r.json()["detail"], r.text
+    r = client.get(url, params={"columns": ","}, headers=viewer)
+    assert r.status_code == 422 and "no column" in r.json()["detail"]
+    r = client.get(url, params={"t0": 12.0, "t1": 11.0}, headers=viewer)
+    assert r.status_code == 422 and "before t0" in r.json()["detail"]
+    for bad in ({"buckets": 0}, {"buckets": 5001}, {"t0": -1}):
+        assert client.get(url, params=bad, headers=viewer).status_code == 422, bad
+    r = client.get("/api/v1/runs/999/envelope", headers=viewer)
+    assert r.status_code == 404 and "no run 999" in r.json()["detail"]
+    # A run without samples: an empty answer, not an error.
+    empty = _store_run(settings, np.zeros((0, N_COLUMNS)))
+    env = client.get(f"/api/v1/runs/{empty}/envelope?columns=fh_n", headers=viewer).json()
+    assert env["rows_in_range"] == 0 and env["full_rate"] and env["t"] == []
+    assert env["min"] == {"fh_n": []}
