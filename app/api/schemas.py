@@ -134,8 +134,8 @@ class ContactPathPublic(BaseModel):
 
     run_id: int
     n_contact: int = Field(description="in-contact samples in the run")
-    x_m: list[float] = Field(description="workpiece frame, as the console's live map")
-    y_m: list[float]
+    x_m: list[float | None] = Field(description="workpiece frame, as the console's live map")
+    y_m: list[float | None]
     fenv_n: list[float | None] = Field(description="pressing force F_env,n (N) at each point")
 
 

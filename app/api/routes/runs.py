@@ -22,6 +22,7 @@ from app.api.deps import (
     in_session,
 )
 from app.api.schemas import (
+    ContactPathPublic,
     DemonstrationCreate,
     EnvelopePublic,
     RunFacets,
@@ -219,4 +220,25 @@ def run_envelope(
         t=env.t_s.tolist(),
         min={c: samples.finite_list(v) for c, v in env.lo.items()},
         max={c: samples.finite_list(v) for c, v in env.hi.items()},
+    )
+
+
+@router.get("/runs/{run_id}/path", response_model=ContactPathPublic, responses=ERRORS)
+def run_path(
+    run_id: Id,
+    db: Db,
+    _: Viewer,
+    buckets: Annotated[int, Query(ge=1, le=100_000)] = 6000,
+) -> ContactPathPublic:
+    """The pad's path in contact for the force colormap: the in-contact samples in `buckets`
+    consecutive groups, from each the sample with the largest F_env,n (so spikes survive); x, y
+    are pos_x, pos_y (workpiece frame), as the console's live map draws them."""
+    _get_run(db, run_id)
+    path = samples.contact_path(load_rows(db, run_id), buckets)
+    return ContactPathPublic(
+        run_id=run_id,
+        n_contact=path.n_contact,
+        x_m=samples.finite_list(path.x_m),
+        y_m=samples.finite_list(path.y_m),
+        fenv_n=samples.finite_list(path.fenv_n),
     )

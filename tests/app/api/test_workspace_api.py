@@ -335,3 +335,37 @@ def test_the_envelope_refuses_what_it_cannot_answer_with_the_reason(
     env = client.get(f"/api/v1/runs/{empty}/envelope?columns=fh_n", headers=viewer).json()
     assert env["rows_in_range"] == 0 and env["full_rate"] and env["t"] == []
     assert env["min"] == {"fh_n": []}
+
+
+# --- 4. the path for the colormap ---------------------------------------------------------------
+def test_the_contact_path_keeps_each_group_s_strongest_press(sqlite_server: Client) -> None:
+    client, keys, settings = sqlite_server
+    viewer = keys["viewer"]
+    rows = _rows(10_100)  # in contact from the 100th: 10,000 samples
+    rows[5_000, COL["fenv_z"]] = -60.0  # one hard press
+    rows[5_001, COL["pos_x"]] = np.nan  # a hole in the position: it still counts as a sample
+    run_id = _store_run(settings, rows)
+    r = client.get(f"/api/v1/runs/{run_id}/path", params={"buckets": 100}, headers=viewer)
+    assert r.status_code == 200, r.text
+    path = r.json()
+    assert path["run_id"] == run_id and path["n_contact"] == 10_000
+    assert len(path["x_m"]) == len(path["y_m"]) == len(path["fenv_n"]) == 100
+    contact = rows[100:]
+    fn = -contact[:, COL["fenv_z"]]
+    # Groups of 100 consecutive samples: each one's strongest press, with its position.
+    for g in range(100):
+        i = 100 * g + int(np.argmax(fn[100 * g : 100 * (g + 1)]))
+        assert path["fenv_n"][g] == fn[i]
+        assert path["x_m"][g] == contact[i, COL["pos_x"]]
+        assert path["y_m"][g] == contact[i, COL["pos_y"]]
+    assert max(path["fenv_n"]) == 60.0
+    # The default: 6,000 groups; a position that is NaN is null.
+    full = client.get(f"/api/v1/runs/{run_id}/path", headers=viewer).json()
+    assert full["n_contact"] == 10_000 and len(full["fenv_n"]) == 6000
+    assert max(full["fenv_n"]) == 60.0
+    # No more samples in contact than buckets: all of them, in order.
+    every = client.get(f"/api/v1/runs/{run_id}/path?buckets=20000", headers=viewer).json()
+    assert every["fenv_n"] == fn.tolist() and every["y_m"] == contact[:, COL["pos_y"]].tolist()
+    assert every["x_m"][4901] is None
+    assert client.get(f"/api/v1/runs/{run_id}/path?buckets=0", headers=viewer).status_code == 422
+    assert client.get("/api/v1/runs/999/path", headers=viewer).status_code == 404
