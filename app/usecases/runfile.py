@@ -9,6 +9,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -46,11 +47,22 @@ def to_columns(rows: np.ndarray) -> dict[str, Any]:
     return cols
 
 
-def write_run(path: str | Path, rows: np.ndarray, metadata: dict[str, Any]) -> Path:
+def write_run(
+    path: str | Path,
+    rows: np.ndarray,
+    metadata: dict[str, Any],
+    columns: Sequence[str] | None = None,
+) -> Path:
+    """Write the rows' columns (all, or those named, in that order)."""
     path = Path(path)
     suffix = _suffix(path)
     cols = to_columns(rows)
-    meta = {"format_version": FORMAT_VERSION, "columns": list(COLUMNS), **metadata}
+    names = list(COLUMNS) if columns is None else list(columns)
+    unknown = [n for n in names if n not in COL]
+    if unknown:
+        raise RunFileError(f"no such columns: {unknown}")
+    cols = {n: cols[n] for n in names}
+    meta = {"format_version": FORMAT_VERSION, "columns": names, **metadata}
     path.parent.mkdir(parents=True, exist_ok=True)
     if suffix == ".parquet":
         arrays = {}
@@ -65,9 +77,9 @@ def write_run(path: str | Path, rows: np.ndarray, metadata: dict[str, Any]) -> P
     else:
         with path.open("w", newline="") as fh:
             writer = csv.writer(fh)
-            writer.writerow(COLUMNS)
+            writer.writerow(names)
             for i in range(rows.shape[0]):
-                writer.writerow([_cell(cols[name][i]) for name in COLUMNS])
+                writer.writerow([_cell(cols[name][i]) for name in names])
         Path(str(path) + ".meta.json").write_text(json.dumps(meta, indent=2))
     return path
 
@@ -123,15 +135,18 @@ def read_run(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     return out, meta
 
 
-def write_run_bytes(rows: np.ndarray, metadata: dict[str, Any], fmt: str) -> tuple[bytes, str]:
-    """A run file in memory: (content, media type) for `csv` or `parquet`."""
+def write_run_bytes(
+    rows: np.ndarray, metadata: dict[str, Any], fmt: str, columns: Sequence[str] | None = None
+) -> tuple[bytes, str]:
+    """A run file in memory: (content, media type) for `csv` or `parquet`; all columns, or those
+    named."""
     import tempfile
 
     suffix = {"csv": ".csv", "parquet": ".parquet"}.get(fmt)
     if suffix is None:
         raise RunFileError(f"format must be csv or parquet, got {fmt!r}")
     with tempfile.TemporaryDirectory() as tmp:
-        path = write_run(Path(tmp) / f"run{suffix}", rows, metadata)
+        path = write_run(Path(tmp) / f"run{suffix}", rows, metadata, columns)
         data = path.read_bytes()
     media = "text/csv" if fmt == "csv" else "application/vnd.apache.parquet"
     return data, media

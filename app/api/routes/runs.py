@@ -36,9 +36,22 @@ from app.services import load_rows, samples
 from app.services import runs as records
 from app.services.runs import delete_run as delete_run_record
 from app.tables import Run, RunKind, RunStatus
-from controller.record import COLUMNS
+from controller.record import COL
 
 router = APIRouter(prefix="/api/v1")
+
+CellTime = Annotated[float | None, Query(ge=0.0, le=1e7, description="cell time (s)")]
+ColumnList = Annotated[
+    str | None,
+    Query(max_length=2000, description="comma list of column names; default: every stored one"),
+]
+
+
+def _columns(text: str | None, derived: bool) -> list[str]:
+    try:
+        return samples.parse_columns(text, derived)
+    except samples.ColumnError as exc:
+        raise HTTPException(422, str(exc)) from None
 
 
 @router.post("/demonstrations", response_model=RunPublic, status_code=201, responses=ERRORS)
@@ -156,7 +169,11 @@ def run_samples(
     t0: Annotated[float | None, Query(ge=0.0, le=1e7)] = None,
     t1: Annotated[float | None, Query(ge=0.0, le=1e7)] = None,
     every: Annotated[int, Query(ge=1, le=100000, description="keep every n-th row")] = 1,
+    columns: ColumnList = None,
 ) -> Any:
+    """The run's rows (stored columns only: all, or those named); CSV and Parquet as a download
+    named run-{id}.csv / .parquet."""
+    names = _columns(columns, derived=False)
     run = _get_run(db, run_id)
     rows = load_rows(db, int(run.id or 0))
     if t0 is not None:
@@ -165,26 +182,17 @@ def run_samples(
         rows = rows[rows[:, 0] <= t1]
     rows = rows[::every]
     if format == "json":
-        out = [[None if not math.isfinite(v) else v for v in r] for r in rows.tolist()]
-        return Samples(columns=list(COLUMNS), rows=out)
+        picked = rows[:, [COL[n] for n in names]]
+        out = [[None if not math.isfinite(v) else v for v in r] for r in picked.tolist()]
+        return Samples(columns=names, rows=out)
     from app.usecases.runfile import write_run_bytes
 
-    data, media = write_run_bytes(rows, dict(run.meta or {}), format)
-    return Response(content=data, media_type=media)
-
-
-CellTime = Annotated[float | None, Query(ge=0.0, le=1e7, description="cell time (s)")]
-ColumnList = Annotated[
-    str | None,
-    Query(max_length=2000, description="comma list of column names; default: every stored one"),
-]
-
-
-def _columns(text: str | None, derived: bool) -> list[str]:
-    try:
-        return samples.parse_columns(text, derived)
-    except samples.ColumnError as exc:
-        raise HTTPException(422, str(exc)) from None
+    data, media = write_run_bytes(rows, dict(run.meta or {}), format, names)
+    return Response(
+        content=data,
+        media_type=media,
+        headers={"Content-Disposition": f'attachment; filename="run-{run_id}.{format}"'},
+    )
 
 
 @router.get("/runs/{run_id}/envelope", response_model=EnvelopePublic, responses=ERRORS)

@@ -5,11 +5,16 @@ and after a run, training results, models and their activation history, events, 
 
 from __future__ import annotations
 
+import io
+import json
 from collections.abc import Iterator
 from datetime import UTC, datetime, timedelta, timezone
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.csv as pv
+import pyarrow.parquet as pq
 import pytest
 from alembic import command
 from fastapi.testclient import TestClient
@@ -21,6 +26,7 @@ from app.main import create_app
 from app.services.auth import create_key
 from app.settings import Settings
 from app.tables import ModelActivation, Role, Run, RunInk, SampleChunk
+from controller.modes import Mode, Phase
 from controller.record import COL, COLUMNS, N_COLUMNS
 from tests.app.conftest import _postgres_url
 
@@ -369,3 +375,57 @@ def test_the_contact_path_keeps_each_group_s_strongest_press(sqlite_server: Clie
     assert every["x_m"][4901] is None
     assert client.get(f"/api/v1/runs/{run_id}/path?buckets=0", headers=viewer).status_code == 422
     assert client.get("/api/v1/runs/999/path", headers=viewer).status_code == 404
+
+
+# --- 5. the samples export ----------------------------------------------------------------------
+def _as_stored(table: pa.Table, names: list[str]) -> np.ndarray:
+    """A read-back table as record rows: mode and phase names to their numbers, booleans to 0/1,
+    nulls to NaN."""
+    out = np.empty((table.num_rows, len(names)))
+    for j, name in enumerate(names):
+        values = table.column(name).to_pylist()
+        if name == "mode":
+            values = [Mode[v.upper()].value for v in values]
+        elif name == "phase":
+            values = [Phase[v.upper()].value for v in values]
+        out[:, j] = [np.nan if v is None else float(v) for v in values]
+    return out
+
+
+def test_csv_and_parquet_exports_read_back_equal_to_the_stored_rows(
+    sqlite_server: Client,
+) -> None:
+    client, keys, settings = sqlite_server
+    viewer = keys["viewer"]
+    rows = _rows(1_000)
+    rows[:, COL["mode"]] = Mode.DEMONSTRATION.value
+    rows[500:, COL["phase"]] = Phase.POLISH.value
+    run_id = _store_run(settings, rows, meta={"surface": "whiteboard", "seed": 4})
+    url = f"/api/v1/runs/{run_id}/samples"
+    for fmt in ("csv", "parquet"):
+        r = client.get(url, params={"format": fmt}, headers=viewer)
+        assert r.status_code == 200, r.text
+        assert r.headers["content-disposition"] == f'attachment; filename="run-{run_id}.{fmt}"'
+        data = io.BytesIO(r.content)
+        table = pv.read_csv(data) if fmt == "csv" else pq.read_table(data)
+        assert table.column_names == list(COLUMNS)
+        got = _as_stored(table, list(COLUMNS))
+        np.testing.assert_array_equal(got, rows)  # NaN where NaN, every float exactly
+        if fmt == "parquet":
+            meta = json.loads(table.schema.metadata[b"polishcell"])
+            assert meta["seed"] == 4 and meta["columns"] == list(COLUMNS)
+    # Some columns, in the order asked, in every format.
+    names = ["t_s", "fh_z", "mode", "in_contact"]
+    picked = rows[:, [COL[n] for n in names]]
+    r = client.get(url, params={"format": "parquet", "columns": ",".join(names)}, headers=viewer)
+    table = pq.read_table(io.BytesIO(r.content))
+    assert table.column_names == names
+    np.testing.assert_array_equal(_as_stored(table, names), picked)
+    r = client.get(url, params={"format": "csv", "columns": "fh_z,t_s"}, headers=viewer)
+    assert r.text.splitlines()[0] == "fh_z,t_s"
+    body = client.get(url, params={"columns": ",".join(names), "every": 10}, headers=viewer).json()
+    assert body["columns"] == names
+    np.testing.assert_array_equal(np.array(body["rows"], dtype=float), picked[::10])
+    # Only stored columns: a derived one is named as such.
+    r = client.get(url, params={"columns": "t_s,fenv_n"}, headers=viewer)
+    assert r.status_code == 422 and "fenv_n: derived, not stored" in r.json()["detail"], r.text
