@@ -141,6 +141,10 @@ class CellService:
                 raise Conflict(f"the simulated cell has no ink map yet ({why}): try again shortly")
             await asyncio.sleep(0.02)
 
+    def _latest_scene(self) -> SceneView | None:
+        snap = self.loop.snapshot
+        return None if snap is None or snap.truth is None else snap.truth.scene
+
     @property
     def active_run(self) -> int | None:
         return self.recorder.active_run
@@ -195,12 +199,16 @@ class CellService:
         """Queue the start commands, store the run and hand it to the recorder from the tick that
         took the start on. Called with the owner held."""
         cursor: int | None = None
+        ink_before: SceneView | None = None
         try:
             for cmd in commands:
                 ticket = self.submit(cmd)
                 await await_ticket(ticket)
                 if isinstance(cmd, StartDemonstration | StartAutonomous):
                     cursor = ticket.row
+                    # The part as the run starts, the spindle still off: the loop's latest scene
+                    # (a reference; the recorder encodes and stores it).
+                    ink_before = self._latest_scene()
             await await_ticket(self.submit(SetSpindle(True)))
             run = await run_blocking(_insert_run, self.engine, run)
         except BaseException:
@@ -208,7 +216,13 @@ class CellService:
             raise
         assert cursor is not None and run.id is not None
         mode = Mode.DEMONSTRATION if run.kind == RunKind.DEMONSTRATION.value else Mode.AUTONOMOUS
-        self.recorder.begin(run.id, mode, cursor, virtual_operator=run.virtual_operator is not None)
+        self.recorder.begin(
+            run.id,
+            mode,
+            cursor,
+            virtual_operator=run.virtual_operator is not None,
+            ink_before=ink_before,
+        )
         self._emit({"type": "run", "run_id": run.id, "kind": run.kind, "status": run.status})
         return run
 

@@ -13,6 +13,13 @@ monitor's first latched event at that moment). A reset's clearing comes through 
 trip latched then: a trip that began right after the reset stays active. Each stored event is
 announced as an alarm.
 
+It also stores the workpiece's ink map as each run started and ended (simulated cells only): the
+scene handed to `begin` (the one the loop had published when it took the start, before the
+spindle ran), and the latest one the loop published when the run's end is written (scenes are
+refreshed about 30 times a second of cell time). A scene is a reference out of the loop's
+snapshot, never written again; encoding and storing it happen here, never in the loop or on the
+event loop.
+
 Other threads talk to it only through `begin`, `request_end`, `clear_alarms` and `close`; none of
 them blocks on the database.
 """
@@ -33,10 +40,12 @@ import numpy as np
 from sqlalchemy import Engine
 from sqlmodel import Session
 
+from app.services import inkmaps
 from app.services.alarms import alarm_event, clear
 from app.services.runs import finish_run
-from app.tables import Run, RunStatus, SafetyEventRow, SampleChunk
+from app.tables import InkWhen, Run, RunInk, RunStatus, SafetyEventRow, SampleChunk
 from app.usecases.headless import operator_done
+from controller.cell import SceneView
 from controller.commands import SetSpindle, SimDetachOperator, Stop
 from controller.loop import ControlLoop
 from controller.modes import Mode
@@ -70,6 +79,8 @@ class _Active:
     end_status: RunStatus | None = None  # asked for (stop, shutdown) or decided (operator done)
     ended: RunStatus | None = None  # the rows ended: the run's facts still to be written
     dropped: int = 0
+    ink: dict[InkWhen, SceneView] = field(default_factory=dict)  # captured, not yet stored
+    ink_stored: set[InkWhen] = field(default_factory=set)
 
 
 class Recorder:
@@ -97,14 +108,22 @@ class Recorder:
         return None if a is None else a.run_id
 
     def begin(
-        self, run_id: int, mode: Mode, cursor: int, virtual_operator: bool
+        self,
+        run_id: int,
+        mode: Mode,
+        cursor: int,
+        virtual_operator: bool,
+        ink_before: SceneView | None = None,
     ) -> concurrent.futures.Future[RunStatus]:
-        """Record run `run_id` from buffer row `cursor` on. Returns a future of how it ended."""
+        """Record run `run_id` from buffer row `cursor` on, and store `ink_before` as the ink map
+        it started on. Returns a future of how it ended."""
         done: concurrent.futures.Future[RunStatus] = concurrent.futures.Future()
         with self._lock:
             if self._active is not None:
                 raise RuntimeError(f"run {self._active.run_id} is still being recorded")
             self._active = _Active(run_id, mode, cursor, virtual_operator, done)
+            if ink_before is not None:
+                self._active.ink[InkWhen.BEFORE] = ink_before
         self._wake.set()
         return done
 
@@ -178,6 +197,8 @@ class Recorder:
             self._read(a, final)
         if a.pending:
             self._write_chunk(a)
+        if a.ink:
+            self._write_ink(a)
         if a.ended is not None:
             self._end(a)
 
@@ -248,8 +269,38 @@ class Recorder:
         a.pending = []
         a.seq += 1
 
+    def _scene(self) -> SceneView | None:
+        """The latest scene the loop published; None on a cell without one (hardware)."""
+        snap = self.loop.snapshot
+        return None if snap is None or snap.truth is None else snap.truth.scene
+
+    def _write_ink(self, a: _Active) -> None:
+        with Session(self.engine) as s:
+            for when, scene in a.ink.items():
+                e = inkmaps.encode(scene)
+                s.add(
+                    RunInk(
+                        run_id=a.run_id,
+                        when=when.value,
+                        t_s=e.t_s,
+                        resolution_m=e.resolution_m,
+                        n_cells=e.n_cells,
+                        data=e.data,
+                    )
+                )
+            s.commit()
+        # Only once stored: a failed write keeps the scenes for the next try.
+        a.ink_stored.update(a.ink)
+        a.ink = {}
+
     def _end(self, a: _Active) -> None:
         assert a.ended is not None
+        if InkWhen.AFTER not in a.ink and InkWhen.AFTER not in a.ink_stored:
+            scene = self._scene()
+            if scene is not None:
+                a.ink[InkWhen.AFTER] = scene
+        if a.ink:
+            self._write_ink(a)
         with Session(self.engine) as s:
             run = finish_run(s, a.run_id, a.ended)
             if run is not None and a.dropped:

@@ -13,7 +13,17 @@ from sqlalchemy import Engine, func
 from sqlmodel import Session, col, select
 
 from app.services.errors import Conflict, NotFound
-from app.tables import Run, RunKind, RunStatus, SafetyEventRow, SampleChunk, Surface
+from app.services.inkmaps import InkMap, decode
+from app.tables import (
+    InkWhen,
+    Run,
+    RunInk,
+    RunKind,
+    RunStatus,
+    SafetyEventRow,
+    SampleChunk,
+    Surface,
+)
 from app.usecases.runfile import to_columns
 from controller.record import COL, N_COLUMNS
 from models.cycles import cycle_stats
@@ -114,7 +124,7 @@ def run_facets(s: Session) -> dict[str, list[str]]:
 
 
 def delete_run(s: Session, run_id: int) -> None:
-    """Delete a run and its samples; its safety events stay, no longer linked to it."""
+    """Delete a run, its samples and ink maps; its safety events stay, no longer linked to it."""
     run = s.get(Run, run_id)
     if run is None:
         raise NotFound(f"no run {run_id}")
@@ -122,6 +132,8 @@ def delete_run(s: Session, run_id: int) -> None:
         raise Conflict(f"run {run_id} is recording; stop it first")
     for c in s.exec(select(SampleChunk).where(SampleChunk.run_id == run_id)).all():
         s.delete(c)
+    for m in s.exec(select(RunInk).where(RunInk.run_id == run_id)).all():
+        s.delete(m)
     for e in s.exec(select(SafetyEventRow).where(SafetyEventRow.run_id == run_id)).all():
         e.run_id = None
         s.add(e)
@@ -167,6 +179,24 @@ def load_rows_between(s: Session, run_id: int, t0: float, t1: float) -> np.ndarr
     t = rows[:, COL["t_s"]]
     # In tick order: the range is one slice (a view).
     return rows[int(np.searchsorted(t, t0, "left")) : int(np.searchsorted(t, t1, "right"))]
+
+
+def run_ink(s: Session, run_id: int, when: InkWhen) -> InkMap:
+    """The workpiece's ink map as run `run_id` started (before) or ended (after)."""
+    run = s.get(Run, run_id)
+    if run is None:
+        raise NotFound(f"no run {run_id}")
+    row = s.exec(
+        select(RunInk).where(RunInk.run_id == run_id).where(RunInk.when == when.value)
+    ).first()
+    if row is None:
+        if when is InkWhen.AFTER and run.status == RunStatus.RECORDING.value:
+            raise NotFound(f"run {run_id} is still recording: its ink map after comes as it ends")
+        raise NotFound(
+            f"run {run_id} has no ink map {when.value} it: it was recorded before ink maps were "
+            "kept with runs, or on a cell without an ink map"
+        )
+    return decode(row.t_s, row.resolution_m, row.n_cells, row.data)
 
 
 def finish_run(

@@ -25,6 +25,7 @@ from app.api.schemas import (
     ContactPathPublic,
     DemonstrationCreate,
     EnvelopePublic,
+    InkMapPublic,
     RunFacets,
     RunPublic,
     RunUpdate,
@@ -35,7 +36,7 @@ from app.db import run_blocking
 from app.services import load_rows, samples
 from app.services import runs as records
 from app.services.runs import delete_run as delete_run_record
-from app.tables import Run, RunKind, RunStatus
+from app.tables import InkWhen, Run, RunKind, RunStatus
 from controller.record import COL
 
 router = APIRouter(prefix="/api/v1")
@@ -249,4 +250,19 @@ def run_path(
         x_m=samples.finite_list(path.x_m),
         y_m=samples.finite_list(path.y_m),
         fenv_n=samples.finite_list(path.fenv_n),
+    )
+
+
+@router.get("/runs/{run_id}/ink", response_model=InkMapPublic, responses=ERRORS)
+def run_ink(run_id: Id, when: InkWhen, db: Db, _: Viewer) -> InkMapPublic:
+    """The workpiece's ink map as the run started (before: as the loop took the start, the
+    spindle still off) or ended (after), the same shape as GET /cell/ink; 404 for a run recorded
+    before ink maps were kept, or on a cell without one."""
+    ink = records.run_ink(db, run_id, when)
+    return InkMapPublic(
+        t_s=ink.t_s,
+        resolution_m=ink.resolution_m,
+        x_m=ink.x_m.tolist(),
+        y_m=ink.y_m.tolist(),
+        left=ink.left.tolist(),
     )

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import io
 import json
+import time
 from collections.abc import Iterator
 from datetime import UTC, datetime, timedelta, timezone
 from pathlib import Path
@@ -29,6 +30,7 @@ from app.tables import ModelActivation, Role, Run, RunInk, SampleChunk
 from controller.modes import Mode, Phase
 from controller.record import COL, COLUMNS, N_COLUMNS
 from tests.app.conftest import _postgres_url
+from tests.app.waits import wait_status
 
 Client = tuple[TestClient, dict[str, dict[str, str]], Settings]
 
@@ -429,3 +431,63 @@ def test_csv_and_parquet_exports_read_back_equal_to_the_stored_rows(
     # Only stored columns: a derived one is named as such.
     r = client.get(url, params={"columns": "t_s,fenv_n"}, headers=viewer)
     assert r.status_code == 422 and "fenv_n: derived, not stored" in r.json()["detail"], r.text
+
+
+# --- 6. ink before and after a run --------------------------------------------------------------
+def _wait_ink(client: TestClient, key: dict[str, str], run_id: int, when: str) -> dict:
+    deadline = time.monotonic() + 10
+    while True:
+        r = client.get(f"/api/v1/runs/{run_id}/ink", params={"when": when}, headers=key)
+        if r.status_code == 200:
+            return r.json()
+        assert r.status_code == 404 and time.monotonic() < deadline, r.text
+        time.sleep(0.02)
+
+
+def test_a_run_keeps_the_ink_map_it_started_and_ended_on(sqlite_server: Client) -> None:
+    client, keys, settings = sqlite_server
+    viewer, op = keys["viewer"], keys["operator"]
+    # A freshly marked part, then a demonstration of one cycle on it.
+    r = client.post("/api/v1/sim/workpiece", json={"surface": "whiteboard"}, headers=op)
+    assert r.status_code == 200, r.text
+    body = {"surface": "whiteboard", "virtual_operator": "expert", "cycles": 1, "seed": 2}
+    r = client.post("/api/v1/demonstrations", json=body, headers=op)
+    assert r.status_code == 201, r.text
+    run_id = r.json()["id"]
+    r = client.get(f"/api/v1/runs/{run_id}/ink", params={"when": "after"}, headers=viewer)
+    if r.status_code == 404:  # while it records (a quick run may have ended already)
+        assert "still recording" in r.json()["detail"], r.text
+    before = _wait_ink(client, viewer, run_id, "before")
+    run = wait_status(client, run_id, op)
+    assert run["status"] == "completed", run
+    after = _wait_ink(client, viewer, run_id, "after")
+    now = client.get("/api/v1/cell/ink", headers=viewer).json()
+    # The same shape as GET /cell/ink, the same cells.
+    assert set(before) == set(after) == set(now)
+    assert before["x_m"] == after["x_m"] == now["x_m"] and before["y_m"] == now["y_m"]
+    assert before["resolution_m"] == 0.001 and len(before["left"]) > 1000
+    assert set(before["left"]) == {1.0}  # the fresh part, before any pass
+    assert before["t_s"] <= after["t_s"] <= now["t_s"]
+    left = np.array(after["left"])
+    # The polished ring: much less ink, by what the run says it removed (the map weighs each
+    # cell alike, the run by the ink's thickness, ±15 %).
+    assert 1.0 - left.mean() == pytest.approx(run["meta"]["ink_removed"], abs=0.05)
+    assert left.sum() < 0.8 * len(left)
+    if now["t_s"] == after["t_s"]:  # the loop has not ticked since: the same map exactly
+        assert now["left"] == after["left"]
+    # The run's cycle statistics carry what each cycle removed and its mean speed.
+    stats = run["cycle_stats"]
+    assert len(stats["ink_removed"]) == len(stats["mean_speed"]) == len(stats["max_fh_n"]) == 1
+    assert 0.0 < stats["ink_removed"][0] <= run["meta"]["ink_removed"] + 1e-9
+    assert 0.02 < stats["mean_speed"][0] <= stats["max_speed"][0]
+    # A run recorded before ink maps were kept: 404 that says so; a bad `when`: 422.
+    old = _store_run(settings, _rows(10))
+    r = client.get(f"/api/v1/runs/{old}/ink", params={"when": "before"}, headers=viewer)
+    assert r.status_code == 404 and "recorded before ink maps were kept" in r.json()["detail"]
+    r = client.get(f"/api/v1/runs/{run_id}/ink", params={"when": "during"}, headers=viewer)
+    assert r.status_code == 422
+    assert client.get("/api/v1/runs/999/ink?when=after", headers=viewer).status_code == 404
+    # Deleting the run deletes its ink maps too.
+    assert client.delete(f"/api/v1/runs/{run_id}", headers=op).status_code == 204
+    for s in _session(settings):
+        assert s.exec(select(RunInk).where(RunInk.run_id == run_id)).all() == []
