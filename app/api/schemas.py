@@ -10,6 +10,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from sqlmodel import Session, select
 
 from app.api.deps import DbId
+from app.jobs.training import progress_of
 from app.tables import ModelRow, Run, Surface, TrainingRun, WorkOrder
 from models.features import DEFAULT_FEATURES
 
@@ -290,12 +291,34 @@ class TrainingPublic(BaseModel):
     features: str
     settings: dict[str, Any]
     run_ids: list[int]
-    progress: dict[str, Any]
-    cv: dict[str, Any]
+    progress: dict[str, Any] = Field(
+        description="always stage, fold (null while the folds train together), folds, epoch, "
+        "epochs, fraction (0..1 of the whole job) and eta_s (null until known); and the losses"
+    )
+    cv: dict[str, Any] = Field(
+        description="the cross-validation: folds (each with fold, held_out run ids and rmse "
+        "[x, y, z] of the model, the constant and the replay baseline) and per_surface"
+    )
     error: str
     model_id: int | None
     created_at: datetime
     ended_at: datetime | None
+
+
+class PredictedTrial(BaseModel):
+    run_id: int = Field(description="the held-out run")
+    fold: int = Field(description="the fold that held it out (as in cv.folds)")
+    t_s: list[float] = Field(description="cell time of the run's samples (s)")
+    measured_fh_n: list[float] = Field(description="F_h,n = −F_h,z measured (N)")
+    predicted_fh_n: list[float] = Field(description="F̂_h,n predicted by the fold's model (N)")
+
+
+class TrainingPredictions(BaseModel):
+    """Predicted against measured F_h,n of each held-out trial (the thesis's Fig. 4.2): bucket
+    means of the trial's series at the training rate, at most about 3,000 points a trial."""
+
+    training_run_id: int
+    trials: list[PredictedTrial]
 
 
 class ModelPublic(BaseModel):
@@ -395,7 +418,9 @@ def run_public(db: Session, run: Run) -> RunPublic:
 
 
 def training_public(tr: TrainingRun) -> TrainingPublic:
-    return TrainingPublic.model_validate(tr.model_dump())
+    # Field by field: the row's predictions (large, often left unloaded) are not part of it.
+    fields = {k: getattr(tr, k) for k in TrainingPublic.model_fields if k != "progress"}
+    return TrainingPublic.model_validate({**fields, "progress": progress_of(tr)})
 
 
 def model_public(db: Session, m: ModelRow) -> ModelPublic:

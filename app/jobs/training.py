@@ -7,16 +7,51 @@ one thread. If it dies, the parent marks the training run failed.
 
 from __future__ import annotations
 
+import math
 import tempfile
+import time
 import traceback
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from sqlmodel import Session
 
 from app.jobs.child import Children, background_priority
 from app.tables import ModelRow, Run, TrainingRun, TrainingStatus
+
+# --- progress ------------------------------------------------------------------------------------
+# What every training run's progress carries (and the /ws/events "training" messages): the stage
+# (queued, loading, cross-validation, final fit, done), the fold (null while the folds of the
+# cross-validation train together as one batched model, and outside it), the folds, the epoch of
+# the stage, its epochs, the fraction of the whole job done (0..1) and the seconds left (null until
+# the rate is known).
+PROGRESS_KEYS = ("stage", "fold", "folds", "epoch", "epochs", "fraction", "eta_s")
+CV_MIN_TRIALS = 3  # leave-one-trial-out needs a test, a validation and a training trial
+PREDICTION_POINTS = 3000  # at most this many points per held-out trial's predicted F_h,n
+
+
+def initial_progress(n_runs: int, epochs: int) -> dict[str, Any]:
+    return {
+        "stage": "queued",
+        "fold": None,
+        "folds": n_runs if n_runs >= CV_MIN_TRIALS else 0,
+        "epoch": 0,
+        "epochs": epochs,
+        "fraction": 0.0,
+        "eta_s": None,
+    }
+
+
+def progress_of(tr: TrainingRun) -> dict[str, Any]:
+    """A training run's progress with every key of PROGRESS_KEYS (rows from before some were
+    kept get them: a completed run is wholly done)."""
+    got = dict(tr.progress or {})
+    base = initial_progress(len(tr.run_ids or []), int((tr.settings or {}).get("epochs", 0)))
+    if tr.status == TrainingStatus.COMPLETED.value:
+        base.update(stage="done", fraction=1.0, eta_s=0.0)
+    return {**base, **got}
 
 
 def _set_progress(engine: Any, tr_id: int, **values: Any) -> None:
@@ -27,6 +62,96 @@ def _set_progress(engine: Any, tr_id: int, **values: Any) -> None:
         tr.progress = {**(tr.progress or {}), **values}
         s.add(tr)
         s.commit()
+
+
+class ProgressMeter:
+    """The fraction of a training job done and the time left, from the rate so far.
+
+    The job's epochs are weighed by what one costs: SGD steps (the largest training set over 32)
+    times (1 + networks trained together); measured on this kind of machine, a batched step of K
+    networks costs about (1 + K) times a fixed overhead."""
+
+    def __init__(self, cv_weight: float, fit_weight: float, epochs: int) -> None:
+        self.weights = {"cross-validation": cv_weight, "final fit": fit_weight}
+        self.epochs = epochs
+        self.total = (cv_weight + fit_weight) * epochs
+        self.started = time.monotonic()
+
+    @classmethod
+    def for_trials(cls, sizes: list[int], epochs: int, batch: int) -> ProgressMeter:
+        n = len(sizes)
+        cv = 0.0
+        if n >= CV_MIN_TRIALS:
+            # Fold i tests trial i, validates on i + 1 and trains on the rest.
+            largest = max(sum(sizes) - sizes[i] - sizes[(i + 1) % n] for i in range(n))
+            cv = math.ceil(largest / batch) * (1 + n)
+        fit = math.ceil((sum(sizes) - sizes[-1]) / batch) * 2
+        return cls(float(cv), float(fit), epochs)
+
+    def at(self, stage: str, epoch: int) -> tuple[float, float | None]:
+        """(fraction done, seconds left) after `epoch` epochs of `stage`."""
+        done = 0.0
+        for name, w in self.weights.items():
+            if name == stage:
+                done += w * epoch
+                break
+            done += w * self.epochs
+        fraction = min(done / self.total, 1.0) if self.total > 0 else 0.0
+        if fraction <= 0.0:
+            return 0.0, None
+        elapsed = time.monotonic() - self.started
+        return fraction, elapsed * (1.0 - fraction) / fraction
+
+
+def bucket_means(
+    t_s: np.ndarray, values: list[np.ndarray], max_points: int
+) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Means of consecutive groups of equal size (the last may be shorter), at most `max_points`
+    of them: times and each series alike."""
+    n = len(t_s)
+    k = max(1, math.ceil(n / max_points))
+    if k == 1:
+        return t_s, values
+    starts = np.arange(0, n, k)
+    counts = np.diff(np.r_[starts, n])
+
+    def mean(v: np.ndarray) -> np.ndarray:
+        out: np.ndarray = np.add.reduceat(v, starts) / counts
+        return out
+
+    return mean(t_s), [mean(v) for v in values]
+
+
+def cv_for_the_page(cv: dict[str, Any], run_ids: list[int]) -> dict[str, Any]:
+    """The cross-validation as stored, each fold also numbered (from 1), with the runs it held out
+    and the model's RMSE under "model" beside the baselines' (fold i holds out the i-th run)."""
+    folds = []
+    for i, f in enumerate(cv.get("folds", [])):
+        rmse = dict(f["rmse"])
+        folds.append(
+            {**f, "fold": i + 1, "held_out": [run_ids[i]], "rmse": {"model": rmse["mlp"], **rmse}}
+        )
+    return {**cv, "folds": folds}
+
+
+def predictions_for_the_page(
+    trials: list[Any], preds: list[tuple[str, np.ndarray, np.ndarray]], run_ids: list[int]
+) -> dict[str, Any]:
+    """Predicted against measured F_h,n (N, −z) of each held-out trial on its own cell time, as
+    bucket means of at most PREDICTION_POINTS points (the trials are at the training rate)."""
+    out = []
+    for i, (trial, (_, measured, predicted)) in enumerate(zip(trials, preds, strict=True)):
+        t, (m, p) = bucket_means(trial.t_s, [-measured[:, 2], -predicted[:, 2]], PREDICTION_POINTS)
+        out.append(
+            {
+                "run_id": run_ids[i],
+                "fold": i + 1,
+                "t_s": np.round(t, 4).tolist(),
+                "measured_fh_n": np.round(m, 4).tolist(),
+                "predicted_fh_n": np.round(p, 4).tolist(),
+            }
+        )
+    return {"trials": out}
 
 
 def child_main(db_url: str, tr_id: int) -> None:
@@ -48,10 +173,12 @@ def child_main(db_url: str, tr_id: int) -> None:
             if tr is None:
                 return
             tr.status = TrainingStatus.RUNNING.value
+            tr.progress = {**(tr.progress or {}), "stage": "loading"}
             s.add(tr)
             s.commit()
             settings = TrainSettings(**tr.settings)
             fs = FeatureSet(tr.features)
+            run_ids = [int(i) for i in tr.run_ids]
             runs = []
             for rid in tr.run_ids:
                 run = s.get(Run, rid)
@@ -60,16 +187,25 @@ def child_main(db_url: str, tr_id: int) -> None:
                 rows = load_rows(s, rid)
                 runs.append((f"run{rid}", to_columns(rows), dict(run.meta or {})))
         trials, metas = load_trials(runs)
+        meter = ProgressMeter.for_trials(
+            [len(t) for t in trials], settings.epochs, settings.batch_size
+        )
+        folds = len(trials) if len(trials) >= CV_MIN_TRIALS else 0
 
         def progress(stage: str) -> Any:
             def report(epoch: int, epochs: int, train: Any, val: Any) -> None:
                 if epoch % 5 == 0 or epoch == epochs:
+                    fraction, eta_s = meter.at(stage, epoch)
                     _set_progress(
                         engine,
                         tr_id,
                         stage=stage,
+                        fold=None,  # the folds train together: no one of them is under way
+                        folds=folds,
                         epoch=epoch,
                         epochs=epochs,
+                        fraction=fraction,
+                        eta_s=eta_s,
                         train_loss=[float(v) for v in train],
                         val_loss=[float(v) for v in val],
                     )
@@ -77,8 +213,14 @@ def child_main(db_url: str, tr_id: int) -> None:
             return report
 
         cv: dict[str, Any] = {}
-        if len(trials) >= 3:
-            cv = cross_validate(trials, fs, settings, progress("cross-validation")).as_dict()
+        predictions: dict[str, Any] | None = None
+        if folds:
+            preds: list[tuple[str, Any, Any]] = []
+            result = cross_validate(
+                trials, fs, settings, progress("cross-validation"), predictions=preds
+            )
+            cv = cv_for_the_page(result.as_dict(), run_ids)
+            predictions = predictions_for_the_page(trials, preds, run_ids)
             _set_progress(engine, tr_id, fold_rmse=[f["rmse"] for f in cv["folds"]])
         art = train_artifact(trials, metas, fs, settings, progress("final fit"))
         art.metrics["cv"] = cv.get("per_surface", {})
@@ -95,6 +237,9 @@ def child_main(db_url: str, tr_id: int) -> None:
                 tr2.status = TrainingStatus.COMPLETED.value
                 tr2.model_id = model.id
                 tr2.cv = cv
+                tr2.predictions = predictions
+                done = {"stage": "done", "fraction": 1.0, "eta_s": 0.0}
+                tr2.progress = {**(tr2.progress or {}), **done}
                 tr2.ended_at = datetime.now(UTC)
                 s.add(tr2)
                 s.commit()
@@ -123,10 +268,10 @@ class TrainingManager:
         self.db_url = db_url
         self._children = Children()
         self.listeners: list[Any] = []
-        self._last_seen: dict[int, tuple[str, int]] = {}
+        self._last_seen: dict[int, tuple[str, str, int]] = {}
 
     def start(self, tr_id: int) -> None:
-        self._last_seen[tr_id] = ("", -1)
+        self._last_seen[tr_id] = ("", "", -1)
         self._children.spawn(tr_id, child_main, self.db_url, tr_id)
 
     def cancel(self, tr_id: int) -> bool:
@@ -157,8 +302,8 @@ class TrainingManager:
                 tr = s.get(TrainingRun, tr_id)
                 if tr is None:
                     continue
-                epoch = int((tr.progress or {}).get("epoch", 0))
-                key = (tr.status, epoch)
+                progress = progress_of(tr)
+                key = (tr.status, str(progress["stage"]), int(progress["epoch"] or 0))
                 if self._last_seen.get(tr_id) == key:
                     continue
                 self._last_seen[tr_id] = key
@@ -166,9 +311,7 @@ class TrainingManager:
                     "type": "training",
                     "training_run_id": tr_id,
                     "status": tr.status,
-                    "stage": (tr.progress or {}).get("stage"),
-                    "epoch": epoch,
-                    "epochs": (tr.progress or {}).get("epochs"),
+                    **{k: progress[k] for k in PROGRESS_KEYS},
                     "model_id": tr.model_id,
                 }
                 for fn in list(self.listeners):

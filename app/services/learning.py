@@ -6,11 +6,12 @@ Blocking (database, model files): call from a worker thread. Errors are the serv
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, cast
 
+from sqlalchemy.orm import QueryableAttribute, defer
 from sqlmodel import Session, col, select
 
-from app.jobs.training import artifact_from_blob
+from app.jobs.training import CV_MIN_TRIALS, artifact_from_blob, initial_progress
 from app.services.cell import CellService
 from app.services.errors import Conflict, NotFound
 from app.services.runs import surface_named
@@ -83,11 +84,49 @@ def new_training_run(db: Session, runs: list[Run], features: str, settings: dict
         features=features,
         settings=settings,
         run_ids=[int(r.id or 0) for r in runs],
+        progress=initial_progress(len(runs), int(settings["epochs"])),
     )
     db.add(tr)
     db.commit()
     db.refresh(tr)
     return tr
+
+
+_PREDICTIONS = cast("QueryableAttribute[Any]", TrainingRun.predictions)
+
+
+def training_run(db: Session, tr_id: int, predictions: bool = False) -> TrainingRun:
+    """A training run; its predictions (large) are loaded only if asked for."""
+    q = select(TrainingRun).where(TrainingRun.id == tr_id)
+    if not predictions:
+        q = q.options(defer(_PREDICTIONS))
+    tr = db.exec(q).first()
+    if tr is None:
+        raise NotFound(f"no training run {tr_id}")
+    return tr
+
+
+def training_list(db: Session) -> list[TrainingRun]:
+    q = select(TrainingRun).options(defer(_PREDICTIONS))
+    return list(db.exec(q.order_by(col(TrainingRun.id))).all())
+
+
+def predictions(db: Session, tr_id: int) -> dict[str, Any]:
+    """Predicted against measured F_h,n of each held-out trial; NotFound, saying why, until the
+    training run has them."""
+    tr = training_run(db, tr_id, predictions=True)
+    if tr.predictions:
+        return tr.predictions
+    if tr.status in (TrainingStatus.QUEUED.value, TrainingStatus.RUNNING.value):
+        raise NotFound(
+            f"training run {tr_id} is {tr.status}: its predictions come when it completes"
+        )
+    if tr.status == TrainingStatus.COMPLETED.value and len(tr.run_ids) < CV_MIN_TRIALS:
+        raise NotFound(
+            f"training run {tr_id} has no predictions: it had {len(tr.run_ids)} runs, and "
+            f"cross-validation holds one out of at least {CV_MIN_TRIALS}"
+        )
+    raise NotFound(f"training run {tr_id} has no predictions ({tr.status})")
 
 
 def activation(svc: CellService, artifact: Any) -> Activation:

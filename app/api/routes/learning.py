@@ -26,6 +26,7 @@ from app.api.schemas import (
     ModelPublic,
     RunPublic,
     TrainingCreate,
+    TrainingPredictions,
     TrainingPublic,
     model_public,
     run_public,
@@ -51,13 +52,20 @@ def start_training(
 
 @router.get("/training-runs", response_model=list[TrainingPublic], responses=ERRORS)
 def list_training(db: Db, _: Viewer) -> list[TrainingPublic]:
-    rows = db.exec(select(TrainingRun).order_by(col(TrainingRun.id))).all()
-    return [training_public(t) for t in rows]
+    return [training_public(t) for t in learning.training_list(db)]
 
 
 @router.get("/training-runs/{tr_id}", response_model=TrainingPublic, responses=ERRORS)
 def get_training(tr_id: Id, db: Db, _: Viewer) -> TrainingPublic:
-    return training_public(get_or_404(db, TrainingRun, tr_id, "training run"))
+    return training_public(learning.training_run(db, tr_id))
+
+
+@router.get(
+    "/training-runs/{tr_id}/predictions", response_model=TrainingPredictions, responses=ERRORS
+)
+def get_predictions(tr_id: Id, db: Db, _: Viewer) -> TrainingPredictions:
+    """Predicted against measured F_h,n of each held-out trial; 404 until the run has them."""
+    return TrainingPredictions(training_run_id=tr_id, **learning.predictions(db, tr_id))
 
 
 @router.post("/training-runs/{tr_id}/cancel", response_model=TrainingPublic, responses=ERRORS)

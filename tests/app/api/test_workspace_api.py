@@ -12,6 +12,7 @@ from collections.abc import Iterator
 from datetime import UTC, datetime, timedelta, timezone
 from pathlib import Path
 
+import msgpack
 import numpy as np
 import pyarrow as pa
 import pyarrow.csv as pv
@@ -491,3 +492,136 @@ def test_a_run_keeps_the_ink_map_it_started_and_ended_on(sqlite_server: Client) 
     assert client.delete(f"/api/v1/runs/{run_id}", headers=op).status_code == 204
     for s in _session(settings):
         assert s.exec(select(RunInk).where(RunInk.run_id == run_id)).all() == []
+
+
+# --- 7. training results for the page -----------------------------------------------------------
+@pytest.fixture(scope="module")
+def demos() -> list[tuple[np.ndarray, dict]]:
+    """Three one-cycle demonstrations of the virtual expert on whiteboard, headless."""
+    from app.usecases.headless import make_session, run_demonstration
+
+    return [
+        run_demonstration(make_session("whiteboard", seed=seed), "expert", 1, seed=seed)
+        for seed in (1, 2, 3)
+    ]
+
+
+def _store_demos(settings: Settings, demos: list[tuple[np.ndarray, dict]]) -> list[int]:
+    from app.services.runs import outcome
+
+    return [_store_run(settings, rows, meta={**meta, **outcome(rows)}) for rows, meta in demos]
+
+
+def _wait_training(client: TestClient, key: dict[str, str], tr_id: int) -> tuple[dict, list]:
+    """The training run once it has ended, and every progress seen on the way."""
+    seen = []
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline:
+        tr = client.get(f"/api/v1/training-runs/{tr_id}", headers=key).json()
+        seen.append(tr["progress"])
+        if tr["status"] not in ("queued", "running"):
+            return tr, seen
+        time.sleep(0.05)
+    raise AssertionError(f"training run {tr_id} still {tr['status']}")
+
+
+PROGRESS = {"stage", "fold", "folds", "epoch", "epochs", "fraction", "eta_s"}
+
+
+def test_training_reports_progress_folds_beside_baselines_and_predictions(
+    sqlite_server: Client, demos: list[tuple[np.ndarray, dict]]
+) -> None:
+    client, keys, settings = sqlite_server
+    eng, viewer = keys["engineer"], keys["viewer"]
+    run_ids = _store_demos(settings, demos)
+    ticket = client.post("/api/v1/ws-ticket", headers=viewer).json()["ticket"]
+    with client.websocket_connect(f"/ws/events?ticket={ticket}") as events:
+        body = {"run_ids": run_ids, "epochs": 30}
+        r = client.post("/api/v1/training-runs", json=body, headers=eng)
+        assert r.status_code == 202, r.text
+        tr_id = r.json()["id"]
+        assert PROGRESS <= set(r.json()["progress"]) and r.json()["progress"]["fraction"] == 0
+        r = client.get(f"/api/v1/training-runs/{tr_id}/predictions", headers=viewer)
+        assert r.status_code == 404 and "when it completes" in r.json()["detail"], r.text
+        tr, seen = _wait_training(client, viewer, tr_id)
+        messages = []
+        while not messages or messages[-1]["status"] != "completed":
+            msg = msgpack.unpackb(events.receive_bytes())
+            if msg.get("type") == "training":
+                messages.append(msg)
+    assert tr["status"] == "completed", tr
+    # Progress always carries its keys; the fraction only grows, to 1 at the end.
+    for p in seen:
+        assert PROGRESS <= set(p), p
+        assert 0.0 <= p["fraction"] <= 1.0 and (p["eta_s"] is None or p["eta_s"] >= 0)
+        assert p["folds"] == 3 and p["fold"] is None
+    fractions = [p["fraction"] for p in seen]
+    assert fractions == sorted(fractions) and fractions[-1] == 1.0
+    assert tr["progress"]["stage"] == "done" and tr["progress"]["eta_s"] == 0.0
+    stages = {p["stage"] for p in seen}
+    assert stages <= {"queued", "loading", "cross-validation", "final fit", "done"}
+    # The events socket says the same.
+    for m in messages:
+        assert PROGRESS <= set(m) and m["training_run_id"] == tr_id, m
+    assert messages[-1]["fraction"] == 1.0 and messages[-1]["stage"] == "done"
+    # The folds: numbered, the run each held out, the model beside both baselines; what was
+    # there before stays.
+    folds = tr["cv"]["folds"]
+    assert [f["fold"] for f in folds] == [1, 2, 3]
+    assert [f["held_out"] for f in folds] == [[i] for i in run_ids]
+    for f in folds:
+        assert set(f["rmse"]) >= {"model", "constant", "replay"}
+        assert all(len(f["rmse"][k]) == 3 for k in ("model", "constant", "replay"))
+        assert f["rmse"]["model"] == f["rmse"]["mlp"]
+        assert f["test_run"] == f"run{f['held_out'][0]}"
+    assert set(tr["cv"]["per_surface"]) == {"whiteboard"}
+    assert "predictions" not in tr
+    # Predicted against measured F_h,n of each held-out trial, by fold.
+    r = client.get(f"/api/v1/training-runs/{tr_id}/predictions", headers=viewer)
+    assert r.status_code == 200, r.text
+    pred = r.json()
+    assert pred["training_run_id"] == tr_id
+    assert [(t["run_id"], t["fold"]) for t in pred["trials"]] == [
+        (i, k + 1) for k, i in enumerate(run_ids)
+    ]
+    for trial, fold, (rows, _) in zip(pred["trials"], folds, demos, strict=True):
+        n = len(trial["t_s"])
+        assert 100 < n <= 3000 and len(trial["measured_fh_n"]) == len(trial["predicted_fh_n"]) == n
+        t = np.array(trial["t_s"])
+        assert np.all(np.diff(t) > 0) and rows[0, 0] <= t[0] and t[-1] <= rows[-1, 0]
+        # At the training rate (fewer points than the cap): the fold's RMSE along z exactly.
+        err = np.array(trial["predicted_fh_n"]) - np.array(trial["measured_fh_n"])
+        assert float(np.sqrt(np.mean(err**2))) == pytest.approx(fold["rmse"]["model"][2], abs=1e-3)
+
+
+def test_two_runs_train_without_cross_validation_and_say_so(
+    sqlite_server: Client, demos: list[tuple[np.ndarray, dict]]
+) -> None:
+    client, keys, settings = sqlite_server
+    eng = keys["engineer"]
+    run_ids = _store_demos(settings, demos[:2])
+    r = client.post("/api/v1/training-runs", json={"run_ids": run_ids, "epochs": 5}, headers=eng)
+    tr, seen = _wait_training(client, eng, r.json()["id"])
+    assert tr["status"] == "completed" and tr["cv"] == {}, tr
+    assert all(PROGRESS <= set(p) and p["folds"] == 0 for p in seen)
+    r = client.get(f"/api/v1/training-runs/{tr['id']}/predictions", headers=eng)
+    assert r.status_code == 404 and "at least 3" in r.json()["detail"], r.text
+    assert client.get("/api/v1/training-runs/999/predictions", headers=eng).status_code == 404
+
+
+def test_bucket_means_and_the_progress_meter() -> None:
+    from app.jobs.training import ProgressMeter, bucket_means
+
+    t = np.arange(7000) * 0.008
+    v = np.sin(t)
+    tb, (vb,) = bucket_means(t, [v], 3000)
+    assert len(tb) == 2334  # groups of 3, the last of 1
+    assert tb[0] == pytest.approx(t[:3].mean()) and vb[-1] == v[-1]
+    assert vb[100] == pytest.approx(v[300:303].mean())
+    same, (v2,) = bucket_means(t[:3000], [v[:3000]], 3000)
+    assert same is t[:3000] or np.array_equal(same, t[:3000])
+    meter = ProgressMeter.for_trials([1000, 1200, 800], epochs=200, batch=32)
+    cv_end, _ = meter.at("cross-validation", 200)
+    assert 0.0 < meter.at("cross-validation", 5)[0] < cv_end < meter.at("final fit", 5)[0] < 1.0
+    assert meter.at("final fit", 200)[0] == 1.0
+    assert ProgressMeter.for_trials([1000, 1200], epochs=10, batch=32).at("final fit", 5)[0] == 0.5
