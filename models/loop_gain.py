@@ -19,6 +19,12 @@ ALPHA_REFUSE = 0.9
 BETA_REFUSE_FRACTION_OF_B_T = 0.8
 
 
+def feeds_back(fs: FeatureSet) -> bool:
+    """Whether a feature set takes in anything the closed loop feeds back (the reaction F_env, μ,
+    the velocity, the depth): only then do α and β mean anything."""
+    return fs is FeatureSet.THESIS
+
+
 def alpha_beta(
     model_jacobian: np.ndarray,
     x: np.ndarray,
@@ -31,7 +37,7 @@ def alpha_beta(
     With the contact stiffness under each sample, α also counts the path through the depth: the
     pad sinks F_env,n / k into the surface, and rel_z is an input of the thesis set."""
     j = model_jacobian
-    if fs is not FeatureSet.THESIS:
+    if not feeds_back(fs):
         return 0.0, 0.0  # neither F_env, μ nor the velocity among the inputs: nothing to copy
     # β: along the direction of motion in the surface plane.
     v = x[:, 3:5]

@@ -11,6 +11,7 @@ from sqlmodel import Session, select
 
 from app.api.deps import DbId
 from app.jobs.training import progress_of
+from app.services.learning import ModelFacts
 from app.tables import ModelRow, Run, Surface, TrainingRun, WorkOrder
 from models.features import DEFAULT_FEATURES
 
@@ -321,15 +322,37 @@ class TrainingPredictions(BaseModel):
     trials: list[PredictedTrial]
 
 
+class AdmittancePublic(BaseModel):
+    mass_kg: list[float] = Field(min_length=3, max_length=3)
+    damping_n_s_per_m: list[float] = Field(min_length=3, max_length=3)
+
+
+class LoopGainPublic(BaseModel):
+    decision: Literal["accepted", "warned", "refused"] = Field(
+        description="whether the model may drive the robot under the current admittance and "
+        "tool: refused (α ≥ 0.9, β ≥ 0.8·b_t, another admittance or payload), warned (α > 0.5)"
+    )
+    reason: str
+
+
 class ModelPublic(BaseModel):
     id: int
     features: str
     created_at: datetime
-    alpha: float
-    beta: float
+    alpha: float | None = Field(
+        description="∂F̂_h,n/∂F_env,n; null where the feature set feeds nothing back"
+    )
+    beta: float | None = Field(description="∂F̂_h,t/∂v_t (N·s/m); null likewise")
     lineage: list[str]
     metrics: dict[str, Any]
     active_for: list[str]
+    training_run_id: int | None = Field(description="the training run that made it")
+    run_ids: list[int] = Field(description="the runs that trained it")
+    admittance: AdmittancePublic | None = Field(
+        description="the admittance its demonstrations were recorded under"
+    )
+    fed_back: bool = Field(description="whether its inputs include what the closed loop feeds back")
+    loop_gain: LoopGainPublic
 
 
 class Activate(BaseModel):
@@ -342,6 +365,22 @@ class ActivationPublic(BaseModel):
     model_id: int
     surface: str
     warnings: list[str]
+    decision: Literal["accepted", "warned"] = Field(description="a refusal is a 409")
+    reason: str
+    previous_model_id: int | None = Field(description="the surface's active model before")
+
+
+class DeactivationPublic(BaseModel):
+    surface: str
+    model_id: None = Field(default=None, description="no model is active any more")
+    previous_model_id: int = Field(description="the model that was active")
+
+
+class ActivationRecord(BaseModel):
+    model_id: int | None = Field(description="active after the change (null: deactivated)")
+    action: Literal["activate", "deactivate", "rollback"]
+    by: str = Field(description="the API key's name and role, or session (role)")
+    at: datetime
 
 
 class AutonomousCreate(BaseModel):
@@ -423,18 +462,23 @@ def training_public(tr: TrainingRun) -> TrainingPublic:
     return TrainingPublic.model_validate({**fields, "progress": progress_of(tr)})
 
 
-def model_public(db: Session, m: ModelRow) -> ModelPublic:
+def model_public(db: Session, m: ModelRow, facts: ModelFacts) -> ModelPublic:
     active = db.exec(select(Surface).where(Surface.active_model_id == m.id)).all()
     meta = m.meta or {}
     return ModelPublic(
         id=int(m.id or 0),
         features=m.features,
         created_at=m.created_at,
-        alpha=float(meta.get("alpha", 0.0)),
-        beta=float(meta.get("beta", 0.0)),
+        alpha=float(meta.get("alpha", 0.0)) if facts.fed_back else None,
+        beta=float(meta.get("beta", 0.0)) if facts.fed_back else None,
         lineage=list(meta.get("lineage", [])),
         metrics=dict(meta.get("metrics", {})),
         active_for=[s.name for s in active],
+        training_run_id=facts.training_run_id,
+        run_ids=facts.run_ids,
+        admittance=None if facts.admittance is None else AdmittancePublic(**facts.admittance),
+        fed_back=facts.fed_back,
+        loop_gain=LoopGainPublic(decision=facts.loop_gain.decision, reason=facts.loop_gain.reason),
     )
 
 

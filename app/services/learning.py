@@ -6,18 +6,32 @@ Blocking (database, model files): call from a worker thread. Errors are the serv
 
 from __future__ import annotations
 
-from typing import Any, cast
+import re
+from typing import Any, Literal, NamedTuple, cast
 
 from sqlalchemy.orm import QueryableAttribute, defer
 from sqlmodel import Session, col, select
 
 from app.jobs.training import CV_MIN_TRIALS, artifact_from_blob, initial_progress
+from app.services.auth import hash_key
 from app.services.cell import CellService
 from app.services.errors import Conflict, NotFound
 from app.services.runs import surface_named
-from app.tables import ModelRow, Run, RunKind, RunStatus, Surface, TrainingRun, TrainingStatus
+from app.tables import (
+    ActivationAction,
+    ApiKey,
+    ModelActivation,
+    ModelRow,
+    Role,
+    Run,
+    RunKind,
+    RunStatus,
+    Surface,
+    TrainingRun,
+    TrainingStatus,
+)
 from models.features import FeatureSet
-from models.loop_gain import Activation, check_activation
+from models.loop_gain import ALPHA_WARN, Activation, check_activation, feeds_back
 
 MIN_DEMONSTRATIONS = 2
 
@@ -129,17 +143,88 @@ def predictions(db: Session, tr_id: int) -> dict[str, Any]:
     raise NotFound(f"training run {tr_id} has no predictions ({tr.status})")
 
 
-def activation(svc: CellService, artifact: Any) -> Activation:
-    """May this model drive the robot with the controller and the tool the cell has now?"""
+def _verdict(
+    svc: CellService, alpha: float, beta: float, controller: dict, payload_kg: float
+) -> Activation:
     params = svc.loop.controller.admittance.params
     return check_activation(
-        alpha=artifact.alpha,
-        beta=artifact.beta,
-        trained_controller=artifact.controller,
-        trained_payload_kg=artifact.payload_flange_kg,
+        alpha=alpha,
+        beta=beta,
+        trained_controller=controller,
+        trained_payload_kg=payload_kg,
         controller=params.model_dump(mode="json"),
         payload_kg=svc.loop.cell.info.payload_flange_kg,
     )
+
+
+def activation(svc: CellService, artifact: Any) -> Activation:
+    """May this model drive the robot with the controller and the tool the cell has now?"""
+    return _verdict(
+        svc, artifact.alpha, artifact.beta, artifact.controller, artifact.payload_flange_kg
+    )
+
+
+Decision = Literal["accepted", "warned", "refused"]
+
+
+class LoopGain(NamedTuple):
+    decision: Decision
+    reason: str
+
+
+def loop_gain(verdict: Activation, fed_back: bool, alpha: float, beta: float) -> LoopGain:
+    """The verdict in the page's words: refused (why), warned (the warnings), accepted."""
+    if not verdict.allowed:
+        return LoopGain("refused", verdict.reason)
+    if verdict.warnings:
+        return LoopGain("warned", "; ".join(verdict.warnings))
+    if not fed_back:
+        return LoopGain("accepted", "no fed-back inputs: nothing the closed loop could amplify")
+    return LoopGain(
+        "accepted",
+        f"α = {alpha:.2f} ≤ {ALPHA_WARN} and β = {beta:.1f} N·s/m below its limit under the "
+        "current admittance",
+    )
+
+
+class ModelFacts(NamedTuple):
+    training_run_id: int | None
+    run_ids: list[int]
+    fed_back: bool
+    admittance: dict[str, list[float]] | None  # mass_kg, damping_n_s_per_m it was trained under
+    loop_gain: LoopGain  # under the current admittance and tool
+
+
+def model_sources(db: Session) -> dict[int, tuple[int, list[int]]]:
+    """model id → (the training run that made it, the runs that trained it)."""
+    rows = db.exec(
+        select(TrainingRun.id, TrainingRun.model_id, TrainingRun.run_ids).where(
+            col(TrainingRun.model_id).is_not(None)
+        )
+    ).all()
+    return {int(m or 0): (int(t or 0), [int(i) for i in (r or [])]) for t, m, r in rows}
+
+
+def model_facts(svc: CellService, m: ModelRow, source: tuple[int, list[int]] | None) -> ModelFacts:
+    """What the models page shows beside the stored metadata: where the model came from, the
+    admittance its demonstrations were recorded under, and whether it may drive the robot now
+    (from its metadata: α, β, the controller and payload it was trained with)."""
+    meta = m.meta or {}
+    fed = feeds_back(FeatureSet(m.features))
+    if source is not None:
+        tr_id, run_ids = source
+    else:  # a model stored without its training run: its lineage names the runs
+        tr_id = None
+        run_ids = [int(n[3:]) for n in meta.get("lineage", []) if re.fullmatch(r"run\d+", n)]
+    ctrl = dict(meta.get("controller") or {})
+    admittance = (
+        {k: [float(v) for v in ctrl[k]] for k in ("mass_kg", "damping_n_s_per_m")}
+        if "mass_kg" in ctrl and "damping_n_s_per_m" in ctrl
+        else None
+    )
+    alpha, beta = float(meta.get("alpha", 0.0)), float(meta.get("beta", 0.0))
+    verdict = _verdict(svc, alpha, beta, ctrl, float(meta.get("payload_flange_kg", 0.0)))
+    return ModelFacts(tr_id, run_ids, fed, admittance, loop_gain(verdict, fed, alpha, beta))
 
 
 def model_row(db: Session, model_id: int) -> ModelRow:
@@ -149,20 +234,125 @@ def model_row(db: Session, model_id: int) -> ModelRow:
     return m
 
 
-def activate(db: Session, svc: CellService, model_id: int, surface_name: str) -> list[str]:
-    """Make the model the surface's active one, if it may drive the robot there; the warnings."""
-    m = model_row(db, model_id)
-    surface = surface_named(db, surface_name)
+class ActivationResult(NamedTuple):
+    model_id: int
+    surface: str
+    warnings: list[str]
+    decision: Decision  # accepted or warned (a refusal is a Conflict)
+    reason: str
+    previous_model_id: int | None  # active on the surface before
+
+
+def _record(
+    db: Session,
+    surface: Surface,
+    action: ActivationAction,
+    model_id: int | None,
+    previous: int | None,
+    by: str,
+) -> None:
+    surface.active_model_id = model_id
+    db.add(surface)
+    db.add(
+        ModelActivation(
+            surface_id=int(surface.id or 0),
+            model_id=model_id,
+            previous_model_id=previous,
+            action=action.value,
+            by=by,
+        )
+    )
+    db.commit()
+
+
+def _activate(
+    db: Session,
+    svc: CellService,
+    m: ModelRow,
+    surface: Surface,
+    by: str,
+    action: ActivationAction,
+) -> ActivationResult:
     artifact = artifact_from_blob(m.artifact)
     if artifact.features is FeatureSet.NOCOPY and surface.name not in artifact.surfaces:
         raise Conflict(f"the model was not trained on {surface.name!r}")
     verdict = activation(svc, artifact)
     if not verdict.allowed:
         raise Conflict(f"activation refused: {verdict.reason}")
-    surface.active_model_id = m.id
-    db.add(surface)
-    db.commit()
-    return list(verdict.warnings)
+    previous = surface.active_model_id
+    _record(db, surface, action, int(m.id or 0), previous, by)
+    gain = loop_gain(verdict, feeds_back(artifact.features), artifact.alpha, artifact.beta)
+    return ActivationResult(
+        int(m.id or 0), surface.name, list(verdict.warnings), gain.decision, gain.reason, previous
+    )
+
+
+def activate(
+    db: Session, svc: CellService, model_id: int, surface_name: str, by: str
+) -> ActivationResult:
+    """Make the model the surface's active one, if it may drive the robot there."""
+    m = model_row(db, model_id)
+    surface = surface_named(db, surface_name)
+    return _activate(db, svc, m, surface, by, ActivationAction.ACTIVATE)
+
+
+def deactivate(db: Session, surface_name: str, by: str) -> tuple[str, int]:
+    """The surface has no active model any more: (its name, the model that was)."""
+    surface = surface_named(db, surface_name)
+    previous = surface.active_model_id
+    if previous is None:
+        raise Conflict(f"surface {surface.name!r} has no active model to deactivate")
+    _record(db, surface, ActivationAction.DEACTIVATE, None, previous, by)
+    return surface.name, previous
+
+
+def rollback(db: Session, svc: CellService, surface_name: str, by: str) -> ActivationResult:
+    """Re-activate the model that was active on the surface before the current one (after a
+    deactivation: the one deactivated), through the same checks as an activation."""
+    surface = surface_named(db, surface_name)
+    current = surface.active_model_id
+    q = (
+        select(ModelActivation.model_id)
+        .where(ModelActivation.surface_id == surface.id)
+        .where(col(ModelActivation.model_id).is_not(None))
+    )
+    if current is not None:
+        q = q.where(col(ModelActivation.model_id) != current)
+    earlier = db.exec(
+        q.order_by(col(ModelActivation.id).desc())  # ids grow with time
+    ).first()
+    if earlier is None:
+        now = f"model {current}" if current is not None else "no model"
+        raise Conflict(
+            f"surface {surface.name!r} has {now} active and no other model was active before"
+        )
+    m = model_row(db, int(earlier))
+    return _activate(db, svc, m, surface, by, ActivationAction.ROLLBACK)
+
+
+def activations(db: Session, surface_name: str) -> list[ModelActivation]:
+    """The surface's activation history, newest first."""
+    surface = surface_named(db, surface_name)
+    return list(
+        db.exec(
+            select(ModelActivation)
+            .where(ModelActivation.surface_id == surface.id)
+            .order_by(col(ModelActivation.id).desc())
+        ).all()
+    )
+
+
+def caller_label(db: Session, api_key: str | None, role: Role, authenticated: bool) -> str:
+    """Who made a change, for the record: the API key's name (or its prefix) and role, or
+    "session (role)" for the session cookie."""
+    r = role.name.lower()
+    if not authenticated:
+        return f"anyone ({r}: authentication is off)"
+    if api_key is None:
+        return f"session ({r})"
+    row = db.exec(select(ApiKey).where(ApiKey.key_hash == hash_key(api_key))).first()
+    name = (row.name or f"key {row.prefix}…") if row is not None else "an unknown key"
+    return f"{name} ({r})"
 
 
 def driving_model(

@@ -67,9 +67,7 @@ class Envelope(NamedTuple):
     hi: dict[str, np.ndarray]  # column → (k,) maximum per bucket
 
 
-def envelope(
-    rows: np.ndarray, columns: list[str], t0: float, t1: float, buckets: int
-) -> Envelope:
+def envelope(rows: np.ndarray, columns: list[str], t0: float, t1: float, buckets: int) -> Envelope:
     """Split [t0, t1] into `buckets` equal time buckets; per bucket and column the least and the
     greatest sample (NaN samples ignored; NaN for a bucket with none), so a one-sample spike
     survives any bucketing. With no more samples in range than buckets: the samples themselves.

@@ -9,7 +9,7 @@ from sqlmodel import Session, select
 
 from app.services.cell import CellService
 from app.services.errors import Conflict, NotFound
-from app.tables import Run, Surface
+from app.tables import ModelActivation, Run, Surface
 
 
 def _get(s: Session, surface_id: int) -> Surface:
@@ -54,5 +54,7 @@ def delete(s: Session, svc: CellService, surface_id: int) -> None:
     used = s.exec(select(Run).where(Run.surface_id == surface_id)).first()
     if used is not None or svc.surface_id == surface_id:
         raise Conflict(f"surface {row.name!r} is in use (runs or the cell's workpiece)")
+    for a in s.exec(select(ModelActivation).where(ModelActivation.surface_id == surface_id)):
+        s.delete(a)  # its activation history goes with it
     s.delete(row)
     s.commit()

@@ -90,7 +90,7 @@ export function renderSurfaces() {
   const m = activeModel(store.chosenSurface);
   const onCell = store.cell && store.cell.surface === store.chosenSurface;
   $("surface-model").textContent = `${onCell ? "on the cell" : "not on the cell"} · ${m ? `active model ${m.id} (${m.features})` : "no active model"}`;
-  $("auto-model").textContent = m ? `model ${m.id} (${m.features}, α ${m.alpha.toFixed(2)})` : "model: none active";
+  $("auto-model").textContent = m ? `model ${m.id} (${m.features}, α ${m.alpha == null ? "n/a" : m.alpha.toFixed(2)})` : "model: none active";
   const row = chosenSurfaceRow();
   const label = $("surface-label");
   if (row && document.activeElement !== label && label.dataset.for !== row.name) {

@@ -307,7 +307,8 @@ def test_end_to_end_demonstrate_train_activate_polish_and_fulfil_a_work_order(se
     model_id = tr["model_id"]
     model = client.get(f"/api/v1/models/{model_id}", headers=op).json()
     assert model["lineage"] == [f"run{i}" for i in run_ids]
-    assert model["alpha"] == 0.0 and model["beta"] == 0.0  # nothing among its inputs to copy
+    assert model["alpha"] is None and model["beta"] is None  # nothing among its inputs to copy
+    assert not model["fed_back"] and model["loop_gain"]["decision"] == "accepted"
     blob = client.get(f"/api/v1/models/{model_id}/download", headers=op)
     assert blob.status_code == 200 and blob.content[:2] == b"PK"
     r = client.post("/api/v1/autonomous", json={"surface": "whiteboard"}, headers=op)

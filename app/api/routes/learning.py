@@ -3,8 +3,11 @@ autonomous runs driven by one. The rules live in `app.services.learning`."""
 
 from __future__ import annotations
 
-from fastapi import APIRouter, HTTPException, Response
-from sqlmodel import col, select
+from typing import Annotated
+
+from fastapi import APIRouter, HTTPException, Request, Response
+from fastapi import Path as FastPath
+from sqlmodel import Session, col, select
 
 from app.api.deps import (
     ERRORS,
@@ -16,13 +19,16 @@ from app.api.deps import (
     Service,
     Training,
     Viewer,
+    _api_key,
     get_or_404,
     in_session,
 )
 from app.api.schemas import (
     Activate,
     ActivationPublic,
+    ActivationRecord,
     AutonomousCreate,
+    DeactivationPublic,
     ModelPublic,
     RunPublic,
     TrainingCreate,
@@ -33,16 +39,14 @@ from app.api.schemas import (
     training_public,
 )
 from app.db import run_blocking
-from app.services import learning
-from app.tables import ModelRow, TrainingRun
+from app.services import CellService, learning
+from app.tables import ModelRow, Role, TrainingRun
 
 router = APIRouter(prefix="/api/v1")
 
 
 @router.post("/training-runs", response_model=TrainingPublic, status_code=202, responses=ERRORS)
-def start_training(
-    body: TrainingCreate, db: Db, training: Training, _: Engineer
-) -> TrainingPublic:
+def start_training(body: TrainingCreate, db: Db, training: Training, _: Engineer) -> TrainingPublic:
     runs = learning.training_runs(db, body.run_ids, body.surfaces)
     settings = {"epochs": body.epochs, "learning_rate": body.learning_rate, "seed": body.seed}
     tr = learning.new_training_run(db, runs, body.features, settings)
@@ -77,15 +81,22 @@ def cancel_training(tr_id: Id, db: Db, training: Training, _: Engineer) -> Train
     return training_public(tr)
 
 
+def _model(db: Session, svc: CellService, m: ModelRow, sources: dict) -> ModelPublic:
+    return model_public(db, m, learning.model_facts(svc, m, sources.get(m.id)))
+
+
 @router.get("/models", response_model=list[ModelPublic], responses=ERRORS)
-def list_models(db: Db, _: Viewer) -> list[ModelPublic]:
+def list_models(db: Db, svc: Service, _: Viewer) -> list[ModelPublic]:
+    """Every model, with where it came from and its loop-gain verdict under the current
+    admittance."""
     rows = db.exec(select(ModelRow).order_by(col(ModelRow.id))).all()
-    return [model_public(db, m) for m in rows]
+    sources = learning.model_sources(db)
+    return [_model(db, svc, m, sources) for m in rows]
 
 
 @router.get("/models/{model_id}", response_model=ModelPublic, responses=ERRORS)
-def get_model(model_id: Id, db: Db, _: Viewer) -> ModelPublic:
-    return model_public(db, learning.model_row(db, model_id))
+def get_model(model_id: Id, db: Db, svc: Service, _: Viewer) -> ModelPublic:
+    return _model(db, svc, learning.model_row(db, model_id), learning.model_sources(db))
 
 
 @router.get(
@@ -101,12 +112,55 @@ def download_model(model_id: Id, db: Db, _: Viewer) -> Response:
     )
 
 
+def _by(request: Request, db: Session, role: Role) -> str:
+    """Who is calling, for the activation history."""
+    return learning.caller_label(
+        db, _api_key(request), role, authenticated=request.app.state.settings.auth
+    )
+
+
+def _activation(r: learning.ActivationResult) -> ActivationPublic:
+    return ActivationPublic.model_validate(r._asdict())
+
+
 @router.post("/models/{model_id}/activate", response_model=ActivationPublic, responses=ERRORS)
 def activate_model(
-    model_id: Id, body: Activate, db: Db, svc: Service, _: Engineer
+    model_id: Id, body: Activate, request: Request, db: Db, svc: Service, role: Engineer
 ) -> ActivationPublic:
-    warnings = learning.activate(db, svc, model_id, body.surface)
-    return ActivationPublic(model_id=model_id, surface=body.surface, warnings=warnings)
+    """Make the model the surface's active one if its loop gains allow it now (409 with the
+    reason if not); recorded in the surface's activation history."""
+    by = _by(request, db, role)
+    return _activation(learning.activate(db, svc, model_id, body.surface, by))
+
+
+SurfaceName = Annotated[str, FastPath(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.-]+$")]
+
+
+@router.post("/surfaces/{name}/deactivate", response_model=DeactivationPublic, responses=ERRORS)
+def deactivate_surface(
+    name: SurfaceName, request: Request, db: Db, role: Engineer
+) -> DeactivationPublic:
+    """The surface has no active model any more (409 if it had none)."""
+    surface, previous = learning.deactivate(db, name, _by(request, db, role))
+    return DeactivationPublic(surface=surface, previous_model_id=previous)
+
+
+@router.post("/surfaces/{name}/rollback", response_model=ActivationPublic, responses=ERRORS)
+def rollback_surface(
+    name: SurfaceName, request: Request, db: Db, svc: Service, role: Engineer
+) -> ActivationPublic:
+    """Re-activate the model active on the surface before the current one, through the same
+    loop-gain check; 409 when there is none, or when it may not drive the robot now."""
+    return _activation(learning.rollback(db, svc, name, _by(request, db, role)))
+
+
+@router.get("/surfaces/{name}/activations", response_model=list[ActivationRecord], responses=ERRORS)
+def surface_activations(name: SurfaceName, db: Db, _: Viewer) -> list[ActivationRecord]:
+    """Who activated, deactivated or rolled back the surface's model, and when; newest first."""
+    return [
+        ActivationRecord.model_validate(a, from_attributes=True)
+        for a in learning.activations(db, name)
+    ]
 
 
 @router.post("/autonomous", response_model=RunPublic, status_code=201, responses=ERRORS)

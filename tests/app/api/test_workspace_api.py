@@ -625,3 +625,113 @@ def test_bucket_means_and_the_progress_meter() -> None:
     assert 0.0 < meter.at("cross-validation", 5)[0] < cv_end < meter.at("final fit", 5)[0] < 1.0
     assert meter.at("final fit", 200)[0] == 1.0
     assert ProgressMeter.for_trials([1000, 1200], epochs=10, batch=32).at("final fit", 5)[0] == 0.5
+
+
+# --- 8. models and their activation history ----------------------------------------------------
+def _trained_model(client: TestClient, key: dict[str, str], body: dict) -> tuple[int, int]:
+    r = client.post("/api/v1/training-runs", json=body, headers=key)
+    assert r.status_code == 202, r.text
+    tr, _ = _wait_training(client, key, r.json()["id"])
+    assert tr["status"] == "completed", tr
+    return tr["id"], tr["model_id"]
+
+
+def test_models_say_where_they_came_from_and_whether_they_may_drive(
+    sqlite_server: Client, demos: list[tuple[np.ndarray, dict]]
+) -> None:
+    client, keys, settings = sqlite_server
+    eng, viewer = keys["engineer"], keys["viewer"]
+    run_ids = _store_demos(settings, demos[:2])
+    tr_a, a = _trained_model(client, eng, {"run_ids": run_ids, "epochs": 5})
+    model = client.get(f"/api/v1/models/{a}", headers=viewer).json()
+    assert model["training_run_id"] == tr_a and model["run_ids"] == run_ids
+    admittance = demos[0][1]["admittance"]
+    assert model["admittance"] == {
+        "mass_kg": list(admittance["mass_kg"]),
+        "damping_n_s_per_m": list(admittance["damping_n_s_per_m"]),
+    }
+    # nocopy feeds nothing back: no α, no β, accepted.
+    assert model["features"] == "nocopy" and not model["fed_back"]
+    assert model["alpha"] is None and model["beta"] is None
+    assert model["loop_gain"] == {
+        "decision": "accepted",
+        "reason": "no fed-back inputs: nothing the closed loop could amplify",
+    }
+    # Under another admittance than its demonstrations': refused, with the reason.
+    params = client.get("/api/v1/controller/params", headers=viewer).json()
+    other = {**params, "mass_kg": [4.0, 4.0, 10.0]}
+    assert client.patch("/api/v1/controller/params", json=other, headers=eng).status_code == 200
+    gain = client.get(f"/api/v1/models/{a}", headers=viewer).json()["loop_gain"]
+    assert gain["decision"] == "refused" and "trained under admittance" in gain["reason"]
+    r = client.post(f"/api/v1/models/{a}/activate", json={"surface": "whiteboard"}, headers=eng)
+    assert r.status_code == 409 and "trained under admittance" in r.json()["detail"]
+    assert client.patch("/api/v1/controller/params", json=params, headers=eng).status_code == 200
+    # The thesis set feeds the reaction back: α and β are numbers, the verdict follows them.
+    _, t = _trained_model(client, eng, {"run_ids": run_ids, "epochs": 5, "features": "thesis"})
+    thesis = client.get(f"/api/v1/models/{t}", headers=viewer).json()
+    assert thesis["fed_back"] and isinstance(thesis["alpha"], float)
+    b_t = min(params["damping_n_s_per_m"][:2])
+    refused = thesis["alpha"] >= 0.9 or thesis["beta"] >= 0.8 * b_t
+    want = "refused" if refused else "warned" if thesis["alpha"] > 0.5 else "accepted"
+    assert thesis["loop_gain"]["decision"] == want, thesis
+    listed = client.get("/api/v1/models", headers=viewer).json()
+    assert [m["id"] for m in listed] == [a, t] and listed[0] == model
+
+
+def test_activation_history_deactivate_and_rollback(
+    sqlite_server: Client, demos: list[tuple[np.ndarray, dict]]
+) -> None:
+    client, keys, settings = sqlite_server
+    eng, op, viewer = keys["engineer"], keys["operator"], keys["viewer"]
+    run_ids = _store_demos(settings, demos[:2])
+    _, a = _trained_model(client, eng, {"run_ids": run_ids, "epochs": 5})
+    _, b = _trained_model(client, eng, {"run_ids": run_ids, "epochs": 5, "seed": 1})
+    wb = "/api/v1/surfaces/whiteboard"
+
+    def activate(model_id: int) -> dict:
+        r = client.post(
+            f"/api/v1/models/{model_id}/activate", json={"surface": "whiteboard"}, headers=eng
+        )
+        assert r.status_code == 200, r.text
+        return r.json()
+
+    r = client.post(f"{wb}/rollback", headers=eng)
+    assert r.status_code == 409 and "no other model was active before" in r.json()["detail"]
+    first = activate(a)
+    assert first["previous_model_id"] is None and first["decision"] == "accepted"
+    assert first["reason"] and first["warnings"] == [] and first["model_id"] == a
+    assert activate(b)["previous_model_id"] == a
+    # Rollback: the model active before the current one, and back again.
+    back = client.post(f"{wb}/rollback", headers=eng).json()
+    assert (back["model_id"], back["previous_model_id"], back["surface"]) == (a, b, "whiteboard")
+    assert client.post(f"{wb}/rollback", headers=eng).json()["model_id"] == b
+    # Deactivate, from the cell's screen (the session cookie).
+    r = client.post("/api/v1/session", json={"api_key": eng["X-API-Key"]})
+    assert r.status_code == 200, r.text
+    r = client.post(f"{wb}/deactivate")
+    assert r.json() == {"surface": "whiteboard", "model_id": None, "previous_model_id": b}
+    assert client.get(f"/api/v1/models/{b}", headers=viewer).json()["active_for"] == []
+    r = client.post(f"{wb}/deactivate", headers=eng)
+    assert r.status_code == 409 and "no active model" in r.json()["detail"]
+    # After a deactivation a rollback brings back the one deactivated.
+    assert client.post(f"{wb}/rollback", headers=eng).json()["model_id"] == b
+    history = client.get(f"{wb}/activations", headers=viewer).json()
+    assert [(h["model_id"], h["action"]) for h in history] == [
+        (b, "rollback"),
+        (None, "deactivate"),
+        (b, "rollback"),
+        (a, "rollback"),
+        (b, "activate"),
+        (a, "activate"),
+    ]
+    by = [h["by"] for h in history]
+    assert by[1] == "session (engineer)" and set(by) - {by[1]} == {"engineer-key (engineer)"}
+    ats = [datetime.fromisoformat(h["at"]) for h in history]
+    assert ats == sorted(ats, reverse=True)
+    # Roles: an operator reads but does not change; unknown surfaces are 404.
+    for path in ("deactivate", "rollback"):
+        assert client.post(f"{wb}/{path}", headers=op).status_code == 403
+    assert client.get(f"{wb}/activations", headers=viewer).status_code == 200
+    r = client.post("/api/v1/surfaces/glass/rollback", headers=eng)
+    assert r.status_code == 404 and "glass" in r.json()["detail"]
+    assert client.get("/api/v1/surfaces/glass/activations", headers=viewer).status_code == 404
