@@ -23,6 +23,7 @@ from sqlalchemy import Engine
 from app.api import viewer_proxy
 from app.api.limits import RequestGate, guarded_routes
 from app.api.routes import alarms, cell, control, learning, orders, reports, runs, session, surfaces
+from app.api.routes import events as event_log
 from app.api.ws import router as ws_router
 from app.db import bound_threads, make_engine, run_blocking, upgrade
 from app.jobs.reports import ReportManager
@@ -156,6 +157,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     settings = app.state.settings = settings or Settings()
     for module in (cell, control, alarms, surfaces, runs, session, learning, orders, reports):
         app.include_router(module.router)
+    app.include_router(event_log.router)
     app.include_router(ws_router)
     app.include_router(viewer_proxy.router)  # /viewer/: before the frontend's catch-all mount
     # Bodies over the limit, and keyless requests to routes that need a role, are refused before

@@ -189,6 +189,20 @@ class SafetyEventPublic(BaseModel):
     run_id: int | None
 
 
+class EventPublic(BaseModel):
+    """A safety event, or a run's start or end."""
+
+    id: str = Field(description="safety-12, run-5-start, run-5-end")
+    at: datetime
+    kind: Literal["safety", "run"]
+    what: str = Field(
+        description="a safety event's reason, or the run's kind and what happened to it "
+        "(demonstration started, autonomous completed, ...)"
+    )
+    detail: str
+    run_id: int | None
+
+
 class AlarmPublic(BaseModel):
     id: int = Field(description="the safety event's id")
     priority: Literal["high", "medium", "low"] = Field(

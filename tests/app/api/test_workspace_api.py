@@ -27,7 +27,7 @@ from app.db import alembic_config, make_engine, upgrade
 from app.main import create_app
 from app.services.auth import create_key
 from app.settings import Settings
-from app.tables import ModelActivation, Role, Run, RunInk, SampleChunk
+from app.tables import ModelActivation, Role, Run, RunInk, SafetyEventRow, SampleChunk
 from controller.modes import Mode, Phase
 from controller.record import COL, COLUMNS, N_COLUMNS
 from tests.app.conftest import _postgres_url
@@ -735,3 +735,102 @@ def test_activation_history_deactivate_and_rollback(
     r = client.post("/api/v1/surfaces/glass/rollback", headers=eng)
     assert r.status_code == 404 and "glass" in r.json()["detail"]
     assert client.get("/api/v1/surfaces/glass/activations", headers=viewer).status_code == 404
+
+
+# --- 9. events -----------------------------------------------------------------------------------
+def test_events_merge_safety_events_with_run_starts_and_ends(server) -> None:
+    client, keys, settings = server
+    viewer = keys["viewer"]
+    at = [T0 + timedelta(seconds=s) for s in range(400)]
+    for s in _session(settings):
+        runs = [
+            Run(
+                kind="demonstration",
+                surface_id=1,
+                operator_label="ann",
+                status="completed",
+                sample_rate_hz=500.0,
+                n_samples=30_000,
+                started_at=at[0],
+                ended_at=at[60],
+                meta={"duration_s": 60.0, "ink_removed": 0.25},
+            ),
+            Run(
+                kind="autonomous",
+                surface_id=2,
+                operator_label="model 1",
+                status="faulted",
+                sample_rate_hz=500.0,
+                started_at=at[120],
+                ended_at=at[150],
+            ),
+            Run(kind="demonstration", surface_id=1, status="recording", sample_rate_hz=500.0),
+        ]
+        runs[2].started_at = at[200]
+        s.add_all(runs)
+        s.commit()
+        r1, r2, r3 = (int(r.id or 0) for r in runs)
+        trip = SafetyEventRow(
+            at=at[140],
+            cell_t_s=1.0,
+            reason="force_limit",
+            detail="|F_h| = 90 N over 80 N",
+            run_id=r2,
+        )
+        stop = SafetyEventRow(at=at[300], cell_t_s=2.0, reason="estop", detail="STOP pressed")
+        s.add_all([trip, stop])
+        s.commit()
+        e1, e2 = int(trip.id or 0), int(stop.id or 0)
+
+    def events(**params: object) -> tuple[list[dict], int]:
+        r = client.get("/api/v1/events", params=params, headers=viewer)
+        assert r.status_code == 200, r.text
+        return r.json(), int(r.headers["X-Total-Count"])
+
+    got, total = events()
+    assert total == 7
+    assert [e["id"] for e in got] == [
+        f"safety-{e2}",
+        f"run-{r3}-start",
+        f"run-{r2}-end",
+        f"safety-{e1}",
+        f"run-{r2}-start",
+        f"run-{r1}-end",
+        f"run-{r1}-start",
+    ]
+    by_id = {e["id"]: e for e in got}
+    assert by_id[f"safety-{e1}"] == {
+        "id": f"safety-{e1}",
+        "at": by_id[f"safety-{e1}"]["at"],
+        "kind": "safety",
+        "what": "force_limit",
+        "detail": "|F_h| = 90 N over 80 N",
+        "run_id": r2,
+    }
+    assert datetime.fromisoformat(by_id[f"safety-{e1}"]["at"]) == at[140]
+    start = by_id[f"run-{r1}-start"]
+    assert start["kind"] == "run" and start["what"] == "demonstration started"
+    assert start["detail"] == f"run {r1} on whiteboard by ann" and start["run_id"] == r1
+    end = by_id[f"run-{r1}-end"]
+    assert end["what"] == "demonstration completed"
+    assert "60.0 s" in end["detail"] and "25% of the ink removed" in end["detail"]
+    assert by_id[f"run-{r2}-end"]["what"] == "autonomous faulted"
+    assert datetime.fromisoformat(by_id[f"run-{r2}-end"]["at"]) == at[150]
+    # Filters combine; the total counts before paging.
+    assert events(kind="safety")[1] == 2 and events(kind="run")[1] == 5
+    assert [e["id"] for e in events(reason="force_limit")[0]] == [f"safety-{e1}"]
+    assert events(reason="force_limit", kind="run") == ([], 0)
+    ids = [e["id"] for e in events(run_id=r2)[0]]
+    assert ids == [f"run-{r2}-end", f"safety-{e1}", f"run-{r2}-start"]
+    window = events(since=at[100].isoformat(), until=at[200].isoformat())
+    assert [e["id"] for e in window[0]] == [
+        f"run-{r3}-start",
+        f"run-{r2}-end",
+        f"safety-{e1}",
+        f"run-{r2}-start",
+    ]
+    page, total = events(limit=2, offset=1)
+    assert [e["id"] for e in page] == [f"run-{r3}-start", f"run-{r2}-end"] and total == 7
+    assert events(offset=10) == ([], 7)
+    for bad in ({"kind": "alarm"}, {"limit": 0}, {"limit": 1001}, {"run_id": 0}):
+        assert client.get("/api/v1/events", params=bad, headers=viewer).status_code == 422, bad
