@@ -420,7 +420,10 @@ class WorkOrderPublic(BaseModel):
     state: str
     run_id: int | None
     model_id: int | None
-    result: dict[str, Any]
+    result: dict[str, Any] = Field(
+        description="once its run ended: run_status, ink_removed and ink_left (fractions), "
+        "mean_fenv_n and max_fenv_n (pressing force in contact, N), duration_s, cycles"
+    )
     error: str
     created_at: datetime
     started_at: datetime | None

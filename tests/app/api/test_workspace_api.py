@@ -834,3 +834,51 @@ def test_events_merge_safety_events_with_run_starts_and_ends(server) -> None:
     assert events(offset=10) == ([], 7)
     for bad in ({"kind": "alarm"}, {"limit": 0}, {"limit": 1001}, {"run_id": 0}):
         assert client.get("/api/v1/events", params=bad, headers=viewer).status_code == 422, bad
+
+
+# --- 10. work orders ------------------------------------------------------------------------------
+def test_a_completed_work_order_reports_ink_pressing_force_and_duration(
+    sqlite_server: Client,
+) -> None:
+    from app.tables import WorkOrder
+
+    client, keys, settings = sqlite_server
+    viewer = keys["viewer"]
+    meta = {
+        "ink_removed": 0.62,
+        "ink_left": 0.38,
+        "mean_fenv_n": 11.5,
+        "max_fenv_n": 19.0,
+        "duration_s": 31.5,
+        "cycles_done": 5.0,
+    }
+    for s in _session(settings):
+        run = Run(
+            kind="autonomous",
+            surface_id=1,
+            status="completed",
+            sample_rate_hz=500.0,
+            ended_at=T0,
+            meta=meta,
+        )
+        s.add(run)
+        s.commit()
+        s.refresh(run)
+        s.add(WorkOrder(order_id="WO-77", surface_id=1, cycles=5.0, state="running", run_id=run.id))
+        s.commit()
+    deadline = time.monotonic() + 10
+    while (o := client.get("/api/v1/work-orders/WO-77", headers=viewer).json())[
+        "state"
+    ] == "running":
+        assert time.monotonic() < deadline, o
+        time.sleep(0.05)
+    assert o["state"] == "completed", o
+    assert o["result"] == {
+        "run_status": "completed",
+        "ink_removed": 0.62,
+        "ink_left": 0.38,
+        "mean_fenv_n": 11.5,
+        "max_fenv_n": 19.0,
+        "duration_s": 31.5,
+        "cycles": 5.0,
+    }
