@@ -37,14 +37,35 @@ from app.services import load_rows, samples
 from app.services import runs as records
 from app.services.runs import delete_run as delete_run_record
 from app.tables import InkWhen, Run, RunKind, RunStatus
-from controller.record import COL
+from controller.record import COL, COLUMNS
 
 router = APIRouter(prefix="/api/v1")
 
 CellTime = Annotated[float | None, Query(ge=0.0, le=1e7, description="cell time (s)")]
-ColumnList = Annotated[
+
+
+def _names_pattern(names: list[str]) -> str:
+    one = "|".join(names)
+    return f"^({one})(,({one}))*$"
+
+
+# The pattern is documented, not enforced by FastAPI: an unknown column gets a 422 naming it.
+StoredColumns = Annotated[
     str | None,
-    Query(max_length=2000, description="comma list of column names; default: every stored one"),
+    Query(
+        max_length=2000,
+        description="comma list of stored columns (controller/record.py); default: all",
+        json_schema_extra={"pattern": _names_pattern(list(COLUMNS))},
+    ),
+]
+AnyColumns = Annotated[
+    str | None,
+    Query(
+        max_length=2000,
+        description="comma list of stored columns and the derived fenv_n, fh_n, fh_t, speed; "
+        "default: every stored one",
+        json_schema_extra={"pattern": _names_pattern([*COLUMNS, *samples.DERIVED])},
+    ),
 ]
 
 
@@ -170,7 +191,7 @@ def run_samples(
     t0: Annotated[float | None, Query(ge=0.0, le=1e7)] = None,
     t1: Annotated[float | None, Query(ge=0.0, le=1e7)] = None,
     every: Annotated[int, Query(ge=1, le=100000, description="keep every n-th row")] = 1,
-    columns: ColumnList = None,
+    columns: StoredColumns = None,
 ) -> Any:
     """The run's rows (stored columns only: all, or those named); CSV and Parquet as a download
     named run-{id}.csv / .parquet."""
@@ -204,15 +225,13 @@ def run_envelope(
     t0: CellTime = None,
     t1: CellTime = None,
     buckets: Annotated[int, Query(ge=1, le=5000)] = 600,
-    columns: ColumnList = None,
+    columns: AnyColumns = None,
 ) -> EnvelopePublic:
     """Min and max per equal time bucket of [t0, t1] (default: the run's whole span) for each
     column: stored ones (controller/record.py) and the derived fenv_n (−fenv_z), fh_n (−fh_z),
-    fh_t (|(fh_x, fh_y)|) and speed (|v|)."""
+    fh_t (|(fh_x, fh_y)|) and speed (|v|). A window that ends before it starts holds nothing."""
     names = _columns(columns, derived=True)
     _get_run(db, run_id)
-    if t0 is not None and t1 is not None and t1 < t0:
-        raise HTTPException(422, f"t1 = {t1:g} s is before t0 = {t0:g} s")
     span = records.sample_span(db, run_id) or (0.0, 0.0)
     lo = span[0] if t0 is None else t0
     hi = max(span[1], lo) if t1 is None else t1

@@ -333,8 +333,9 @@ def test_the_envelope_refuses_what_it_cannot_answer_with_the_reason(
     assert r.status_code == 422 and "torque_q" in r.json()["detail"], r.text
     r = client.get(url, params={"columns": ","}, headers=viewer)
     assert r.status_code == 422 and "no column" in r.json()["detail"]
-    r = client.get(url, params={"t0": 12.0, "t1": 11.0}, headers=viewer)
-    assert r.status_code == 422 and "before t0" in r.json()["detail"]
+    # A window that ends before it starts holds nothing.
+    env = client.get(url, params={"t0": 10.2, "t1": 10.1}, headers=viewer).json()
+    assert env["rows_in_range"] == 0 and env["t"] == [] and env["t0"] == 10.2
     for bad in ({"buckets": 0}, {"buckets": 5001}, {"t0": -1}):
         assert client.get(url, params=bad, headers=viewer).status_code == 422, bad
     r = client.get("/api/v1/runs/999/envelope", headers=viewer)
