@@ -113,7 +113,10 @@ def test_demonstration_records_samples_and_stats_and_exports(server) -> None:
     assert run["status"] == "recording" and run["kind"] == "demonstration"
     busy = client.post("/api/v1/demonstrations", json=body, headers=op)
     assert busy.status_code == 409 and "busy" in busy.json()["detail"]
-    assert client.delete(f"/api/v1/runs/{run['id']}", headers=op).status_code == 409
+    # Deleting needs the engineer role; a run still recording is refused even so.
+    assert client.delete(f"/api/v1/runs/{run['id']}", headers=op).status_code == 403
+    eng = keys["engineer"]
+    assert client.delete(f"/api/v1/runs/{run['id']}", headers=eng).status_code == 409
     done = wait_status(client, run["id"], op)
     assert done["status"] == "completed"
     assert done["n_samples"] > 1000
@@ -135,7 +138,7 @@ def test_demonstration_records_samples_and_stats_and_exports(server) -> None:
     assert [x["id"] for x in listed] == [run["id"]]
     relabel = client.patch(f"/api/v1/runs/{run['id']}", json={"operator_label": "E1"}, headers=op)
     assert relabel.json()["operator_label"] == "E1"
-    assert client.delete(f"/api/v1/runs/{run['id']}", headers=op).status_code == 204
+    assert client.delete(f"/api/v1/runs/{run['id']}", headers=eng).status_code == 204
     assert client.get(f"/api/v1/runs/{run['id']}", headers=op).status_code == 404
 
 

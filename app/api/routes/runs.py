@@ -13,6 +13,7 @@ from app.api.deps import (
     ERRORS,
     Db,
     DbEngine,
+    Engineer,
     Id,
     Operator,
     OperatorInControl,
@@ -170,7 +171,8 @@ def relabel_run(run_id: Id, body: RunUpdate, db: Db, _: Operator) -> RunPublic:
 
 
 @router.delete("/runs/{run_id}", status_code=204, responses=ERRORS)
-def delete_run(run_id: Id, db: Db, _: Operator) -> Response:
+def delete_run(run_id: Id, db: Db, _: Engineer) -> Response:
+    """Engineers only: a recording and its samples are gone for good."""
     delete_run_record(db, run_id)
     return Response(status_code=204)
 

@@ -23,7 +23,7 @@ REQUIRED: dict[tuple[str, str], Role] = {
     ("GET", "/api/v1/runs"): V,
     ("GET", "/api/v1/runs/{run_id}"): V,
     ("PATCH", "/api/v1/runs/{run_id}"): OP,
-    ("DELETE", "/api/v1/runs/{run_id}"): OP,
+    ("DELETE", "/api/v1/runs/{run_id}"): E,
     ("POST", "/api/v1/runs/{run_id}/stop"): OP,
     ("GET", "/api/v1/runs/{run_id}/samples"): V,
     ("GET", "/api/v1/runs/facets"): V,

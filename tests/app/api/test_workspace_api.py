@@ -490,7 +490,7 @@ def test_a_run_keeps_the_ink_map_it_started_and_ended_on(sqlite_server: Client) 
     assert r.status_code == 422
     assert client.get("/api/v1/runs/999/ink?when=after", headers=viewer).status_code == 404
     # Deleting the run deletes its ink maps too.
-    assert client.delete(f"/api/v1/runs/{run_id}", headers=op).status_code == 204
+    assert client.delete(f"/api/v1/runs/{run_id}", headers=keys["engineer"]).status_code == 204
     for s in _session(settings):
         assert s.exec(select(RunInk).where(RunInk.run_id == run_id)).all() == []
 
