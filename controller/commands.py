@@ -92,6 +92,27 @@ class SimSensorFault:
     fault: str  # "none" | "freeze" | "nan"
 
 
+@dataclass(frozen=True)
+class SimInjectFault:
+    """Switch a fault on in the simulated cell."""
+
+    fault: Any  # sim.faults.Fault (the loop does not import sim)
+
+
+@dataclass(frozen=True)
+class SimClearFaults:
+    """Switch every fault injected into the simulated cell off."""
+
+
+@dataclass(frozen=True)
+class SimTickError:
+    """Fault injection in the loop itself: the next control tick raises (or the first one
+    `after_s` of cell time from now)."""
+
+    detail: str = "injected control error"
+    after_s: float = 0.0
+
+
 Command = (
     StartDemonstration
     | StartAutonomous
@@ -107,6 +128,9 @@ Command = (
     | SimPush
     | SimSetWorkpiece
     | SimSensorFault
+    | SimInjectFault
+    | SimClearFaults
+    | SimTickError
 )
 
 
@@ -125,6 +149,20 @@ class SimControls(Protocol):
     def set_workpiece(self, surface: Any, ink: Any = None) -> None: ...
 
     def sensor_fault(self, which: str, fault: str) -> None: ...
+
+
+@runtime_checkable
+class SimFaults(Protocol):
+    """A simulated cell's fault injection (sim/faults.py)."""
+
+    def inject_fault(self, spec: Any) -> Any: ...
+
+    def clear_faults(self) -> tuple[Any, ...]: ...
+
+    @property
+    def active_faults(self) -> tuple[Any, ...]: ...
+
+    def faults_blocking_reset(self) -> list[str]: ...
 
 
 class Ticket:

@@ -24,6 +24,17 @@ from controller.cell import (
 )
 from controller.errors import CellError
 from sim import scene
+from sim.faults import (
+    ActiveFault,
+    ControlError,
+    Dropout,
+    Fault,
+    FaultInjector,
+    NanValues,
+    WorkpieceRemoved,
+    Yank,
+    describe,
+)
 from sim.ink import InkMap, InkSpec
 from sim.operators import OPERATORS, Circle, HumanPush, OperatorPhase, ToolState, VirtualOperator
 from sim.sensors import FTSensor, FTSensorSpec
@@ -127,8 +138,15 @@ class MujocoCell:
             handle_rate_hz=self.config.handle_sensor.rate_hz,
             flange_rate_hz=self.config.flange_sensor.rate_hz,
         )
-        self.handle_sensor = FTSensor(self.config.handle_sensor, self._rng)
-        self.flange_sensor = FTSensor(self.config.flange_sensor, self._rng)
+        self.faults = FaultInjector(self.config.seed)
+        self._workpiece_geom = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "workpiece")
+        self._workpiece_pos = m.geom_pos[self._workpiece_geom].copy()
+        self.handle_sensor = FTSensor(
+            self.config.handle_sensor, self._rng, self.faults.sensors["handle"]
+        )
+        self.flange_sensor = FTSensor(
+            self.config.flange_sensor, self._rng, self.faults.sensors["flange"]
+        )
         self.set_workpiece(self.config.surface, self.config.ink)
         self._reset_state()
 
@@ -213,12 +231,17 @@ class MujocoCell:
         if limit > 1.0:
             qdot *= 1.0 / limit
             k /= limit
-        self._qdot_prev = self._qdot_cmd
-        self._qdot_cmd = qdot
+        # A lost command: the servo keeps its last set-point, and the driver is none the wiser.
+        if self.faults.lost is None or not self.faults.command_lost():
+            self._qdot_prev = self._qdot_cmd
+            self._qdot_cmd = qdot
         return CellCommand(vel_m_s=v * k if k != 1.0 else v)
 
     def step(self) -> None:
         m, d = self.model, self.data
+        if self.faults.active and self.faults.waiting:
+            for fault in self.faults.due(float(d.time)):
+                self._switched_on(fault)
         hand = self._hand_force
         self._hand_age -= 1
         if self._hand_age <= 0 or self._pushes:
@@ -279,6 +302,8 @@ class MujocoCell:
         if self._ink_dt >= self.config.ink_update_period_s:
             self._remove_ink(self._ink_dt)
             self._ink_dt = 0.0
+        if self.faults.active or self.faults.restore_pending:
+            self._faults_stepped(t)
 
     def _scene_view(self) -> SceneView | None:
         """Body poses and the ink left, refreshed at about 30 Hz of cell time (for 3D views)."""
@@ -376,14 +401,80 @@ class MujocoCell:
         self.model.pair_solref[self._pair] = self.recipe.solref
 
     def sensor_fault(self, which: str, fault: str) -> None:
-        """Fault injection: "freeze" (a sensor stops sending), "nan" (it sends garbage), "none"."""
-        sensors = {"handle": self.handle_sensor, "flange": self.flange_sensor}
-        if which not in sensors or fault not in ("none", "freeze", "nan"):
+        """Fault injection by name: "freeze" (a sensor stops sending), "nan" (it sends garbage),
+        "none" (clear that sensor's faults)."""
+        if which not in ("handle", "flange") or fault not in ("none", "freeze", "nan"):
             raise CellError(
                 f"sensor fault must name handle|flange and none|freeze|nan, "
                 f"got {which!r}, {fault!r}"
             )
-        sensors[which].fault = fault
+        if fault == "none":
+            for f in self.faults.active:
+                if getattr(f.spec, "sensor", None) == which:
+                    self.faults.remove(f)
+            return
+        body = {"fault": "dropout" if fault == "freeze" else "nan", "sensor": which}
+        self.inject_fault(
+            Dropout.model_validate(body) if fault == "freeze" else NanValues.model_validate(body)
+        )
+
+    # --- fault injection (sim/faults.py) ---------------------------------------------------------
+    def inject_fault(self, spec: Fault) -> ActiveFault:
+        """Switch a fault on, now or `after_s` of cell time from now; returns it as held."""
+        if isinstance(spec, ControlError):
+            raise CellError("a control error is injected into the control loop, not the cell")
+        fault = self.faults.add(spec, float(self.data.time))
+        if fault.on:
+            self._switched_on(fault)
+        return fault
+
+    def _switched_on(self, fault: ActiveFault) -> None:
+        """What a fault does to the cell itself when it is switched on."""
+        spec = fault.spec
+        if isinstance(spec, Yank):
+            self.push(np.asarray(spec.direction) * spec.magnitude_n, spec.duration_s)
+            self.faults.acted(fault.id)  # the push acts from the next step on
+        elif isinstance(spec, WorkpieceRemoved):
+            self.faults.restore_pending = False
+            self.model.geom_pos[self._workpiece_geom] = self._workpiece_pos + [0.0, 0.0, -1.0]
+            self.faults.acted(fault.id)
+
+    def clear_faults(self) -> tuple[ActiveFault, ...]:
+        """Switch every fault off. The workpiece comes back once the pad is above its top (at
+        once if it is); a yank already under way runs its course."""
+        gone = self.faults.clear()
+        if any(isinstance(f.spec, WorkpieceRemoved) for f in gone):
+            self.faults.restore_pending = True
+            self._restore_workpiece()
+        return gone
+
+    @property
+    def active_faults(self) -> tuple[ActiveFault, ...]:
+        """The faults injected now (safe to read from any thread: replaced whole, never changed)."""
+        faults = self.faults.active
+        if self.faults.restore_pending:
+            note = "cleared: the workpiece returns once the pad is above it"
+            gone = ActiveFault(
+                0, WorkpieceRemoved(fault="workpiece_removed"), 0.0, 0.0, None, True, note=note
+            )
+            return (*faults, gone)
+        return faults
+
+    def faults_blocking_reset(self) -> list[str]:
+        """The injected faults that would trip the cell again at once after a reset."""
+        return [describe(f.spec) for f in self.faults.blocking_reset()]
+
+    def _faults_stepped(self, t_s: float) -> None:
+        self.faults.stepped(t_s)
+        self.faults.expire(t_s)
+        if self.faults.restore_pending:
+            self._restore_workpiece()
+
+    def _restore_workpiece(self) -> None:
+        pad_z = float(self.data.site_xpos[self._tcp][2])
+        if pad_z >= float(self.workpiece_origin[2]) + 0.001:
+            self.model.geom_pos[self._workpiece_geom] = self._workpiece_pos
+            self.faults.restore_pending = False
 
     @property
     def contact(self) -> ContactTruth:

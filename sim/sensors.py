@@ -10,6 +10,8 @@ from __future__ import annotations
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from sim.faults import SensorFaults
+
 
 class FTSensorSpec(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -23,7 +25,9 @@ class FTSensorSpec(BaseModel):
 
 
 class FTSensor:
-    def __init__(self, spec: FTSensorSpec, rng: np.random.Generator) -> None:
+    def __init__(
+        self, spec: FTSensorSpec, rng: np.random.Generator, faults: SensorFaults | None = None
+    ) -> None:
         self.spec = spec
         self._rng = rng
         self.bias = np.concatenate(
@@ -39,7 +43,7 @@ class FTSensor:
         self.value = self.bias.copy()
         self.seq = 0
         self.t_sample_s = 0.0
-        self.fault = "none"  # fault injection: "freeze" (no new samples) or "nan" (garbage)
+        self.faults = faults  # what is injected into this sensor (sim/faults.py)
         self._noise = np.zeros((0, 6))
         self._noise_i = 0
 
@@ -73,7 +77,10 @@ class FTSensor:
         several samples due within one control period appear as one, with the sequence number
         advanced by the count.
         """
-        if t_s + 1e-12 < self._next_t or self.fault == "freeze":
+        faults = self.faults
+        if t_s + 1e-12 < self._next_t or (
+            faults is not None and faults.dropout is not None and faults.drops(t_s)
+        ):
             self._acc += raw_sum
             self._n_acc += n_steps
             return
@@ -91,8 +98,8 @@ class FTSensor:
             i = 0
         sample += self._noise[i]
         self._noise_i = i + 1
-        if self.fault == "nan":
-            sample[:] = np.nan
+        if faults is not None and faults.any:
+            sample = faults.apply(sample, self.value, t_s)
         self.value = sample
         self.seq += due
         self.t_sample_s = t_s
