@@ -42,6 +42,7 @@ class TickOutput(NamedTuple):
     event: SafetyEvent | None
     stop_motion: bool  # the cell should brake now (a trip without back-off)
     run_finished: bool  # an autonomous run reached its end this tick
+    warnings: tuple[SafetyEvent, ...] = ()  # events that latch nothing
 
 
 class _AutoStep(NamedTuple):
@@ -90,6 +91,8 @@ class Controller:
         self._tare_last_seq: tuple[int, int] = (-1, -1)
         self._last_wrench: Wrench | None = None
         self._t = 0.0
+        self._v_sent: np.ndarray | None = None  # (3,) what the cell applied last tick
+        self._surface_z = float(info.workpiece_origin_m[2])
 
     # --- commands (called by the loop between ticks) ---------------------------------------------
     @property
@@ -159,9 +162,16 @@ class Controller:
         self._backoff_from_z = None
         return event
 
-    def reset(self) -> None:
+    def reset(self, blocked_by: list[str] | None = None) -> None:
+        """Clear a latched fault. `blocked_by`: what would trip the cell again at once (faults a
+        simulation still injects); the reset is refused, naming them."""
         if self.mode is not Mode.FAULT:
             raise ModeError(f"nothing to reset: the cell is {self.mode.name.lower()}")
+        if blocked_by:
+            raise ModeError(
+                "reset refused: still injected, " + "; ".join(blocked_by) + ", which would trip "
+                "the cell again at once; clear the injected faults first"
+            )
         self.safety.reset()
         self.wrench.restart_filters()
         self.modes.reset()
@@ -190,19 +200,39 @@ class Controller:
         self._backoff_from_z = None
         self.admittance.reset()
 
+    def command_sent(self, v_applied: np.ndarray) -> None:
+        """What the cell applied of this tick's command (3,), for the next tick's following
+        check."""
+        self._v_sent = v_applied
+
     # --- the tick ---
     def update(self, r: CellReading) -> TickOutput:
         self._t = r.t_s
-        event = self.safety.check_reading(r) if not self.safety.latched else None
+        safety = self.safety
+        event: SafetyEvent | None = None
+        warnings: tuple[SafetyEvent, ...] = ()
+        if not safety.latched:
+            event = safety.check_reading(r)
+            if event is None:
+                event, warning = safety.check_samples(r)
+                if warning is not None:
+                    warnings = (warning,)
+            if event is None and self._v_sent is not None:
+                event = safety.check_following(r.t_s, r.tcp_vel_m_s, self._v_sent, self.period_s)
         if self._tare_pending:
             self._collect_tare(r)
         w = self.wrench.update(r.handle.wrench, r.flange.wrench, r.sensor_rot, r.tcp_vel_m_s)
         self._last_wrench = w
-        if event is None and not self.safety.latched and self.wrench.tared:
-            event = self.safety.check_forces(r.t_s, w.max_force_n, w.max_force_label)
+        if event is None and not safety.latched and self.wrench.tared:
+            event = safety.check_forces(r.t_s, w.max_force_n, w.max_force_label)
             if event is None and self.mode is not Mode.IDLE:
                 cz = None if self.contact_point is None else float(self.contact_point[2])
-                event = self.safety.check_travel(r.t_s, float(r.tcp_pos_m[2]), cz)
+                event = safety.check_travel(r.t_s, float(r.tcp_pos_m[2]), cz)
+            if event is None and not self._tare_pending:
+                height = float(r.tcp_pos_m[2]) - self._surface_z
+                event, warning = safety.check_drift(r.t_s, w.f_env, height, self.period_s)
+                if warning is not None:
+                    warnings = (*warnings, warning)
         if event is not None and self.mode is not Mode.FAULT:
             self._brake_pending = True
             self.modes.fault()
@@ -220,6 +250,7 @@ class Controller:
             stop_motion = self._brake_pending and not v.any()
             if stop_motion:
                 self._brake_pending = False
+                safety.restart_following()  # the brake resets the servo's set-point
             f_delta = np.zeros(3)
         elif mode is Mode.IDLE:
             v = np.zeros(3)
@@ -243,6 +274,7 @@ class Controller:
             event,
             stop_motion,
             finished,
+            warnings,
         )
 
     def _collect_tare(self, r: CellReading) -> None:
@@ -257,6 +289,7 @@ class Controller:
             f = np.mean([a[1] for a in self._tare_acc], axis=0)
             rot = self._tare_acc[-1][2]
             self.wrench.tare(h, f, rot)
+            self.safety.restart_drift()
             self._tare_acc = []
             self._tare_pending = False
 

@@ -27,11 +27,15 @@ from controller.commands import (
     SetSafetyLimits,
     SetSpindle,
     SimAttachOperator,
+    SimClearFaults,
     SimControls,
     SimDetachOperator,
+    SimFaults,
+    SimInjectFault,
     SimPush,
     SimSensorFault,
     SimSetWorkpiece,
+    SimTickError,
     StartAutonomous,
     StartDemonstration,
     Stop,
@@ -46,6 +50,10 @@ from controller.record import COL, N_COLUMNS, TickBuffer, tick_row
 from controller.safety import SafetyEvent, TripReason
 from controller.snapshot import LoopHealth, Snapshot
 from controller.timing import SECTIONS, CycleTimer
+
+
+class InjectedTickError(RuntimeError):
+    """The control tick raised because a fault injection asked it to (`SimTickError`)."""
 
 
 class ControlLoop:
@@ -78,6 +86,8 @@ class ControlLoop:
         self._last_tick_wall: float | None = None  # time.monotonic() of the last measured tick
         self._last_attempt_wall: float | None = None
         self._heartbeat: float | None = None  # time.monotonic() each time the thread comes round
+        # An injected control error: (what it says, the cell time from which a tick raises).
+        self._raise_at: tuple[str, float] | None = None
         if auto_tare:
             self.controller.request_tare()
 
@@ -108,7 +118,7 @@ class ControlLoop:
                 self._on_event(event)
                 return event
             case Reset():
-                c.reset()
+                c.reset(blocked_by=self._reset_blockers())
                 self._last_failure = None
                 return c.mode
             case Tare():
@@ -130,6 +140,9 @@ class ControlLoop:
                 | SimPush()
                 | SimSetWorkpiece()
                 | SimSensorFault()
+                | SimInjectFault()
+                | SimClearFaults()
+                | SimTickError()
             ):
                 return self._apply_sim(cmd)
         raise ControllerError(f"unknown command {cmd!r}")
@@ -156,7 +169,30 @@ class ControlLoop:
             case SimSensorFault(which=which, fault=fault):
                 cell.sensor_fault(which, fault)
                 return None
+            case SimTickError(detail=detail, after_s=after_s):
+                snap = self._snapshot
+                now = snap.t_s + self.period_s if snap is not None else 0.0  # the next reading's
+                self._raise_at = (detail, now + after_s)
+                return None
+            case SimInjectFault(fault=fault):
+                return self._sim_faults().inject_fault(fault)
+            case SimClearFaults():
+                self._raise_at = None
+                return self._sim_faults().clear_faults()
         raise ControllerError(f"unknown simulation command {cmd!r}")
+
+    def _sim_faults(self) -> SimFaults:
+        cell = self.cell
+        if not isinstance(cell, SimFaults):
+            raise CellError(f"the {cell.info.backend} cell has no fault injection")
+        return cell
+
+    def _reset_blockers(self) -> list[str]:
+        """Injected faults that would trip the cell again right after a reset."""
+        cell = self.cell
+        if cell.info.simulated and isinstance(cell, SimFaults):
+            return cell.faults_blocking_reset()
+        return []
 
     def _drain_commands(self) -> None:
         while True:
@@ -255,9 +291,14 @@ class ControlLoop:
         t1 = pc()
         reading = cell.read()
         t2 = pc()
+        if self._raise_at is not None and reading.t_s >= self._raise_at[1] - 1e-9:
+            detail, self._raise_at = self._raise_at[0], None
+            raise InjectedTickError(detail)
         out = self.controller.update(reading)
         if out.event is not None:
             self._on_event(out.event)
+        for warning in out.warnings:
+            self._on_event(warning)
         if out.mode is Mode.FAULT and reading.spindle_on:
             cell.set_spindle(False)
         t3 = pc()
@@ -266,6 +307,7 @@ class ControlLoop:
         except CellError as exc:
             self._on_event(self.controller.cell_fault(str(exc)))
             v_applied = np.zeros(3)
+        self.controller.command_sent(v_applied)
         if out.stop_motion:
             cell.stop_motion()
         t4 = pc()

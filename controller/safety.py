@@ -1,5 +1,7 @@
-"""Safety checked every tick: force, velocity, workspace, travel below contact, sensor watchdogs,
-NaN, and an e-stop latch. A trip latches until an explicit reset; every trip is an event."""
+"""Safety checked every tick: force, velocity, workspace, travel below contact, sensor watchdogs
+(stale, frozen, NaN, one-sample outliers, bias drift), the robot following its commands, and an
+e-stop latch. A trip latches until an explicit reset; every trip is an event, and so is a warning,
+which latches nothing. The faults these answer, and how fast, are tabled in sim/faults.py."""
 
 from __future__ import annotations
 
@@ -24,7 +26,34 @@ class SafetyLimits(BaseModel):
     workspace_min_m: tuple[float, float, float] = (0.2, -0.15, 0.0)
     workspace_max_m: tuple[float, float, float] = (0.7, 0.35, 0.35)
     max_travel_below_contact_m: float = Field(default=0.004, gt=0.0, le=0.05)
-    watchdog_periods: float = Field(default=5.0, ge=1.5, le=100.0, description="missed samples")
+    watchdog_periods: float = Field(
+        default=3.0, ge=1.5, le=100.0, description="a sensor's periods without a new sample"
+    )
+    frozen_repeats: int = Field(
+        default=2, ge=1, le=1000, description="reads in a row whose new sample repeats the last"
+    )
+    spike_warn_n: float = Field(
+        default=20.0, gt=0.0, le=1000.0, description="a one-sample outlier this large: a warning"
+    )
+    warn_interval_s: float = Field(
+        default=1.0, gt=0.0, le=3600.0, description="at most one warning of a kind this often"
+    )
+    drift_warn_n: float = Field(
+        default=3.0, gt=0.0, le=100.0, description="tare-relative bias seen in the air: warning"
+    )
+    drift_limit_n: float = Field(
+        default=10.0, gt=0.0, le=200.0, description="tare-relative bias seen in the air: trip"
+    )
+    drift_clearance_m: float = Field(
+        default=0.005, gt=0.0, le=0.2, description="pad height over the workpiece that is air"
+    )
+    drift_filter_s: float = Field(default=0.5, gt=0.0, le=60.0, description="bias low-pass")
+    following_error_m: float = Field(
+        default=0.002, gt=0.0, le=0.05, description="tool this far from where commands put it"
+    )
+    following_leak_s: float = Field(
+        default=0.2, gt=0.0, le=60.0, description="how long the following error remembers"
+    )
     backoff_m: float = Field(default=0.005, ge=0.0, le=0.05)
     backoff_speed_m_s: float = Field(default=0.02, gt=0.0, le=0.1)
 
@@ -33,6 +62,11 @@ class SafetyLimits(BaseModel):
         for lo, hi in zip(self.workspace_min_m, self.workspace_max_m, strict=True):
             if not lo < hi:
                 raise ValueError(f"workspace_min_m {self.workspace_min_m} must be below max")
+        if not self.drift_warn_n < self.drift_limit_n:
+            raise ValueError(
+                f"drift_warn_n ({self.drift_warn_n:g} N) must be below drift_limit_n "
+                f"({self.drift_limit_n:g} N)"
+            )
         return self
 
 
@@ -46,6 +80,12 @@ class TripReason(enum.Enum):
     ESTOP = "estop"
     CELL = "cell_error"
     CONTROL = "control_error"  # an unexpected error inside a control tick
+    FROZEN = "sensor_frozen"  # new sequence numbers, the same values
+    DRIFT = "sensor_drift"  # the tare-relative bias seen in the air reached its limit
+    FOLLOWING = "following_error"  # the robot is not where its commands put it
+    # Warnings: events that latch nothing.
+    SPIKE = "sensor_spike"  # one-sample outliers, held back by the spike gate
+    DRIFT_WARNING = "sensor_drift_warning"
 
 
 @dataclass(frozen=True)
@@ -54,6 +94,20 @@ class SafetyEvent:
     reason: TripReason
     detail: str
     backoff: bool
+    warning: bool = False  # a warning latches nothing
+
+
+@dataclass
+class _SampleWatch:
+    """One sensor's recent samples, for the frozen and outlier checks."""
+
+    seq: int = -1
+    last: list[float] | None = None  # the last sample read (6,)
+    ref: list[float] | None = None  # the last sample that was not an outlier (forces, 3)
+    outlier: float | None = None  # size of a jump waiting for the next sample to tell
+    repeats: int = 0
+    warned_t: float = -math.inf
+    unreported: int = 0
 
 
 class SafetyMonitor:
@@ -67,6 +121,10 @@ class SafetyMonitor:
         self._stale_after = -math.inf
         self.tripped: SafetyEvent | None = None
         self.events: list[SafetyEvent] = []
+        self._watch = {"handle": _SampleWatch(), "flange": _SampleWatch()}
+        self._follow = [0.0, 0.0, 0.0]  # m: where the commands put the tool minus where it is
+        self._bias = [0.0, 0.0, 0.0]  # N: F_env low-passed while the pad is in the air
+        self._bias_warned = False
 
     def set_limits(self, limits: SafetyLimits) -> None:
         self.limits = limits
@@ -84,12 +142,29 @@ class SafetyMonitor:
             self.tripped = event
         return event
 
+    def warn(self, t_s: float, reason: TripReason, detail: str) -> SafetyEvent:
+        event = SafetyEvent(t_s, reason, detail, backoff=False, warning=True)
+        self.events.append(event)
+        return event
+
     def reset(self) -> None:
         self.tripped = None
         # Sensors are judged afresh after a reset.
         self._last_new_t = {"handle": math.nan, "flange": math.nan}
         self._seq_h = self._seq_f = -1
         self._stale_after = -math.inf
+        self._watch = {"handle": _SampleWatch(), "flange": _SampleWatch()}
+        self.restart_following()
+        self.restart_drift()
+
+    def restart_following(self) -> None:
+        """The robot was braked: its servo holds where it is, whatever it was commanded."""
+        self._follow = [0.0, 0.0, 0.0]
+
+    def restart_drift(self) -> None:
+        """The sensors were tared (or the cell reset): the bias is judged from zero."""
+        self._bias = [0.0, 0.0, 0.0]
+        self._bias_warned = False
 
     def check_reading(self, reading: CellReading) -> SafetyEvent | None:
         """Sensor staleness, NaN and position checks on what was read this tick."""
@@ -178,6 +253,139 @@ class SafetyMonitor:
                 backoff=True,
             )
         return None
+
+    def check_samples(self, reading: CellReading) -> tuple[SafetyEvent | None, SafetyEvent | None]:
+        """Each sensor's new sample against its last: a frozen sensor (the same six values under a
+        new sequence number, `frozen_repeats` reads in a row) trips; a one-sample outlier of
+        `spike_warn_n` or more, which the wrench's spike gate holds back, is a warning.
+        Returns (trip, warning)."""
+        warning = None
+        for name, sample in (("handle", reading.handle), ("flange", reading.flange)):
+            st = self._watch[name]
+            if sample.seq == st.seq:
+                continue
+            st.seq = sample.seq
+            x = sample.wrench.tolist()
+            if x == st.last:
+                st.repeats += 1
+                if st.repeats >= self.limits.frozen_repeats:
+                    return self.trip(
+                        reading.t_s,
+                        TripReason.FROZEN,
+                        f"{name} sensor frozen: the same sample {st.repeats + 1} times under new "
+                        f"sequence numbers",
+                    ), warning
+                continue
+            st.repeats = 0
+            st.last = x
+            w = self._outlier(reading.t_s, name, st, x)
+            warning = warning or w
+        return None, warning
+
+    def _outlier(
+        self, t_s: float, name: str, st: _SampleWatch, x: list[float]
+    ) -> SafetyEvent | None:
+        ref = st.ref
+        st.ref = x[:3]
+        if ref is None:
+            return None
+        thr = self.limits.spike_warn_n
+        jump = max(abs(x[0] - ref[0]), abs(x[1] - ref[1]), abs(x[2] - ref[2]))
+        if st.outlier is None:
+            if jump >= thr:
+                st.outlier = jump
+                st.ref = ref  # judged against the sample before it, once the next one tells
+            return None
+        size, st.outlier = st.outlier, None
+        if jump >= 0.25 * size:
+            # It stayed, or faded over samples (the tool's inertia when the robot jerks): a real
+            # change of force, which the force limit judges.
+            return None
+        if t_s - st.warned_t < self.limits.warn_interval_s:
+            st.unreported += 1
+            return None
+        more = f"; {st.unreported} more since the last warning" if st.unreported else ""
+        st.warned_t, st.unreported = t_s, 0
+        over = (
+            f", over the {self.limits.max_force_n:g} N force limit for that one sample"
+            if size > self.limits.max_force_n
+            else ""
+        )
+        return self.warn(
+            t_s,
+            TripReason.SPIKE,
+            f"{name} sensor: a one-sample outlier of {size:.1f} N held back{over}{more}",
+        )
+
+    def check_following(
+        self, t_s: float, vel_m_s: np.ndarray, sent_m_s: np.ndarray, period_s: float
+    ) -> SafetyEvent | None:
+        """Where the commands sent put the tool, against where it went: the error integrates the
+        velocity sent the tick before minus the velocity measured now, forgotten over
+        `following_leak_s` (a slow Jacobian error must not add up). A servo that ignores its
+        commands leaves it growing."""
+        e = self._follow
+        k = 1.0 - period_s / self.limits.following_leak_s
+        v, s = vel_m_s.tolist(), sent_m_s.tolist()
+        ex = e[0] * k + (s[0] - v[0]) * period_s
+        ey = e[1] * k + (s[1] - v[1]) * period_s
+        ez = e[2] * k + (s[2] - v[2]) * period_s
+        self._follow = [ex, ey, ez]
+        err = math.sqrt(ex * ex + ey * ey + ez * ez)
+        lim = self.limits.following_error_m
+        if err > lim:
+            return self.trip(
+                t_s,
+                TripReason.FOLLOWING,
+                f"the tool is {err * 1e3:.1f} mm from where its commands put it (limit "
+                f"{lim * 1e3:g} mm): the robot is not following its commands",
+            )
+        return None
+
+    @property
+    def following_error_m(self) -> float:
+        e = self._follow
+        return math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
+
+    def check_drift(
+        self, t_s: float, f_env: np.ndarray, height_m: float, period_s: float
+    ) -> tuple[SafetyEvent | None, SafetyEvent | None]:
+        """The tare-relative bias, seen where nothing can touch the pad: F_env = F_h − F_int is
+        then the two sensors' bias change (and the housing's inertia, which the low-pass
+        averages away). A warning from `drift_warn_n`, a trip at `drift_limit_n`; in contact the
+        estimate holds and the force limit is the guard. Returns (trip, warning)."""
+        if height_m < self.limits.drift_clearance_m:
+            return None, None
+        a = min(period_s / self.limits.drift_filter_s, 1.0)
+        b = self._bias
+        fx, fy, fz = f_env.tolist()
+        bx, by, bz = b[0] + a * (fx - b[0]), b[1] + a * (fy - b[1]), b[2] + a * (fz - b[2])
+        self._bias = [bx, by, bz]
+        size = math.sqrt(bx * bx + by * by + bz * bz)
+        if size >= self.limits.drift_limit_n:
+            return self.trip(
+                t_s,
+                TripReason.DRIFT,
+                f"the force sensors' bias has drifted {size:.1f} N since the tare (limit "
+                f"{self.limits.drift_limit_n:g} N): their readings are no longer trusted",
+            ), None
+        if size >= self.limits.drift_warn_n and not self._bias_warned:
+            self._bias_warned = True
+            return None, self.warn(
+                t_s,
+                TripReason.DRIFT_WARNING,
+                f"the force sensors' bias has drifted {size:.1f} N since the tare (warning at "
+                f"{self.limits.drift_warn_n:g} N, stop at {self.limits.drift_limit_n:g} N): "
+                f"tare them again out of contact",
+            )
+        if size < 0.5 * self.limits.drift_warn_n:
+            self._bias_warned = False
+        return None, None
+
+    @property
+    def drift_n(self) -> float:
+        b = self._bias
+        return math.sqrt(b[0] * b[0] + b[1] * b[1] + b[2] * b[2])
 
     def clamp_velocity(self, v: np.ndarray, pos_m: np.ndarray) -> np.ndarray:
         """Limit the command's speed and stop motion that would leave the workspace box."""
