@@ -139,7 +139,12 @@ def run_demonstration(
         if progress is not None:
             progress(snap.truth.operator_cycles if snap.truth is not None else 0.0)
 
-    snap = loop.run_until(operator_done, timeout_s=timeout_s, progress=tick_progress)
+    # A fault ends it too: the robot holds, and nothing more is demonstrated.
+    snap = loop.run_until(
+        lambda sn: operator_done(sn) or sn.mode is Mode.FAULT,
+        timeout_s=timeout_s,
+        progress=tick_progress,
+    )
     loop.submit(Stop())
     loop.submit(SetSpindle(False))
     loop.tick()
