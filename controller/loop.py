@@ -267,6 +267,12 @@ class ControlLoop:
             self._failed_actions += 1
 
     @property
+    def injected_tick_error(self) -> tuple[str, float] | None:
+        """An injected control error still to come: (what it says, the cell time from which a
+        tick raises)."""
+        return self._raise_at
+
+    @property
     def health(self) -> LoopHealth:
         """What the loop is doing, for a health check: safe to call from any thread."""
         snap = self._snapshot
@@ -420,15 +426,19 @@ class ControlLoop:
             self._thread = None
 
     def busy(self) -> bool:
-        """Anything to do: a run, a fault's motion, a pending tare, a queued command, or a person's
-        push still acting on a simulated cell; otherwise the cell is at rest."""
+        """Anything to do: a run, a fault's motion, a pending tare, a queued command, a person's
+        push still acting on a simulated cell, or a fault injected into it (or still to come);
+        otherwise the cell is at rest."""
         c = self.controller
         snap = self._snapshot
+        cell = self.cell
         return (
             c.mode is not Mode.IDLE
             or c.tare_pending
             or not self._queue.empty()
             or (snap is not None and snap.truth is not None and snap.truth.pushing)
+            or self._raise_at is not None
+            or (isinstance(cell, SimFaults) and bool(cell.active_faults))
         )
 
     def beat(self) -> None:
