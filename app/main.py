@@ -24,6 +24,7 @@ from app.api import viewer_proxy
 from app.api.limits import RequestGate, guarded_routes
 from app.api.routes import alarms, cell, control, learning, orders, reports, runs, session, surfaces
 from app.api.routes import events as event_log
+from app.api.routes import faults as fault_injection
 from app.api.ws import router as ws_router
 from app.db import bound_threads, make_engine, run_blocking, upgrade
 from app.jobs.reports import ReportManager
@@ -158,6 +159,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     for module in (cell, control, alarms, surfaces, runs, session, learning, orders, reports):
         app.include_router(module.router)
     app.include_router(event_log.router)
+    app.include_router(fault_injection.router)  # fault injection in the simulated cell
     app.include_router(ws_router)
     app.include_router(viewer_proxy.router)  # /viewer/: before the frontend's catch-all mount
     # Bodies over the limit, and keyless requests to routes that need a role, are refused before

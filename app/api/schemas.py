@@ -519,3 +519,32 @@ def order_public(db: Session, o: WorkOrder) -> WorkOrderPublic:
 def report_public(st: dict[str, Any]) -> ReportPublic:
     fields = ReportPublic.model_fields
     return ReportPublic.model_validate({k: v for k, v in st.items() if k in fields})
+
+
+# --- fault injection in the simulated cell (the request bodies are sim/faults.py's models) ---
+class FaultPublic(BaseModel):
+    id: int = Field(description="0: not held by the cell (a control error still to come)")
+    fault: str
+    description: str
+    spec: dict[str, Any] = Field(description="the fault as it was asked for")
+    injected_t_s: float | None = Field(description="cell time of the request")
+    start_t_s: float = Field(description="cell time it switches on (after_s after the request)")
+    until_t_s: float | None = Field(description="cell time it ends; none: until cleared")
+    on: bool
+    onset_t_s: float | None = Field(description="cell time of the first reading it reached")
+    note: str
+
+
+class FaultsPublic(BaseModel):
+    detail: str
+    t_s: float | None = Field(description="the cell's time now")
+    faults: list[FaultPublic] = Field(description="the faults injected now")
+
+
+class ResetPublic(Message):
+    """What a reset cleared, and what is still injected into a simulated cell."""
+
+    cleared_reason: str | None = Field(description="the latched trip's reason")
+    cleared_detail: str | None
+    alarms_cleared: int | None = Field(description="none: the database had not answered yet")
+    faults_injected: list[FaultPublic]

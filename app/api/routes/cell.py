@@ -23,16 +23,18 @@ from app.api.deps import (
 from app.api.schemas import (
     CellState,
     ControllerParams,
+    FaultPublic,
     Health,
     HumanForce,
     InkMapPublic,
     LoopState,
     Message,
+    ResetPublic,
     SafetyEventPublic,
     SafetyLimitsPublic,
     Workpiece,
 )
-from app.services import await_ticket
+from app.services import await_ticket, faults
 from app.tables import SafetyEventRow
 from controller.admittance import AdmittanceParams
 from controller.commands import EStop, SetAdmittance, SimPush, Tare
@@ -173,11 +175,27 @@ async def estop(svc: Service, _: Viewer) -> Message:
     return Message(detail="e-stop latched; reset to continue")
 
 
-@router.post("/safety/reset", response_model=Message, responses=ERRORS)
-async def reset(svc: Service, role: OperatorInControl) -> Message:
+@router.post("/safety/reset", response_model=ResetPublic, responses=ERRORS)
+async def reset(svc: Service, role: OperatorInControl) -> ResetPublic:
+    """Clear the latched trip; says which, how many alarms it cleared, and what a simulation still
+    injects. Refused (409) while an injected fault would trip the cell again at once."""
+    latched = svc.loop.controller.safety.tripped
     cleared = await svc.reset(role.name.lower())
     alarms = f"{cleared} alarm(s) cleared" if cleared is not None else "alarms cleared once stored"
-    return Message(detail=f"reset: the cell is idle; {alarms}")
+    what = f"cleared {latched.reason.value} ({latched.detail})" if latched is not None else ""
+    still = faults.injected(svc)
+    parts = ["reset: the cell is idle", what, alarms]
+    if still:
+        parts.append("faults still injected: " + "; ".join(f["description"] for f in still))
+    elif svc.loop.cell.info.simulated:
+        parts.append("no faults injected")
+    return ResetPublic(
+        detail="; ".join(p for p in parts if p),
+        cleared_reason=None if latched is None else latched.reason.value,
+        cleared_detail=None if latched is None else latched.detail,
+        alarms_cleared=cleared,
+        faults_injected=[FaultPublic.model_validate(f) for f in still],
+    )
 
 
 @router.get("/safety/limits", response_model=SafetyLimitsPublic, responses=ERRORS)

@@ -1,0 +1,42 @@
+"""Fault injection in the simulated cell: what is injected (any role that sees the cell), and
+switching faults on and off (engineers). 409 on a cell that is not the simulation. The faults and
+the reaction to each are in sim/faults.py."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter
+
+from app.api.deps import ERRORS, Engineer, Service, Viewer
+from app.api.schemas import FaultPublic, FaultsPublic
+from app.services import faults
+from sim.faults import FaultRequest, NoFault
+
+router = APIRouter(prefix="/api/v1")
+
+
+def _answer(svc: Service, detail: str) -> FaultsPublic:
+    snap = svc.loop.snapshot
+    return FaultsPublic(
+        detail=detail,
+        t_s=None if snap is None else snap.t_s,
+        faults=[FaultPublic.model_validate(f) for f in faults.injected(svc)],
+    )
+
+
+@router.get("/sim/faults", response_model=FaultsPublic, responses=ERRORS)
+async def list_faults(svc: Service, _: Viewer) -> FaultsPublic:
+    faults.check(svc)
+    return _answer(svc, "faults injected now")
+
+
+@router.post("/sim/faults", response_model=FaultsPublic, responses=ERRORS)
+async def inject_fault(body: FaultRequest, svc: Service, _: Engineer) -> FaultsPublic:
+    """Switch a fault on (`{"fault": "none"}` switches every fault off)."""
+    if isinstance(body, NoFault):
+        return _answer(svc, await faults.clear(svc))
+    return _answer(svc, await faults.inject(svc, body))
+
+
+@router.delete("/sim/faults", response_model=FaultsPublic, responses=ERRORS)
+async def clear_faults(svc: Service, _: Engineer) -> FaultsPublic:
+    return _answer(svc, await faults.clear(svc))

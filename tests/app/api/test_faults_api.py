@@ -1,0 +1,189 @@
+"""Fault injection through the API (`/api/v1/sim/faults`): roles, clear 422s, 409 on a cell that
+is not the simulation, the reaction stored (the run faulted with its samples up to the fault, the
+event on /safety/events and /alarms), and the reset saying what it cleared and what is still
+injected."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+import pytest
+
+from controller.modes import Mode
+from controller.record import COL
+from tests.app.waits import wait_mode, wait_status
+
+SQLITE = pytest.mark.parametrize("server", ["sqlite"], indirect=True)
+URL = "/api/v1/sim/faults"
+
+
+def _faults(client: Any, headers: dict[str, str]) -> list[dict[str, Any]]:
+    r = client.get(URL, headers=headers)
+    assert r.status_code == 200, r.text
+    faults: list[dict[str, Any]] = r.json()["faults"]
+    return faults
+
+
+def _events(client: Any, headers: dict[str, str], reason: str) -> list[dict[str, Any]]:
+    """The stored events of a reason, once there is one (the recorder stores every 250 ms)."""
+    deadline = time.monotonic() + 10
+    while True:
+        events = client.get("/api/v1/safety/events", headers=headers).json()
+        found = [e for e in events if e["reason"] == reason]
+        if found or time.monotonic() > deadline:
+            return found
+        time.sleep(0.05)
+
+
+@SQLITE
+def test_engineers_inject_and_clear_anyone_who_sees_the_cell_reads(server) -> None:
+    client, keys, _ = server
+    body = {"fault": "spikes", "sensor": "handle", "magnitude_n": 60, "duration_s": 2}
+    assert client.post(URL, json=body).status_code == 401
+    for role in ("viewer", "operator"):
+        r = client.post(URL, json=body, headers=keys[role])
+        assert r.status_code == 403 and "engineer" in r.json()["detail"], r.text
+        assert client.delete(URL, headers=keys[role]).status_code == 403
+    assert client.get(URL).status_code == 401
+    assert _faults(client, keys["viewer"]) == []
+    r = client.post(URL, json=body, headers=keys["engineer"])
+    assert r.status_code == 200, r.text
+    answer = r.json()
+    assert answer["detail"].startswith("injected: spikes of 60 N every 0.25 s on the handle sensor")
+    (f,) = answer["faults"]
+    assert f["fault"] == "spikes" and f["on"] and f["spec"]["magnitude_n"] == 60.0
+    assert f["until_t_s"] == pytest.approx(f["start_t_s"] + 2.0)
+    assert _faults(client, keys["viewer"])[0]["id"] == f["id"]
+    # Cleared with {"fault": "none"} or DELETE.
+    r = client.post(URL, json={"fault": "none"}, headers=keys["admin"])
+    assert r.status_code == 200 and r.json()["faults"] == [], r.text
+    assert (
+        r.json()["detail"] == "cleared 1 fault(s): spikes of 60 N every 0.25 s on the handle sensor"
+    )
+    r = client.delete(URL, headers=keys["engineer"])
+    assert r.status_code == 200 and r.json()["detail"] == "cleared: no fault was injected"
+
+
+@SQLITE
+@pytest.mark.parametrize(
+    ("body", "loc"),
+    [
+        ({}, ["body"]),
+        ({"fault": "melt"}, ["body"]),
+        ({"fault": "spikes", "sensor": "handle"}, ["body", "spikes", "magnitude_n"]),
+        ({"fault": "spikes", "sensor": "wrist", "magnitude_n": 5}, ["body", "spikes", "sensor"]),
+        (
+            {"fault": "drift", "sensor": "flange", "rate_n_per_s": 0},
+            ["body", "drift", "rate_n_per_s"],
+        ),
+        ({"fault": "nan", "sensor": "flange", "duration_s": 0}, ["body", "nan", "duration_s"]),
+        ({"fault": "lost_commands", "fraction": 2}, ["body", "lost_commands", "fraction"]),
+        ({"fault": "yank", "direction": [0, 0, 0]}, ["body", "yank", "direction"]),
+        ({"fault": "yank", "after_s": -1}, ["body", "yank", "after_s"]),
+        ({"fault": "dropout", "sensor": "handle", "colour": 1}, ["body", "dropout", "colour"]),
+        ({"fault": "none", "sensor": "handle"}, ["body", "none", "sensor"]),
+    ],
+)
+def test_a_bad_fault_gets_a_422_naming_the_field(server, body: dict, loc: list[str]) -> None:
+    client, keys, _ = server
+    r = client.post(URL, json=body, headers=keys["engineer"])
+    assert r.status_code == 422, r.text
+    assert any(e["loc"] == loc for e in r.json()["detail"]), r.json()
+    assert _faults(client, keys["viewer"]) == [], "a refused fault injects nothing"
+
+
+@SQLITE
+def test_a_cell_that_is_not_the_simulation_answers_409(server) -> None:
+    from tests.fakes import HardwareLikeCell
+
+    client, keys, _ = server
+    loop = client.app.state.service.loop  # type: ignore[attr-defined]
+    loop.cell = HardwareLikeCell(loop.cell)
+    for method in ("GET", "POST", "DELETE"):
+        r = client.request(method, URL, json={"fault": "nan", "sensor": "handle"},
+                           headers=keys["engineer"])  # fmt: skip
+        assert r.status_code == 409, (method, r.text)
+        assert "needs the simulated cell; this cell is hardware-like" in r.json()["detail"]
+
+
+def test_a_fault_during_a_demonstration_is_stored_and_the_reset_says_what_it_cleared(
+    server,
+) -> None:
+    client, keys, _ = server
+    op, eng, viewer = keys["operator"], keys["engineer"], keys["viewer"]
+    body = {"surface": "whiteboard", "operator_label": "tester", "virtual_operator": "expert"}
+    run = client.post("/api/v1/demonstrations", json=body, headers=op).json()
+    time.sleep(0.3)
+    r = client.post(URL, json={"fault": "nan", "sensor": "flange"}, headers=eng)
+    assert r.status_code == 200, r.text
+    wait_mode(client, viewer, "fault")
+    # The run ends faulted, with its samples up to the tick that latched.
+    done = wait_status(client, run["id"], viewer)
+    assert done["status"] == "faulted" and done["n_samples"] > 50
+    samples = client.get(f"/api/v1/runs/{run['id']}/samples", headers=viewer).json()
+    modes = [row[COL["mode"]] for row in samples["rows"]]
+    assert modes[-1] == int(Mode.FAULT) and set(modes[:-1]) == {int(Mode.DEMONSTRATION)}
+    t = np.array([row[0] for row in samples["rows"]])
+    np.testing.assert_allclose(np.diff(t), 0.002, atol=1e-9)  # none missing
+    # The event, with its reason, on the safety log and as an active alarm of the run.
+    (event,) = _events(client, viewer, "nan")
+    assert event["run_id"] == run["id"] and "flange sensor reading is not finite" in event["detail"]
+    alarm = client.get("/api/v1/alarms", params={"active": True}, headers=viewer).json()[0]
+    assert alarm["reason"] == "nan" and alarm["first_out"] and alarm["run_id"] == run["id"]
+    # The reset is refused while the fault would trip the cell again at once.
+    r = client.post("/api/v1/safety/reset", headers=op)
+    assert r.status_code == 409, r.text
+    assert "reset refused: still injected, nan on the flange sensor" in r.json()["detail"]
+    assert client.delete(URL, headers=eng).json()["faults"] == []
+    r = client.post("/api/v1/safety/reset", headers=op)
+    assert r.status_code == 200, r.text
+    answer = r.json()
+    assert answer["cleared_reason"] == "nan" and "not finite" in answer["cleared_detail"]
+    assert answer["alarms_cleared"] == 1 and answer["faults_injected"] == []
+    assert answer["detail"].startswith("reset: the cell is idle; cleared nan (flange sensor")
+    assert answer["detail"].endswith("; 1 alarm(s) cleared; no faults injected")
+
+
+@SQLITE
+def test_a_reset_with_a_fault_still_injected_names_it(server) -> None:
+    client, keys, _ = server
+    op, eng, viewer = keys["operator"], keys["engineer"], keys["viewer"]
+    spikes = {"fault": "spikes", "sensor": "flange", "magnitude_n": 40, "interval_s": 0.5}
+    assert client.post(URL, json=spikes, headers=eng).status_code == 200
+    # One-sample spikes are warnings: stored events that latch nothing.
+    first = _events(client, viewer, "sensor_spike")[-1]  # newest first
+    size = float(first["detail"].removeprefix("flange sensor: a one-sample outlier of ")[:4])
+    assert size == pytest.approx(40.0, abs=0.5) and not first["backoff"], first
+    assert client.get("/api/v1/cell", headers=viewer).json()["mode"] == "idle"
+    assert client.post(URL, json={"fault": "yank"}, headers=eng).status_code == 200
+    wait_mode(client, viewer, "fault")
+    (trip,) = _events(client, viewer, "force_limit")
+    assert trip["backoff"]
+    time.sleep(0.5)  # the retraction runs its course
+    r = client.post("/api/v1/safety/reset", headers=op)
+    assert r.status_code == 200, r.text
+    answer = r.json()
+    assert answer["cleared_reason"] == "force_limit"
+    assert [f["fault"] for f in answer["faults_injected"]] == ["spikes"]
+    assert answer["detail"].endswith(
+        "faults still injected: spikes of 40 N every 0.5 s on the flange sensor"
+    )
+
+
+@SQLITE
+def test_an_injected_control_error_latches_through_the_guard(server) -> None:
+    client, keys, _ = server
+    eng, viewer = keys["engineer"], keys["viewer"]
+    r = client.post(URL, json={"fault": "control_error", "after_s": 0.2}, headers=eng)
+    assert r.status_code == 200, r.text
+    assert r.json()["detail"] == "injected: a control error: the first tick in 0.2 s raises"
+    assert [f["fault"] for f in r.json()["faults"]] == ["control_error"]
+    cell = wait_mode(client, viewer, "fault")
+    assert "InjectedTickError: injected control error" in cell["tripped"]
+    (event,) = _events(client, viewer, "control_error")
+    assert event["detail"].startswith("control tick failed: InjectedTickError")
+    assert _faults(client, viewer) == []
+    health = client.get("/api/v1/health").json()
+    assert health["loop"]["failed_ticks"] == 1 and health["status"] == "ok"
