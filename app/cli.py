@@ -22,6 +22,30 @@ def _surface_arg(text: str) -> str | SurfaceSpec:
     return text
 
 
+def _fault_arg(text: str) -> Any:
+    """A simulated fault as JSON (sim/faults.py's models): '{"fault": "yank", "after_s": 2}'."""
+    from pydantic import TypeAdapter, ValidationError
+
+    from sim.faults import InjectableFault
+
+    try:
+        return TypeAdapter(InjectableFault).validate_json(text)
+    except ValidationError as exc:
+        errors = "; ".join(
+            f"{'.'.join(str(p) for p in e['loc']) or 'fault'}: {e['msg']}" for e in exc.errors()
+        )
+        raise argparse.ArgumentTypeError(f"not a fault: {errors}") from None
+
+
+def _inject_fault(session: Any, fault: Any) -> None:
+    """Queue the fault for the demonstration's first tick (its after_s counts from there)."""
+    from controller.commands import SimInjectFault, SimTickError
+    from sim.faults import ControlError
+
+    cmd = SimTickError(after_s=fault.after_s) if isinstance(fault, ControlError) else None
+    session.loop.submit(cmd or SimInjectFault(fault))
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     from app.usecases.headless import make_session, run_demonstration
     from app.usecases.runfile import RunFileError, write_run
@@ -52,14 +76,31 @@ def _cmd_demo(args: argparse.Namespace) -> int:
             bar.n = round(min(cycles, float(args.cycles)), 2)
             bar.refresh()
 
-    rows, meta = run_demonstration(session, args.operator, args.cycles, args.seed, progress)
-    bar.n = args.cycles
+    if args.fault is not None:
+        _inject_fault(session, args.fault)
+    try:
+        rows, meta = run_demonstration(session, args.operator, args.cycles, args.seed, progress)
+    except TimeoutError as exc:  # a fault that keeps the operator from finishing, and no trip
+        bar.close()
+        print(f"error: the demonstration did not finish: {exc}", file=sys.stderr)
+        return 1
+    trip = session.loop.controller.safety.tripped
+    if args.fault is not None:
+        meta["fault"] = args.fault.model_dump(mode="json")
+        meta["safety_events"] = [
+            {"t_s": e.t_s, "reason": e.reason.value, "detail": e.detail, "warning": e.warning}
+            for e in session.loop.controller.safety.events
+        ]
+    if trip is None:
+        bar.n = args.cycles
     bar.close()
     try:
         write_run(out, rows, meta)
     except RunFileError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    if trip is not None:
+        print(f"the cell faulted at {trip.t_s:.3f} s: {trip.reason.value}: {trip.detail}")
     print(
         f"wrote {len(rows)} ticks ({meta['sim_duration_s']:.1f} s at {meta['control_hz']:g} Hz) to "
         f"{out}; ink removed {meta['ink_removed'] * 100:.1f} %; "
@@ -316,6 +357,14 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--seed", type=int, default=1)
     demo.add_argument("--control-hz", type=_control_hz, default=500.0)
     demo.add_argument("--out", required=True, help="run file, .parquet or .csv")
+    demo.add_argument(
+        "--fault",
+        type=_fault_arg,
+        default=None,
+        help="inject a simulated fault, as JSON (see sim/faults.py), e.g. "
+        '\'{"fault": "spikes", "sensor": "handle", "magnitude_n": 60, "after_s": 2}\'; '
+        "a fault the cell trips on ends the demonstration, its ticks kept up to the trip",
+    )
     demo.set_defaults(fn=_cmd_demo)
 
     for name, helptext in (

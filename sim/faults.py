@@ -45,6 +45,7 @@ carries the fault to the tick that latches, at 500 Hz with the default 1 kHz sen
     measured, integrated and forgotten over 0.2 s): 19 ticks after a 15 N push asks a robot at
     rest for 0.15 m/s. A `fraction` of 0.5 keeps it within 1 mm: it goes on.
 (g) When the pad pressing 15 N into nothing has fallen 4 mm below the first contact (0.12 s).
+    In a demonstration the person guides the tool: no contact is no hazard, and nothing trips.
 (h) The spike gate holds the first sample of the step; at most 2 control periods (2 at 1 kHz).
 
 Every stop switches the spindle off. Where the force readings are still trusted (a force limit,

@@ -1,16 +1,21 @@
-"""Fault injection through the API (`/api/v1/sim/faults`): roles, clear 422s, 409 on a cell that
-is not the simulation, the reaction stored (the run faulted with its samples up to the fault, the
-event on /safety/events and /alarms), and the reset saying what it cleared and what is still
-injected."""
+"""Fault injection through the API (`/api/v1/sim/faults`) and the CLI (`polishcell demo --fault`):
+roles, clear 422s, 409 on a cell that is not the simulation, the reaction stored (the run faulted
+with its samples up to the fault, the event on /safety/events and /alarms), and the reset saying
+what it cleared and what is still injected."""
 
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 
+from app.usecases.runfile import read_run
 from controller.modes import Mode
 from controller.record import COL
 from tests.app.waits import wait_mode, wait_status
@@ -187,3 +192,55 @@ def test_an_injected_control_error_latches_through_the_guard(server) -> None:
     assert _faults(client, viewer) == []
     health = client.get("/api/v1/health").json()
     assert health["loop"]["failed_ticks"] == 1 and health["status"] == "ok"
+
+
+# --- the CLI ------------------------------------------------------------------------------------
+def _demo(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "app.cli", "demo", *args],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+
+
+def test_demo_with_a_fault_ends_at_the_trip_and_keeps_the_ticks_up_to_it(tmp_path: Path) -> None:
+    out = tmp_path / "run.csv"
+    fault = {"fault": "nan", "sensor": "handle", "after_s": 1.0}
+    p = _demo(
+        "--cycles", "1", "--control-hz", "250", "--fault", json.dumps(fault), "--out", str(out),
+    )  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    assert "the cell faulted at" in p.stdout and "nan: handle sensor reading" in p.stdout
+    cols, meta = read_run(out)
+    assert meta["fault"] == {"fault": "nan", "sensor": "handle", "after_s": 1.0, "duration_s": None}
+    (trip,) = meta["safety_events"]
+    assert trip["reason"] == "nan" and not trip["warning"]
+    t = cols["t_s"]
+    np.testing.assert_allclose(np.diff(t), 1 / 250, atol=1e-9)  # every tick up to the trip
+    assert set(cols["mode"]) == {"demonstration"}
+    assert t[-1] < trip["t_s"] <= t[-1] + 2 / 250  # the last tick before the one that latched
+    assert t[-1] - t[0] == pytest.approx(1.0, abs=0.01)
+
+
+def test_demo_with_spikes_goes_on_and_records_the_warnings(tmp_path: Path) -> None:
+    out = tmp_path / "run.parquet"
+    fault = {"fault": "spikes", "sensor": "flange", "magnitude_n": 50, "interval_s": 2.0}
+    p = _demo(
+        "--cycles", "1", "--control-hz", "250", "--fault", json.dumps(fault), "--out", str(out),
+    )  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    assert "faulted" not in p.stdout
+    cols, meta = read_run(out)
+    events = meta["safety_events"]
+    assert events and {(e["reason"], e["warning"]) for e in events} == {("sensor_spike", True)}
+    assert meta["sim_duration_s"] > 4.0  # the whole cycle, not cut short
+
+
+def test_demo_refuses_a_fault_that_is_not_one(tmp_path: Path) -> None:
+    p = _demo(
+        "--fault", '{"fault": "spikes", "sensor": "handle"}', "--out", str(tmp_path / "a.csv")
+    )
+    assert p.returncode == 2
+    assert "--fault: not a fault: spikes.magnitude_n: Field required" in p.stderr
+    assert not (tmp_path / "a.csv").exists()
