@@ -31,11 +31,20 @@ TITLES = {
     TripReason.ESTOP.value: "E-stop",
     TripReason.CELL.value: "Cell error",
     TripReason.CONTROL.value: "Control error",
+    TripReason.FROZEN.value: "Sensor frozen",
+    TripReason.DRIFT.value: "Sensor drift",
+    TripReason.FOLLOWING.value: "Following error",
+    TripReason.SPIKE.value: "Sensor spike (warning)",
+    TripReason.DRIFT_WARNING.value: "Sensor drift (warning)",
 }
+WARNINGS = {TripReason.SPIKE.value, TripReason.DRIFT_WARNING.value}  # events that latch nothing
 
 
 def priority(reason: str) -> str:
-    # An e-stop is someone's deliberate stop; every other trip is the cell protecting itself.
+    # An e-stop is someone's deliberate stop; every other trip is the cell protecting itself; a
+    # warning latches nothing.
+    if reason in WARNINGS:
+        return "low"
     return "medium" if reason == TripReason.ESTOP.value else "high"
 
 
@@ -75,7 +84,7 @@ def _first_outs(s: Session, rows: list[SafetyEventRow]) -> set[int]:
         return set()
     q = (
         select(func.min(SafetyEventRow.id))
-        .where(or_(*conds))
+        .where(or_(*conds), col(SafetyEventRow.reason).not_in(WARNINGS))  # a warning trips nothing
         .group_by(col(SafetyEventRow.cleared_at))
     )
     return {int(i) for i in s.exec(q).all() if i is not None}

@@ -161,6 +161,11 @@ def test_a_reset_with_a_fault_still_injected_names_it(server) -> None:
     first = _events(client, viewer, "sensor_spike")[-1]  # newest first
     size = float(first["detail"].removeprefix("flange sensor: a one-sample outlier of ")[:4])
     assert size == pytest.approx(40.0, abs=0.5) and not first["backoff"], first
+    alarm = next(
+        a for a in client.get("/api/v1/alarms", headers=viewer).json() if a["id"] == first["id"]
+    )
+    assert alarm["priority"] == "low" and alarm["text"].startswith("Sensor spike (warning): ")
+    assert not alarm["first_out"]
     assert client.get("/api/v1/cell", headers=viewer).json()["mode"] == "idle"
     assert client.post(URL, json={"fault": "yank"}, headers=eng).status_code == 200
     wait_mode(client, viewer, "fault")
