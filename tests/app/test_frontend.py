@@ -408,7 +408,19 @@ def test_the_3d_view_comes_from_the_app_s_origin_behind_the_session(browser, ser
     page.close()
 
 
-VIEWS = ["operate", "alarms", "runs", "viewer3d", "diagnostics", "reports"]
+VIEWS = [
+    "operate",
+    "alarms",
+    "runs",
+    "training",
+    "models",
+    "analysis",
+    "orders",
+    "events",
+    "reports",
+    "viewer3d",
+    "diagnostics",
+]
 
 
 @pytest.mark.parametrize("size", [(1280, 800), (1920, 1080)])
@@ -425,6 +437,7 @@ def test_every_view_fits_the_screen_and_is_photographed(browser, server, size) -
     for view in VIEWS:
         page.click(f".tab[data-view={view}]")
         if view == "runs" and runs:
+            page.check(f"input[data-pick='{runs[0]['id']}']")
             page.click(f"button[data-open='{runs[0]['id']}']")
             page.wait_for_function(
                 "document.getElementById('run-map-note').textContent.includes('points')"
@@ -449,25 +462,41 @@ def test_every_view_fits_the_screen_and_is_photographed(browser, server, size) -
     page.close()
 
 
-def test_a_completed_report_opens_from_the_page_with_its_figures(browser, server) -> None:
+def test_a_quick_report_started_from_the_page_opens_with_its_checks_and_figures(
+    browser, server
+) -> None:
     base, keys = server
     eng = {"X-API-Key": keys["engineer"]}
-    job = httpx.post(f"{base}/api/v1/usecase-reports", headers=eng, json={"quick": True}).json()
+    w = open_page(browser)
+    page = w.page
+    sign_in(page, base, keys["engineer"])
+    page.click(".tab[data-view=reports]")
+    assert page.is_checked("#rp-quick")
+    page.click("#rp-start")
+    page.wait_for_function("document.getElementById('rp-msg').textContent.includes('started')")
+    job_id = int(page.inner_text("#rp-msg").split("report ")[1].split(" ")[0])
+    # Its steps show while it runs.
+    page.wait_for_function(
+        f"document.getElementById('reports').textContent.includes('report {job_id}')"
+    )
     deadline = time.monotonic() + 400
     while time.monotonic() < deadline:
-        st = httpx.get(f"{base}/api/v1/usecase-reports/{job['id']}", headers=eng).json()
+        st = httpx.get(f"{base}/api/v1/usecase-reports/{job_id}", headers=eng).json()
         if st["status"] not in ("queued", "running"):
             break
         time.sleep(1.0)
     assert st["status"] == "completed", st
-    w = open_page(browser)
-    page = w.page
-    sign_in(page, base, keys["viewer"])
-    page.click(".tab[data-view=reports]")
     link = page.wait_for_selector("#reports a[href$='report.html']", timeout=15000)
     assert f"{st['checks_passed']} of {st['checks_total']} checks hold" in page.inner_text(
         "#reports"
     )
+    page.wait_for_function(
+        f"document.querySelectorAll('#checks-table tbody tr').length === {st['checks_total']}"
+    )
+    assert page.locator("#checks-figures a").count() >= 1
+    shot_name = ARTIFACTS / "reports-checks.png"
+    ARTIFACTS.mkdir(exist_ok=True)
+    page.screenshot(path=str(shot_name), full_page=True)
     w.check()
     link.click()
     page.wait_for_load_state("load")

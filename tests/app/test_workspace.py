@@ -1,0 +1,337 @@
+"""The engineer's workspace in a real browser (Debian's chromium through Playwright) against a real
+server with the simulated cell, runs recorded through the API in the fixture: the runs table
+filtered and a run opened, exports read back, training started from the page and followed to its
+end, its per-fold table and Fig. 4.2, a model activated (and a refusal in words), an expert run
+compared with a naive one, and a quick use-case report started from the page and opened. No
+console errors; screenshots of each view go to artifacts/."""
+
+from __future__ import annotations
+
+import csv
+import io
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+
+from tests.app.live import live_server
+from tests.app.test_frontend import ARTIFACTS, CHROMIUM, Watched, open_page, sign_in
+from tests.app.waits import wait_status
+
+pytestmark = pytest.mark.timeout(900)
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Any]:
+    playwright = pytest.importorskip("playwright.sync_api")
+    if not Path(CHROMIUM).exists():
+        pytest.skip("Debian's chromium is not installed (.ci/run installs it)")
+    with playwright.sync_playwright() as pw:
+        b = pw.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
+        yield b
+        b.close()
+
+
+@pytest.fixture(scope="module")
+def cell(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
+    """A server with three demonstrations on the whiteboard (two by the virtual expert, one by
+    the naive operator, two cycles each) and one on another surface, recorded by the MES."""
+    with live_server(Path(tmp_path_factory.mktemp("workspace"))) as (base, keys):
+        runs: dict[str, list[int]] = {"expert": [], "naive": [], "other": []}
+        with httpx.Client(base_url=base, headers={"X-API-Key": keys["engineer"]}, timeout=30) as c:
+            assert c.post("/api/v1/control", json={"location": "remote"}).status_code == 200
+            surfaces = [s["name"] for s in c.get("/api/v1/surfaces").json()]
+            other = next(s for s in surfaces if s != "whiteboard")
+            plan = [
+                ("expert", "whiteboard", 1),
+                ("expert", "whiteboard", 2),
+                ("naive", "whiteboard", 3),
+                ("other", other, 4),
+            ]
+            for who, surface, seed in plan:
+                body = {
+                    "surface": surface,
+                    "virtual_operator": "naive" if who == "naive" else "expert",
+                    "cycles": 2,
+                    "seed": seed,
+                    "operator_label": f"{who}-{seed}",
+                }
+                r = c.post("/api/v1/demonstrations", json=body)
+                assert r.status_code == 201, r.text
+                assert wait_status(c, r.json()["id"], {}, timeout_s=180)["status"] == "completed"
+                runs[who].append(int(r.json()["id"]))
+        yield {"base": base, "keys": keys, "runs": runs, "other": other}
+
+
+def shot(page: Any, name: str) -> None:
+    ARTIFACTS.mkdir(exist_ok=True)
+    page.screenshot(path=str(ARTIFACTS / f"workspace-{name}.png"), full_page=True)
+
+
+def engineer_page(browser: Any, cell: dict[str, Any]) -> Watched:
+    w = open_page(browser, 1280, 800)
+    sign_in(w.page, cell["base"], cell["keys"]["engineer"])
+    return w
+
+
+ROWS = "document.querySelectorAll('#runs-table tbody tr[data-run]').length"
+
+
+def tick(page: Any, ids: list[int]) -> None:
+    page.click(".tab[data-view=runs]")
+    page.wait_for_selector("#runs-table tbody tr[data-run]")
+    page.click("#runs-clear")
+    for i in ids:
+        page.check(f"input[data-pick='{i}']")
+
+
+def test_the_runs_table_filters_on_the_server_and_a_run_opens_with_plots_and_colormap(
+    browser, cell
+) -> None:
+    w = engineer_page(browser, cell)
+    page = w.page
+    page.click(".tab[data-view=runs]")
+    page.wait_for_selector("#runs-table tbody tr[data-run]")
+    assert page.locator("#runs-table tbody tr[data-run]").count() == 4
+    # Filter: the whiteboard's demonstrations by the naive operator's label.
+    page.wait_for_function("document.querySelectorAll('#rf-surface option').length > 2")
+    page.select_option("#rf-surface", "whiteboard")
+    page.wait_for_function(f"{ROWS} == 3")
+    page.select_option("#rf-operator", "naive-3")
+    page.wait_for_function(f"{ROWS} == 1")
+    naive = cell["runs"]["naive"][0]
+    assert page.locator(f"#runs-table tr[data-run='{naive}']").count() == 1
+    assert "1–1 of 1" in page.inner_text("#runs-page")
+    page.select_option("#rf-operator", "")
+    page.wait_for_function(f"{ROWS} == 3")
+
+    expert = cell["runs"]["expert"][0]
+    page.click(f"button[data-open='{expert}']")
+    page.wait_for_function("document.querySelectorAll('#run-plots .uplot').length === 4")
+    page.wait_for_function(
+        "document.getElementById('run-map-note').textContent.includes('points of')"
+    )
+    # The plots hold the server's envelope: data in every chart, and the cycle table is full.
+    status = page.inner_text("#chart-run-fn")
+    assert "min/max of 900 buckets" in status, status
+    assert page.locator("#cycle-table tbody tr").count() == 2
+    note = page.inner_text("#run-map-note")
+    assert int(note.split(" points")[0]) > 100, note
+    page.wait_for_function(
+        "document.getElementById('ink-after-note').textContent.includes('% of the marked ink')"
+    )
+    # Zoom by dragging across a plot: the envelope is asked again for the narrower window.
+    page.locator("#chart-run-fn .u-over").scroll_into_view_if_needed()
+    box = page.locator("#chart-run-fn .u-over").bounding_box()
+    assert box is not None
+    page.mouse.move(box["x"] + box["width"] * 0.40, box["y"] + box["height"] / 2)
+    page.mouse.down()
+    page.mouse.move(box["x"] + box["width"] * 0.42, box["y"] + box["height"] / 2, steps=5)
+    page.mouse.up()
+    page.wait_for_function(
+        "document.querySelector('#chart-run-fn').textContent.includes('full rate')"
+    )
+    shot(page, "runs")
+    w.check()
+    page.close()
+
+
+def test_a_run_exports_as_csv_and_parquet_and_both_read_back(browser, cell, tmp_path) -> None:
+    pa = pytest.importorskip("pyarrow.parquet")
+    w = engineer_page(browser, cell)
+    page = w.page
+    run = cell["runs"]["expert"][1]
+    page.click(".tab[data-view=runs]")
+    page.wait_for_selector(f"button[data-open='{run}']").click()
+    title = "document.getElementById('run-title').textContent"
+    page.wait_for_function(f"{title}.includes('Run {run}')")
+    with page.expect_download() as got:
+        page.click("#run-csv")
+    csv_path = tmp_path / "run.csv"
+    got.value.save_as(csv_path)
+    with page.expect_download() as got:
+        page.click("#run-parquet")
+    pq_path = tmp_path / "run.parquet"
+    got.value.save_as(pq_path)
+    n = httpx.get(
+        f"{cell['base']}/api/v1/runs/{run}", headers={"X-API-Key": cell["keys"]["viewer"]}
+    ).json()["n_samples"]
+    rows = list(csv.reader(io.StringIO(csv_path.read_text())))
+    assert "fh_x" in rows[0] and len(rows) - 1 == n
+    table = pa.read_table(pq_path)
+    assert table.num_rows == n and "fenv_z" in table.column_names
+    col = rows[0].index("fenv_z")
+    assert float(rows[1][col]) == pytest.approx(table.column("fenv_z")[0].as_py(), abs=1e-5)
+    w.check()
+    page.close()
+
+
+def test_training_from_the_page_progresses_to_its_end_and_shows_folds_and_fig_4_2(
+    browser, cell
+) -> None:
+    w = engineer_page(browser, cell)
+    page = w.page
+    ids = cell["runs"]["expert"] + cell["runs"]["naive"]
+    tick(page, ids)
+    page.click(".tab[data-view=training]")
+    assert str(len(ids)) in page.inner_text("#tr-picked")
+    page.fill("#tr-epochs", "300")
+    page.click("#tr-start")
+    page.wait_for_function("document.getElementById('tr-msg').textContent.includes('started')")
+    seen: list[float] = []
+    deadline = time.monotonic() + 600
+    while time.monotonic() < deadline:
+        seen.append(float(page.eval_on_selector("#tr-progress", "e => e.value")))
+        if "completed" in page.inner_text("#tr-progress-text"):
+            break
+        time.sleep(0.2)
+    text = page.inner_text("#tr-progress-text")
+    assert "completed" in text and "100 %" in text, text
+    between = sorted(set(seen))
+    assert any(0 < v < 1 for v in seen), f"the bar never moved between its ends: {between}"
+    assert seen == sorted(seen), "the bar went backwards"
+    # Per fold: one held-out run each, the model beside both baselines.
+    page.wait_for_function(f"document.querySelectorAll('#tr-folds tbody tr').length === {len(ids)}")
+    cells = page.eval_on_selector_all(
+        "#tr-folds tbody tr", "rows => rows.map(r => [...r.cells].map(c => c.textContent.trim()))"
+    )
+    for fold in cells:
+        assert fold[1].isdigit() and int(fold[1]) in ids, fold
+        for rmse in fold[2:5]:
+            assert len(rmse.split(" / ")) == 3 and all(float(x) >= 0 for x in rmse.split(" / "))
+    page.wait_for_function(f"document.querySelectorAll('#tr-fig .uplot').length === {len(ids)}")
+    assert "held-out trials" in page.inner_text("#tr-fig-note")
+    shot(page, "training")
+    w.check()
+    page.close()
+
+
+def test_a_model_is_activated_from_the_page_and_a_refused_one_says_why(browser, cell) -> None:
+    base, keys = cell["base"], cell["keys"]
+    eng = {"X-API-Key": keys["engineer"]}
+    # A model without fed-back inputs, trained through the API on the whiteboard's demonstrations.
+    r = httpx.post(
+        f"{base}/api/v1/training-runs",
+        headers=eng,
+        json={"surfaces": ["whiteboard"], "features": "nocopy", "epochs": 40},
+    )
+    assert r.status_code == 202, r.text
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline:
+        tr = httpx.get(f"{base}/api/v1/training-runs/{r.json()['id']}", headers=eng).json()
+        if tr["status"] not in ("queued", "running"):
+            break
+        time.sleep(0.5)
+    assert tr["status"] == "completed", tr
+    model = tr["model_id"]
+    w = engineer_page(browser, cell)
+    page = w.page
+    page.click(".tab[data-view=models]")
+    row = page.wait_for_selector(f"#models-table tr[data-model='{model}']")
+    assert "n/a, no fed-back inputs" in row.inner_text()
+    # Refused: the model was trained on the whiteboard, not on the other surface.
+    page.select_option(f"select[data-surface-for='{model}']", cell["other"])
+    page.click(f"button[data-activate='{model}']")
+    page.wait_for_function("document.getElementById('md-msg').classList.contains('err')")
+    refusal = page.inner_text("#md-msg")
+    assert "409" in refusal and "not trained on" in refusal, refusal
+    # Accepted on the whiteboard, with the active model before and after.
+    page.select_option(f"select[data-surface-for='{model}']", "whiteboard")
+    page.click(f"button[data-activate='{model}']")
+    page.wait_for_function("document.getElementById('md-msg').classList.contains('ok')")
+    msg = page.inner_text("#md-msg")
+    assert "loop gain: accepted" in msg and f"after model {model}" in msg, msg
+    page.wait_for_function(
+        f"document.querySelector(\"#models-table tr[data-model='{model}']\").textContent"
+        ".includes('active: whiteboard')"
+    )
+    page.select_option("#md-surface", "whiteboard")
+    page.wait_for_function(
+        "document.querySelector('#activations-table tbody').textContent.includes('activate')"
+    )
+    who = page.inner_text("#activations-table tbody")
+    assert f"model {model}" in who and "engineer" in who, who
+    shot(page, "models")
+    w.check(allowed=[(409, f"api/v1/models/{model}/activate")])
+    page.close()
+
+
+def test_an_expert_run_is_compared_with_a_naive_one(browser, cell, tmp_path) -> None:
+    w = engineer_page(browser, cell)
+    page = w.page
+    expert, naive = cell["runs"]["expert"][0], cell["runs"]["naive"][0]
+    tick(page, [expert, naive])
+    page.click(".tab[data-view=analysis]")
+    page.wait_for_function("document.querySelectorAll('#an-fig32b .uplot').length === 2")
+    page.wait_for_function("document.querySelectorAll('#an-fig43 .uplot').length === 1")
+    page.wait_for_function(
+        "document.getElementById('an-map-b-title').textContent.includes('points')"
+    )
+    legend = page.inner_text("#chart-fig32b-max_fh_n")
+    assert f"run {expert} expert" in legend and f"run {naive} naive" in legend, legend
+    # The CSV is what the chart draws: a row per cycle, a column per run.
+    with page.expect_download() as got:
+        page.click("#chart-fig32b-max_fh_n button[data-export=csv]")
+    path = tmp_path / "fig.csv"
+    got.value.save_as(path)
+    rows = list(csv.reader(io.StringIO(path.read_text())))
+    assert len(rows) == 3 and len(rows[0]) == 3, rows
+    api = httpx.get(
+        f"{cell['base']}/api/v1/runs/{naive}", headers={"X-API-Key": cell["keys"]["viewer"]}
+    ).json()
+    assert float(rows[1][2]) == pytest.approx(api["cycle_stats"]["max_fh_n"][0])
+    # The naive operator presses harder than the expert, as in the thesis's Fig. 3.2b.
+    assert float(rows[1][2]) > float(rows[1][1])
+    with page.expect_download() as got:
+        page.click("#chart-fig43-fint button[data-export=png]")
+    png = tmp_path / "fig.png"
+    got.value.save_as(png)
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    shot(page, "analysis")
+    w.check()
+    page.close()
+
+
+def test_orders_and_events_are_listed(browser, cell) -> None:
+    w = engineer_page(browser, cell)
+    page = w.page
+    page.click(".tab[data-view=events]")
+    page.wait_for_function("document.querySelectorAll('#events-table tbody tr').length >= 8")
+    assert "demonstration completed" in page.inner_text("#events-table")
+    page.select_option("#ev-kind", "safety")
+    page.wait_for_function(
+        "!document.querySelector('#events-table').textContent.includes('demonstration completed')"
+    )
+    shot(page, "events")
+    # A work order from the MES: its state and result appear in the table as the order ends.
+    mes = {"X-API-Key": cell["keys"]["operator"]}
+    r = httpx.post(
+        f"{cell['base']}/api/v1/work-orders",
+        headers=mes,
+        json={"order_id": "WO-page-1", "surface": "whiteboard", "cycles": 1},
+    )
+    assert r.status_code in (201, 202), r.text
+    deadline = time.monotonic() + 180
+    while time.monotonic() < deadline:
+        order = httpx.get(f"{cell['base']}/api/v1/work-orders/WO-page-1", headers=mes).json()
+        if order["state"] not in ("waiting", "running"):
+            break
+        time.sleep(0.5)
+    page.click(".tab[data-view=orders]")
+    row = page.wait_for_selector("#orders-table tr[data-order='WO-page-1']")
+    page.wait_for_function(
+        "s => document.querySelector(\"#orders-table tr[data-order='WO-page-1']\")"
+        ".textContent.includes(s)",
+        arg=order["state"],
+    )
+    if order["state"] == "completed":
+        assert "%" in row.inner_text()
+    else:
+        assert order["error"] and order["error"][:30] in row.inner_text()
+    assert row.query_selector("button[data-cancel]").is_disabled()
+    shot(page, "orders")
+    w.check()
+    page.close()
