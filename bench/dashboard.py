@@ -187,6 +187,7 @@ def run(
                     "(() => { const s = window.__console.stats;"
                     " return {frames: s.frames, lost: s.lost, dropped: s.droppedTicks,"
                     " ticks: s.ticks, ring: window.__console.ring.size,"
+                    " transit: s.transitStats(),"
                     " loaf: window.__loaf ? window.__loaf.slice() : null}; })()"
                 )
                 heap1 = heap(True)
@@ -227,6 +228,7 @@ def run(
         "rtf": cell.get("rtf"),
         "lag_p99_ms": cell.get("lag_p99_ms"),
         "trace": traced,
+        "latency": s1.get("transit"),
     }
     lf = "n/a" if res["long_frames"] is None else str(res["long_frames"])
     res["text"] = "\n".join(
@@ -246,6 +248,7 @@ def run(
             f"sampled every {SAMPLE_S:g} s: {res['heap_mb_min']:.1f}-{res['heap_mb_max']:.1f} MB "
             f"(ring buffer: {res['ring_ticks']} ticks kept)",
             _trace_line(traced),
+            _latency_line(res["latency"]),
             f"server loop at the end: {res['loop_hz']:.0f} Hz, real-time factor "
             f"{res['rtf']:.3f}, lag p99 {res['lag_p99_ms']:.1f} ms; page errors: "
             f"{len(errors)}",
@@ -263,4 +266,13 @@ def _trace_line(t: dict[str, Any]) -> str:
         f"p95 {t['busy_p95_ms']:.2f} ms (target p95 <= 16 ms), max {t['busy_max_ms']:.1f} ms "
         f"over {t['frames']} frames; frame interval p50 {t['interval_p50_ms']:.1f} ms, "
         f"p95 {t['interval_p95_ms']:.1f} ms; main thread busy {100 * t['busy_fraction']:.0f} %"
+    )
+
+
+def _latency_line(t: dict[str, Any] | None) -> str:
+    if not t:
+        return "frame latency: not measured (no frame carried its send time)"
+    return (
+        f"frame latency, the server's send to the page's handler (last 10 s, {t['n']} frames): "
+        f"p50 {t['p50']:.1f} ms, p95 {t['p95']:.1f} ms, max {t['max']:.1f} ms"
     )

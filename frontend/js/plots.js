@@ -76,13 +76,17 @@ class Trend {
     const axisColor = css("--plot-axis");
     const grid = css("--plot-grid");
     const series = [{}];
-    const bands = [];
+    // The envelope between a signal's min and max is filled by _drawFill, one plain polygon per
+    // run of columns: uPlot's own bands clip to each series' path, which costs several times
+    // more to raster without a GPU.
+    const fills = [];
+    this.fills = fills;
     s.signals.forEach((sig, i) => {
       const color = pal[sig.color] || pal.one;
       const base = { stroke: color, width: 1.5, dash: sig.dash || [], points: { show: false }, spanGaps: false };
       series.push({ ...base, label: `${sig.label} max` });
       series.push({ ...base, label: `${sig.label} min` });
-      bands.push({ series: [1 + 2 * i, 2 + 2 * i], fill: `${color}55` });
+      fills.push(`${color}55`);
     });
     const self = this;
     const width = Math.max(200, this.el.clientWidth - 14);
@@ -102,9 +106,8 @@ class Trend {
           label: s.unit, labelSize: 18 },
       ],
       series,
-      bands,
       hooks: {
-        drawAxes: [(u) => self._drawBand(u)],
+        drawAxes: [(u) => { self._drawBand(u); self._drawFill(u); }],
         draw: [(u) => self._drawLimits(u)],
         setCursor: [(u) => { self.cursorIdx = u.cursor.idx; self._legend(); }],
       },
@@ -199,6 +202,35 @@ class Trend {
     ctx.restore();
   }
 
+  _drawFill(u) {
+    const env = this.env;
+    if (!env) return;
+    const ctx = u.ctx;
+    const n = env.x.length;
+    const xs = new Float64Array(n);
+    for (let b = 0; b < n; b++) xs[b] = u.valToPos(env.x[b], "x", true);
+    ctx.save();
+    for (let i = 0; i < this.fills.length; i++) {
+      const hi = env.hi[i];
+      const lo = env.lo[i];
+      ctx.fillStyle = this.fills[i];
+      ctx.beginPath();
+      let b = 0;
+      while (b < n) {
+        while (b < n && hi[b] === null) b++;
+        const start = b;
+        while (b < n && hi[b] !== null) b++;
+        if (b - start < 2) continue;
+        ctx.moveTo(xs[start], u.valToPos(hi[start], "y", true));
+        for (let k = start + 1; k < b; k++) ctx.lineTo(xs[k], u.valToPos(hi[k], "y", true));
+        for (let k = b - 1; k >= start; k--) ctx.lineTo(xs[k], u.valToPos(lo[k], "y", true));
+        ctx.closePath();
+      }
+      ctx.fill();
+    }
+    ctx.restore();
+  }
+
   _drawLimits(u) {
     const lim = this.spec.limit;
     if (lim === undefined) return;
@@ -238,7 +270,8 @@ export class Trends {
     this.sources = ["fh", "fenv"];
     this.axes = ["x", "z"];
     this.charts = [];
-    this.next = 0; // the chart to redraw first on the next animation frame
+    this.pending = []; // the charts of the round being redrawn, one per animation frame
+    this.roundEnd = 0; // the instant the round draws up to
     this.dirty = true;
     this.lastRender = 0;
     this.renderMs = [];
@@ -276,6 +309,7 @@ export class Trends {
   build() {
     for (const c of this.charts) c.destroy();
     this.charts = this.specs().map((s) => new Trend(this.root, s, this.ring));
+    this.pending = [];
     this.dirty = true;
   }
 
@@ -320,38 +354,35 @@ export class Trends {
     return [Math.min(last, first + this.windowS), last];
   }
 
-  /** Called every animation frame: redraws at most one chart, the next one behind in turn, and
-   * says whether it drew. Drawing every chart in one frame costs their script and, heavier on a
-   * machine without a GPU, the raster of all their canvases at that frame's commit; one per frame
-   * keeps each frame short while every chart still follows the data several times a second. */
+  /** Called every animation frame: redraws at most one chart and says whether it drew. Drawing
+   * every chart in one frame costs their script and, heavier on a machine without a GPU, the
+   * raster of all their canvases at that frame's commit; one per frame keeps each frame short.
+   * The charts behind are redrawn in rounds, every chart of a round up to the same instant, so
+   * their time axes agree; a round takes a frame per chart. */
   frame() {
-    if (!this.dirty || !this.ring.size) return false;
-    const n = this.charts.length;
-    for (let k = 0; k < n; k++) {
-      const i = (this.next + k) % n;
-      const c = this.charts[i];
-      if (!c.stale) continue;
-      const t0 = performance.now();
-      const end = this.paused ? this.viewEnd : this.ring.last();
-      c.render(end - this.windowS, end);
-      c.stale = false;
-      this.next = (i + 1) % n;
-      this.renderMs.push(performance.now() - t0);
-      if (this.renderMs.length > 300) this.renderMs.shift();
-      this._dirty = this.charts.some((x) => x.stale);
-      return true;
+    if (!this.ring.size) return false;
+    if (!this.pending.length) {
+      const stale = this.charts.filter((c) => c.stale);
+      if (!stale.length) return false;
+      for (const c of stale) c.stale = false;
+      this.pending = stale;
+      this.roundEnd = this.paused ? this.viewEnd : this.ring.last();
     }
-    this._dirty = false;
-    return false;
+    const c = this.pending.shift();
+    const t0 = performance.now();
+    c.render(this.roundEnd - this.windowS, this.roundEnd);
+    this.renderMs.push(performance.now() - t0);
+    if (this.renderMs.length > 300) this.renderMs.shift();
+    return true;
   }
 
+  /** Every chart is to be redrawn (new data, a new window, pause, scrub, a new size). */
   set dirty(v) {
-    this._dirty = v;
     if (v) for (const c of this.charts || []) c.stale = true;
   }
 
   get dirty() {
-    return this._dirty;
+    return (this.pending || []).length > 0 || (this.charts || []).some((c) => c.stale);
   }
 
   /** New data arrived; the charts follow it unless paused. */

@@ -256,6 +256,14 @@ def test_a_virtual_expert_demonstration_starts_streams_and_stops_from_the_page(
     assert console(page, "c.stats.lost") == 0
     legend = page.inner_text("#plot-fenvn")
     assert "F_env,n" in legend and " N" in legend and "limit 80 N" in legend
+    ARTIFACTS.mkdir(exist_ok=True)
+    page.evaluate("window.scrollTo(0, 0)")
+    page.wait_for_timeout(3000)
+    page.screenshot(path=str(ARTIFACTS / "console-operate-streaming-1280x800.png"))
+    page.set_viewport_size({"width": 1920, "height": 1080})
+    page.wait_for_timeout(2000)
+    page.screenshot(path=str(ARTIFACTS / "console-operate-streaming-1920x1080.png"))
+    page.set_viewport_size({"width": 1280, "height": 800})
     run_id = int(re.search(r"demonstration (\d+) recording", page.inner_text("#demo-msg"))[1])
     page.click("#run-stop")
     page.wait_for_selector("#runstop-msg.ok")
