@@ -174,8 +174,17 @@ class SafetyLimitsPublic(BaseModel):
     workspace_min_m: list[float] = Field(min_length=3, max_length=3)
     workspace_max_m: list[float] = Field(min_length=3, max_length=3)
     max_travel_below_contact_m: float
-    watchdog_periods: float = Field(description="missed sensor samples before a trip")
-    backoff_m: float
+    watchdog_periods: float = Field(description="a sensor's periods without a new sample: trip")
+    frozen_repeats: int = Field(description="reads in a row whose new sample repeats the last")
+    spike_warn_n: float = Field(description="a one-sample outlier this large: a warning")
+    warn_interval_s: float = Field(description="at most one warning of a kind this often")
+    drift_warn_n: float = Field(description="tare-relative bias seen in the air: warning")
+    drift_limit_n: float = Field(description="tare-relative bias seen in the air: trip")
+    drift_clearance_m: float = Field(description="pad height over the workpiece that is air")
+    drift_filter_s: float = Field(description="the bias estimate's low-pass")
+    following_error_m: float = Field(description="tool this far from where commands put it: trip")
+    following_leak_s: float = Field(description="how long the following error remembers")
+    backoff_m: float = Field(description="the retraction in +z before a stop holds")
     backoff_speed_m_s: float
 
 
