@@ -25,9 +25,10 @@ from controller.modes import Mode
 from controller.record import COL
 from controller.snapshot import Snapshot
 from models.geometry import WorkpieceCircle
+from sim import scene
 from sim.cell import MujocoCell, SimConfig
 from sim.ink import InkSpec
-from sim.operators import OperatorPhase
+from sim.operators import HabitLog, InkSight, OperatorPhase
 from sim.surfaces import SurfaceSpec, preset
 
 
@@ -36,6 +37,7 @@ class SimSession:
     cell: MujocoCell
     loop: ControlLoop
     config: SimConfig
+    habits: HabitLog | None = None  # the last demonstration's operator: its habits, as pressed
 
     @property
     def circle_center_wp(self) -> tuple[float, float, float]:
@@ -132,6 +134,12 @@ def run_demonstration(
     loop.tick()
     for t in t_sub:
         t.wait(0)
+    person = session.cell.operator
+    if person is not None:  # the person sees the ink on this workpiece
+        cell = session.cell
+        person.sight = InkSight(
+            cell.ink, cell.info.workpiece_origin_m, cell.ink.spec.center_m, scene.PAD_RADIUS_M
+        )
     wall0 = time.perf_counter()
 
     def tick_progress(snap: Snapshot) -> None:
@@ -161,6 +169,7 @@ def run_demonstration(
         "wall_s": wall,
         "dropped_rows": rec.dropped,
     }
+    session.habits = person.habit_log() if person is not None else None
     return rows, meta
 
 
