@@ -2,8 +2,11 @@
 
 Fold i tests on trial i; of the remaining trials, the one after i (cyclically) is the validation
 trial for early stopping and the rest train. No sample of the test trial reaches scaling, training
-or early stopping. RMSE per fold along x, y, z; mean ± std per surface over the folds whose test
-trial is on that surface.
+or early stopping. The baselines are fitted on the same training trials as the model, but only on
+those of the test trial's surface (pooled across surfaces they would lose to any model that is
+told the surface); where a fold has no training trial on that surface they fall back to all.
+RMSE per fold along x, y, z; mean ± std per surface over the folds whose test trial is on that
+surface.
 """
 
 from __future__ import annotations
@@ -70,6 +73,13 @@ class ReplayBaseline:
     def predict(self, trial: Trial) -> np.ndarray:
         src = self._source
         return src.table[phase_bin(trial.phase_rad, src.bins)]
+
+
+def baseline_trials(train: list[Trial], surface: str) -> list[Trial]:
+    """The training trials a baseline is fitted on for a test trial on `surface`: those on the
+    same surface, or all of them where there is none."""
+    same = [t for t in train if t.surface == surface]
+    return same or train
 
 
 def surfaces_of(trials: list[Trial]) -> tuple[str, ...]:
@@ -183,7 +193,7 @@ def cross_validate(
     for f, tr in zip(fl, trained, strict=True):
         test = trials[f.test]
         x_test = trial_features(test, fs, surfaces)
-        train_trials = [trials[i] for i in f.train] + [trials[f.val]]
+        train_trials = baseline_trials([trials[i] for i in f.train] + [trials[f.val]], test.surface)
         predicted = tr.model.predict(x_test)
         if predictions is not None:
             predictions.append((test.run_id, test.f_h_n, predicted))
