@@ -48,9 +48,25 @@ def checks(report: UsecaseReport) -> list[Check]:
             t < r.constant.mean and t < r.replay.mean,
             f"{t:.2f} N vs constant {r.constant.mean:.2f} N, replay {r.replay.mean:.2f} N",
         )
+    for s in SURFACES:
+        r = uc2.surface(s).rmse_z
+        for name, v in (("replay", r.replay.mean), ("nocopy", r.nocopy.mean)):
+            add(
+                f"{s}: {name} RMSE z at most 0.85 × constant",
+                "result",
+                v <= 0.85 * r.constant.mean,
+                f"{v:.2f} N vs {r.constant.mean:.2f} N ({v / r.constant.mean:.2f}×)",
+            )
     d = uc2.default_features
     for s in SURFACES:
         a = uc2.surface(s).auto[d]
+        pc = a.profile_corr
+        add(
+            f"{s} ({d}): F_env,n along the phase follows the expert's (r ≥ 0.7)",
+            "result",
+            pc is not None and math.isfinite(pc) and pc >= 0.7,
+            f"r = {_fmt(pc)}",
+        )
         f, ref = mean_of(a.fenv_n), mean_of(a.expert_fenv_n)
         fd = a.fdelta_n or MeanStd(math.nan, math.nan)
         add(

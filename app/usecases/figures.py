@@ -3,7 +3,8 @@
 They follow the thesis: 3.2a (normal force along the path, naive and expert), 3.2b (max forces
 per cycle), 3.3 (an expert trial's signals), 4.1 (two surfaces), 4.2 (predicted and measured F_h,n
 on a held-out trial), 4.3 (normal forces in autonomous polishing with and without a push); plus the
-ink map before and after each autonomous run.
+autonomous F_env,n along the phase against the expert's, and the ink map before and after each
+autonomous run.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from app.usecases.measures import in_contact
+from app.usecases.measures import PROFILE_BINS, demos_profile, fenv_n_profile, in_contact
 from app.usecases.results import MeanStd, UsecaseReport, mean_of
 from app.usecases.traces import AutoRun, Demo, Traces
 from models.features import FeatureSet
@@ -189,6 +190,32 @@ def fig_ink(run: AutoRun, path: Path) -> None:
     _save(fig, path)
 
 
+def fig_profile(report: UsecaseReport, tr: Traces, path: Path) -> None:
+    """F_env,n by phase: the expert's demonstrations (mean of trials) and each autonomous run."""
+    from app.usecases.results import FEATURE_SETS, SURFACES
+
+    plt = _plt()
+    fig, axes = plt.subplots(1, len(SURFACES), figsize=(11, 4.2), sharey=True)
+    deg = (np.arange(PROFILE_BINS) + 0.5) * 360.0 / PROFILE_BINS
+    autos = {a.name: a for a in tr.autos}
+    for ax, s in zip(axes, SURFACES, strict=True):
+        experts = [d for d in tr.demos if d.operator == "expert" and d.surface == s]
+        ax.plot(deg, demos_profile(experts), "k-", lw=2, label="expert (demonstrations)")
+        for fs in FEATURE_SETS:
+            run = autos.get(f"uc2-{s}-{fs.value}")
+            if run is None:
+                continue
+            r = report.uc2.surface(s).auto[fs].profile_corr
+            label = f"autonomous, {fs.value} (r = {r:.2f})" if r is not None else fs.value
+            ax.plot(deg, fenv_n_profile(run.cols, run.circle, polish_only=True), label=label)
+        ax.set_title(s)
+        ax.set_xlabel("phase along the circle (°)")
+        ax.legend(fontsize=8)
+    axes[0].set_ylabel("F_env,n (N)")
+    fig.suptitle("pressing force along the phase: autonomous against the expert")
+    _save(fig, path)
+
+
 def write_figures(report: UsecaseReport, tr: Traces, out: Path) -> list[str]:
     out.mkdir(parents=True, exist_ok=True)
     by = {d.name: d for d in tr.demos}
@@ -204,7 +231,9 @@ def write_figures(report: UsecaseReport, tr: Traces, out: Path) -> list[str]:
     fig_4_3(autos[f"uc3-alone-{default}"], autos[f"uc3-push-{default}"], out / "fig4_3.png")
     other = FeatureSet.THESIS if default is FeatureSet.NOCOPY else FeatureSet.NOCOPY
     fig_4_3(autos[f"uc3-alone-{other}"], autos[f"uc3-push-{other}"], out / f"fig4_3_{other}.png")
+    fig_profile(report, tr, out / "fig_profile.png")
     names = [
+        "fig_profile",
         "fig3_2a",
         "fig3_2b",
         "fig3_3",

@@ -7,13 +7,15 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike
 
-from app.usecases.results import AutoMeasures, MeanStd, OperatorBlock, UC3Block
+from app.usecases.results import AutoMeasures, MeanStd, OperatorBlock, Shares, UC3Block
 from app.usecases.traces import AutoRun, Demo
 from controller.modes import Phase
 from models.cycles import cycle_stats
 from models.geometry import WorkpieceCircle
+from sim.operators import variance_shares
 
 DENSE_ARC_DEG = (45.0, 135.0)
+PROFILE_BINS = 36  # phase bins of the pressing-force profile (10° each)
 POLISH, RETRACT = Phase.POLISH.name.lower(), Phase.RETRACT.name.lower()  # as run files name them
 
 
@@ -43,7 +45,52 @@ def normal_impulse(cols: dict[str, np.ndarray]) -> float:
     return float(np.sum(np.clip(fn, 0.0, None)[in_contact(cols)]) * dt)
 
 
-def auto_measures(run: AutoRun, expert_fenv_n: MeanStd | None) -> AutoMeasures:
+def fenv_n_profile(
+    cols: dict[str, np.ndarray],
+    circle: WorkpieceCircle,
+    polish_only: bool = False,
+    bins: int = PROFILE_BINS,
+) -> np.ndarray:
+    """Mean F_env,n (N) in contact by phase along the circle (bins,), NaN where a bin is empty.
+
+    The phase is the angle about the circle's centre in its direction of travel. With
+    `polish_only` (an autonomous run) only its polish phase counts."""
+    mask = in_contact(cols)
+    if polish_only:
+        mask = mask & (np.asarray(cols["phase"]) == POLISH)
+    cx, cy = circle.center_xy
+    ang = np.arctan2(np.asarray(cols["pos_y"]) - cy, np.asarray(cols["pos_x"]) - cx)
+    b = np.floor(((circle.direction * ang) % (2 * math.pi)) / (2 * math.pi) * bins).astype(int)
+    b = np.minimum(b, bins - 1)[mask]
+    fn = -np.asarray(cols["fenv_z"])[mask]
+    n = np.bincount(b, minlength=bins)
+    total = np.bincount(b, weights=fn, minlength=bins)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out: np.ndarray = np.where(n > 0, total / np.maximum(n, 1), np.nan)
+    return out
+
+
+def demos_profile(demos: list[Demo]) -> np.ndarray:
+    """The demonstrations' mean F_env,n by phase: each trial's profile, averaged."""
+    if not demos:
+        return np.full(PROFILE_BINS, np.nan)
+    return np.nanmean(np.stack([fenv_n_profile(d.cols, d.circle) for d in demos]), axis=0)
+
+
+def profile_corr(run: AutoRun, reference: np.ndarray | None) -> float:
+    """Pearson r between an autonomous run's F_env,n by phase and a reference profile."""
+    if reference is None:
+        return math.nan
+    a = fenv_n_profile(run.cols, run.circle, polish_only=True)
+    ok = np.isfinite(a) & np.isfinite(reference)
+    if ok.sum() < 3 or np.std(a[ok]) == 0 or np.std(reference[ok]) == 0:
+        return math.nan
+    return float(np.corrcoef(a[ok], reference[ok])[0, 1])
+
+
+def auto_measures(
+    run: AutoRun, expert_fenv_n: MeanStd | None, expert_profile: np.ndarray | None = None
+) -> AutoMeasures:
     """The AUTO block of report.json for one autonomous run."""
     cols, meta = run.cols, run.meta
     phase = np.asarray(cols["phase"])
@@ -71,6 +118,7 @@ def auto_measures(run: AutoRun, expert_fenv_n: MeanStd | None) -> AutoMeasures:
         fdelta_n=mean_std(fdelta[polish]),
         alpha=float(meta["alpha"]),
         path_error_m=float(path_err.mean()) if path_err.size else None,
+        profile_corr=_finite(profile_corr(run, expert_profile)),
         cycles=int(math.floor(float(meta["cycles"]) + 1e-6)),
         safety_trips=len(meta["safety_events"]),
     )
@@ -116,7 +164,15 @@ def uc1_block(demos: list[Demo], stats: dict[str, np.ndarray]) -> OperatorBlock:
         ink_removed=float(np.mean(removed)),
         ink_per_impulse=float(np.mean(per_impulse)),
         ink_uniformity=float(np.mean([d.ink_uniformity for d in demos])),
+        variance_shares=_shares(demos, per_cycle_max=False),
+        variance_shares_max_fh_n=_shares(demos, per_cycle_max=True),
     )
+
+
+def _shares(demos: list[Demo], per_cycle_max: bool) -> Shares:
+    logs = [d.habits for d in demos if d.habits is not None]
+    v = variance_shares(logs, per_cycle_max=per_cycle_max)
+    return Shares(posture=v.posture, sight=v.sight, noise=v.noise)
 
 
 def expert_fenv_n(demos: list[Demo]) -> MeanStd | None:

@@ -8,7 +8,7 @@ import math
 from pathlib import Path
 
 from app.usecases.figures import write_figures
-from app.usecases.results import SURFACES, MeanStd, UsecaseReport
+from app.usecases.results import SURFACES, MeanStd, Shares, UsecaseReport
 from app.usecases.runner import Progress, UsecaseConfig, run_usecases
 
 
@@ -26,11 +26,24 @@ def _pct(v: float | None) -> str:
     return _ms(None if v is None else v * 100, " %", 1)
 
 
+def _shares(v: Shares) -> str:
+    return " / ".join(_pct(x) for x in (v.posture, v.sight, v.noise))
+
+
 def _tables(report: UsecaseReport) -> list[tuple[str, list[str], list[list[str]]]]:
     uc1, uc2, uc3 = report.uc1, report.uc2, report.uc3
     t1 = (
         "UC1 — expert vs naive, whiteboard (3 trials, per-cycle maxima)",
-        ["operator", "max F_h,n", "max F_h,t", "ink removed", "ink per N·s", "ink left CV"],
+        [
+            "operator",
+            "max F_h,n",
+            "max F_h,t",
+            "ink removed",
+            "ink per N·s",
+            "ink left CV",
+            "variance shares posture / sight / noise: F_h,n along the polish",
+            "at each cycle's max",
+        ],
         [
             [
                 who,
@@ -39,6 +52,8 @@ def _tables(report: UsecaseReport) -> list[tuple[str, list[str], list[list[str]]
                 _pct(b.ink_removed),
                 f"{b.ink_per_impulse:.2e}",
                 _ms(b.ink_uniformity),
+                _shares(b.variance_shares),
+                _shares(b.variance_shares_max_fh_n),
             ]
             for who, b in uc1.operators().items()
         ],
@@ -77,6 +92,7 @@ def _tables(report: UsecaseReport) -> list[tuple[str, list[str], list[list[str]]
             "F_Δ,n",
             "α",
             "path error",
+            "profile r",
             "cycles",
             "trips",
         ],
@@ -91,6 +107,7 @@ def _tables(report: UsecaseReport) -> list[tuple[str, list[str], list[list[str]]
                 _ms(a.fdelta_n, " N", 3),
                 _ms(a.alpha),
                 _ms((a.path_error_m or math.nan) * 1e3, " mm", 1),
+                _ms(a.profile_corr),
                 str(a.cycles),
                 str(a.safety_trips),
             ]
@@ -123,7 +140,8 @@ def _tables(report: UsecaseReport) -> list[tuple[str, list[str], list[list[str]]
 def _intro(report: UsecaseReport) -> list[str]:
     m = report.meta
     lines = [
-        f"polishcell {m.version}; seed {m.seed}; control {m.control_hz:g} Hz; "
+        f"polishcell {m.version} (report v{m.report_version}); seed {m.seed}; "
+        f"control {m.control_hz:g} Hz; "
         f"{m.trials} trials × {m.cycles} cycles; {m.epochs} training epochs; "
         f"took {m.duration_s:.0f} s.",
         f"Default feature set: {report.uc2.default_features.value}. Model α/β: "
@@ -132,8 +150,16 @@ def _intro(report: UsecaseReport) -> list[str]:
         )
         + ".",
     ]
+    lines.append(
+        "The virtual operators follow rules written in sim/operators.py (a posture profile along "
+        "the circle, pressing where they see ink, about 15 % noise): these use-cases validate the "
+        "pipeline on them, not how people polish."
+    )
     if m.quick:
         lines.append(f"Quick run — cut: {m.cut}.")
+    failed = [c.name for c in report.checks if not c.passed]
+    if failed:
+        lines.append(f"Not reached ({len(failed)}): " + "; ".join(failed) + ".")
     return lines
 
 

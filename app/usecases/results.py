@@ -14,6 +14,7 @@ from pydantic import BaseModel, BeforeValidator, ConfigDict, PlainSerializer
 
 from models.features import FeatureSet
 
+REPORT_VERSION = 3  # 3: per-surface baselines, profile_corr, the operators' variance shares
 SURFACES = ("whiteboard", "chipboard")  # one UC2 block each
 FEATURE_SETS = (FeatureSet.THESIS, FeatureSet.NOCOPY)  # one model each, in every use-case
 
@@ -50,14 +51,26 @@ class _Record(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
 
+class Shares(_Record):
+    """Fractions of the variance of an operator's press owed to each of their habits (sum 1)."""
+
+    posture: Real
+    sight: Real
+    noise: Real
+
+
 class OperatorBlock(_Record):
-    """UC1, one operator on whiteboard over all trials: per-cycle maxima (N) and the ink."""
+    """UC1, one operator on whiteboard over all trials: per-cycle maxima (N) and the ink, and the
+    variance shares of their habits in F_h,n along the polish phase (`variance_shares`) and in
+    each cycle's max F_h,n (`variance_shares_max_fh_n`)."""
 
     max_fh_n: MeanStd | None
     max_fh_t: MeanStd | None
     ink_removed: Real  # mean fraction removed per trial
     ink_per_impulse: Real  # fraction removed per N·s of F_env,n in contact
     ink_uniformity: Real  # coefficient of variation of the ink left along the line
+    variance_shares: Shares
+    variance_shares_max_fh_n: Shares
 
 
 class UC1(_Record):
@@ -87,6 +100,8 @@ class AutoMeasures(_Record):
     fdelta_n: MeanStd | None  # normal admittance input while polishing (N)
     alpha: Real  # the model's loop gain ∂F̂_h,n/∂F_env,n
     path_error_m: Real | None  # mean distance from the circle while polishing
+    # Pearson r of F_env,n by phase (36 bins) against the demonstrations' mean on the surface
+    profile_corr: Real | None
     cycles: int
     safety_trips: int
 
@@ -146,6 +161,7 @@ class LoopGains(_Record):
 
 
 class ReportMeta(_Record):
+    report_version: int = REPORT_VERSION
     quick: bool
     cut: str  # what a quick run leaves out
     seed: int

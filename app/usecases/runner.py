@@ -30,6 +30,7 @@ from app.usecases.measures import (
     DENSE_ARC_DEG,
     auto_measures,
     cycle_block,
+    demos_profile,
     expert_fenv_n,
     mean_std,
     uc1_block,
@@ -138,6 +139,7 @@ def _demo(cfg: UsecaseConfig, operator: str, surface: str, trial: int) -> Demo:
         operator=operator,
         seed=seed,
         ink_uniformity=session.cell.ink.left_uniformity(),
+        habits=session.habits,
     )
 
 
@@ -219,12 +221,13 @@ def run_usecases(
     for s in SURFACES:
         per = cv[FeatureSet.THESIS].per_surface[s]
         ref = expert_fenv_n(expert[s])
+        ref_profile = demos_profile(expert[s])
         auto: dict[FeatureSet, AutoMeasures] = {}
         for fs in FEATURE_SETS:
             say(f"autonomous: {fs.value} model on {s}")
             run = _auto(cfg, models[fs], s, f"uc2-{s}-{fs.value}")
             tr.autos.append(run)
-            auto[fs] = auto_measures(run, ref)
+            auto[fs] = auto_measures(run, ref, ref_profile)
         blocks[s] = SurfaceBlock(
             max_fh_n=mean_std(stats[s]["max_fh_n"]),
             max_fenv_t=mean_std(stats[s]["max_fenv_t"]),

@@ -11,6 +11,7 @@ import numpy as np
 from app.usecases.headless import Push
 from models.features import FeatureSet
 from models.geometry import WorkpieceCircle
+from sim.operators import HabitLog
 
 
 @dataclass
@@ -32,6 +33,7 @@ class Demo(Recording):
     operator: str
     seed: int
     ink_uniformity: float
+    habits: HabitLog | None = None  # the operator's press factors while polishing
 
 
 @dataclass

@@ -61,8 +61,9 @@ def test_report_json_follows_the_contract(quick) -> None:
         for a in b["auto"].values():
             assert set(a) == {
                 "ink_removed", "contact_fraction", "fenv_n", "expert_fenv_n", "fdelta_n",
-                "alpha", "path_error_m", "cycles", "safety_trips",
+                "alpha", "path_error_m", "profile_corr", "cycles", "safety_trips",
             }  # fmt: skip
+            assert a["profile_corr"] is None or -1.0 <= a["profile_corr"] <= 1.0
             _fraction(a["ink_removed"])
             _fraction(a["contact_fraction"])
             _ms(a["expert_fenv_n"])
@@ -75,9 +76,44 @@ def test_report_json_follows_the_contract(quick) -> None:
         }  # fmt: skip
         _fraction(u["dense_ink_left_alone"])
         _fraction(u["dense_ink_left_with_intervention"])
+    for who in ("expert", "naive"):
+        for key in ("variance_shares", "variance_shares_max_fh_n"):
+            shares = r["uc1"][who][key]
+            assert set(shares) == {"posture", "sight", "noise"}
+            assert all(0.0 <= v <= 1.0 for v in shares.values())
+            assert sum(shares.values()) == pytest.approx(1.0)
     m = r["meta"]
+    assert m["report_version"] == 3
     assert m["quick"] is True and "epochs" in m["cut"]
     assert m["control_hz"] == 500.0 and m["duration_s"] > 0 and m["version"]
+
+
+def _key_paths(o: object, pre: str = "") -> set[str]:
+    if not isinstance(o, dict):
+        return set()
+    out: set[str] = set()
+    for k, v in o.items():
+        p = f"{pre}.{k}" if pre else k
+        out.add(p)
+        if p not in ("checks", "figures"):
+            out |= _key_paths(v, p)
+    return out
+
+
+def test_every_v2_key_is_kept(quick) -> None:
+    """The keys of a version 2 report.json (written by the code before version 3) are all there."""
+    _, _, r = quick
+    v2 = set(json.loads((Path(__file__).parent / "report_v2_keys.json").read_text()))
+    assert len(v2) > 100
+    assert v2 <= _key_paths(r), sorted(v2 - _key_paths(r))
+
+
+def test_the_habits_spread_the_press_and_the_report_says_whose_rules_they_are(quick) -> None:
+    out, r, _ = quick
+    for who in ("expert", "naive"):
+        sh = r.uc1.operators()[who].variance_shares
+        assert sh.posture + sh.sight > sh.noise  # mostly the habits
+    assert "follow rules written in sim/operators.py" in (out / "report.md").read_text()
 
 
 def test_sign_checks_of_the_plumbing(quick) -> None:
@@ -133,8 +169,22 @@ def test_the_other_feature_set_is_reported_as_it_is(quick) -> None:
         auto = r.uc2.surface(s).auto
         assert abs(auto[FeatureSet.THESIS].alpha - 1.0) <= 0.2, (s, auto[FeatureSet.THESIS])
         assert auto[FeatureSet.NOCOPY].alpha == 0.0, (s, auto[FeatureSet.NOCOPY])
-    # Whatever it shows, the checks list agrees with the numbers above.
-    assert all(c.passed for c in r.checks), [c for c in r.checks if not c.passed]
+    # Whatever it shows, the checks list agrees with the numbers: every check but the issue's
+    # open-loop targets holds (they are reported as they come out), and those say what they
+    # measured.
+    targets = [c for c in r.checks if "0.85 × constant" in c.name]
+    assert len(targets) == 4
+    for s in ("whiteboard", "chipboard"):
+        rm = r.uc2.surface(s).rmse_z
+        by = {c.name: c.passed for c in targets}
+        assert by[f"{s}: replay RMSE z at most 0.85 × constant"] == (
+            rm.replay.mean <= 0.85 * rm.constant.mean
+        )
+        assert by[f"{s}: nocopy RMSE z at most 0.85 × constant"] == (
+            rm.nocopy.mean <= 0.85 * rm.constant.mean
+        )
+    others = [c for c in r.checks if c not in targets]
+    assert all(c.passed for c in others), [c for c in others if not c.passed]
 
 
 def test_report_files_and_figures(quick) -> None:
@@ -142,7 +192,7 @@ def test_report_files_and_figures(quick) -> None:
     for f in ("report.html", "report.md"):
         assert (out / f).stat().st_size > 1000
     figures = set(r.figures)
-    for f in ("fig3_2a", "fig3_2b", "fig3_3", "fig4_1", "fig4_2", "fig4_3"):
+    for f in ("fig_profile", "fig3_2a", "fig3_2b", "fig3_3", "fig4_1", "fig4_2", "fig4_3"):
         assert f"{f}.png" in figures
     # An ink map (before and after) for each of the 8 autonomous runs.
     assert len([f for f in figures if f.startswith("ink_")]) == 8

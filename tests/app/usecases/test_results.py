@@ -20,6 +20,7 @@ from app.usecases.results import (
     PredictorsRmse,
     ReportMeta,
     RmseZ,
+    Shares,
     SurfaceBlock,
     UC3Block,
     UsecaseReport,
@@ -33,11 +34,13 @@ NAN = math.nan
 def _report(diverged: MeanStd) -> UsecaseReport:
     ms = MeanStd(2.0, 0.5)
     op = OperatorBlock(
-        max_fh_n=ms, max_fh_t=None, ink_removed=0.9, ink_per_impulse=1e-3, ink_uniformity=0.1
-    )
+        max_fh_n=ms, max_fh_t=None, ink_removed=0.9, ink_per_impulse=1e-3, ink_uniformity=0.1,
+        variance_shares=Shares(posture=0.5, sight=0.3, noise=0.2),
+        variance_shares_max_fh_n=Shares(posture=NAN, sight=NAN, noise=NAN),
+    )  # fmt: skip
     auto = AutoMeasures(
         ink_removed=0.95, contact_fraction=1.0, fenv_n=ms, expert_fenv_n=ms, fdelta_n=None,
-        alpha=0.0, path_error_m=None, cycles=5, safety_trips=0,
+        alpha=0.0, path_error_m=None, profile_corr=NAN, cycles=5, safety_trips=0,
     )  # fmt: skip
     surface = SurfaceBlock(
         max_fh_n=ms, max_fenv_t=ms, max_speed=ms, max_mu=ms,
@@ -81,6 +84,10 @@ def test_the_json_keeps_the_report_shape() -> None:
     assert list(data["uc3"]) == ["nocopy"]
     assert data["meta"]["cv"]["thesis"]["whiteboard"]["mlp"]["z"] == [1.0, 0.1]
     assert data["meta"]["dense_arc_deg"] == [45.0, 135.0]
+    assert data["meta"]["report_version"] == 3
+    assert data["uc1"]["expert"]["variance_shares"] == {"posture": 0.5, "sight": 0.3, "noise": 0.2}
+    assert data["uc1"]["expert"]["variance_shares_max_fh_n"]["sight"] is None  # NaN: null
+    assert data["uc2"]["whiteboard"]["auto"]["nocopy"]["profile_corr"] is None
     assert data["checks"] == [
         {"name": "a check", "kind": "result", "passed": True, "detail": "1 vs 2"}
     ]
