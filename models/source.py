@@ -64,6 +64,13 @@ class LearnedSource:
         return out
 
 
+# The path guide's damper toward the demonstrations' mean speed yields to the learned speed profile:
+# at 100 N·s/m it halved the profile's swing along the circle (0.024 against the expert's
+# 0.051 m/s peak to peak on whiteboard); at 30 it keeps most of it (0.036; 0.045 of 0.052 on
+# chipboard), the same contact, ink removed and pressing, and still breaks a stall.
+SPEED_GAIN_N_S_PER_M = 30.0
+
+
 def autonomous_plan(
     artifact: ModelArtifact, workpiece_origin_m: np.ndarray, cycles: float
 ) -> AutonomousPlan:
@@ -81,4 +88,5 @@ def autonomous_plan(
         direction=circle.direction,
         cycles=cycles,
         speed_m_s=g.get("mean_speed_m_s") or None,
+        speed_gain_n_s_per_m=SPEED_GAIN_N_S_PER_M,
     )

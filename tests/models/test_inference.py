@@ -195,6 +195,10 @@ def test_the_plan_takes_the_models_circle_and_refuses_a_geometry_without_one(
     plan = autonomous_plan(trained_artifact, origin, cycles=2.0)
     np.testing.assert_allclose(plan.circle_center_m, origin)
     assert plan.radius_m == 0.1 and plan.direction == 1
+    # the damper toward the mean speed yields to the learned speed profile along the circle
+    assert plan.speed_gain_n_s_per_m == 30.0 and plan.speed_m_s == pytest.approx(
+        trained_artifact.geometry["mean_speed_m_s"]
+    )
     g = {k: v for k, v in trained_artifact.geometry.items() if k != "circle_radius_m"}
     no_radius = dataclasses.replace(trained_artifact, geometry=g)
     with pytest.raises(DataError, match="the model's geometry has no circle_radius_m"):
