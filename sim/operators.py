@@ -94,8 +94,8 @@ NAIVE = OperatorProfile(
     posture_press=0.22,
     sight_press=(0.9, 1.1),  # looks less at what is left
     sight_speed=(1.05, 0.95),
-    noise_cycle=0.16,
-    noise_ripple=0.12,
+    noise_cycle=0.13,  # about 15 % in all, as the expert: the habits differ, not the noise
+    noise_ripple=0.07,
     speed_noise=0.12,
     grip_stiffness_n_per_m=700.0,
 )

@@ -169,9 +169,10 @@ def test_sight_presses_harder_while_ink_is_visible_and_eases_off_as_it_vanishes(
 
 
 def test_noise_is_about_15_percent_and_the_habits_carry_most_of_the_spread(expert_wb) -> None:
-    from sim.operators import EXPERT, variance_shares
+    from sim.operators import EXPERT, NAIVE, variance_shares
 
     assert EXPERT.noise_std == pytest.approx(0.15, abs=0.01)
+    assert NAIVE.noise_std == pytest.approx(0.15, abs=0.01)
     st, _ = expert_wb
     noise = np.concatenate([lg.noise for lg in st["habits"]])
     assert 0.09 <= float(np.std(noise)) <= 0.2
