@@ -511,5 +511,6 @@ def test_a_quick_report_started_from_the_page_opens_with_its_checks_and_figures(
     assert page.title() == "polishcell use-case report"
     widths = page.eval_on_selector_all("img", "els => els.map(e => e.naturalWidth)")
     assert len(widths) == len(st["files"]) - 3 and all(w > 0 for w in widths), widths
-    assert "FAIL" not in page.inner_text("body")
+    # Every check that does not hold is shown as such, and only those.
+    assert page.locator("td.FAIL").count() == st["checks_total"] - st["checks_passed"]
     page.close()

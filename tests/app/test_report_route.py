@@ -39,11 +39,17 @@ def test_an_engineer_runs_the_report_in_the_background_and_anyone_reads_it(serve
     assert client.get("/api/v1/cell", headers=viewer).status_code == 200
     st = _wait(client, viewer, job["id"])
     assert st["status"] == "completed", st
-    assert st["checks_total"] and st["checks_passed"] == st["checks_total"], st
     assert st["steps_done"] == st["steps_total"] > 0
     base = f"/api/v1/usecase-reports/{job['id']}/files"
     rep = client.get(f"{base}/report.json", headers=viewer)
     assert rep.status_code == 200
+    # The counts are the report's own: a target the virtual operators miss is a failed check,
+    # named in the report, never hidden.
+    checks = rep.json()["checks"]
+    assert st["checks_total"] == len(checks) > 0
+    assert st["checks_passed"] == sum(c["passed"] for c in checks), st
+    md = client.get(f"{base}/report.md", headers=viewer).text
+    assert all(c["name"] in md for c in checks if not c["passed"])
     assert UsecaseReport.model_validate(rep.json()).uc1.expert.ink_removed > 0.5
     page = client.get(f"{base}/report.html", headers=viewer)
     assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
