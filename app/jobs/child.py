@@ -2,14 +2,18 @@
 ones that died, cancel.
 
 A job's child runs with one thread for numpy and torch and a nice level of 10, so the control
-loop keeps its core. What a job writes (a database row, a status file) is the job's own business;
-this only knows the processes.
+loop keeps its core. It never outlives its server: when the server is gone (killed, crashed), the
+child ends at once, so it cannot write a result over what the next server decided about the job.
+What a job writes (a database row, a status file) is the job's own business; this only knows the
+processes.
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
+import multiprocessing.connection
 import os
+import sys
 import threading
 from collections.abc import Callable
 from typing import Any
@@ -24,6 +28,33 @@ def background_priority() -> None:
         pass
 
 
+ORPHANED_EXIT = 75  # a child's exit code when its server went away
+
+
+def exit_with_parent() -> None:
+    """End this child process as soon as its parent is gone.
+
+    A spawned child holds the read end of a pipe whose write end only the parent holds: it reads
+    end-of-file the moment the parent dies, however it died (SIGKILL too). A watcher thread waits
+    for that and exits without cleaning up: the job's work has no one to report to."""
+    parent = mp.parent_process()
+    if parent is None:
+        return
+    sentinel = parent.sentinel
+
+    def watch() -> None:
+        multiprocessing.connection.wait([sentinel])
+        print(f"job process {os.getpid()}: the server is gone, exiting", file=sys.stderr)
+        os._exit(ORPHANED_EXIT)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
+def _child(target: Callable[..., None], *args: Any) -> None:
+    exit_with_parent()
+    target(*args)
+
+
 class Children:
     """The live child processes of one kind of job, by job id. Thread-safe."""
 
@@ -33,7 +64,7 @@ class Children:
         self._lock = threading.Lock()
 
     def spawn(self, job_id: int, target: Callable[..., None], *args: Any) -> None:
-        proc = self._ctx.Process(target=target, args=args, daemon=True)
+        proc = self._ctx.Process(target=_child, args=(target, *args), daemon=True)
         proc.start()
         with self._lock:
             self._procs[job_id] = proc
