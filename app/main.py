@@ -28,7 +28,7 @@ from app.api.routes import faults as fault_injection
 from app.api.ws import router as ws_router
 from app.db import bound_threads, make_engine, run_blocking, upgrade
 from app.jobs.reports import ReportManager
-from app.jobs.training import TrainingManager
+from app.jobs.training import TrainingManager, fail_abandoned
 from app.services import CellService, Conflict, NotFound, mark_interrupted, seed_surfaces
 from app.services.alarms import clear_left_active
 from app.services.auth import FailureThrottle, KeyCache, TokenStore
@@ -64,6 +64,9 @@ def _open(settings: Settings) -> _Parts:
     interrupted = mark_interrupted(engine)
     if interrupted:
         print(f"marked {interrupted} run(s) interrupted by the last shutdown")
+    abandoned = fail_abandoned(engine)  # their processes ended with the last server
+    if abandoned:
+        print(f"marked {abandoned} training run(s) failed: the last server stopped during them")
     clear_left_active(engine)  # a new controller has no latched trip: no alarm stays active
     return _Parts(
         engine=engine,

@@ -2,7 +2,10 @@
 
 The child opens the database itself, loads the runs' samples, cross-validates and fits the model,
 stores the artifact and reports progress in its training-run row. It runs at a lower priority with
-one thread. If it dies, the parent marks the training run failed.
+one thread. If it dies, the parent marks the training run failed. It never outlives the server
+(app/jobs/child.py): a server that stops, or is killed, leaves no training behind, and a training
+run it left queued or running is marked failed when it stops or, at the latest, when the next
+server starts.
 """
 
 from __future__ import annotations
@@ -16,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from sqlmodel import Session
+from sqlmodel import Session, col, select
 
 from app.jobs.child import Children, background_priority
 from app.tables import ModelRow, Run, TrainingRun, TrainingStatus
@@ -258,6 +261,21 @@ def child_main(db_url: str, tr_id: int) -> None:
 
 
 ACTIVE = (TrainingStatus.QUEUED.value, TrainingStatus.RUNNING.value)
+SERVER_STOPPED = "the server stopped while it was training"
+
+
+def fail_abandoned(engine: Any) -> int:
+    """At start: training runs a stopped server left queued or running have failed. Their process
+    ended with that server, so nothing will finish them. Returns how many."""
+    with Session(engine) as s:
+        rows = s.exec(select(TrainingRun).where(col(TrainingRun.status).in_(ACTIVE))).all()
+        for tr in rows:
+            tr.error = f"{SERVER_STOPPED} (found {tr.status} at the next start)"
+            tr.status = TrainingStatus.FAILED.value
+            tr.ended_at = datetime.now(UTC)
+            s.add(tr)
+        s.commit()
+        return len(rows)
 
 
 class TrainingManager:
@@ -327,7 +345,9 @@ class TrainingManager:
             )
 
     def close(self) -> None:
-        self._children.close()
+        """The server stops: its training processes end with it, and their runs fail."""
+        for tr_id in self._children.close():
+            self._end_row(tr_id, TrainingStatus.FAILED, SERVER_STOPPED)
 
 
 def artifact_from_blob(blob: bytes) -> Any:
