@@ -257,25 +257,44 @@ def _stats(rows: np.ndarray, meta: dict[str, Any]) -> dict[str, Any]:
 
 def mark_interrupted(engine: Engine) -> int:
     """Runs a crash left recording are marked interrupted, with their facts: they end at their last
-    sample (start time plus the cell time they span), with cycle statistics and duration."""
+    sample (start time plus the cell time they span), with cycle statistics and duration.
+
+    A run whose facts cannot be computed from what it stored (its metadata or rows do not make
+    sense) is still marked interrupted, with its sample count and the reason in `meta`: one bad run
+    must not keep the server from starting."""
     with Session(engine) as s:
         ids = [
             int(r.id or 0)
             for r in s.exec(select(Run).where(Run.status == RunStatus.RECORDING.value)).all()
         ]
-        for run_id in ids:
+    for run_id in ids:
+        with Session(engine) as s:
             run = s.get(Run, run_id)
             if run is None:
                 continue
             span = s.exec(
-                select(func.min(SampleChunk.t0_s), func.max(SampleChunk.t1_s)).where(
-                    SampleChunk.run_id == run_id
-                )
+                select(
+                    func.min(SampleChunk.t0_s),
+                    func.max(SampleChunk.t1_s),
+                    func.sum(SampleChunk.n_rows),
+                ).where(SampleChunk.run_id == run_id)
             ).one()
             started = run.started_at
             if started.tzinfo is None:
                 started = started.replace(tzinfo=UTC)
-            t0, t1 = span
+            t0, t1, n_rows = span
             ended = started + timedelta(seconds=float(t1 - t0)) if t0 is not None else started
-            finish_run(s, run_id, RunStatus.INTERRUPTED, ended_at=ended)
-        return len(ids)
+            try:
+                finish_run(s, run_id, RunStatus.INTERRUPTED, ended_at=ended)
+            except ValueError as exc:  # its rows or metadata do not make sense (DataError too)
+                s.rollback()
+                run = s.get(Run, run_id)
+                if run is None:
+                    continue
+                run.status = RunStatus.INTERRUPTED.value
+                run.ended_at = ended
+                run.n_samples = int(n_rows or 0)
+                run.meta = {**dict(run.meta or {}), "finish_error": f"{type(exc).__name__}: {exc}"}
+                s.add(run)
+                s.commit()
+    return len(ids)
