@@ -224,7 +224,7 @@ def _cmd_cv(args: argparse.Namespace) -> int:
 
 def _cmd_bench(args: argparse.Namespace) -> int:
     if args.seconds is None:
-        args.seconds = 60.0 if args.what == "dashboard" else 20.0
+        args.seconds = 60.0 if args.what in ("dashboard", "soak") else 20.0
     if args.what == "sim":
         from bench.sim import run as bench_sim
 
@@ -253,6 +253,12 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from bench.dashboard import run as bench_dashboard
 
         report = bench_dashboard(seconds=args.seconds)
+        print(json.dumps(report, indent=2) if args.json else report["text"])
+        return 0
+    if args.what == "soak":
+        from bench.soak import run as bench_soak
+
+        report = bench_soak(seconds=args.seconds)
         print(json.dumps(report, indent=2) if args.json else report["text"])
         return 0
     if args.what == "inference":
@@ -407,11 +413,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     bench = sub.add_parser("bench", help="benchmarks that print figures")
     bench.add_argument(
-        "what", choices=["sim", "train", "inference", "server", "viewer", "dashboard"]
+        "what", choices=["sim", "train", "inference", "server", "viewer", "dashboard", "soak"]
     )
     bench.add_argument("--control-hz", type=_control_hz, default=500.0)
     bench.add_argument(
-        "--seconds", type=float, default=None, help="simulated seconds (20); dashboard: wall (60)"
+        "--seconds",
+        type=float,
+        default=None,
+        help="simulated seconds (20); dashboard, soak: wall (60)",
     )
     bench.add_argument("--repeats", type=_positive_int, default=3)
     bench.add_argument(

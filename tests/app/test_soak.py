@@ -1,0 +1,49 @@
+"""`polishcell bench soak`, short: a live server recording demonstrations, three dashboards and an
+MES at 10 requests/s for 8 s. Only correctness is asserted (no 5xx, no sample missing, every
+figure in the report), never timing: the figures are printed."""
+
+from __future__ import annotations
+
+import re
+
+from bench.soak import run
+
+
+def test_a_short_soak_loses_no_sample_answers_no_5xx_and_reports_every_figure() -> None:
+    r = run(seconds=8.0, clients=3, rps=10.0)
+    print("\n" + r["text"])
+
+    # Correctness under the load.
+    assert r["errors_5xx"] == 0, r["statuses"]
+    assert r["mes_requests"] > 0 and r["statuses"].get("200", 0) > 0
+    assert r["runs"], "no run was recorded during the soak"
+    for run_ in r["runs"]:
+        assert run_["status"] != "recording", run_  # the soak ends the run it was recording
+        assert run_["chunks"] > 0 and run_["chunk_gaps"] == 0, run_
+        assert run_["missing_ticks"] == 0 and run_["bad_steps"] == 0, run_
+        assert run_["n_samples"] == run_["rows"] > 0, run_
+    assert r["samples_missing"] == 0 and r["record_faults"] == 0
+    assert r["targets"]["no 5xx"][0] and r["targets"]["no sample missing"][0]
+    # Every dashboard was live on both sockets: telemetry frames and at least the event of the
+    # demonstration's start.
+    assert all(f > 0 for f in r["ws_fps"]) and all(n > 0 for n in r["ws_events"]), r
+    assert len(r["rss_mb"]) >= 2  # at the start and at the end, at least
+
+    # The printed report has every figure.
+    text = r["text"]
+    for pattern in (
+        r"\d+ 5xx of \d+ answers; other non-2xx: ",
+        r"samples missing: \d+ \(chunks 0\.\.n-1 without a gap, ticks consecutive",
+        r"REST \(MES, \d+ requests, [\d.]+/s\): p50 [\d.]+ ms, p95 [\d.]+ ms, p99 [\d.]+ ms, "
+        r"max [\d.]+ ms",
+        r"lag p99 [\d.]+ ms",
+        r"\d+ late ticks",
+        r"memory \(server RSS every 5 s\): start [\d.]+ MB, end [\d.]+ MB, growth [+-][\d.]+ MB; "
+        r"over the last half [+-][\d.]+ MB",
+        r"no 5xx: (PASS|FAIL)",
+        r"no sample missing: (PASS|FAIL)",
+        r"REST p99 <= 100 ms: (PASS|FAIL) \([\d.]+ ms\)",
+        r"loop lag p99 <= 20 ms: (PASS|FAIL) \([\d.]+ ms\)",
+        r"memory flat: (PASS|FAIL)",
+    ):
+        assert re.search(pattern, text), f"{pattern!r} not in the report:\n{text}"
