@@ -6,10 +6,12 @@ from __future__ import annotations
 
 import asyncio
 import math
-from collections.abc import Awaitable, Callable, Iterator, Sequence
+from collections.abc import AsyncIterator, Awaitable, Callable, Sequence
 from typing import Annotated, Any, NamedTuple, TypeVar
 from urllib.parse import urlsplit
 
+import anyio
+import anyio.to_thread
 from fastapi import Depends, HTTPException, Request, WebSocket
 from fastapi import Path as FastPath
 from fastapi.dependencies.models import Dependant
@@ -44,10 +46,32 @@ def get_engine(request: Request) -> Engine:
     return engine
 
 
-def get_db(request: Request) -> Iterator[Session]:
-    """A database session for a synchronous route (run in the bounded worker pool)."""
-    with Session(request.app.state.engine) as s:
-        yield s
+# Sessions open at once for routes, well inside the engine's pool (5 + 10 overflow connections)
+# beside the other users of connections (the recorder, key lookups, `run_blocking` work).
+DB_SESSIONS = 8
+
+
+async def get_db(request: Request) -> AsyncIterator[Session]:
+    """A database session for a synchronous route (which runs in the bounded worker pool).
+
+    A sync route's session keeps its connection until its answer has been serialized, and that
+    takes a worker thread again. Unbounded, a burst of requests (16 at once) would hold every
+    pooled connection while waiting for a thread, and the threads would wait for a connection:
+    every database route stuck for the pool's 30 s timeout, then 500s. So at most `DB_SESSIONS`
+    sessions exist at once; a request beyond them waits here, holding neither."""
+    gate: asyncio.Semaphore | None = getattr(request.app.state, "db_sessions", None)
+    if gate is None:  # made on the event loop, on first use
+        gate = request.app.state.db_sessions = asyncio.Semaphore(DB_SESSIONS)
+    async with gate:
+        s = Session(request.app.state.engine)  # connects on first use, in the route's thread
+        try:
+            yield s
+        finally:
+            # Closing returns the connection (a rollback: I/O). Off the event loop, on a thread
+            # of its own (not one a waiting route may hold), and even when the request was
+            # cancelled: an unclosed session would keep its connection.
+            with anyio.CancelScope(shield=True):
+                await anyio.to_thread.run_sync(s.close, limiter=anyio.CapacityLimiter(1))
 
 
 def get_dispatcher(request: Request) -> Dispatcher:

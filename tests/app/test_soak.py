@@ -4,9 +4,17 @@ figure in the report), never timing: the figures are printed."""
 
 from __future__ import annotations
 
+import asyncio
 import re
+from collections import Counter
+from pathlib import Path
+
+import httpx
 
 from bench.soak import run
+from tests.app.server_proc import server_process
+
+BURST = 60  # requests at once: four times the engine's connections
 
 
 def test_a_short_soak_loses_no_sample_answers_no_5xx_and_reports_every_figure() -> None:
@@ -47,3 +55,29 @@ def test_a_short_soak_loses_no_sample_answers_no_5xx_and_reports_every_figure() 
         r"memory flat: (PASS|FAIL)",
     ):
         assert re.search(pattern, text), f"{pattern!r} not in the report:\n{text}"
+
+
+def test_a_burst_of_database_requests_is_answered_not_deadlocked(tmp_path: Path) -> None:
+    """More requests on database routes at once than the engine has connections (15): each is
+    answered. (Sync routes' sessions used to keep their connections while they waited for a
+    worker thread to serialize the answer, and the threads waited for connections: every such
+    route stuck until the pool's 30 s timeout, then 500s.)"""
+    routes = ["/api/v1/work-orders", "/api/v1/runs", "/api/v1/alarms", "/api/v1/surfaces"]
+
+    async def burst(base: str, headers: dict[str, str]) -> Counter[int | str]:
+        limits = httpx.Limits(max_connections=BURST)
+        async with httpx.AsyncClient(
+            base_url=base, headers=headers, timeout=60.0, limits=limits
+        ) as client:
+            answers = await asyncio.gather(
+                *(client.get(routes[i % len(routes)]) for i in range(BURST)),
+                return_exceptions=True,
+            )
+        return Counter(
+            a.status_code if isinstance(a, httpx.Response) else type(a).__name__ for a in answers
+        )
+
+    with server_process(tmp_path) as srv:
+        for _ in range(3):
+            assert asyncio.run(burst(srv.base, srv.keys["viewer"])) == {200: BURST}
+        assert httpx.get(f"{srv.base}/api/v1/health", timeout=10).status_code == 200
