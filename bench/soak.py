@@ -10,7 +10,9 @@ process plays, for `seconds` of wall time:
 - an MES polling at `rps` requests a second, open loop (it does not wait for an answer before the
   next request), in turn GET /api/v1/cell, /runs, /work-orders, /alarms and /health;
 - every 5 s, the server's resident memory (psutil if installed, else /proc/PID/status) and the
-  loop's own lag p99 over its last ~10 s (GET /api/v1/cell).
+  loop's own lag p99 over its last ~10 s (GET /api/v1/cell). Memory is judged flat on its growth
+  over the last half of the soak less what the loop's tick ring gained meanwhile: the ring's
+  pages become resident as ticks first reach them, over the server's first 262 s.
 
 Then every run recorded during the soak is read back from the database: its chunks numbered
 0..n-1 with no gap, its rows consecutive ticks (t_s spacing 1/rate), its n_samples the rows stored.
@@ -21,6 +23,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import inspect
 import os
 import tempfile
 import time
@@ -41,13 +44,30 @@ MES_ROUTES = (
     "/api/v1/alarms",
     "/api/v1/health",
 )
+CONTROL_HZ = 500.0  # the served cell's rate (the default)
 SAMPLE_EVERY_S = 5.0
+SLICE_S = 10.0  # REST latency is also given per slice of this length
 LAG_WINDOW_S = 10.0  # what the server's lag p99 covers (its last 2000 wakes, one per ~5 ms)
 REST_P99_TARGET_MS = 100.0
 LAG_P99_TARGET_MS = 20.0
 RSS_FLAT_FRACTION = 0.02  # "flat": over the last half, growth within 2 % of the RSS at the middle
 CONNECT_TIMEOUT_S = 30.0  # every dashboard's two sockets open before the soak's clock starts
 ANSWER_TIMEOUT_S = 10.0  # an MES request unanswered this long counts as no answer (status 0)
+END_TIMEOUT_S = 60.0  # the figures read at the end wait this long
+
+
+def ring_written(cell_t_s: float) -> int:
+    """Bytes of the loop's tick ring written at least once by cell time `cell_t_s`.
+
+    The ring (`ControlLoop`'s buffer: one row a tick, the default capacity) is allocated zeroed,
+    and its pages become resident only as ticks first reach them: the server's RSS grows by the
+    ring's size (42 MB at 500 Hz: 131072 ticks, 262 s) over its first minutes, then no more. That
+    is not a leak, so the memory figure is also given net of it."""
+    from controller.loop import ControlLoop
+    from controller.record import N_COLUMNS
+
+    capacity = int(inspect.signature(ControlLoop.__init__).parameters["buffer_capacity"].default)
+    return min(capacity, int(cell_t_s * CONTROL_HZ)) * N_COLUMNS * 8
 
 
 def rss_bytes(pid: int) -> int:
@@ -76,11 +96,13 @@ class _Dashboard:
 class _Tally:
     statuses: Counter[int] = field(default_factory=Counter)  # every answer; 0: none in time
     mes_s: list[float] = field(default_factory=list)
+    mes_sent_s: list[float] = field(default_factory=list)  # when each was sent, s since start
     mes_route_s: dict[str, list[float]] = field(default_factory=dict)
     cell_lag_ms: list[float] = field(default_factory=list)  # lag_ms of each MES /cell answer
     # (s since start, the loop's lag p99 over its last ~10 s of wakes) at each sample
     lag_windows_ms: list[tuple[float, float]] = field(default_factory=list)
-    rss: list[tuple[float, int]] = field(default_factory=list)  # (s since start, bytes)
+    # (s since start, bytes, of which the tick ring's pages written for the first time)
+    rss: list[tuple[float, int, int]] = field(default_factory=list)
     dashboards: list[_Dashboard] = field(default_factory=list)
     runs_started: list[int] = field(default_factory=list)
     starts_refused: int = 0  # 409: the cell still busy ending the last run (retried)
@@ -165,7 +187,7 @@ async def _soak(base: str, key: str, pid: int, seconds: float, clients: int, rps
                     sockets(web, "/ws/telemetry", d, i), sockets(web, "/ws/events", d, i)
                 )
 
-        async def poll() -> None:
+        async def poll(t_start: float) -> None:
             pending: set[asyncio.Task[None]] = set()
 
             async def one(route: str) -> None:
@@ -173,6 +195,7 @@ async def _soak(base: str, key: str, pid: int, seconds: float, clients: int, rps
                 r = await ask("GET", route)
                 dt = time.perf_counter() - t0
                 tally.mes_s.append(dt)
+                tally.mes_sent_s.append(t0 - t_start)
                 tally.mes_route_s.setdefault(route, []).append(dt)
                 if r is not None and r.status_code == 200 and route == "/api/v1/cell":
                     tally.cell_lag_ms.append(float(r.json()["lag_ms"]))
@@ -227,10 +250,14 @@ async def _soak(base: str, key: str, pid: int, seconds: float, clients: int, rps
         async def sample(t_start: float) -> None:
             while True:
                 elapsed = time.perf_counter() - t_start
-                tally.rss.append((elapsed, await asyncio.to_thread(rss_bytes, pid)))
                 cell = await ask("GET", "/api/v1/cell")
+                rss = await asyncio.to_thread(rss_bytes, pid)
                 if cell is not None and cell.status_code == 200:
-                    tally.lag_windows_ms.append((elapsed, float(cell.json()["lag_p99_ms"])))
+                    state = cell.json()
+                    tally.lag_windows_ms.append((elapsed, float(state["lag_p99_ms"])))
+                    tally.rss.append((elapsed, rss, ring_written(float(state["t_s"]))))
+                else:  # the cell did not answer: the ring as far as known (counts as growth)
+                    tally.rss.append((elapsed, rss, tally.rss[-1][2] if tally.rss else 0))
                 if stop.is_set():
                     return
                 with contextlib.suppress(TimeoutError):
@@ -260,15 +287,15 @@ async def _soak(base: str, key: str, pid: int, seconds: float, clients: int, rps
             d.frames = d.ticks = d.frames_lost = d.ticks_dropped = d.events = 0
         driver = asyncio.create_task(demonstrations())
         sampler = asyncio.create_task(sample(t0))
-        tasks.append(asyncio.create_task(poll()))
+        tasks.append(asyncio.create_task(poll(t0)))
         await asyncio.sleep(seconds)
         stop.set()
         await asyncio.gather(*tasks)
         wall = time.perf_counter() - t0
         await sampler  # the last sample, at the end
-        after = (await mes.get("/api/v1/cell")).json()
-        await asyncio.wait_for(driver, 30.0)  # the last run stopped and written
-        runs = [int(r["id"]) for r in (await mes.get("/api/v1/runs")).json()]
+        after = (await mes.get("/api/v1/cell", timeout=END_TIMEOUT_S)).json()
+        await asyncio.wait_for(driver, END_TIMEOUT_S)  # the last run stopped and written
+        runs = [int(r["id"]) for r in (await mes.get("/api/v1/runs", timeout=END_TIMEOUT_S)).json()]
     return {
         "tally": tally,
         "wall_s": wall,
@@ -332,6 +359,16 @@ def _pct(values: list[float], q: float) -> float:
     return float(np.percentile(values, q)) if values else float("nan")
 
 
+def _by_slice(sent_s: list[float], ms: list[float], slice_s: float) -> list[float]:
+    """p99 of the requests sent in each `slice_s` of the soak, in order: does it degrade?"""
+    sent, lat = np.asarray(sent_s), np.asarray(ms)
+    out = []
+    for k in range(int(sent.max() // slice_s) + 1 if sent.size else 0):
+        m = (sent >= k * slice_s) & (sent < (k + 1) * slice_s)
+        out.append(float(np.percentile(lat[m], 99)) if m.any() else float("nan"))
+    return out
+
+
 def _summary(res: dict[str, Any], runs: list[dict[str, Any]], clients: int, rps: float) -> dict:
     tally: _Tally = res["tally"]
     wall = res["wall_s"]
@@ -347,9 +384,10 @@ def _summary(res: dict[str, Any], runs: list[dict[str, Any]], clients: int, rps:
         r["missing_ticks"] + abs(r["n_samples"] - r["rows"]) + r["dropped_rows"] for r in runs
     )
     faults = sum(r["chunk_gaps"] + r["bad_steps"] for r in runs)
-    (t_first, rss_first), (t_last, rss_last) = tally.rss[0], tally.rss[-1]
+    (t_first, rss_first, ring_first), (t_last, rss_last, ring_last) = tally.rss[0], tally.rss[-1]
     middle = min(tally.rss, key=lambda p: abs(p[0] - (t_first + t_last) / 2))
     half_growth = rss_last - middle[1]
+    half_net = half_growth - (ring_last - middle[2])  # less the tick ring's first writing
     # The windows wholly inside the soak judge it. A soak shorter than one window has none: it is
     # judged on those sampled after its start (the first one is wholly before the load began).
     inside = [w for t, w in tally.lag_windows_ms if t >= LAG_WINDOW_S]
@@ -378,6 +416,7 @@ def _summary(res: dict[str, Any], runs: list[dict[str, Any]], clients: int, rps:
             "p99": rest_p99,
             "max": max(mes_ms) if mes_ms else float("nan"),
         },
+        "rest_p99_by_slice_ms": _by_slice(tally.mes_sent_s, mes_ms, SLICE_S),
         "rest_p99_by_route_ms": {
             route.removeprefix("/api/v1"): _pct([v * 1e3 for v in vals], 99)
             for route, vals in tally.mes_route_s.items()
@@ -401,11 +440,14 @@ def _summary(res: dict[str, Any], runs: list[dict[str, Any]], clients: int, rps:
         "ws_ticks_dropped": sum(x.ticks_dropped for x in d),
         "ws_events": [x.events for x in d],
         "ws_reconnects": sum(x.reconnects for x in d),
-        "rss_mb": [(t, b / 2**20) for t, b in tally.rss],
+        "rss_mb": [(t, b / 2**20) for t, b, _ in tally.rss],
         "rss_start_mb": rss_first / 2**20,
         "rss_end_mb": rss_last / 2**20,
         "rss_growth_mb": (rss_last - rss_first) / 2**20,
         "rss_last_half_growth_mb": half_growth / 2**20,
+        "rss_ring_growth_mb": (ring_last - ring_first) / 2**20,
+        "rss_last_half_ring_mb": (ring_last - middle[2]) / 2**20,
+        "rss_last_half_net_mb": half_net / 2**20,
         "rss_middle_mb": middle[1] / 2**20,
         "load_average": res["load"],
         "cpus": os.cpu_count(),
@@ -421,8 +463,8 @@ def _summary(res: dict[str, Any], runs: list[dict[str, Any]], clients: int, rps:
                 f"{lag_p99:.1f} ms",
             ),
             "memory flat": (
-                half_growth <= RSS_FLAT_FRACTION * middle[1],
-                f"{half_growth / 2**20:+.1f} MB over the last half",
+                half_net <= RSS_FLAT_FRACTION * middle[1],
+                f"{half_net / 2**20:+.1f} MB over the last half, net of the tick ring",
             ),
         },
     }
@@ -442,6 +484,7 @@ def _text(r: dict[str, Any]) -> str:
     ]
     rest = r["rest_ms"]
     by_route = ", ".join(f"{k} {v:.0f}" for k, v in r["rest_p99_by_route_ms"].items())
+    by_slice = ", ".join(f"{v:.0f}" for v in r["rest_p99_by_slice_ms"])
     seen = r["lag_seen_ms"]
     windows = r["lag_p99_windows_ms"]
     listing = ", ".join(f"{w:.0f}" for _, w in windows)
@@ -474,7 +517,8 @@ def _text(r: dict[str, Any]) -> str:
             f"runs that fail it: {bad_runs or 'none'})",
             f"REST (MES, {r['mes_requests']} requests, {r['mes_rps']:.1f}/s): "
             f"p50 {ms(rest['p50'])}, p95 {ms(rest['p95'])}, p99 {ms(rest['p99'])}, "
-            f"max {ms(rest['max'])}; p99 by route (ms): {by_route}",
+            f"max {ms(rest['max'])}; p99 by route (ms): {by_route}; p99 by {SLICE_S:g} s of the "
+            f"soak (ms): {by_slice}",
             f"loop: {r['loop_hz']:.0f} Hz achieved, sim/wall {r['sim_over_wall']:.3f}; "
             f"lag p99 {ms(r['lag_p99_ms'])} (the server's p99 over its last ~10 s, worst of "
             f"{r['lag_windows_judged']} windows "
@@ -487,9 +531,11 @@ def _text(r: dict[str, Any]) -> str:
             f"{r['ws_frames_lost']} frames lost by seq, {r['ws_ticks_dropped']} ticks dropped, "
             f"{r['ws_reconnects']} reconnects; events: {sum(r['ws_events'])} received",
             f"memory (server RSS every {SAMPLE_EVERY_S:g} s): start {r['rss_start_mb']:.1f} MB, "
-            f"end {r['rss_end_mb']:.1f} MB, growth {r['rss_growth_mb']:+.1f} MB; over the last "
-            f"half {r['rss_last_half_growth_mb']:+.1f} MB (flat: within "
-            f"{RSS_FLAT_FRACTION:.0%} of {r['rss_middle_mb']:.0f} MB)",
+            f"end {r['rss_end_mb']:.1f} MB, growth {r['rss_growth_mb']:+.1f} MB, of which "
+            f"{r['rss_ring_growth_mb']:.1f} MB the loop's tick ring written for the first time; "
+            f"over the last half {r['rss_last_half_growth_mb']:+.1f} MB, net of the ring "
+            f"{r['rss_last_half_net_mb']:+.1f} MB (flat: within {RSS_FLAT_FRACTION:.0%} of "
+            f"{r['rss_middle_mb']:.0f} MB)",
             f"targets: {verdicts}",
         ]
     )
