@@ -283,7 +283,7 @@ def _training_row(db_url: str, tr_id: int) -> TrainingRun:
 
 
 def _training_underway(tr: dict[str, Any]) -> bool:
-    return tr["status"] == "running" and int(tr["progress"].get("epoch", 0)) > 0
+    return tr["status"] == "running" and int(tr["progress"].get("epoch") or 0) > 0
 
 
 def test_a_training_run_dies_with_its_server_and_fails_at_the_restart(
