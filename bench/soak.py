@@ -95,6 +95,7 @@ class _Dashboard:
 @dataclass
 class _Tally:
     statuses: Counter[int] = field(default_factory=Counter)  # every answer; 0: none in time
+    failed: Counter[str] = field(default_factory=Counter)  # "status method path" of non-2xx
     mes_s: list[float] = field(default_factory=list)
     mes_sent_s: list[float] = field(default_factory=list)  # when each was sent, s since start
     mes_route_s: dict[str, list[float]] = field(default_factory=dict)
@@ -124,6 +125,8 @@ async def _soak(base: str, key: str, pid: int, seconds: float, clients: int, rps
 
     def answered(r: httpx.Response) -> httpx.Response:
         tally.statuses[r.status_code] += 1
+        if not 200 <= r.status_code < 300:
+            tally.failed[f"{r.status_code} {r.request.method} {r.request.url.path}"] += 1
         return r
 
     async def ask(method: str, url: str, **kw: Any) -> httpx.Response | None:
@@ -404,6 +407,7 @@ def _summary(res: dict[str, Any], runs: list[dict[str, Any]], clients: int, rps:
         "statuses": {str(k): v for k, v in sorted(tally.statuses.items())},
         "errors_5xx": five,
         "other_non_2xx": {str(k): v for k, v in other.items()},
+        "non_2xx_by_route": dict(tally.failed.most_common()),
         "starts_refused_busy": tally.starts_refused,
         "resets": tally.resets,
         "runs": runs,
@@ -476,6 +480,7 @@ def _text(r: dict[str, Any]) -> str:
 
     statuses = Counter({int(k): v for k, v in r["statuses"].items()})
     other = ", ".join(f"{k} x{v}" for k, v in r["other_non_2xx"].items()) or "none"
+    failed_by = "; ".join(f"{k} x{v}" for k, v in r["non_2xx_by_route"].items())
     kinds = Counter(x["status"] for x in r["runs"])
     bad_runs = [
         x["run_id"]
@@ -507,6 +512,7 @@ def _text(r: dict[str, Any]) -> str:
             f"(cell, runs, work-orders, alarms, health); load average {load[0]:.1f} -> "
             f"{load[1]:.1f} on {r['cpus']} cores (shared with whatever else runs)",
             f"HTTP: {r['errors_5xx']} 5xx of {statuses.total()} answers; other non-2xx: {other}"
+            f"{f' ({failed_by})' if failed_by else ''}"
             f"{' (0 = no answer in 10 s)' if 0 in statuses else ''}; "
             f"demonstration starts refused while the cell ended the last run: "
             f"{r['starts_refused_busy']}, resets after a trip: {r['resets']}",
