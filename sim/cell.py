@@ -42,6 +42,7 @@ from sim.servo import effective_mass, tune_servo, wrap_angles
 from sim.surfaces import WHITEBOARD, FrictionField, SurfaceSpec
 
 _HOME_SEED_Q = np.array([3.1, -1.4, 2.1, -2.25, -1.5708, -1.6])
+_SITE = mujoco.mjtObj.mjOBJ_SITE
 
 
 class SimConfig(BaseModel):
@@ -84,6 +85,12 @@ class MujocoCell:
         self._polisher_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "polisher")
         self._pair = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_PAIR, "pad_workpiece")
         self._pad_geom = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "pad")
+        # Views into MjData's buffers (never reallocated), read every tick and copied out.
+        d = self.data
+        self._tcp_xpos = d.site_xpos[self._tcp]
+        self._tcp_xmat = d.site_xmat[self._tcp]
+        self._ft_xmat = d.site_xmat[self._ft_site].reshape(3, 3)
+        self._polisher_cfrc = d.cfrc_ext[self._polisher_body, 3:6]
         self.workpiece_origin = np.array(scene.WORKPIECE_CENTER_M, dtype=float)
         self.circle_center_world = self.workpiece_origin + np.array(
             [self.config.ink.center_m[0], self.config.ink.center_m[1], 0.0]
@@ -100,14 +107,19 @@ class MujocoCell:
             self.config.servo_feedforward,
         )
         self._jac = np.zeros((6, m.nv))
-        self._jinv: np.ndarray = np.eye(6)
+        # The inverse Jacobian stacked twice (12, 6): one product gives the set-point of both
+        # actuators of every joint (servo_p1..6 and servo_d1..6 take the same joint velocity).
+        self._jinv2: np.ndarray = np.vstack((np.eye(6), np.eye(6)))
         self._jinv_age = 0
-        self._qdot_cmd = np.zeros(6)
-        self._qdot_prev = np.zeros(6)
+        self._qdot_cmd = np.zeros(12)
+        self._qdot_prev = np.zeros(12)
         self._steps_per_sample = (1, 1)
+        self._average_whole_tick = True
         self._jinv_refresh = 4
         self._orient_gain = 5.0
         self._sensor_sum = np.zeros(12)
+        self._sum_handle = self._sensor_sum[0:6]  # views, so a tick slices nothing
+        self._sum_flange = self._sensor_sum[6:12]
         self._vel6 = np.zeros(6)
         self._zero3 = np.zeros(3)
         self._vel_read = np.zeros(6)
@@ -171,31 +183,34 @@ class MujocoCell:
         )
         # The hand is updated at about 125 Hz whatever the control rate (a hand is far slower).
         self._hand_every = max(1, int(round(0.008 / control_period_s)))
+        self._average_whole_tick = (
+            self.config.sensor_tick_average and self._nsub < self.config.interpolate_from_steps
+        )
 
     def read(self) -> CellReading:
         d = self.data
         vel = self._vel_read
-        mujoco.mj_objectVelocity(self.model, d, mujoco.mjtObj.mjOBJ_SITE, self._tcp, vel, 0)
+        mujoco.mj_objectVelocity(self.model, d, _SITE, self._tcp, vel, 0)
         hs, fs = self.handle_sensor, self.flange_sensor
         op = self.operator
         # Sensor values and the hand force are replaced by new arrays, never written in place,
-        # so handing them out without a copy is safe.
+        # so handing them out without a copy is safe. Positional arguments: this runs every tick.
         return CellReading(
-            t_s=float(d.time),
-            tcp_pos_m=d.site_xpos[self._tcp].copy(),
-            tcp_vel_m_s=vel[3:].copy(),
-            sensor_rot=d.site_xmat[self._ft_site].reshape(3, 3).copy(),
-            handle=SensorSample(hs.value, hs.seq, hs.t_sample_s),
-            flange=SensorSample(fs.value, fs.seq, fs.t_sample_s),
-            spindle_on=self._spindle,
-            truth=SimTruth(
-                hand_force_n=self._hand_force,
-                contact=self._truth,
-                ink_removed=self.ink.removed_fraction,
-                operator_phase=int(op.phase) if op is not None else None,
-                operator_cycles=op.cycles_done if op is not None else 0.0,
-                pushing=bool(self._pushes),
-                scene=self._scene_view(),
+            float(d.time),
+            self._tcp_xpos.copy(),
+            vel[3:].copy(),
+            self._ft_xmat.copy(),
+            SensorSample(hs.value, hs.seq, hs.t_sample_s),
+            SensorSample(fs.value, fs.seq, fs.t_sample_s),
+            self._spindle,
+            SimTruth(
+                self._hand_force,
+                self._truth,
+                self.ink.removed_fraction,
+                int(op.phase) if op is not None else None,
+                op.cycles_done if op is not None else 0.0,
+                bool(self._pushes),
+                self._scene_view(),
             ),
         )
 
@@ -213,21 +228,23 @@ class MujocoCell:
         speed = math.sqrt(vx * vx + vy * vy + vz * vz)
         vmax = self._info.max_tcp_speed_m_s
         k = vmax / speed if speed > vmax else 1.0
-        d = self.data
         if self._jinv_age <= 0:
             jac = self._jac
-            mujoco.mj_jacSite(self.model, d, jac[:3], jac[3:], self._tcp)
+            mujoco.mj_jacSite(self.model, self.data, jac[:3], jac[3:], self._tcp)
+            jinv: np.ndarray
             try:
-                self._jinv = np.linalg.inv(jac[:, :6])
+                jinv = np.linalg.inv(jac[:, :6])
             except np.linalg.LinAlgError:
                 j = jac[:, :6]
-                self._jinv = np.linalg.solve(j.T @ j + 1e-4 * np.eye(6), j.T)
+                jinv = np.linalg.solve(j.T @ j + 1e-4 * np.eye(6), j.T)
+            self._jinv2 = np.vstack((jinv, jinv))
             self._jinv_age = self._jinv_refresh
         self._jinv_age -= 1
-        ex, ey, ez = scene.tool_down_error(d.site_xmat[self._tcp])
+        ex, ey, ez = scene.tool_down_error(self._tcp_xmat)
         g = self._orient_gain
-        qdot = self._jinv @ np.array((vx * k, vy * k, vz * k, g * ex, g * ey, g * ez))
-        limit = float(np.abs(qdot).max()) * (1.0 / math.pi)
+        qdot = self._jinv2 @ np.array((vx * k, vy * k, vz * k, g * ex, g * ey, g * ez))
+        q0, q1, q2, q3, q4, q5 = qdot[:6].tolist()
+        limit = max(abs(q0), abs(q1), abs(q2), abs(q3), abs(q4), abs(q5)) * (1.0 / math.pi)
         if limit > 1.0:
             qdot *= 1.0 / limit
             k /= limit
@@ -258,31 +275,63 @@ class MujocoCell:
             m.pair_friction[self._pair, :2] = self._mu
         mu = self._mu
         acc = self._sensor_sum
+        sd = d.sensordata
+        nsub = self._nsub
+        ctrl = d.ctrl
+        q1 = self._qdot_cmd
+        step = mujoco.mj_step
+        if self._average_whole_tick:
+            # The common case: both sensors average every physics step of the period, and the
+            # servo holds one set-point over it.
+            ctrl[:] = q1
+            step(m, d)
+            np.copyto(acc, sd)
+            for _ in range(nsub - 1):
+                step(m, d)
+                acc += sd
+            k_h = k_f = nsub
+        else:
+            k_h, k_f = self._substeps_general(q1)
+        self._qdot_prev = q1
+        t = float(d.time)
+        self.handle_sensor.accumulate(self._sum_handle, k_h, t)
+        self.flange_sensor.accumulate(self._sum_flange, k_f, t)
+        # The pad's external force is its contact force (the hand pushes on the handle body).
+        self._truth = ContactTruth(-self._polisher_cfrc, mu, d.ncon)
+        self._ink_dt += self._period
+        if self._ink_dt >= self.config.ink_update_period_s:
+            self._remove_ink(self._ink_dt)
+            self._ink_dt = 0.0
+        if self.faults.active or self.faults.restore_pending:
+            self._faults_stepped(t)
+
+    def _substeps_general(self, q1: np.ndarray) -> tuple[int, int]:
+        """The period's physics steps when a sensor averages only its own sample period, or the
+        command is interpolated. Returns how many steps each sensor's sum holds."""
+        m, d = self.model, self.data
+        acc = self._sensor_sum
         acc[:] = 0.0
         sd = d.sensordata
+        nsub = self._nsub
         # Each sensor's sample averages the physics steps of its own sample period (a DAQ's
         # anti-alias average), so a fast sensor read by a slower loop gives its latest sample.
         if self.config.sensor_tick_average:
-            k_h = k_f = self._nsub
+            k_h = k_f = nsub
         else:
-            k_h = min(self._steps_per_sample[0], self._nsub)
-            k_f = min(self._steps_per_sample[1], self._nsub)
-        first = self._nsub - max(k_h, k_f)
+            k_h = min(self._steps_per_sample[0], nsub)
+            k_f = min(self._steps_per_sample[1], nsub)
+        first = nsub - max(k_h, k_f)
         same = k_h == k_f
         # The robot's controller interpolates the velocity command over the period (as a UR's
         # does between speedL set-points), so a slow control rate does not jerk the joints.
-        q0, q1 = self._qdot_prev, self._qdot_cmd
-        nsub = self._nsub
+        q0 = self._qdot_prev
         ctrl = d.ctrl
         interpolate = nsub >= self.config.interpolate_from_steps
         if not interpolate:
-            ctrl[:6] = q1
-            ctrl[6:12] = q1
+            ctrl[:] = q1
         for j in range(1, nsub + 1):
             if interpolate:
-                q = q0 + (q1 - q0) * (j / nsub) if j < nsub else q1
-                ctrl[:6] = q
-                ctrl[6:12] = q
+                ctrl[:] = q0 + (q1 - q0) * (j / nsub) if j < nsub else q1
             mujoco.mj_step(m, d)
             if j > first:
                 if same:
@@ -292,18 +341,7 @@ class MujocoCell:
                         acc[0:6] += sd[0:6]
                     if j > nsub - k_f:
                         acc[6:12] += sd[6:12]
-        self._qdot_prev = q1
-        t = float(d.time)
-        self.handle_sensor.accumulate(acc[0:6], k_h, t)
-        self.flange_sensor.accumulate(acc[6:12], k_f, t)
-        # The pad's external force is its contact force (the hand pushes on the handle body).
-        self._truth = ContactTruth(-d.cfrc_ext[self._polisher_body, 3:6], mu, int(d.ncon))
-        self._ink_dt += self._period
-        if self._ink_dt >= self.config.ink_update_period_s:
-            self._remove_ink(self._ink_dt)
-            self._ink_dt = 0.0
-        if self.faults.active or self.faults.restore_pending:
-            self._faults_stepped(t)
+        return k_h, k_f
 
     def _scene_view(self) -> SceneView | None:
         """Body poses and the ink left, refreshed at about 30 Hz of cell time (for 3D views)."""
@@ -343,8 +381,8 @@ class MujocoCell:
         return self._spindle
 
     def stop_motion(self) -> None:
-        self._qdot_cmd = np.zeros(6)
-        self._qdot_prev = np.zeros(6)
+        self._qdot_cmd = np.zeros(12)
+        self._qdot_prev = np.zeros(12)
         self.data.ctrl[:12] = 0.0
         self.data.act[:6] = self.data.qpos[:6]
 
