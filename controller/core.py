@@ -23,6 +23,7 @@ from controller.safety import SafetyEvent, SafetyLimits, SafetyMonitor, TripReas
 from controller.wrench import Wrench, WrenchProcessor
 
 _ZERO3 = np.zeros(3)
+_ZERO3.flags.writeable = False  # shared by every tick that outputs a zero force
 
 # Autonomous approach: the tool is servoed in position to the point above the start, and begins
 # its descent once it is there and at rest.
@@ -241,7 +242,7 @@ class Controller:
             self.admittance.reset()
 
         mode = self.mode
-        f_ref = np.zeros(3)
+        f_ref = _ZERO3
         finished = False
         stop_motion = False
         if mode is Mode.FAULT:
@@ -251,10 +252,10 @@ class Controller:
             if stop_motion:
                 self._brake_pending = False
                 safety.restart_following()  # the brake resets the servo's set-point
-            f_delta = np.zeros(3)
+            f_delta = _ZERO3
         elif mode is Mode.IDLE:
-            v = np.zeros(3)
-            f_delta = np.zeros(3)
+            v = _ZERO3
+            f_delta = _ZERO3
         elif mode is Mode.DEMONSTRATION:
             if w.in_contact and self.contact_point is None:
                 self.contact_point = r.tcp_pos_m.copy()

@@ -73,6 +73,10 @@ class ControlLoop:
         self._queue: queue.SimpleQueue[Ticket] = queue.SimpleQueue()
         self._seq = 0
         self._snapshot: Snapshot | None = None
+        # The contact point as last published (a copy), and the array it was copied from: it is
+        # replaced, never written in place, so a new copy is due only when it changes.
+        self._cp_from: np.ndarray | None = None
+        self._cp_pub: np.ndarray | None = None
         self._origin = np.array(cell.info.workpiece_origin_m, dtype=float)
         self._origin.flags.writeable = False
         self._thread: threading.Thread | None = None
@@ -340,23 +344,30 @@ class ControlLoop:
     def _publish(self, reading: CellReading, out: TickOutput, v_applied: np.ndarray) -> Snapshot:
         c = self.controller
         cp = c.contact_point
+        if cp is not self._cp_from:
+            self._cp_from = cp
+            self._cp_pub = None if cp is None else cp.copy()
+            if self._cp_pub is not None:
+                self._cp_pub.flags.writeable = False
         row = tick_row(reading, out, v_applied, self._origin, cp)
         self.buffer.append(row)
         self._seq += 1
+        seq = self._seq
         row.flags.writeable = False
+        # Positional: this runs every tick (the fields in Snapshot's order).
         snap = Snapshot(
-            seq=self._seq,
-            t_s=reading.t_s,
-            mode=out.mode,
-            phase=out.phase,
-            row=row,
-            origin_m=self._origin,
-            in_contact=out.wrench.in_contact,
-            contact_point_m=None if cp is None else cp.copy(),
-            spindle_on=reading.spindle_on,
-            tripped=c.safety.tripped,
-            timing=self.clock.timing(self._seq, reading.t_s),
-            truth=reading.truth,
+            seq,
+            reading.t_s,
+            out.mode,
+            out.phase,
+            row,
+            self._origin,
+            out.wrench.in_contact,
+            self._cp_pub,
+            reading.spindle_on,
+            c.safety.tripped,
+            self.clock.timing(seq, reading.t_s),
+            reading.truth,
         )
         self._snapshot = snap
         self._last_tick_wall = self._last_attempt_wall = time.monotonic()

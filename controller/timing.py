@@ -16,7 +16,7 @@ TIMING_EVERY = 16  # recompute the published timing every this many ticks (the p
 
 class CycleTimer:
     def __init__(self) -> None:
-        self.section_s = np.zeros(len(SECTIONS))  # summed time per section since start
+        self._sections = [0.0] * len(SECTIONS)  # summed time per section since start
         self.compute_last_s = 0.0
         self.compute_sum_s = 0.0
         self.late = 0  # ticks dropped because the loop fell too far behind (live)
@@ -26,12 +26,23 @@ class CycleTimer:
         self._cell_t0 = 0.0
         self._timing: LoopTiming | None = None
 
+    @property
+    def section_s(self) -> np.ndarray:
+        """Summed time per section since start (s), a copy."""
+        return np.array(self._sections)
+
     def tick_done(self, marks: tuple[float, ...]) -> None:
         """A tick's section boundaries (perf_counter values, one more than SECTIONS)."""
-        sec = self.section_s
-        for i in range(len(SECTIONS)):
-            sec[i] += marks[i + 1] - marks[i]
-        self.compute_last_s = marks[-1] - marks[0]
+        # Python floats: numpy's element updates cost more than the arithmetic, every tick.
+        m0, m1, m2, m3, m4, m5, m6 = marks
+        sec = self._sections
+        sec[0] += m1 - m0
+        sec[1] += m2 - m1
+        sec[2] += m3 - m2
+        sec[3] += m4 - m3
+        sec[4] += m5 - m4
+        sec[5] += m6 - m5
+        self.compute_last_s = m6 - m0
         self.compute_sum_s += self.compute_last_s
 
     def lag(self, lag_s: float) -> None:
@@ -68,4 +79,4 @@ class CycleTimer:
     def breakdown_us(self, ticks: int) -> dict[str, float]:
         """Mean time per tick of each section since start (µs)."""
         n = max(ticks, 1)
-        return {name: float(v) / n * 1e6 for name, v in zip(SECTIONS, self.section_s, strict=True)}
+        return {name: v / n * 1e6 for name, v in zip(SECTIONS, self._sections, strict=True)}

@@ -81,6 +81,9 @@ class LowPass:
         self.b0, self.b1, self.b2, self.a1, self.a2 = butterworth2(cutoff_hz, period_s)
         self._z1 = np.zeros(shape)
         self._z2 = np.zeros(shape)
+        # The state as lists while `update_list` drives the filter (one filter is driven by
+        # either `update` or `update_list`, not both).
+        self._zl: tuple[list[float], list[float]] | None = None
         self._primed = False
 
     def reset(self, value: np.ndarray) -> None:
@@ -88,11 +91,23 @@ class LowPass:
         # Steady state of DF-II-T for constant input x: y = x, z1 = x - b0 x, z2 = (b2 - a2) x.
         self._z1 = (1.0 - self.b0) * value
         self._z2 = (self.b2 - self.a2) * value
+        self._zl = None
         self._primed = True
 
     def update_list(self, x: list[float]) -> list[float]:
-        """The same filter on a list of floats (state shape must match len(x))."""
-        y: list[float] = self.update(np.array(x)).tolist()
+        """The same filter on a list of floats (state shape must match len(x)), on Python floats:
+        for a handful of channels, numpy's per-call cost exceeds the arithmetic."""
+        if not self._primed:
+            self.reset(np.array(x))
+        if self._zl is None:
+            self._zl = (self._z1.tolist(), self._z2.tolist())
+        b0, b1, b2, a1, a2 = self.b0, self.b1, self.b2, self.a1, self.a2
+        z1, z2 = self._zl
+        y = [b0 * xi + z1i for xi, z1i in zip(x, z1, strict=True)]
+        self._zl = (
+            [b1 * xi - a1 * yi + z2i for xi, yi, z2i in zip(x, y, z2, strict=True)],
+            [b2 * xi - a2 * yi for xi, yi in zip(x, y, strict=True)],
+        )
         return y
 
     def update(self, x: np.ndarray) -> np.ndarray:

@@ -91,6 +91,8 @@ class MujocoCell:
         self._tcp_xmat = d.site_xmat[self._tcp]
         self._ft_xmat = d.site_xmat[self._ft_site].reshape(3, 3)
         self._polisher_cfrc = d.cfrc_ext[self._polisher_body, 3:6]
+        self._handle_xfrc = d.xfrc_applied[self._handle_body, :3]
+        self._pair_mu = m.pair_friction[self._pair, :2]
         self.workpiece_origin = np.array(scene.WORKPIECE_CENTER_M, dtype=float)
         self.circle_center_world = self.workpiece_origin + np.array(
             [self.config.ink.center_m[0], self.config.ink.center_m[1], 0.0]
@@ -193,6 +195,10 @@ class MujocoCell:
         mujoco.mj_objectVelocity(self.model, d, _SITE, self._tcp, vel, 0)
         hs, fs = self.handle_sensor, self.flange_sensor
         op = self.operator
+        self._view_count -= 1  # the scene view is rebuilt at about 30 Hz of cell time
+        view = self._view
+        if self._view_count <= 0 or view is None:
+            view = self._scene_view()
         # Sensor values and the hand force are replaced by new arrays, never written in place,
         # so handing them out without a copy is safe. Positional arguments: this runs every tick.
         return CellReading(
@@ -210,7 +216,7 @@ class MujocoCell:
                 int(op.phase) if op is not None else None,
                 op.cycles_done if op is not None else 0.0,
                 bool(self._pushes),
-                self._scene_view(),
+                view,
             ),
         )
 
@@ -268,11 +274,11 @@ class MujocoCell:
             hand = self.operator.force(tool) if self.operator is not None else self._zero3
             hand = self._add_pushes(hand, tool)
             self._hand_force = hand
-            d.xfrc_applied[self._handle_body, :3] = hand
+            self._handle_xfrc[:] = hand
             # Local friction under the pad: it varies over centimetres, the pad moves < 1 mm here.
             rel = tool.pos_m - self.workpiece_origin
             self._mu = self.friction.at(float(rel[0]), float(rel[1]))
-            m.pair_friction[self._pair, :2] = self._mu
+            self._pair_mu[:] = self._mu
         mu = self._mu
         acc = self._sensor_sum
         sd = d.sensordata
@@ -345,9 +351,6 @@ class MujocoCell:
 
     def _scene_view(self) -> SceneView | None:
         """Body poses and the ink left, refreshed at about 30 Hz of cell time (for 3D views)."""
-        self._view_count -= 1
-        if self._view_count > 0 and self._view is not None:
-            return self._view
         self._view_count = max(1, int(1 / (30 * self._period)))
         d = self.data
         t = float(d.time)

@@ -78,6 +78,14 @@ class InkMap:
         self._h = h0.copy()
         self._total0 = float(h0.sum())
         self._removed_cached = 0.0
+        self._removed_stale = False  # ink was removed since `removed_fraction` last summed it
+        # Where each 1° of angle begins in the sorted cells, so a window is found without a
+        # search: index = _first[degree bin], refined by one bisection over a few cells.
+        self._bins = 720
+        edges = -math.pi + 2 * math.pi * np.arange(self._bins + 1) / self._bins
+        self._first = np.searchsorted(self._ang, edges).tolist()
+        # Cell centres as complex numbers: one subtraction and one abs give every distance.
+        self._z = self._x + 1j * self._y
         self._ring_xy: np.ndarray | None = None
 
     # --- removal ------------------------------------------------------------------------------
@@ -99,13 +107,12 @@ class InkMap:
         cx, cy = self.spec.center_m
         if abs(math.hypot(pad_x_m - cx, pad_y_m - cy) - self.spec.radius_m) > pad_radius_m + 0.01:
             return
+        pad = complex(pad_x_m, pad_y_m)
         for sl in self._angular_window(pad_x_m - cx, pad_y_m - cy, pad_radius_m):
-            under = (self._x[sl] - pad_x_m) ** 2 + (self._y[sl] - pad_y_m) ** 2 <= pad_radius_m**2
-            if not under.any():
-                continue
+            under = np.abs(self._z[sl] - pad) <= pad_radius_m
             h = self._h[sl]  # a view: updated in place
-            h[under] = np.maximum(h[under] - depth_um, 0.0)
-        self._removed_cached = 1.0 - float(self._h.sum()) / self._total0
+            np.maximum(h - depth_um, 0.0, out=h, where=under)
+        self._removed_stale = True
 
     def _angular_window(self, rx: float, ry: float, pad_radius_m: float) -> list[slice]:
         n = self._ang.size
@@ -115,18 +122,21 @@ class InkMap:
         half = math.asin(min(1.0, (pad_radius_m + self.cell_m) / dist)) + 0.01
         mid = math.atan2(ry, rx)
         lo, hi = mid - half, mid + half
-        ang = self._ang
         if lo < -math.pi:
-            return [
-                slice(int(np.searchsorted(ang, lo + 2 * math.pi)), n),
-                slice(0, int(np.searchsorted(ang, hi))),
-            ]
+            return [slice(self._below(lo + 2 * math.pi), n), slice(0, self._above(hi))]
         if hi > math.pi:
-            return [
-                slice(int(np.searchsorted(ang, lo)), n),
-                slice(0, int(np.searchsorted(ang, hi - 2 * math.pi))),
-            ]
-        return [slice(int(np.searchsorted(ang, lo)), int(np.searchsorted(ang, hi)))]
+            return [slice(self._below(lo), n), slice(0, self._above(hi - 2 * math.pi))]
+        return [slice(self._below(lo), self._above(hi))]
+
+    def _below(self, a: float) -> int:
+        """An index at or before the first cell at angle ≥ a (the window may start early)."""
+        k = int((a + math.pi) * self._bins / (2 * math.pi))
+        return self._first[min(max(k, 0), self._bins)]
+
+    def _above(self, a: float) -> int:
+        """An index at or after the first cell at angle ≥ a (the window may end late)."""
+        k = int((a + math.pi) * self._bins / (2 * math.pi)) + 1
+        return self._first[min(max(k, 0), self._bins)]
 
     # --- readouts ---
     @property
@@ -145,6 +155,9 @@ class InkMap:
     @property
     def removed_fraction(self) -> float:
         """Fraction of the circle's initial ink removed so far."""
+        if self._removed_stale:
+            self._removed_cached = 1.0 - float(self._h.sum()) / self._total0
+            self._removed_stale = False
         return self._removed_cached
 
     def quality(self) -> InkQuality:
