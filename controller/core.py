@@ -226,22 +226,23 @@ class Controller:
         self._last_wrench = w
         if event is None and not safety.latched and self.wrench.tared:
             event = safety.check_forces(r.t_s, w.max_force_n, w.max_force_label)
-            if event is None and self.mode is not Mode.IDLE:
-                cz = None if self.contact_point is None else float(self.contact_point[2])
-                event = safety.check_travel(r.t_s, float(r.tcp_pos_m[2]), cz)
+            z = float(r.tcp_pos_m[2])
+            if event is None and self.modes.mode is not Mode.IDLE:
+                cp = self.contact_point
+                event = safety.check_travel(r.t_s, z, None if cp is None else float(cp[2]))
             if event is None and not self._tare_pending:
-                height = float(r.tcp_pos_m[2]) - self._surface_z
+                height = z - self._surface_z
                 event, warning = safety.check_drift(r.t_s, w.f_env, height, self.period_s)
                 if warning is not None:
                     warnings = (*warnings, warning)
-        if event is not None and self.mode is not Mode.FAULT:
+        if event is not None and self.modes.mode is not Mode.FAULT:
             self._brake_pending = True
             self.modes.fault()
             self.phase = Phase.BACKOFF if event.backoff else Phase.NONE
             self._backoff_from_z = float(r.tcp_pos_m[2]) if event.backoff else None
             self.admittance.reset()
 
-        mode = self.mode
+        mode = self.modes.mode
         f_ref = _ZERO3
         finished = False
         stop_motion = False

@@ -3,6 +3,14 @@
 The only module that steps MuJoCo. Each control period it applies the hand's force to the handle,
 sets the local friction of the pad's pair, runs the physics steps, feeds both F/T sensors every step
 and removes ink under the pad. Readouts are copies.
+
+What runs at which rate (500 Hz control): physics every 1 ms and both sensors' sums with it; the
+joint servo inside MuJoCo (an `intvelocity` and a `velocity` actuator per joint, one set-point each
+period); the hand's force and the local friction at about 125 Hz; the Jacobian's inverse every
+4 ticks; ink removal every `ink_update_period_s` (20 ms: the pad moves ~2 mm, a 30th of its
+radius); the 3D view's scene at about 30 Hz. The tick is Python-bound: two `mj_step` calls take
+about 9 µs of a ~100 µs tick on an idle machine, and 2–3× that when other processes share the
+cores' caches, so the tick avoids small numpy operations and Python calls where plain floats do.
 """
 
 from __future__ import annotations
