@@ -257,8 +257,7 @@ class MujocoCell:
         ex, ey, ez = scene.tool_down_error(self._tcp_xmat)
         g = self._orient_gain
         qdot = self._jinv2 @ np.array((vx * k, vy * k, vz * k, g * ex, g * ey, g * ez))
-        q0, q1, q2, q3, q4, q5 = qdot[:6].tolist()
-        limit = max(abs(q0), abs(q1), abs(q2), abs(q3), abs(q4), abs(q5)) * (1.0 / math.pi)
+        limit = max(map(abs, qdot.tolist())) * (1.0 / math.pi)  # both halves are the same
         if limit > 1.0:
             qdot *= 1.0 / limit
             k /= limit
@@ -266,7 +265,7 @@ class MujocoCell:
         if self.faults.lost is None or not self.faults.command_lost():
             self._qdot_prev = self._qdot_cmd
             self._qdot_cmd = qdot
-        return CellCommand(vel_m_s=v * k if k != 1.0 else v)
+        return CellCommand(v * k if k != 1.0 else v)
 
     def step(self) -> None:
         m, d = self.model, self.data
