@@ -44,7 +44,15 @@ from sim.faults import (
     describe,
 )
 from sim.ink import InkMap, InkSpec
-from sim.operators import OPERATORS, Circle, HumanPush, OperatorPhase, ToolState, VirtualOperator
+from sim.operators import (
+    OPERATORS,
+    Circle,
+    HumanPush,
+    InkSight,
+    OperatorPhase,
+    ToolState,
+    VirtualOperator,
+)
 from sim.sensors import FTSensor, FTSensorSpec
 from sim.servo import effective_mass, tune_servo, wrap_angles
 from sim.surfaces import WHITEBOARD, FrictionField, SurfaceSpec
@@ -417,6 +425,10 @@ class MujocoCell:
             seed=seed,
             surface_scale=scale,
             friction_hint=self.surface.friction_mean,
+        )
+        # The person sees the ink on this workpiece, in every demonstration (server or headless).
+        self.operator.sight = InkSight(
+            self.ink, self.info.workpiece_origin_m, self.ink.spec.center_m, scene.PAD_RADIUS_M
         )
         return self.operator
 

@@ -25,10 +25,9 @@ from controller.modes import Mode
 from controller.record import COL
 from controller.snapshot import Snapshot
 from models.geometry import WorkpieceCircle
-from sim import scene
 from sim.cell import MujocoCell, SimConfig
 from sim.ink import InkSpec
-from sim.operators import HabitLog, InkSight, OperatorPhase
+from sim.operators import HabitLog, OperatorPhase
 from sim.surfaces import SurfaceSpec, preset
 
 
@@ -134,12 +133,7 @@ def run_demonstration(
     loop.tick()
     for t in t_sub:
         t.wait(0)
-    person = session.cell.operator
-    if person is not None:  # the person sees the ink on this workpiece
-        cell = session.cell
-        person.sight = InkSight(
-            cell.ink, cell.info.workpiece_origin_m, cell.ink.spec.center_m, scene.PAD_RADIUS_M
-        )
+    person = session.cell.operator  # it sees the ink: the cell gave it its sight
     wall0 = time.perf_counter()
 
     def tick_progress(snap: Snapshot) -> None:
