@@ -185,9 +185,17 @@ class Admittance:
         self.params = params
         self._a = np.exp(-b * self.period_s / m)
         self._g = (1.0 - self._a) / b
+        # The same coefficients as floats for the tick (three axes: numpy's per-call cost exceeds
+        # the arithmetic).
+        self._af = tuple(self._a.tolist())
+        self._gf = tuple(self._g.tolist())
 
     def update(self, f_delta_n: np.ndarray) -> np.ndarray:
-        self.v = self._a * self.v + self._g * f_delta_n
+        ax, ay, az = self._af
+        gx, gy, gz = self._gf
+        vx, vy, vz = self.v.tolist()
+        fx, fy, fz = f_delta_n.tolist()
+        self.v = np.array((ax * vx + gx * fx, ay * vy + gy * fy, az * vz + gz * fz))
         return self.v
 
     def reset(self, v_m_s: np.ndarray | None = None) -> None:

@@ -112,7 +112,7 @@ class _SampleWatch:
 
 class SafetyMonitor:
     def __init__(self, limits: SafetyLimits, handle_rate_hz: float, flange_rate_hz: float) -> None:
-        self.limits = limits
+        self.set_limits(limits)
         self._rates = {"handle": handle_rate_hz, "flange": flange_rate_hz}
         self._last_seq = {"handle": -1, "flange": -1}
         self._last_new_t = {"handle": math.nan, "flange": math.nan}
@@ -128,6 +128,19 @@ class SafetyMonitor:
 
     def set_limits(self, limits: SafetyLimits) -> None:
         self.limits = limits
+        # The limits the tick reads, as plain floats (a model's attribute costs more per read).
+        lo, hi = limits.workspace_min_m, limits.workspace_max_m
+        self._box = (lo[0], hi[0], lo[1], hi[1], lo[2], hi[2])
+        self._trip_speed = limits.max_speed_m_s * limits.overspeed_factor
+        self._vmax = limits.max_speed_m_s
+        margin = 0.002  # the velocity clamp stops motion this close to the box's faces
+        self._clamp_box = (
+            lo[0] + margin, hi[0] - margin, lo[1] + margin, hi[1] - margin,
+            lo[2] + margin, hi[2] - margin,
+        )  # fmt: skip
+        self._max_force = limits.max_force_n
+        self._following_leak_s = limits.following_leak_s
+        self._following_error_m = limits.following_error_m
 
     @property
     def latched(self) -> bool:
@@ -177,18 +190,18 @@ class SafetyMonitor:
         x, y, z = reading.tcp_pos_m.tolist()
         vx, vy, vz = reading.tcp_vel_m_s.tolist()
         # One sum finds any NaN or infinity among all readings (inf − inf is NaN too).
-        total = float(reading.handle.wrench.sum()) + float(reading.flange.wrench.sum())
+        total = sum(reading.handle.wrench.tolist()) + sum(reading.flange.wrench.tolist())
         if not math.isfinite(total + x + y + z + vx + vy + vz):
             return self.trip(t, TripReason.NAN, _nan_detail(reading))
-        lo, hi = self.limits.workspace_min_m, self.limits.workspace_max_m
-        if not (lo[0] <= x <= hi[0] and lo[1] <= y <= hi[1] and lo[2] <= z <= hi[2]):
+        x0, x1, y0, y1, z0, z1 = self._box
+        if not (x0 <= x <= x1 and y0 <= y <= y1 and z0 <= z <= z1):
             return self.trip(
                 t,
                 TripReason.WORKSPACE,
                 f"tool at {[round(x, 4), round(y, 4), round(z, 4)]} left the workspace box",
             )
         speed = math.sqrt(vx * vx + vy * vy + vz * vz)
-        if speed > self.limits.max_speed_m_s * self.limits.overspeed_factor:
+        if speed > self._trip_speed:
             return self.trip(t, TripReason.OVERSPEED, f"tool speed {speed:.3f} m/s over the limit")
         return None
 
@@ -228,7 +241,7 @@ class SafetyMonitor:
 
     def check_forces(self, t_s: float, max_force_n: float, label: str) -> SafetyEvent | None:
         """The force limit on the largest processed force, |F_h|, |F_int| or |F_env|."""
-        lim = self.limits.max_force_n
+        lim = self._max_force
         if not math.isfinite(max_force_n):
             return self.trip(t_s, TripReason.NAN, f"{label} is not finite")
         if max_force_n > lim:
@@ -325,14 +338,14 @@ class SafetyMonitor:
         `following_leak_s` (a slow Jacobian error must not add up). A servo that ignores its
         commands leaves it growing."""
         e = self._follow
-        k = 1.0 - period_s / self.limits.following_leak_s
+        k = 1.0 - period_s / self._following_leak_s
         v, s = vel_m_s.tolist(), sent_m_s.tolist()
         ex = e[0] * k + (s[0] - v[0]) * period_s
         ey = e[1] * k + (s[1] - v[1]) * period_s
         ez = e[2] * k + (s[2] - v[2]) * period_s
         self._follow = [ex, ey, ez]
         err = math.sqrt(ex * ex + ey * ey + ez * ez)
-        lim = self.limits.following_error_m
+        lim = self._following_error_m
         if err > lim:
             return self.trip(
                 t_s,
@@ -389,21 +402,21 @@ class SafetyMonitor:
 
     def clamp_velocity(self, v: np.ndarray, pos_m: np.ndarray) -> np.ndarray:
         """Limit the command's speed and stop motion that would leave the workspace box."""
-        out = v.tolist()
-        speed = math.sqrt(out[0] * out[0] + out[1] * out[1] + out[2] * out[2])
-        vmax = self.limits.max_speed_m_s
+        vx, vy, vz = v.tolist()
+        speed = math.sqrt(vx * vx + vy * vy + vz * vz)
+        vmax = self._vmax
         if speed > vmax:
             k = vmax / speed
-            out = [out[0] * k, out[1] * k, out[2] * k]
-        margin = 0.002
-        lo, hi = self.limits.workspace_min_m, self.limits.workspace_max_m
-        p = pos_m.tolist()
-        for i in range(3):
-            if p[i] <= lo[i] + margin and out[i] < 0:
-                out[i] = 0.0
-            if p[i] >= hi[i] - margin and out[i] > 0:
-                out[i] = 0.0
-        return np.array(out)
+            vx, vy, vz = vx * k, vy * k, vz * k
+        px, py, pz = pos_m.tolist()
+        x0, x1, y0, y1, z0, z1 = self._clamp_box
+        if (px <= x0 and vx < 0) or (px >= x1 and vx > 0):
+            vx = 0.0
+        if (py <= y0 and vy < 0) or (py >= y1 and vy > 0):
+            vy = 0.0
+        if (pz <= z0 and vz < 0) or (pz >= z1 and vz > 0):
+            vz = 0.0
+        return np.array((vx, vy, vz))
 
 
 def _nan_detail(reading: CellReading) -> str:

@@ -103,10 +103,11 @@ class LowPass:
             self._zl = (self._z1.tolist(), self._z2.tolist())
         b0, b1, b2, a1, a2 = self.b0, self.b1, self.b2, self.a1, self.a2
         z1, z2 = self._zl
-        y = [b0 * xi + z1i for xi, z1i in zip(x, z1, strict=True)]
+        n = len(x)
+        y = [b0 * x[i] + z1[i] for i in range(n)]
         self._zl = (
-            [b1 * xi - a1 * yi + z2i for xi, yi, z2i in zip(x, y, z2, strict=True)],
-            [b2 * xi - a2 * yi for xi, yi in zip(x, y, strict=True)],
+            [b1 * x[i] - a1 * y[i] + z2[i] for i in range(n)],
+            [b2 * x[i] - a2 * y[i] for i in range(n)],
         )
         return y
 
@@ -246,8 +247,6 @@ class WrenchProcessor:
         self._prev_vel = v
         y = self._lp.update_list(x)
         mb = self._m_between
-        f_h = np.array(y[0:3])
-        f_int = np.array(y[3:6])
         dx, dy, dz = y[0] - y[3], y[1] - y[4], y[2] - y[5]
         # Contact is judged on the normal force without the body's inertia, so a hand's jerk in
         # free air (m_b·a reaches 2–4 N) is not taken for a touchdown. F_env keeps the term only if
@@ -258,7 +257,10 @@ class WrenchProcessor:
             ex, ey, ez = dx - mb * y[6], dy - mb * y[7], dz - mb * y[8]
         else:
             ex, ey, ez = dx, dy, dz
-        f_env = np.array((ex, ey, ez))
+        # One array holds the three forces; F_h, F_int and F_env are views of it (one allocation
+        # instead of three).
+        forces = np.array((y[0], y[1], y[2], y[3], y[4], y[5], ex, ey, ez))
+        f_h, f_int, f_env = forces[0:3], forces[3:6], forces[6:9]
         f_n = -ez
         thr = self.config.contact_threshold_n
         self._t += self.period_s
