@@ -103,12 +103,17 @@ class LowPass:
             self._zl = (self._z1.tolist(), self._z2.tolist())
         b0, b1, b2, a1, a2 = self.b0, self.b1, self.b2, self.a1, self.a2
         z1, z2 = self._zl
-        n = len(x)
-        y = [b0 * x[i] + z1[i] for i in range(n)]
-        self._zl = (
-            [b1 * x[i] - a1 * y[i] + z2[i] for i in range(n)],
-            [b2 * x[i] - a2 * y[i] for i in range(n)],
-        )
+        # One pass over the channels (measured: half the time of three comprehensions).
+        y: list[float] = []
+        n1: list[float] = []
+        n2: list[float] = []
+        y_add, n1_add, n2_add = y.append, n1.append, n2.append
+        for xi, z1i, z2i in zip(x, z1, z2, strict=True):
+            yi = b0 * xi + z1i
+            y_add(yi)
+            n1_add(b1 * xi - a1 * yi + z2i)
+            n2_add(b2 * xi - a2 * yi)
+        self._zl = (n1, n2)
         return y
 
     def update(self, x: np.ndarray) -> np.ndarray:
