@@ -127,7 +127,13 @@ class Posture(NamedTuple):
 
     @staticmethod
     def _at(terms: tuple[tuple[float, float], ...], theta: float) -> float:
-        return sum(a * math.cos((k + 1) * theta - p) for k, (a, p) in enumerate(terms))
+        # A loop, not a generator in sum(): the same terms added in the same order, faster.
+        total: float = 0
+        k = 1
+        for a, p in terms:
+            total += a * math.cos(k * theta - p)
+            k += 1
+        return total
 
     def press_at(self, theta_rad: float) -> float:
         return 1.0 + self._at(self.press, theta_rad)
@@ -337,8 +343,9 @@ class VirtualOperator:
         p = self.profile
         k, c = p.grip_stiffness_n_per_m, p.grip_damping_n_s_per_m
         pos, vel = tool.pos_m, tool.vel_m_s
+        if self.phase is OperatorPhase.POLISH:
+            return self._polish_force(tool, dt)
         start = self._start_point()
-        first_press = self.press_level(0.0, self.circle.start_angle_rad)
         if self.phase is OperatorPhase.REACH:
             target = start + np.array([0.0, 0.0, self._hover])
             err = target - pos
@@ -353,13 +360,12 @@ class VirtualOperator:
                 self.phase = OperatorPhase.DESCEND
             return f
         if self.phase is OperatorPhase.DESCEND:
+            first_press = self.press_level(0.0, self.circle.start_angle_rad)
             err = start - pos
             f = np.array([k * err[0] - c * vel[0], k * err[1] - c * vel[1], -0.8 * first_press])
             if tool.contact_normal_n > 0.5 * first_press:
                 self.phase = OperatorPhase.POLISH
             return f
-        if self.phase is OperatorPhase.POLISH:
-            return self._polish_force(tool, dt)
         if self.phase is OperatorPhase.LIFT:
             if tool.pad_height_m > self._hover:
                 self.phase = OperatorPhase.DONE
