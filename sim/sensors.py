@@ -78,31 +78,36 @@ class FTSensor:
         advanced by the count.
         """
         faults = self.faults
-        if t_s + 1e-12 < self._next_t or (
-            faults is not None and faults.dropout is not None and faults.drops(t_s)
-        ):
+        next_t = self._next_t
+        t = t_s + 1e-12
+        if t < next_t or (faults is not None and faults.dropout is not None and faults.drops(t_s)):
             self._acc += raw_sum
             self._n_acc += n_steps
             return
-        due = 1 + int((t_s + 1e-12 - self._next_t) / self._period)
+        period = self._period
+        due = 1 + int((t - next_t) / period)
         if self._n_acc:
-            self._acc += raw_sum
-            sample = self._acc * (1.0 / (self._n_acc + n_steps))
-            self._acc[:] = 0.0
+            acc = self._acc
+            acc += raw_sum
+            sample = acc * (1.0 / (self._n_acc + n_steps))
+            acc[:] = 0.0
             self._n_acc = 0
         else:
             sample = raw_sum * (1.0 / n_steps)
         i = self._noise_i
-        if i >= len(self._noise):
+        noise = self._noise
+        if i >= len(noise):
             self._next_noise()  # refills the block and returns its first row
+            noise = self._noise
             i = 0
-        sample += self._noise[i]
+        sample += noise[i]
         self._noise_i = i + 1
         if faults is not None and faults.any:
             sample = faults.apply(sample, self.value, t_s)
         self.value = sample
         self.seq += due
         self.t_sample_s = t_s
-        self._next_t += due * self._period
-        if self._next_t < t_s:  # never owe a burst of samples after a pause
-            self._next_t = t_s + self._period
+        next_t += due * period
+        if next_t < t_s:  # never owe a burst of samples after a pause
+            next_t = t_s + period
+        self._next_t = next_t
