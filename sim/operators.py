@@ -179,6 +179,9 @@ class InkSight:
         self._h0_um = ink.initial_grid()[rows, cols]
         self._ang = np.arctan2(xy[:, 1] - self._center[1], xy[:, 0] - self._center[0])
         self._r = float(np.median(np.hypot(xy[:, 0] - self._center[0], xy[:, 1] - self._center[1])))
+        # The cells by angle, so a look judges only those near its arc, not the whole ring.
+        self._by_angle = np.argsort(self._ang, kind="stable")
+        self._ang_sorted = self._ang[self._by_angle]
 
     def darkness_ahead(
         self, pad_world_m: np.ndarray, direction: int, ahead_m: float, h_sat_um: float
@@ -190,12 +193,37 @@ class InkSight:
         r = max(self._r, 1e-3)
         a0 = math.asin(min(1.0, self._pad_r / r))
         a1 = a0 + ahead_m / r
-        rel = (direction * (self._ang - theta)) % (2 * math.pi)
-        sel = (rel >= a0) & (rel <= a1)
-        if not sel.any():
+        sel = self._cells_in(theta, direction, a0, a1)
+        if not len(sel):
             return 0.0
         h = self._ink.left_fraction()[sel] * self._h0_um[sel]
         return float(np.mean(1.0 - np.exp(-h / h_sat_um)))
+
+    def _cells_in(self, theta: float, direction: int, a0: float, a1: float) -> np.ndarray:
+        """Indices, ascending, of the cells whose angle from theta along the direction is within
+        [a0, a1]. The angle-sorted cells give the candidates, a margin wider; the rule is applied
+        to those alone, so the cells and their order are those of the rule applied to all."""
+        two_pi = 2 * math.pi
+        if a1 - a0 >= math.pi:
+            cand = np.arange(len(self._ang))
+        else:
+            margin = 1e-6
+            if direction >= 0:
+                lo, hi = theta + a0 - margin, theta + a1 + margin
+            else:
+                lo, hi = theta - a1 - margin, theta - a0 + margin
+            srt = self._ang_sorted
+            parts = []
+            for shift in (-two_pi, 0.0, two_pi):
+                i0, i1 = np.searchsorted(srt, (lo + shift, hi + shift)).tolist()
+                if i1 > i0:
+                    parts.append(self._by_angle[i0:i1])
+            if not parts:
+                return np.zeros(0, dtype=np.intp)
+            cand = np.sort(np.concatenate(parts))
+        rel = (direction * (self._ang[cand] - theta)) % two_pi
+        out: np.ndarray = cand[(rel >= a0) & (rel <= a1)]
+        return out
 
 
 class HabitLog(NamedTuple):

@@ -144,6 +144,41 @@ def test_sight_sees_the_ink_ahead_of_the_pad_as_darkness() -> None:
     assert eye.darkness_ahead(pad, -1, 0.04, 0.25) == pytest.approx(fresh, abs=0.05)
 
 
+def test_sight_judges_the_same_cells_as_the_rule_over_the_whole_ring() -> None:
+    """A look picks its cells from the angle-sorted ring; they are, in the same order, those the
+    rule picks from every cell: at any angle, either direction, arcs across ±180°, and angles
+    exactly on a cell's (the window's edges)."""
+    from sim import scene
+    from sim.ink import InkMap, InkSpec
+    from sim.operators import InkSight
+
+    ink = InkMap(InkSpec(), scene.WORKPIECE_HALF_M)
+    eye = InkSight(ink, np.zeros(3), (0.0, 0.0), scene.PAD_RADIUS_M)
+    ang = eye._ang
+    rng = np.random.default_rng(3)
+    picked = 0
+    for i in range(3000):
+        if i % 3 == 0:
+            theta = float(ang[rng.integers(len(ang))])  # a cell right on the window's edge
+        else:
+            theta = float(rng.uniform(-np.pi, np.pi))
+        direction = 1 if i % 2 else -1
+        a0 = float(rng.uniform(0.0, 0.6))
+        a1 = a0 + float(rng.uniform(0.0, 1.2)) if i % 3 else a0 + 0.0
+        if i % 3 == 0:  # put the cell exactly on a0 (from either side)
+            theta -= direction * a0
+        rel = (direction * (ang - theta)) % (2 * np.pi)
+        want = np.flatnonzero((rel >= a0) & (rel <= a1))
+        got = eye._cells_in(theta, direction, a0, a1)
+        np.testing.assert_array_equal(got, want)
+        picked += len(want)
+    assert picked > 0
+    # and a wide arc is judged over the whole ring
+    rel = (ang - 0.3) % (2 * np.pi)
+    want = np.flatnonzero((rel >= 0.1) & (rel <= 4.0))
+    np.testing.assert_array_equal(eye._cells_in(0.3, 1, 0.1, 4.0), want)
+
+
 def test_sight_presses_harder_while_ink_is_visible_and_eases_off_as_it_vanishes(
     expert_wb,
 ) -> None:
