@@ -193,6 +193,12 @@ class WrenchProcessor:
         self._contact_since: float | None = None
         self._t = 0.0
         self._prev_vel: list[float] | None = None
+        # What the tick reads of the config, as plain values.
+        self._thr = config.contact_threshold_n
+        self._thr_off = config.contact_threshold_n - config.contact_hysteresis_n
+        self._debounce = config.contact_debounce_s
+        self._compensate = config.inertia_compensation
+        self._inv_t = 1.0 / period_s
 
     def tare(self, raw_handle: np.ndarray, raw_flange: np.ndarray, sensor_rot: np.ndarray) -> None:
         """Set both biases from readings (6,) taken at rest, out of contact, hands off."""
@@ -247,7 +253,7 @@ class WrenchProcessor:
         # F_h − F_int = F_env + m_b·a. F_int itself is left as measured: it is the admittance input.
         v = vel_m_s.tolist() if vel_m_s is not None else [0.0, 0.0, 0.0]
         pv = self._prev_vel if self._prev_vel is not None else v
-        inv_t = 1.0 / self.period_s
+        inv_t = self._inv_t
         x += [(v[0] - pv[0]) * inv_t, (v[1] - pv[1]) * inv_t, (v[2] - pv[2]) * inv_t]
         self._prev_vel = v
         y = self._lp.update_list(x)
@@ -258,7 +264,7 @@ class WrenchProcessor:
         # asked: the acceleration, differentiated from the velocity, is noisy (measured against
         # MuJoCo's contact force over an expert cycle: 0.13 N RMS along z with it, 0.09 N without).
         fn_contact = -(dz - mb * y[8])
-        if self.config.inertia_compensation:
+        if self._compensate:
             ex, ey, ez = dx - mb * y[6], dy - mb * y[7], dz - mb * y[8]
         else:
             ex, ey, ez = dx, dy, dz
@@ -267,16 +273,16 @@ class WrenchProcessor:
         forces = np.array((y[0], y[1], y[2], y[3], y[4], y[5], ex, ey, ez))
         f_h, f_int, f_env = forces[0:3], forces[3:6], forces[6:9]
         f_n = -ez
-        thr = self.config.contact_threshold_n
+        thr = self._thr
         self._t += self.period_s
         if self._in_contact:
-            self._in_contact = fn_contact > thr - self.config.contact_hysteresis_n
+            self._in_contact = fn_contact > self._thr_off
         elif fn_contact > thr:
             # Contact is declared once the force has stayed above the threshold a little while,
             # so a one- or two-tick transient of the estimate is not taken for a touchdown.
             if self._contact_since is None:
                 self._contact_since = self._t
-            self._in_contact = self._t - self._contact_since >= self.config.contact_debounce_s
+            self._in_contact = self._t - self._contact_since >= self._debounce
         else:
             self._contact_since = None
         if not self._in_contact and fn_contact <= thr:
