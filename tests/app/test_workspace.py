@@ -18,21 +18,11 @@ import httpx
 import pytest
 
 from tests.app.live import live_server
-from tests.app.test_frontend import ARTIFACTS, CHROMIUM, Watched, open_page, sign_in
+from tests.app.test_frontend import ARTIFACTS, Watched, open_page, sign_in
+from tests.app.test_frontend import browser as browser  # the same Chromium fixture
 from tests.app.waits import wait_status
 
 pytestmark = pytest.mark.timeout(900)
-
-
-@pytest.fixture(scope="module")
-def browser() -> Iterator[Any]:
-    playwright = pytest.importorskip("playwright.sync_api")
-    if not Path(CHROMIUM).exists():
-        pytest.skip("Debian's chromium is not installed (.ci/run installs it)")
-    with playwright.sync_playwright() as pw:
-        b = pw.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
-        yield b
-        b.close()
 
 
 @pytest.fixture(scope="module")
