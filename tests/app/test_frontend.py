@@ -132,8 +132,11 @@ def test_the_page_asks_for_a_key_then_shows_the_cell(browser, server) -> None:
     assert page.inner_text("#mode") == "IDLE"
     assert page.inner_text("#role") == "signed in as viewer"
     # The limit lines come from the server's safety limits, and the notes name the route.
+    # (The fallback's note names the route too, "defaults until GET ... answers": wait for the
+    # answer itself.)
     page.wait_for_function(
-        "document.getElementById('plot-fenvn').textContent.includes('GET /api/v1/safety/limits')"
+        "(t => t.includes('GET /api/v1/safety/limits') && !t.includes('until'))"
+        "(document.getElementById('plot-fenvn').textContent)"
     )
     for plot, limit in (("#plot-fenvn", "limit 80 N"), ("#plot-speed", "limit 0.2 m/s")):
         text = page.inner_text(plot)
