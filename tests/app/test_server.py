@@ -245,7 +245,11 @@ def test_telemetry_frames_carry_every_tick_and_events_report_modes(server) -> No
         np.testing.assert_allclose(dt, 0.002, atol=1e-4)  # every tick, at the control rate
         import msgpack
 
-        modes = [msgpack.unpackb(evs.receive_bytes()) for _ in range(2)]
+        # The events come in the order they happen: the idle the socket met, then the run's start
+        # and the mode it put the cell in, in either order.
+        modes: list[dict] = []
+        while len(modes) < 6 and not any(m.get("mode") == "demonstration" for m in modes):
+            modes.append(msgpack.unpackb(evs.receive_bytes()))
         assert any(m.get("mode") == "demonstration" for m in modes), modes
     # A ticket is single-use.
     with (
