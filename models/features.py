@@ -3,11 +3,19 @@
 thesis (10): position relative to the first contact (3), velocity (3), F_env (3), μ — the thesis's
     inputs. They let a model explain F_h by the instantaneous reaction, which the closed loop then
     amplifies (see DESIGN.md).
-nocopy (4 + surfaces): position in the surface plane relative to the first contact (2), cos and
-    sin of the phase along the circle, and a one-hot of the surface label. Nothing the closed loop
-    feeds back: not F_env or μ (the reaction), not the velocity (the admittance's output, from which
-    a model learns β ≈ b_t and cancels the damping), not the depth (F_env,n / k: the reaction again,
-    through the surface's stiffness).
+nocopy (5 + surfaces): position in the surface plane relative to the first contact (2), cos and
+    sin of the phase along the circle, the passes made (|phase| / 2π: how many times round since
+    the first contact), and a one-hot of the surface label. Nothing the closed loop feeds back: not
+    F_env or μ (the reaction), not the velocity (the admittance's output, from which a model learns
+    β ≈ b_t and cancels the damping), not the depth (F_env,n / k: the reaction again, through the
+    surface's stiffness).
+
+The passes stand in for what a person sees: they press harder where ink is still visible, and the
+ink fades pass by pass. The robot has no camera on the ink; the pass count is what it knows of that
+(measured with `polishcell usecases --quick --seed 0`: leave-one-trial-out RMSE z on whiteboard
+1.65 N without it, 1.40 N with it, against 1.88 N for the constant and 1.58 N for record-and-play).
+Models trained before it was added have no `passes` among their feature names and are fed without
+it.
 """
 
 from __future__ import annotations
@@ -30,6 +38,13 @@ class FeatureSet(enum.StrEnum):
 # usecases`: the thesis set copies the reaction and lifts the pad off).
 DEFAULT_FEATURES = FeatureSet.NOCOPY
 
+PASSES = "passes"  # the nocopy feature: times round the circle since the first contact
+
+
+def passes(phase_rad: float | np.ndarray) -> float | np.ndarray:
+    """How many times round the circle since the first contact, from the unwrapped phase."""
+    return np.abs(phase_rad) * (1.0 / (2 * math.pi))
+
 
 def feature_names(fs: FeatureSet, surfaces: tuple[str, ...] = ()) -> list[str]:
     if fs is FeatureSet.THESIS:
@@ -45,7 +60,7 @@ def feature_names(fs: FeatureSet, surfaces: tuple[str, ...] = ()) -> list[str]:
             "fenv_z",
             "mu",
         ]
-    return ["rel_x", "rel_y", "phase_cos", "phase_sin"] + [f"surface_{s}" for s in surfaces]
+    return ["rel_x", "rel_y", "phase_cos", "phase_sin", PASSES] + [f"surface_{s}" for s in surfaces]
 
 
 def trial_features(trial: Trial, fs: FeatureSet, surfaces: tuple[str, ...] = ()) -> np.ndarray:
@@ -59,7 +74,9 @@ def trial_features(trial: Trial, fs: FeatureSet, surfaces: tuple[str, ...] = ())
     onehot = np.zeros((len(trial), len(surfaces)))
     onehot[:, surfaces.index(trial.surface)] = 1.0
     ph = trial.phase_rad[:, None]
-    return np.concatenate([trial.pos_rel_m[:, :2], np.cos(ph), np.sin(ph), onehot], axis=1)
+    return np.concatenate(
+        [trial.pos_rel_m[:, :2], np.cos(ph), np.sin(ph), passes(ph), onehot], axis=1
+    )
 
 
 def live_features(
@@ -70,13 +87,15 @@ def live_features(
     mu: float,
     phase_rad: float,
     surface_onehot: list[float],
+    with_passes: bool = True,
 ) -> list[float]:
-    """The same inputs for one tick of the loop (a plain list: this runs every tick)."""
+    """The same inputs for one tick of the loop (a plain list: this runs every tick).
+
+    `with_passes` False gives the nocopy inputs of a model trained before the passes were a
+    feature."""
     if fs is FeatureSet.THESIS:
         return pos_rel.tolist() + vel.tolist() + f_env.tolist() + [mu]
-    return [
-        float(pos_rel[0]),
-        float(pos_rel[1]),
-        math.cos(phase_rad),
-        math.sin(phase_rad),
-    ] + surface_onehot
+    head = [float(pos_rel[0]), float(pos_rel[1]), math.cos(phase_rad), math.sin(phase_rad)]
+    if with_passes:
+        head.append(abs(phase_rad) * (1.0 / (2 * math.pi)))
+    return head + surface_onehot

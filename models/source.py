@@ -13,7 +13,7 @@ from controller.config import AutonomousPlan
 from controller.reference import ReferenceInput
 from models.artifact import ModelArtifact
 from models.errors import DataError
-from models.features import FeatureSet, live_features
+from models.features import PASSES, FeatureSet, live_features
 from models.geometry import WorkpieceCircle
 
 
@@ -43,6 +43,13 @@ class LearnedSource:
         self.out_of_range = False  # the last tick's inputs were outside the training range
         self.last_flagged: list[str] = []
         self._names = artifact.feature_names
+        self._with_passes = PASSES in self._names
+        # Beyond the passes it was shown, the model goes on as in the last of them: the pass count
+        # is held within the training range (the other inputs are flagged when outside theirs).
+        self._passes_at = self._names.index(PASSES) if self._with_passes else -1
+        if self._with_passes:
+            i = self._passes_at
+            self._passes_lo, self._passes_hi = float(self._in_lo[i]), float(self._in_hi[i])
 
     def reset(self) -> None:
         self.out_of_range_ticks = 0
@@ -51,8 +58,18 @@ class LearnedSource:
 
     def reference(self, x: ReferenceInput) -> np.ndarray:
         feats = live_features(
-            self.artifact.features, x.pos_rel_m, x.vel_m_s, x.f_env, x.mu, x.phase_rad, self._onehot
+            self.artifact.features,
+            x.pos_rel_m,
+            x.vel_m_s,
+            x.f_env,
+            x.mu,
+            x.phase_rad,
+            self._onehot,
+            self._with_passes,
         )
+        if self._with_passes:
+            i = self._passes_at
+            feats[i] = min(max(feats[i], self._passes_lo), self._passes_hi)
         lo, hi = self._in_lo_m, self._in_hi_m
         outside = [i for i, v in enumerate(feats) if v < lo[i] or v > hi[i]]
         self.out_of_range = bool(outside)

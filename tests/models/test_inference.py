@@ -203,3 +203,49 @@ def test_the_plan_takes_the_models_circle_and_refuses_a_geometry_without_one(
     no_radius = dataclasses.replace(trained_artifact, geometry=g)
     with pytest.raises(DataError, match="the model's geometry has no circle_radius_m"):
         autonomous_plan(no_radius, origin, cycles=2.0)
+
+
+def test_nocopy_live_inputs_are_the_trained_ones_and_the_passes_stay_in_range() -> None:
+    import dataclasses
+
+    from models.features import trial_features
+    from models.learn import train_artifact
+
+    rng = np.random.default_rng(5)
+    trials = [synthetic_trial(f"p{i}", "whiteboard", rng, n=900) for i in range(3)]
+    art = train_artifact(trials, [{}] * 3, FeatureSet.NOCOPY, TrainSettings(epochs=5))
+    assert "passes" in art.feature_names
+    src = LearnedSource(art, "whiteboard")
+    t = trials[0]
+    x = trial_features(t, FeatureSet.NOCOPY, ("whiteboard",))
+    zero = np.zeros(3)
+    # Tick by tick the live inputs give what the model gives on the trial's own rows.
+    for i in range(0, len(t), 97):
+        live = ReferenceInput(0.0, t.pos_rel_m[i], zero, zero, 0.0, float(t.phase_rad[i]))
+        np.testing.assert_allclose(
+            src.reference(live), np.clip(art.model.predict_one(x[i]), *art.output_range), atol=1e-9
+        )
+    # Past the passes it was shown it goes on as in the last: the count is held at the range's top.
+    k = art.feature_names.index("passes")
+    top = art.input_range[1][k]
+    far_on = ReferenceInput(0.0, t.pos_rel_m[0], zero, zero, 0.0, 2 * np.pi * (top + 7.0))
+    at_top = ReferenceInput(0.0, t.pos_rel_m[0], zero, zero, 0.0, 2 * np.pi * top)
+    np.testing.assert_allclose(src.reference(far_on), src.reference(at_top), atol=1e-9)
+    assert "passes" not in src.last_flagged
+    # A model trained before the passes were a feature is fed its own four inputs and the surface.
+    names = [n for n in art.feature_names if n != "passes"]
+    old_w = dataclasses.replace(art.model.weights, w1=np.delete(art.model.weights.w1, k, axis=0))
+    old_scale = MinMax(np.delete(art.model.x_scale.lo, k), np.delete(art.model.x_scale.hi, k))
+    old_model = ForceModel(old_w, old_scale, art.model.y_scale)
+    old = dataclasses.replace(
+        art,
+        model=old_model,
+        feature_names=names,
+        input_range=tuple(list(np.delete(np.asarray(r), k)) for r in art.input_range),
+    )
+    f = LearnedSource(old, "whiteboard").reference(
+        ReferenceInput(0.0, t.pos_rel_m[3], zero, zero, 0.0, float(t.phase_rad[3]))
+    )
+    np.testing.assert_allclose(
+        f, np.clip(old_model.predict_one(np.delete(x[3], k)), *art.output_range), atol=1e-9
+    )

@@ -82,12 +82,16 @@ def test_training_refuses_too_little_data() -> None:
 def test_nocopy_features_carry_no_reaction_and_mark_the_surface(synthetic_trials) -> None:
     surfaces = surfaces_of(synthetic_trials)
     x = trial_features(synthetic_trials[4], FeatureSet.NOCOPY, surfaces)
-    assert x.shape[1] == 4 + len(surfaces)
-    np.testing.assert_array_equal(x[:, 4 + surfaces.index("chipboard")], 1.0)
+    assert x.shape[1] == 5 + len(surfaces)
+    np.testing.assert_array_equal(x[:, 5 + surfaces.index("chipboard")], 1.0)
     names = feature_names(FeatureSet.NOCOPY, surfaces)
     # Nothing the closed loop feeds back: no reaction, no velocity, no depth into the surface.
     assert not [n for n in names if n.startswith(("fenv", "vel")) or n in ("mu", "rel_z")]
-    # The columns are the in-plane position, the phase and the surface: rebuilt here from the trial.
+    # The columns are the in-plane position, the phase, the passes made and the surface: rebuilt
+    # here from the trial.
     t = synthetic_trials[4]
     np.testing.assert_array_equal(x[:, :2], t.pos_rel_m[:, :2])
     np.testing.assert_allclose(x[:, 2], np.cos(t.phase_rad))
+    np.testing.assert_allclose(x[:, 3], np.sin(t.phase_rad))
+    np.testing.assert_allclose(x[:, 4], np.abs(t.phase_rad) / (2 * np.pi))
+    assert names[:5] == ["rel_x", "rel_y", "phase_cos", "phase_sin", "passes"]
