@@ -90,6 +90,7 @@ async def _load(
                 f"/api/v1/runs/{run_id}/samples?every=25",
                 "/api/v1/safety/events",
             ]
+
             async def timed(url: str, into: list[float]) -> None:
                 nonlocal errors
                 t0 = time.perf_counter()
@@ -129,6 +130,7 @@ async def _load(
 
     def pct(a: np.ndarray, q: float) -> float:
         return float(np.percentile(a, q)) if a.size else float("nan")
+
     sim = after["t_s"] - before["t_s"]
     return {
         "seconds": wall,

@@ -11,8 +11,8 @@ process plays, for `seconds` of wall time:
   next request), in turn GET /api/v1/cell, /runs, /work-orders, /alarms and /health;
 - every 5 s, the server's resident memory (psutil if installed, else /proc/PID/status) and the
   loop's own lag p99 over its last ~10 s (GET /api/v1/cell). Memory is judged flat on its growth
-  over the last half of the soak less what the loop's tick ring gained meanwhile: the ring's
-  pages become resident as ticks first reach them, over the server's first 262 s.
+  over the last half of the soak (the loop's tick ring is resident from its allocation, so it
+  adds nothing as it fills).
 
 Then every run recorded during the soak is read back from the database: its chunks numbered
 0..n-1 with no gap, its rows consecutive ticks (t_s spacing 1/rate), its n_samples the rows stored.
@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import inspect
 import os
 import tempfile
 import time
@@ -44,7 +43,6 @@ MES_ROUTES = (
     "/api/v1/alarms",
     "/api/v1/health",
 )
-CONTROL_HZ = 500.0  # the served cell's rate (the default)
 SAMPLE_EVERY_S = 5.0
 SLICE_S = 10.0  # REST latency is also given per slice of this length
 LAG_WINDOW_S = 10.0  # what the server's lag p99 covers (its last 2000 wakes, one per ~5 ms)
@@ -54,20 +52,6 @@ RSS_FLAT_FRACTION = 0.02  # "flat": over the last half, growth within 2 % of the
 CONNECT_TIMEOUT_S = 30.0  # every dashboard's two sockets open before the soak's clock starts
 ANSWER_TIMEOUT_S = 10.0  # an MES request unanswered this long counts as no answer (status 0)
 END_TIMEOUT_S = 60.0  # the figures read at the end wait this long
-
-
-def ring_written(cell_t_s: float) -> int:
-    """Bytes of the loop's tick ring written at least once by cell time `cell_t_s`.
-
-    The ring (`ControlLoop`'s buffer: one row a tick, the default capacity) is allocated zeroed,
-    and its pages become resident only as ticks first reach them: the server's RSS grows by the
-    ring's size (42 MB at 500 Hz: 131072 ticks, 262 s) over its first minutes, then no more. That
-    is not a leak, so the memory figure is also given net of it."""
-    from controller.loop import ControlLoop
-    from controller.record import N_COLUMNS
-
-    capacity = int(inspect.signature(ControlLoop.__init__).parameters["buffer_capacity"].default)
-    return min(capacity, int(cell_t_s * CONTROL_HZ)) * N_COLUMNS * 8
 
 
 def rss_bytes(pid: int) -> int:
@@ -102,8 +86,8 @@ class _Tally:
     cell_lag_ms: list[float] = field(default_factory=list)  # lag_ms of each MES /cell answer
     # (s since start, the loop's lag p99 over its last ~10 s of wakes) at each sample
     lag_windows_ms: list[tuple[float, float]] = field(default_factory=list)
-    # (s since start, bytes, of which the tick ring's pages written for the first time)
-    rss: list[tuple[float, int, int]] = field(default_factory=list)
+    # (s since start, the server's resident bytes)
+    rss: list[tuple[float, int]] = field(default_factory=list)
     dashboards: list[_Dashboard] = field(default_factory=list)
     runs_started: list[int] = field(default_factory=list)
     starts_refused: int = 0  # 409: the cell still busy ending the last run (retried)
@@ -258,9 +242,7 @@ async def _soak(base: str, key: str, pid: int, seconds: float, clients: int, rps
                 if cell is not None and cell.status_code == 200:
                     state = cell.json()
                     tally.lag_windows_ms.append((elapsed, float(state["lag_p99_ms"])))
-                    tally.rss.append((elapsed, rss, ring_written(float(state["t_s"]))))
-                else:  # the cell did not answer: the ring as far as known (counts as growth)
-                    tally.rss.append((elapsed, rss, tally.rss[-1][2] if tally.rss else 0))
+                tally.rss.append((elapsed, rss))
                 if stop.is_set():
                     return
                 with contextlib.suppress(TimeoutError):
@@ -387,10 +369,9 @@ def _summary(res: dict[str, Any], runs: list[dict[str, Any]], clients: int, rps:
         r["missing_ticks"] + abs(r["n_samples"] - r["rows"]) + r["dropped_rows"] for r in runs
     )
     faults = sum(r["chunk_gaps"] + r["bad_steps"] for r in runs)
-    (t_first, rss_first, ring_first), (t_last, rss_last, ring_last) = tally.rss[0], tally.rss[-1]
+    (t_first, rss_first), (t_last, rss_last) = tally.rss[0], tally.rss[-1]
     middle = min(tally.rss, key=lambda p: abs(p[0] - (t_first + t_last) / 2))
     half_growth = rss_last - middle[1]
-    half_net = half_growth - (ring_last - middle[2])  # less the tick ring's first writing
     # The windows wholly inside the soak judge it. A soak shorter than one window has none: it is
     # judged on those sampled after its start (the first one is wholly before the load began).
     inside = [w for t, w in tally.lag_windows_ms if t >= LAG_WINDOW_S]
@@ -444,14 +425,11 @@ def _summary(res: dict[str, Any], runs: list[dict[str, Any]], clients: int, rps:
         "ws_ticks_dropped": sum(x.ticks_dropped for x in d),
         "ws_events": [x.events for x in d],
         "ws_reconnects": sum(x.reconnects for x in d),
-        "rss_mb": [(t, b / 2**20) for t, b, _ in tally.rss],
+        "rss_mb": [(t, b / 2**20) for t, b in tally.rss],
         "rss_start_mb": rss_first / 2**20,
         "rss_end_mb": rss_last / 2**20,
         "rss_growth_mb": (rss_last - rss_first) / 2**20,
         "rss_last_half_growth_mb": half_growth / 2**20,
-        "rss_ring_growth_mb": (ring_last - ring_first) / 2**20,
-        "rss_last_half_ring_mb": (ring_last - middle[2]) / 2**20,
-        "rss_last_half_net_mb": half_net / 2**20,
         "rss_middle_mb": middle[1] / 2**20,
         "load_average": res["load"],
         "cpus": os.cpu_count(),
@@ -467,8 +445,8 @@ def _summary(res: dict[str, Any], runs: list[dict[str, Any]], clients: int, rps:
                 f"{lag_p99:.1f} ms",
             ),
             "memory flat": (
-                half_net <= RSS_FLAT_FRACTION * middle[1],
-                f"{half_net / 2**20:+.1f} MB over the last half, net of the tick ring",
+                half_growth <= RSS_FLAT_FRACTION * middle[1],
+                f"{half_growth / 2**20:+.1f} MB over the last half",
             ),
         },
     }
@@ -537,11 +515,9 @@ def _text(r: dict[str, Any]) -> str:
             f"{r['ws_frames_lost']} frames lost by seq, {r['ws_ticks_dropped']} ticks dropped, "
             f"{r['ws_reconnects']} reconnects; events: {sum(r['ws_events'])} received",
             f"memory (server RSS every {SAMPLE_EVERY_S:g} s): start {r['rss_start_mb']:.1f} MB, "
-            f"end {r['rss_end_mb']:.1f} MB, growth {r['rss_growth_mb']:+.1f} MB, of which "
-            f"{r['rss_ring_growth_mb']:.1f} MB the loop's tick ring written for the first time; "
-            f"over the last half {r['rss_last_half_growth_mb']:+.1f} MB, net of the ring "
-            f"{r['rss_last_half_net_mb']:+.1f} MB (flat: within {RSS_FLAT_FRACTION:.0%} of "
-            f"{r['rss_middle_mb']:.0f} MB)",
+            f"end {r['rss_end_mb']:.1f} MB, growth {r['rss_growth_mb']:+.1f} MB, over the last "
+            f"half {r['rss_last_half_growth_mb']:+.1f} MB (flat: within {RSS_FLAT_FRACTION:.0%} "
+            f"of {r['rss_middle_mb']:.0f} MB; the tick ring is resident from the start)",
             f"targets: {verdicts}",
         ]
     )

@@ -50,7 +50,11 @@ class Drained(NamedTuple):
 
 class TickBuffer:
     def __init__(self, capacity: int = 1 << 16) -> None:
-        self._buf = np.zeros((capacity, N_COLUMNS))
+        # Written once now, so every page is resident from the start: the loop takes no page
+        # fault as its ticks first reach them, and the process's memory does not grow by the
+        # ring's size over its first minutes (42 MB at 500 Hz with the loop's default capacity).
+        self._buf = np.empty((capacity, N_COLUMNS))
+        self._buf.fill(0.0)
         self._cap = capacity
         self._written = 0  # total rows ever written
         self._lock = threading.Lock()

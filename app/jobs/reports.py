@@ -3,8 +3,9 @@
 
 The child runs its own simulated cells (never the server's), at a lower priority; the control loop
 keeps its core. A child that exits without finishing its status is marked failed; one whose server
-has gone (its parent changed) stops at its next step, and a job a stopped server left running is
-marked failed when the next server starts.
+has gone ends at once, however the server died (`app/jobs/child.py`: it watches a pipe only the
+server holds open), and a report a stopped server left unfinished is marked failed when the next
+server starts.
 """
 
 from __future__ import annotations

@@ -11,6 +11,9 @@ const WHAT = {
   503: "the cell is not answering",
 };
 
+/** A number to d decimals, or a dash where there is none (null, undefined, NaN, ±∞). */
+export const num = (v, d = 1) => (Number.isFinite(v) ? v.toFixed(d) : "—");
+
 /** The API's reason, word for word where it gives one. */
 export function words(status, data) {
   const d = data && data.detail;

@@ -3,6 +3,7 @@
 // what it draws. The workspace's views (runs, training, analysis) all draw through it.
 
 import uPlot from "../vendor/uplot-1.6.32/uPlot.esm.js";
+import { num } from "./api.js";
 
 // Categorical colours for data (Okabe–Ito, distinguishable with the common colour-vision
 // deficiencies), paired with dashes so that colour is never the only cue.
@@ -10,7 +11,6 @@ export const COLOURS = ["#0072b2", "#d55e00", "#009e73", "#cc79a7", "#e69f00", "
 export const DASHES = [[], [8, 4], [2, 3], [12, 3, 2, 3], [4, 4], [1, 2]];
 
 const css = (name) => getComputedStyle(document.documentElement).getPropertyValue(name).trim();
-const fmt = (v, d) => (v === null || v === undefined || !Number.isFinite(v) ? "—" : v.toFixed(d));
 
 /** A file download of `data` (a Blob or a data: URL) named `name`. */
 export function download(name, data) {
@@ -195,8 +195,8 @@ export class Chart {
         if (s.lo) {
           const lo = s.lo[at];
           const hi = s.hi[at];
-          val = lo === null || lo === undefined ? "—" : Math.abs(hi - lo) < 10 ** -spec.digits ? fmt(hi, spec.digits) : `${fmt(lo, spec.digits)} … ${fmt(hi, spec.digits)}`;
-        } else val = fmt(s.y[at], spec.digits);
+          val = lo === null || lo === undefined ? "—" : Math.abs(hi - lo) < 10 ** -spec.digits ? num(hi, spec.digits) : `${num(lo, spec.digits)} … ${num(hi, spec.digits)}`;
+        } else val = num(s.y[at], spec.digits);
       }
       const sw = s.dash && s.dash.length && spec.kind !== "bars"
         ? `border-top:3px ${s.dash[0] > 4 ? "dashed" : "dotted"} ${s.colour};height:0`

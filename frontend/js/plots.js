@@ -4,6 +4,7 @@
 // normal band are drawn on the plot; the legend gives units and the value under the cursor.
 
 import uPlot from "../vendor/uplot-1.6.32/uPlot.esm.js";
+import { num } from "./api.js";
 
 // The safety limits the controller runs with, from GET /api/v1/safety/limits once signed in
 // (main.js calls setLimits with its answer). Until it answers, or on a server without the route,
@@ -38,7 +39,6 @@ const PALETTE = {
 
 const css = (name) => getComputedStyle(document.documentElement).getPropertyValue(name).trim();
 const theme = () => (document.documentElement.dataset.theme === "dark" ? "dark" : "light");
-const fmt = (v, d) => (v === null || v === undefined || !Number.isFinite(v) ? "—" : v.toFixed(d));
 
 const speed = (d, p) => Math.hypot(d.vel_x[p], d.vel_y[p], d.vel_z[p]);
 const fenvN = (d, p) => -d.fenv_z[p];
@@ -171,7 +171,7 @@ class Trend {
       const hi = b >= 0 && this.env ? this.env.hi[i][b] : null;
       if (s.limit !== undefined && hi !== null && Math.abs(hi) > s.limit) over = true;
       if (s.limit !== undefined && lo !== null && Math.abs(lo) > s.limit) over = true;
-      const val = lo === null ? "—" : Math.abs(hi - lo) < 10 ** -s.digits ? fmt(hi, s.digits) : `${fmt(lo, s.digits)} … ${fmt(hi, s.digits)}`;
+      const val = lo === null ? "—" : Math.abs(hi - lo) < 10 ** -s.digits ? num(hi, s.digits) : `${num(lo, s.digits)} … ${num(hi, s.digits)}`;
       const color = pal[sig.color] || pal.one;
       const dash = (sig.dash || []).length ? `border-top:3px ${sig.dash[0] > 4 ? "dashed" : "dotted"} ${color};height:0` : `background:${color}`;
       return `<span><span class="sw" style="${dash}"></span>${sig.label} <b>${val}</b> ${s.unit}</span>`;

@@ -47,8 +47,7 @@ def test_a_short_soak_loses_no_sample_answers_no_5xx_and_reports_every_figure() 
         r"lag p99 [\d.]+ ms",
         r"\d+ late ticks",
         r"memory \(server RSS every 5 s\): start [\d.]+ MB, end [\d.]+ MB, growth [+-][\d.]+ MB, "
-        r"of which [\d.]+ MB the loop's tick ring written for the first time; over the last half "
-        r"[+-][\d.]+ MB, net of the ring [+-][\d.]+ MB",
+        r"over the last half [+-][\d.]+ MB",
         r"no 5xx: (PASS|FAIL)",
         r"no sample missing: (PASS|FAIL)",
         r"REST p99 <= 100 ms: (PASS|FAIL) \([\d.]+ ms\)",

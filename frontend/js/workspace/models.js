@@ -3,11 +3,10 @@
 // after (accepted, warned, or refused with the reason); deactivate, roll back, who did each and
 // when; download.
 
-import { act, clock, esc, get, parseTime, post } from "../api.js";
+import { act, clock, esc, get, num, parseTime, post } from "../api.js";
 import { roleRank, store } from "../state.js";
 
 const $ = (id) => document.getElementById(id);
-const num = (v, d = 2) => (Number.isFinite(v) ? v.toFixed(d) : "—");
 
 const DECISION = {
   accepted: (r) => `accepted${r ? `: ${esc(r)}` : ""}`,
@@ -17,7 +16,7 @@ const DECISION = {
 
 function gain(m) {
   if (m.fed_back === false || m.alpha === null || m.alpha === undefined) return "n/a, no fed-back inputs";
-  return `α ${num(m.alpha)} · β ${num(m.beta)}`;
+  return `α ${num(m.alpha, 2)} · β ${num(m.beta, 2)}`;
 }
 
 function decision(m) {
@@ -30,7 +29,7 @@ function rmse(m) {
   const cv = (m.metrics && m.metrics.cv) || {};
   const parts = Object.entries(cv).map(([surf, v]) => {
     const r = v && (v.rmse || v.rmse_n || v.mean_rmse);
-    return Array.isArray(r) ? `${esc(surf)}: ${r.map((x) => num(x)).join(" / ")} N` : null;
+    return Array.isArray(r) ? `${esc(surf)}: ${r.map((x) => num(x, 2)).join(" / ")} N` : null;
   }).filter(Boolean);
   return parts.length ? parts.join("<br>") : "—";
 }

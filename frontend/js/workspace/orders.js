@@ -1,11 +1,10 @@
 // Work orders from the MES: their ISA-95 states live (refreshed while the view is open and on every
 // run event), their results (ink removed, pressing force, duration), and cancel.
 
-import { act, clock, esc, get, parseTime, post, say } from "../api.js";
+import { act, clock, esc, get, num, parseTime, post, say } from "../api.js";
 import { roleRank, store } from "../state.js";
 
 const $ = (id) => document.getElementById(id);
-const num = (v, d = 1) => (Number.isFinite(v) ? v.toFixed(d) : "—");
 const OPEN = ["waiting", "running"];
 // ISA-95's job-order states, with a shape beside the word (never colour alone).
 const STATE = {

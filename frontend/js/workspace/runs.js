@@ -2,7 +2,7 @@
 // statistics, relabel, delete and export, its plots from the server's min/max decimation (drag to
 // zoom down to the full rate), its force colormap and the ink map before and after it.
 
-import { act, call, clock, esc, get, parseTime, say } from "../api.js";
+import { act, call, clock, esc, get, num, parseTime, say } from "../api.js";
 import { Chart } from "../chart.js";
 import { ForceMap } from "../colormap.js";
 import { roleRank, store, update } from "../state.js";
@@ -22,7 +22,6 @@ let pathMap = null;
 let inkBefore = null;
 let inkAfter = null;
 
-const num = (v, d = 1) => (Number.isFinite(v) ? v.toFixed(d) : "—");
 const maxOf = (a) => (Array.isArray(a) && a.length ? Math.max(...a.filter(Number.isFinite)) : NaN);
 
 function filters() {

@@ -3,14 +3,13 @@
 // cancel; afterwards the per-fold RMSE beside the constant and record-and-play baselines, and the
 // predicted against the measured F_h,n of every held-out trial (the thesis's Fig. 4.2).
 
-import { act, clock, esc, get, parseTime, post, say } from "../api.js";
+import { act, clock, esc, get, num, parseTime, post, say } from "../api.js";
 import { Chart } from "../chart.js";
 import { roleRank, store } from "../state.js";
 import { selection } from "./runs.js";
 
 const $ = (id) => document.getElementById(id);
 const ACTIVE = ["queued", "running"];
-const num = (v, d = 2) => (Number.isFinite(v) ? v.toFixed(d) : "—");
 
 let current = null; // the training run shown
 let fig = [];
@@ -136,9 +135,9 @@ function renderResults(t, pending) {
     const rm = f.rmse || {};
     const model = Array.isArray(rm) ? rm : rm.model;
     return `<tr><td class="num">${f.fold}</td><td>${(f.held_out || []).join(", ")}</td>
-      <td class="num">${(model || []).map((x) => num(x)).join(" / ")}</td>
-      <td class="num">${(rm.constant || []).map((x) => num(x)).join(" / ") || "—"}</td>
-      <td class="num">${(rm.replay || []).map((x) => num(x)).join(" / ") || "—"}</td></tr>`;
+      <td class="num">${(model || []).map((x) => num(x, 2)).join(" / ")}</td>
+      <td class="num">${(rm.constant || []).map((x) => num(x, 2)).join(" / ") || "—"}</td>
+      <td class="num">${(rm.replay || []).map((x) => num(x, 2)).join(" / ") || "—"}</td></tr>`;
   }).join("") : `<tr><td colspan="5">this training run stored no per-fold results</td></tr>`;
   drawFig(t);
 }
