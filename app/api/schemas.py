@@ -361,6 +361,7 @@ class LoopGainPublic(BaseModel):
 class ModelPublic(BaseModel):
     id: int
     features: str
+    inputs: list[str] = Field(description="what the model is fed, in order (its feature names)")
     created_at: datetime
     alpha: float | None = Field(
         description="∂F̂_h,n/∂F_env,n; null where the feature set feeds nothing back"
@@ -494,6 +495,7 @@ def model_public(db: Session, m: ModelRow, facts: ModelFacts) -> ModelPublic:
     return ModelPublic(
         id=int(m.id or 0),
         features=m.features,
+        inputs=[str(n) for n in meta.get("feature_names", [])],
         created_at=m.created_at,
         alpha=float(meta.get("alpha", 0.0)) if facts.fed_back else None,
         beta=float(meta.get("beta", 0.0)) if facts.fed_back else None,

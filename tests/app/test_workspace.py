@@ -222,6 +222,13 @@ def test_a_model_is_activated_from_the_page_and_a_refused_one_says_why(browser, 
     page.click(".tab[data-view=models]")
     row = page.wait_for_selector(f"#models-table tr[data-model='{model}']")
     assert "n/a, no fed-back inputs" in row.inner_text()
+    # Its inputs, and its cross-validated RMSE beside the baselines', as the API stores them.
+    stored = httpx.get(f"{base}/api/v1/models/{model}", headers=eng).json()
+    assert ", ".join(stored["inputs"]) in row.inner_text()
+    cv = stored["metrics"]["cv"]["whiteboard"]
+    shown = " / ".join(f"{cv['mlp'][a][0]:.2f}" for a in "xyz")
+    assert f"whiteboard: {shown} N" in row.inner_text(), row.inner_text()
+    assert f"constant z {cv['constant']['z'][0]:.2f}" in row.inner_text()
     # Refused: the model was trained on the whiteboard, not on the other surface.
     page.select_option(f"select[data-surface-for='{model}']", cell["other"])
     page.click(f"button[data-activate='{model}']")

@@ -25,11 +25,14 @@ function decision(m) {
   return (DECISION[g.decision] || ((r) => esc(`${g.decision} ${r || ""}`)))(g.reason);
 }
 
+/** The stored cross-validation per surface: each predictor's {x, y, z: [mean, std]} (N). */
 function rmse(m) {
   const cv = (m.metrics && m.metrics.cv) || {};
+  const mean = (p) => ["x", "y", "z"].map((a) => num(p && Array.isArray(p[a]) ? p[a][0] : NaN, 2));
   const parts = Object.entries(cv).map(([surf, v]) => {
-    const r = v && (v.rmse || v.rmse_n || v.mean_rmse);
-    return Array.isArray(r) ? `${esc(surf)}: ${r.map((x) => num(x, 2)).join(" / ")} N` : null;
+    if (!v || !v.mlp) return null;
+    const base = ["constant", "replay"].filter((k) => v[k]).map((k) => `${k} z ${mean(v[k])[2]}`);
+    return `${esc(surf)}: ${mean(v.mlp).join(" / ")} N${base.length ? `<br><small>${base.join(", ")}</small>` : ""}`;
   }).filter(Boolean);
   return parts.length ? parts.join("<br>") : "—";
 }
@@ -51,7 +54,7 @@ export function renderModels() {
   if (body.dataset.key === key) return;
   body.dataset.key = key;
   body.innerHTML = rows.length ? rows.map((m) => `<tr data-model="${m.id}">
-      <td class="num">${m.id}</td><td>${esc(m.features)}<br><small>${clock(parseTime(m.created_at))}</small></td>
+      <td class="num">${m.id}</td><td>${esc(m.features)}<br><small title="what it is fed">${esc((m.inputs || []).join(", "))}</small><br><small>${clock(parseTime(m.created_at))}</small></td>
       <td class="num">${rmse(m)}</td>
       <td>${gain(m)}</td><td>${decision(m)}</td>
       <td>${(m.run_ids || []).join(", ") || "—"}${m.training_run_id ? `<br><small>training run ${m.training_run_id}</small>` : ""}</td>

@@ -653,6 +653,9 @@ def test_models_say_where_they_came_from_and_whether_they_may_drive(
     }
     # nocopy feeds nothing back: no α, no β, accepted.
     assert model["features"] == "nocopy" and not model["fed_back"]
+    # what it is fed, in order: the stored model's own feature names
+    assert model["inputs"][:5] == ["rel_x", "rel_y", "phase_cos", "phase_sin", "passes"]
+    assert model["inputs"][5:] == ["surface_whiteboard"]
     assert model["alpha"] is None and model["beta"] is None
     assert model["loop_gain"] == {
         "decision": "accepted",
