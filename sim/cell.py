@@ -53,7 +53,7 @@ from sim.operators import (
     ToolState,
     VirtualOperator,
 )
-from sim.sensors import FTSensor, FTSensorSpec
+from sim.sensors import FTSensor, FTSensorPair, FTSensorSpec
 from sim.servo import effective_mass, tune_servo, wrap_angles
 from sim.surfaces import WHITEBOARD, FrictionField, SurfaceSpec
 
@@ -109,6 +109,8 @@ class MujocoCell:
         self._polisher_cfrc = d.cfrc_ext[self._polisher_body, 3:6]
         self._handle_xfrc = d.xfrc_applied[self._handle_body, :3]
         self._pair_mu = m.pair_friction[self._pair, :2]
+        self._sensordata = d.sensordata  # (12,): handle sensor's six, then the flange's
+        self._ctrl = d.ctrl
         self.workpiece_origin = np.array(scene.WORKPIECE_CENTER_M, dtype=float)
         self.circle_center_world = self.workpiece_origin + np.array(
             [self.config.ink.center_m[0], self.config.ink.center_m[1], 0.0]
@@ -177,6 +179,7 @@ class MujocoCell:
         self.flange_sensor = FTSensor(
             self.config.flange_sensor, self._rng, self.faults.sensors["flange"]
         )
+        self._sensors = FTSensorPair(self.handle_sensor, self.flange_sensor)
         self.set_workpiece(self.config.surface, self.config.ink)
         self._reset_state()
 
@@ -296,15 +299,14 @@ class MujocoCell:
             self._pair_mu[:] = self._mu
         mu = self._mu
         acc = self._sensor_sum
-        sd = d.sensordata
+        sd = self._sensordata
         nsub = self._nsub
-        ctrl = d.ctrl
         q1 = self._qdot_cmd
         step = mujoco.mj_step
         if self._average_whole_tick:
             # The common case: both sensors average every physics step of the period, and the
             # servo holds one set-point over it.
-            ctrl[:] = q1
+            np.copyto(self._ctrl, q1)
             step(m, d)
             np.copyto(acc, sd)
             for _ in range(nsub - 1):
@@ -315,8 +317,11 @@ class MujocoCell:
             k_h, k_f = self._substeps_general(q1)
         self._qdot_prev = q1
         t = float(d.time)
-        self.handle_sensor.accumulate(self._sum_handle, k_h, t)
-        self.flange_sensor.accumulate(self._sum_flange, k_f, t)
+        if k_h == k_f:
+            self._sensors.accumulate(acc, k_h, t)  # both sensors in one pass when it can
+        else:
+            self.handle_sensor.accumulate(self._sum_handle, k_h, t)
+            self.flange_sensor.accumulate(self._sum_flange, k_f, t)
         # The pad's external force is its contact force (the hand pushes on the handle body).
         self._truth = ContactTruth(-self._polisher_cfrc, mu, d.ncon)
         self._ink_dt += self._period

@@ -111,3 +111,67 @@ class FTSensor:
         if next_t < t_s:  # never owe a burst of samples after a pause
             next_t = t_s + period
         self._next_t = next_t
+
+
+class FTSensorPair:
+    """Both sensors fed from one sum (12,) of physics steps: the first sensor's six channels, then
+    the second's.
+
+    The common case (both due this period, nothing held over from a period without a sample,
+    nothing injected, the same noise row next) is one pass over twelve channels: a sample that is
+    the same arithmetic as each sensor's own `accumulate`, element by element, so the same values
+    to the bit; the two samples are views of one array. Anything else goes through each sensor's
+    `accumulate`, first sensor first, as separate calls would (so the shared generator draws the
+    noise blocks in the same order; once one sensor has missed samples the two noise rows no
+    longer line up, and the pair stays on that path). Measured in isolation: two `accumulate`
+    calls 6.2-6.5 us a tick, one call here 4.4-4.7.
+    """
+
+    def __init__(self, first: FTSensor, second: FTSensor) -> None:
+        self.first = first
+        self.second = second
+        # Both noise blocks side by side (1024, 12), and the two blocks it was stacked from.
+        self._noise = np.zeros((0, 12))
+        self._noise_from: tuple[np.ndarray, np.ndarray] | None = None
+
+    def accumulate(self, raw_sum: np.ndarray, n_steps: int, t_s: float) -> None:
+        a, b = self.first, self.second
+        fa, fb = a.faults, b.faults
+        t = t_s + 1e-12
+        i = a._noise_i
+        na, nb = a._noise, b._noise
+        if (
+            (fa is not None and fa.any)
+            or (fb is not None and fb.any)
+            or t < a._next_t
+            or t < b._next_t
+            or a._n_acc
+            or b._n_acc
+            or i != b._noise_i
+            or i >= len(na)
+            or i >= len(nb)
+        ):
+            a.accumulate(raw_sum[0:6], n_steps, t_s)
+            b.accumulate(raw_sum[6:12], n_steps, t_s)
+            return
+        src = self._noise_from
+        if src is None or src[0] is not na or src[1] is not nb:
+            self._noise = np.hstack((na, nb))  # once per block of 1024 samples
+            self._noise_from = (na, nb)
+        sample = raw_sum * (1.0 / n_steps)
+        sample += self._noise[i]
+        a._noise_i = b._noise_i = i + 1
+        a.value = sample[0:6]
+        b.value = sample[6:12]
+        a.t_sample_s = b.t_sample_s = t_s
+        # Each sensor's clock as in `accumulate` (written out twice: a loop costs more here).
+        next_t, period = a._next_t, a._period
+        due = 1 + int((t - next_t) / period)
+        a.seq += due
+        next_t += due * period
+        a._next_t = next_t if next_t >= t_s else t_s + period  # never owe a burst after a pause
+        next_t, period = b._next_t, b._period
+        due = 1 + int((t - next_t) / period)
+        b.seq += due
+        next_t += due * period
+        b._next_t = next_t if next_t >= t_s else t_s + period
