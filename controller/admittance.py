@@ -174,8 +174,13 @@ class Admittance:
         if not (period_s > 0 and math.isfinite(period_s)):
             raise ConfigError(f"control period must be positive, got {period_s}")
         self.period_s = period_s
-        self.v = np.zeros(3)
+        self._v = (0.0, 0.0, 0.0)  # the velocity as floats; `v` gives it as an array
         self.set_params(params)
+
+    @property
+    def v(self) -> np.ndarray:
+        """The velocity (3,), m/s (a new array)."""
+        return np.array(self._v)
 
     def set_params(self, params: AdmittanceParams) -> None:
         m = np.asarray(params.mass_kg, dtype=float)
@@ -191,12 +196,22 @@ class Admittance:
         self._gf = tuple(self._g.tolist())
 
     def update(self, f_delta_n: np.ndarray) -> np.ndarray:
+        fx, fy, fz = f_delta_n.tolist()
+        return np.array(self.update_xyz(fx, fy, fz))
+
+    def update_xyz(self, fx: float, fy: float, fz: float) -> tuple[float, float, float]:
+        """`update` on floats: F_Δ in, the velocity out (the control tick stays on floats from the
+        wrench to the velocity clamp)."""
         ax, ay, az = self._af
         gx, gy, gz = self._gf
-        vx, vy, vz = self.v.tolist()
-        fx, fy, fz = f_delta_n.tolist()
-        self.v = np.array((ax * vx + gx * fx, ay * vy + gy * fy, az * vz + gz * fz))
-        return self.v
+        vx, vy, vz = self._v
+        v = (ax * vx + gx * fx, ay * vy + gy * fy, az * vz + gz * fz)
+        self._v = v
+        return v
 
     def reset(self, v_m_s: np.ndarray | None = None) -> None:
-        self.v = np.zeros(3) if v_m_s is None else np.array(v_m_s, dtype=float)
+        if v_m_s is None:
+            self._v = (0.0, 0.0, 0.0)
+        else:
+            vx, vy, vz = np.asarray(v_m_s, dtype=float).tolist()
+            self._v = (vx, vy, vz)

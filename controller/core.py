@@ -212,21 +212,20 @@ class Controller:
         safety = self.safety
         event: SafetyEvent | None = None
         warnings: tuple[SafetyEvent, ...] = ()
+        # The reading as lists, once: the safety checks and the wrench read the same lists.
+        h, f = r.handle.wrench.tolist(), r.flange.wrench.tolist()
+        pos, vel = r.tcp_pos_m.tolist(), r.tcp_vel_m_s.tolist()
         if not safety.latched:
-            event = safety.check_reading(r)
-            if event is None:
-                event, warning = safety.check_samples(r)
-                if warning is not None:
-                    warnings = (warning,)
-            if event is None and self._v_sent is not None:
-                event = safety.check_following(r.t_s, r.tcp_vel_m_s, self._v_sent, self.period_s)
+            event, warning = safety.check_tick(r, h, f, pos, vel, self._v_sent, self.period_s)
+            if warning is not None:
+                warnings = (warning,)
         if self._tare_pending:
             self._collect_tare(r)
-        w = self.wrench.update(r.handle.wrench, r.flange.wrench, r.sensor_rot, r.tcp_vel_m_s)
+        w = self.wrench.update_lists(h, f, r.sensor_rot, vel)
         self._last_wrench = w
         if event is None and not safety.latched and self.wrench.tared:
             event = safety.check_forces(r.t_s, w.max_force_n, w.max_force_label)
-            z = float(r.tcp_pos_m[2])
+            z = pos[2]
             if event is None and self.modes.mode is not Mode.IDLE:
                 cp = self.contact_point
                 event = safety.check_travel(r.t_s, z, None if cp is None else float(cp[2]))
@@ -246,25 +245,30 @@ class Controller:
         f_ref = _ZERO3
         finished = False
         stop_motion = False
-        if mode is Mode.FAULT:
-            v = self._fault_motion(r)
-            # Brake once, when the motion of the fault ends; then the robot holds where it is.
-            stop_motion = self._brake_pending and not v.any()
-            if stop_motion:
-                self._brake_pending = False
-                safety.restart_following()  # the brake resets the servo's set-point
-            f_delta = _ZERO3
-        elif mode is Mode.IDLE:
-            v = _ZERO3
-            f_delta = _ZERO3
-        elif mode is Mode.DEMONSTRATION:
+        if mode is Mode.DEMONSTRATION:
             if w.in_contact and self.contact_point is None:
                 self.contact_point = r.tcp_pos_m.copy()
             f_delta = w.f_int
-            v = self.admittance.update(f_delta)
+            # Floats from the wrench through the admittance to the clamp (the same arithmetic as
+            # on arrays, without an array between them).
+            fx, fy, fz = f_delta.tolist()
+            vx, vy, vz = self.admittance.update_xyz(fx, fy, fz)
         else:
-            v, f_ref, f_delta, finished = self._autonomous(r, w)
-        v_cmd = self.safety.clamp_velocity(v, r.tcp_pos_m)
+            if mode is Mode.FAULT:
+                v = self._fault_motion(r)
+                # Brake once, when the motion of the fault ends; then the robot holds where it is.
+                stop_motion = self._brake_pending and not v.any()
+                if stop_motion:
+                    self._brake_pending = False
+                    safety.restart_following()  # the brake resets the servo's set-point
+                f_delta = _ZERO3
+            elif mode is Mode.IDLE:
+                v = _ZERO3
+                f_delta = _ZERO3
+            else:
+                v, f_ref, f_delta, finished = self._autonomous(r, w)
+            vx, vy, vz = v.tolist()
+        v_cmd = safety.clamp_xyz(vx, vy, vz, pos)
         return TickOutput(
             v_cmd,
             f_ref,

@@ -179,18 +179,58 @@ class SafetyMonitor:
         self._bias = [0.0, 0.0, 0.0]
         self._bias_warned = False
 
+    def check_tick(
+        self,
+        reading: CellReading,
+        h: list[float],
+        f: list[float],
+        pos: list[float],
+        vel: list[float],
+        sent_m_s: np.ndarray | None,
+        period_s: float,
+    ) -> tuple[SafetyEvent | None, SafetyEvent | None]:
+        """The checks on what was read, in one pass: `check_reading`, then `check_samples`, then
+        `check_following` (when a command was sent), each only if the one before found nothing.
+        `h`, `f`, `pos`, `vel`: the reading's handle and flange samples, position and velocity as
+        lists, converted once for the whole tick (the controller passes the same lists on to the
+        wrench; nothing here changes them). Returns (trip, warning)."""
+        event = self._check_reading(reading, h, f, pos, vel)
+        if event is not None:
+            return event, None
+        t = reading.t_s
+        event, warning = self._check_samples(t, reading.handle.seq, h, reading.flange.seq, f)
+        if event is None and sent_m_s is not None:
+            event = self._check_following(t, vel, sent_m_s.tolist(), period_s)
+        return event, warning
+
     def check_reading(self, reading: CellReading) -> SafetyEvent | None:
         """Sensor staleness, NaN and position checks on what was read this tick."""
+        return self._check_reading(
+            reading,
+            reading.handle.wrench.tolist(),
+            reading.flange.wrench.tolist(),
+            reading.tcp_pos_m.tolist(),
+            reading.tcp_vel_m_s.tolist(),
+        )
+
+    def _check_reading(
+        self,
+        reading: CellReading,
+        h: list[float],
+        f: list[float],
+        pos: list[float],
+        vel: list[float],
+    ) -> SafetyEvent | None:
         t = reading.t_s
         seq_h, seq_f = reading.handle.seq, reading.flange.seq
         if seq_h != self._seq_h or seq_f != self._seq_f or t > self._stale_after:
             event = self._watchdog(t, seq_h, seq_f)
             if event is not None:
                 return event
-        x, y, z = reading.tcp_pos_m.tolist()
-        vx, vy, vz = reading.tcp_vel_m_s.tolist()
+        x, y, z = pos
+        vx, vy, vz = vel
         # One sum finds any NaN or infinity among all readings (inf − inf is NaN too).
-        total = sum(reading.handle.wrench.tolist()) + sum(reading.flange.wrench.tolist())
+        total = sum(h) + sum(f)
         if not math.isfinite(total + x + y + z + vx + vy + vz):
             return self.trip(t, TripReason.NAN, _nan_detail(reading))
         x0, x1, y0, y1, z0, z1 = self._box
@@ -272,18 +312,23 @@ class SafetyMonitor:
         new sequence number, `frozen_repeats` reads in a row) trips; a one-sample outlier of
         `spike_warn_n` or more, which the wrench's spike gate holds back, is a warning.
         Returns (trip, warning)."""
+        h, f = reading.handle, reading.flange
+        return self._check_samples(reading.t_s, h.seq, h.wrench.tolist(), f.seq, f.wrench.tolist())
+
+    def _check_samples(
+        self, t_s: float, seq_h: int, h: list[float], seq_f: int, f: list[float]
+    ) -> tuple[SafetyEvent | None, SafetyEvent | None]:
         warning = None
-        for name, sample in (("handle", reading.handle), ("flange", reading.flange)):
+        for name, seq, x in (("handle", seq_h, h), ("flange", seq_f, f)):
             st = self._watch[name]
-            if sample.seq == st.seq:
+            if seq == st.seq:
                 continue
-            st.seq = sample.seq
-            x = sample.wrench.tolist()
+            st.seq = seq
             if x == st.last:
                 st.repeats += 1
                 if st.repeats >= self.limits.frozen_repeats:
                     return self.trip(
-                        reading.t_s,
+                        t_s,
                         TripReason.FROZEN,
                         f"{name} sensor frozen: the same sample {st.repeats + 1} times under new "
                         f"sequence numbers",
@@ -291,7 +336,7 @@ class SafetyMonitor:
                 continue
             st.repeats = 0
             st.last = x
-            w = self._outlier(reading.t_s, name, st, x)
+            w = self._outlier(t_s, name, st, x)
             warning = warning or w
         return None, warning
 
@@ -337,9 +382,13 @@ class SafetyMonitor:
         velocity sent the tick before minus the velocity measured now, forgotten over
         `following_leak_s` (a slow Jacobian error must not add up). A servo that ignores its
         commands leaves it growing."""
+        return self._check_following(t_s, vel_m_s.tolist(), sent_m_s.tolist(), period_s)
+
+    def _check_following(
+        self, t_s: float, v: list[float], s: list[float], period_s: float
+    ) -> SafetyEvent | None:
         e = self._follow
         k = 1.0 - period_s / self._following_leak_s
-        v, s = vel_m_s.tolist(), sent_m_s.tolist()
         ex = e[0] * k + (s[0] - v[0]) * period_s
         ey = e[1] * k + (s[1] - v[1]) * period_s
         ez = e[2] * k + (s[2] - v[2]) * period_s
@@ -403,12 +452,16 @@ class SafetyMonitor:
     def clamp_velocity(self, v: np.ndarray, pos_m: np.ndarray) -> np.ndarray:
         """Limit the command's speed and stop motion that would leave the workspace box."""
         vx, vy, vz = v.tolist()
+        return self.clamp_xyz(vx, vy, vz, pos_m.tolist())
+
+    def clamp_xyz(self, vx: float, vy: float, vz: float, pos: list[float]) -> np.ndarray:
+        """`clamp_velocity` of a velocity given as floats, at a position given as a list."""
         speed = math.sqrt(vx * vx + vy * vy + vz * vz)
         vmax = self._vmax
         if speed > vmax:
             k = vmax / speed
             vx, vy, vz = vx * k, vy * k, vz * k
-        px, py, pz = pos_m.tolist()
+        px, py, pz = pos
         x0, x1, y0, y1, z0, z1 = self._clamp_box
         if (px <= x0 and vx < 0) or (px >= x1 and vx > 0):
             vx = 0.0

@@ -225,8 +225,23 @@ class WrenchProcessor:
         sensor_rot: np.ndarray,
         vel_m_s: np.ndarray | None = None,
     ) -> Wrench:
+        return self.update_lists(
+            raw_handle.tolist(),
+            raw_flange.tolist(),
+            sensor_rot,
+            vel_m_s.tolist() if vel_m_s is not None else None,
+        )
+
+    def update_lists(
+        self,
+        h_list: list[float],
+        f_list: list[float],
+        sensor_rot: np.ndarray,
+        vel: list[float] | None = None,
+    ) -> Wrench:
+        """`update` on readings already converted to lists (the control tick converts each once);
+        the lists are kept, never changed."""
         # Written on Python floats: at 500 Hz, small numpy operations cost more than the arithmetic.
-        h_list, f_list = raw_handle.tolist(), raw_flange.tolist()
         if not math.isfinite(sum(h_list) + sum(f_list)):
             # A broken reading never enters the filters (an IIR state once NaN stays NaN); the
             # safety layer trips on it, and the last good estimate stands meanwhile.
@@ -251,7 +266,7 @@ class WrenchProcessor:
         ]
         # The tool body between the two sensors (housing and pad) has mass m_b; Newton for it gives
         # F_h − F_int = F_env + m_b·a. F_int itself is left as measured: it is the admittance input.
-        v = vel_m_s.tolist() if vel_m_s is not None else [0.0, 0.0, 0.0]
+        v = vel if vel is not None else [0.0, 0.0, 0.0]
         pv = self._prev_vel if self._prev_vel is not None else v
         inv_t = self._inv_t
         x += [(v[0] - pv[0]) * inv_t, (v[1] - pv[1]) * inv_t, (v[2] - pv[2]) * inv_t]
