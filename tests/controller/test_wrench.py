@@ -137,6 +137,14 @@ def test_low_pass_is_causal_and_has_unit_gain() -> None:
         LowPass(300.0, PERIOD)
 
 
+def test_nine_channel_low_pass_is_the_list_filter_to_the_bit() -> None:
+    rng = np.random.default_rng(3)
+    a, b = LowPass(40.0, PERIOD, shape=(9,)), LowPass(40.0, PERIOD, shape=(9,))
+    for _ in range(200):
+        x = (rng.standard_normal(9) * 10).tolist()
+        assert a.update9(x) == b.update_list(x)
+
+
 def test_inertia_of_the_body_between_the_sensors_is_removed_from_f_env() -> None:
     # Hands off, the robot accelerates the tool at a = 2 m/s² along x: the tool pushes back on the
     # flange (F_int = −m_tool·a) and the handle on the housing (F_h = −m_h·a), so F_h − F_int =
