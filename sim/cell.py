@@ -143,6 +143,7 @@ class MujocoCell:
         self._vel6 = np.zeros(6)
         self._zero3 = np.zeros(3)
         self._vel_read = np.zeros(6)
+        self._read: tuple[float, np.ndarray, np.ndarray] | None = None  # (t, pos, vel) read last
         self._view: SceneView | None = None
         self._view_count = 0
         self._body_names = tuple(
@@ -170,6 +171,7 @@ class MujocoCell:
             handle_rate_hz=self.config.handle_sensor.rate_hz,
             flange_rate_hz=self.config.flange_sensor.rate_hz,
         )
+        self._vmax = self._info.max_tcp_speed_m_s
         self.faults = FaultInjector(self.config.seed)
         self._workpiece_geom = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "workpiece")
         self._workpiece_pos = m.geom_pos[self._workpiece_geom].copy()
@@ -218,12 +220,18 @@ class MujocoCell:
         view = self._view
         if self._view_count <= 0 or view is None:
             view = self._scene_view()
+        t = float(d.time)
+        pos = self._tcp_xpos.copy()
+        lin_vel = vel[3:].copy()
+        # The tool's state as read, until the physics steps again: the hand's update in `step`
+        # sees the same state and takes it from here instead of reading it anew.
+        self._read = (t, pos, lin_vel)
         # Sensor values and the hand force are replaced by new arrays, never written in place,
         # so handing them out without a copy is safe. Positional arguments: this runs every tick.
         return CellReading(
-            float(d.time),
-            self._tcp_xpos.copy(),
-            vel[3:].copy(),
+            t,
+            pos,
+            lin_vel,
             self._ft_xmat.copy(),
             SensorSample(hs.value, hs.seq, hs.t_sample_s),
             SensorSample(fs.value, fs.seq, fs.t_sample_s),
@@ -251,7 +259,7 @@ class MujocoCell:
             self.stop_motion()
             raise CellError(f"velocity command must be 3 finite numbers, got {v!r}")
         speed = math.sqrt(vx * vx + vy * vy + vz * vz)
-        vmax = self._info.max_tcp_speed_m_s
+        vmax = self._vmax
         k = vmax / speed if speed > vmax else 1.0
         if self._jinv_age <= 0:
             jac = self._jac
@@ -262,7 +270,9 @@ class MujocoCell:
             except np.linalg.LinAlgError:
                 j = jac[:, :6]
                 jinv = np.linalg.solve(j.T @ j + 1e-4 * np.eye(6), j.T)
-            self._jinv2 = np.vstack((jinv, jinv))
+            jinv2 = self._jinv2  # written in place (measured: 1.5 us; a new stack, 5.1)
+            jinv2[0:6] = jinv
+            jinv2[6:12] = jinv
             self._jinv_age = self._jinv_refresh
         self._jinv_age -= 1
         ex, ey, ez = scene.tool_down_error(self._tcp_xmat)
@@ -557,6 +567,7 @@ class MujocoCell:
     def _reset_state(self) -> None:
         d = self.data
         mujoco.mj_resetData(self.model, d)
+        self._read = None
         d.qpos[:6] = self.home_q
         d.act[:6] = self.home_q
         mujoco.mj_forward(self.model, d)
@@ -572,13 +583,22 @@ class MujocoCell:
 
     def _tool_state(self) -> ToolState:
         d = self.data
-        vel = np.zeros(6)
-        mujoco.mj_objectVelocity(self.model, d, mujoco.mjtObj.mjOBJ_SITE, self._tcp, vel, 0)
-        pos = d.site_xpos[self._tcp].copy()
+        t = float(d.time)
+        read = self._read
+        if read is not None and read[0] == t:
+            # Read this tick and the physics has not stepped since: the same state (arrays that
+            # nothing writes in place), without a second velocity readout and copies (measured:
+            # the tool's state 8.4 -> 3.7 us, every 4 ticks).
+            _, pos, vel3 = read
+        else:
+            vel = np.zeros(6)
+            mujoco.mj_objectVelocity(self.model, d, mujoco.mjtObj.mjOBJ_SITE, self._tcp, vel, 0)
+            pos = d.site_xpos[self._tcp].copy()
+            vel3 = vel[3:].copy()
         return ToolState(
-            t_s=float(d.time),
+            t_s=t,
             pos_m=pos,
-            vel_m_s=vel[3:].copy(),
+            vel_m_s=vel3,
             pad_height_m=float(pos[2] - self.workpiece_origin[2]),
             contact_normal_n=-float(self._truth.force_n[2]),
         )
