@@ -52,10 +52,10 @@ class CycleTimer:
     def timing(self, ticks: int, t_s: float) -> LoopTiming:
         """The timing to publish with tick `ticks` at cell time `t_s` (refreshed every few
         ticks)."""
-        wall = time.perf_counter()
-        if self._wall0 is None:
-            self._wall0, self._cell_t0 = wall, t_s
         if self._timing is None or ticks % TIMING_EVERY == 1:
+            wall = time.perf_counter()  # read only when the timing is remade
+            if self._wall0 is None:
+                self._wall0, self._cell_t0 = wall, t_s
             self._timing = self._make(ticks, t_s, wall)
         return self._timing
 
