@@ -8,9 +8,13 @@ What runs at which rate (500 Hz control): physics every 1 ms and both sensors' s
 joint servo inside MuJoCo (an `intvelocity` and a `velocity` actuator per joint, one set-point each
 period); the hand's force and the local friction at about 125 Hz; the Jacobian's inverse every
 4 ticks; ink removal every `ink_update_period_s` (20 ms: the pad moves ~2 mm, a 30th of its
-radius); the 3D view's scene at about 30 Hz. The tick is Python-bound: two `mj_step` calls take
-about 9 µs of a ~100 µs tick on an idle machine, and 2–3× that when other processes share the
-cores' caches, so the tick avoids small numpy operations and Python calls where plain floats do.
+radius); the 3D view's scene at about 30 Hz. Both sensors are fed in one call while they sample
+together (`FTSensorPair`), and the hand's update reuses the tick's reading of the tool.
+
+The tick is Python-bound: two `mj_step` calls take about 9 µs of a ~95 µs tick on an idle
+machine, and 40–50 µs of a ~213 µs tick (CPU time, `bench sim`) on a loaded 2-core one, where
+84f6e1e measures ~274 µs and 3b762cf ~226 µs; so the tick avoids small numpy operations and
+Python calls where plain floats do.
 """
 
 from __future__ import annotations
