@@ -11,8 +11,8 @@ process plays, for `seconds` of wall time:
   next request), in turn GET /api/v1/cell, /runs, /work-orders, /alarms and /health;
 - every 5 s, the server's resident memory (psutil if installed, else /proc/PID/status) and the
   loop's own lag p99 over its last ~10 s (GET /api/v1/cell). Memory is judged flat on its growth
-  over the last half of the soak (the loop's tick ring is resident from its allocation, so it
-  adds nothing as it fills).
+  over the last half of the soak (the live loop makes its tick ring resident as it starts, so the
+  ring adds nothing as it fills).
 
 Then every run recorded during the soak is read back from the database: its chunks numbered
 0..n-1 with no gap, its rows consecutive ticks (t_s spacing 1/rate), its n_samples the rows stored.

@@ -414,7 +414,8 @@ class ControlLoop:
             raise ModeError("the loop is running live; headless runs need it stopped")
 
     def start_live(self, wake_s: float = 0.005) -> None:
-        """Run in a thread paced to the wall clock."""
+        """Run in a thread paced to the wall clock (its tick ring made resident first)."""
+        self.buffer.prefault()
         self._start(pacing.run_live, wake_s)
 
     def start_headless(self, idle_sleep_s: float = 0.002, batch: int = 50) -> None:

@@ -50,14 +50,20 @@ class Drained(NamedTuple):
 
 class TickBuffer:
     def __init__(self, capacity: int = 1 << 16) -> None:
-        # Written once now, so every page is resident from the start: the loop takes no page
-        # fault as its ticks first reach them, and the process's memory does not grow by the
-        # ring's size over its first minutes (42 MB at 500 Hz with the loop's default capacity).
-        self._buf = np.empty((capacity, N_COLUMNS))
-        self._buf.fill(0.0)
+        # Zeroed pages become resident only as rows first reach them (see `prefault`).
+        self._buf = np.zeros((capacity, N_COLUMNS))
         self._cap = capacity
         self._written = 0  # total rows ever written
         self._lock = threading.Lock()
+
+    def prefault(self) -> None:
+        """Write every page of the ring now, so that it is resident from the start: a live loop
+        then takes no page fault as its ticks first reach them, and the process's memory does
+        not grow by the ring's size over its first minutes (45 MB at 500 Hz, the loop's default
+        capacity). Headless runs skip it: they are short, and many of them share one process."""
+        with self._lock:
+            if self._written < self._cap:  # rows not yet written: zeros already, touched now
+                self._buf[self._written :] = 0.0
 
     @property
     def written(self) -> int:

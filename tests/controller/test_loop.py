@@ -22,7 +22,7 @@ from controller.config import AutonomousPlan
 from controller.errors import CellError, ModeError
 from controller.loop import ControlLoop
 from controller.modes import Mode, Phase
-from controller.record import COL, TickBuffer
+from controller.record import COL, N_COLUMNS, TickBuffer
 from controller.reference import ConstantSource, ReplaySource
 from controller.safety import SafetyLimits
 from models.cycles import unwrapped_angle
@@ -245,3 +245,29 @@ def test_the_recorded_f_delta_is_what_drove_the_admittance_path_guide_included()
     free = np.linalg.norm(v, axis=1) < 0.9 * SafetyLimits().max_speed_m_s
     assert free.mean() > 0.95
     np.testing.assert_allclose(vcmd[free], v[free], rtol=0, atol=1e-12)
+
+
+def test_the_tick_ring_is_made_resident_without_losing_a_row() -> None:
+    from pathlib import Path
+
+    status = Path("/proc/self/status")
+    if not status.exists():
+        pytest.skip("resident memory is read from /proc/self/status (Linux)")
+
+    def rss() -> int:
+        line = next(x for x in status.read_text().splitlines() if x.startswith("VmRSS:"))
+        return int(line.split()[1]) * 1024
+
+    buf = TickBuffer(capacity=1 << 17)  # the loop's default: 45 MB of zeroed, untouched pages
+    row = np.arange(float(N_COLUMNS))
+    for _ in range(3):
+        buf.append(row)
+    before = rss()
+    buf.prefault()
+    size = (1 << 17) * N_COLUMNS * 8
+    assert rss() - before >= 0.9 * size  # resident now, not as ticks first reach it
+    buf.append(row * 2)
+    drained = buf.drain(0)
+    assert drained.rows.shape == (4, N_COLUMNS) and drained.dropped == 0
+    assert np.array_equal(drained.rows[:3], np.tile(row, (3, 1)))
+    assert np.array_equal(drained.rows[3], row * 2)
