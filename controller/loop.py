@@ -415,6 +415,8 @@ class ControlLoop:
 
     def start_live(self, wake_s: float = 0.005) -> None:
         """Run in a thread paced to the wall clock (its tick ring made resident first)."""
+        if self.running:
+            return  # not prefaulted: that would hold the ring's lock while the loop appends
         self.buffer.prefault()
         self._start(pacing.run_live, wake_s)
 

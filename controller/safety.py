@@ -189,8 +189,9 @@ class SafetyMonitor:
         sent_m_s: np.ndarray | None,
         period_s: float,
     ) -> tuple[SafetyEvent | None, SafetyEvent | None]:
-        """The checks on what was read, in one pass: `check_reading`, then `check_samples`, then
-        `check_following` (when a command was sent), each only if the one before found nothing.
+        """The checks on what was read, in one pass: the reading (sensors stale, NaN, the
+        workspace and speed), then each sensor's samples, then the following error (when a
+        command was sent), each only if the one before found nothing.
         `h`, `f`, `pos`, `vel`: the reading's handle and flange samples, position and velocity as
         lists, converted once for the whole tick (the controller passes the same lists on to the
         wrench; nothing here changes them). Returns (trip, warning)."""
@@ -203,16 +204,6 @@ class SafetyMonitor:
             event = self._check_following(t, vel, sent_m_s.tolist(), period_s)
         return event, warning
 
-    def check_reading(self, reading: CellReading) -> SafetyEvent | None:
-        """Sensor staleness, NaN and position checks on what was read this tick."""
-        return self._check_reading(
-            reading,
-            reading.handle.wrench.tolist(),
-            reading.flange.wrench.tolist(),
-            reading.tcp_pos_m.tolist(),
-            reading.tcp_vel_m_s.tolist(),
-        )
-
     def _check_reading(
         self,
         reading: CellReading,
@@ -221,6 +212,7 @@ class SafetyMonitor:
         pos: list[float],
         vel: list[float],
     ) -> SafetyEvent | None:
+        """Sensor staleness, NaN and position checks on what was read this tick."""
         t = reading.t_s
         seq_h, seq_f = reading.handle.seq, reading.flange.seq
         if seq_h != self._seq_h or seq_f != self._seq_f or t > self._stale_after:
@@ -307,17 +299,13 @@ class SafetyMonitor:
             )
         return None
 
-    def check_samples(self, reading: CellReading) -> tuple[SafetyEvent | None, SafetyEvent | None]:
+    def _check_samples(
+        self, t_s: float, seq_h: int, h: list[float], seq_f: int, f: list[float]
+    ) -> tuple[SafetyEvent | None, SafetyEvent | None]:
         """Each sensor's new sample against its last: a frozen sensor (the same six values under a
         new sequence number, `frozen_repeats` reads in a row) trips; a one-sample outlier of
         `spike_warn_n` or more, which the wrench's spike gate holds back, is a warning.
         Returns (trip, warning)."""
-        h, f = reading.handle, reading.flange
-        return self._check_samples(reading.t_s, h.seq, h.wrench.tolist(), f.seq, f.wrench.tolist())
-
-    def _check_samples(
-        self, t_s: float, seq_h: int, h: list[float], seq_f: int, f: list[float]
-    ) -> tuple[SafetyEvent | None, SafetyEvent | None]:
         warning = None
         for name, seq, x in (("handle", seq_h, h), ("flange", seq_f, f)):
             st = self._watch[name]
@@ -375,18 +363,13 @@ class SafetyMonitor:
             f"{name} sensor: a one-sample outlier of {size:.1f} N held back{over}{more}",
         )
 
-    def check_following(
-        self, t_s: float, vel_m_s: np.ndarray, sent_m_s: np.ndarray, period_s: float
-    ) -> SafetyEvent | None:
-        """Where the commands sent put the tool, against where it went: the error integrates the
-        velocity sent the tick before minus the velocity measured now, forgotten over
-        `following_leak_s` (a slow Jacobian error must not add up). A servo that ignores its
-        commands leaves it growing."""
-        return self._check_following(t_s, vel_m_s.tolist(), sent_m_s.tolist(), period_s)
-
     def _check_following(
         self, t_s: float, v: list[float], s: list[float], period_s: float
     ) -> SafetyEvent | None:
+        """Where the commands sent put the tool, against where it went: the error integrates the
+        velocity sent the tick before (`s`) minus the velocity measured now (`v`), forgotten over
+        `following_leak_s` (a slow Jacobian error must not add up). A servo that ignores its
+        commands leaves it growing."""
         e = self._follow
         k = 1.0 - period_s / self._following_leak_s
         ex = e[0] * k + (s[0] - v[0]) * period_s
@@ -449,13 +432,9 @@ class SafetyMonitor:
         b = self._bias
         return math.sqrt(b[0] * b[0] + b[1] * b[1] + b[2] * b[2])
 
-    def clamp_velocity(self, v: np.ndarray, pos_m: np.ndarray) -> np.ndarray:
-        """Limit the command's speed and stop motion that would leave the workspace box."""
-        vx, vy, vz = v.tolist()
-        return self.clamp_xyz(vx, vy, vz, pos_m.tolist())
-
     def clamp_xyz(self, vx: float, vy: float, vz: float, pos: list[float]) -> np.ndarray:
-        """`clamp_velocity` of a velocity given as floats, at a position given as a list."""
+        """Limit the command's speed and stop motion that would leave the workspace box (the
+        velocity as floats, the position as a list: this runs every tick)."""
         speed = math.sqrt(vx * vx + vy * vy + vz * vz)
         vmax = self._vmax
         if speed > vmax:

@@ -2,7 +2,8 @@
 
 Features are built from the live state with the same definitions as in training; the output is
 clamped to the range of forces the model was trained on, and inputs outside the training range are
-counted and flagged.
+counted and flagged, except the passes made, which are held within the range the model was shown
+(past its last demonstrated pass it goes on as in that pass).
 """
 
 from __future__ import annotations

@@ -2,10 +2,10 @@
 // screen's telemetry (frames, ticks, losses, latency, drawing time). Anything outside its normal
 // range becomes the one abnormal flag in the status bar.
 
+import { num } from "./api.js";
 import { store } from "./state.js";
 
 const $ = (id) => document.getElementById(id);
-const f = (v, d = 1) => (Number.isFinite(v) ? v.toFixed(d) : "—");
 
 function pct(arr, q) {
   if (!arr.length) return NaN;
@@ -46,22 +46,22 @@ export class Diagnostics {
     const lost10 = this.recentLost();
     const draw = this.trends.renderMs;
     const rows = [
-      ["Loop rate", `${f(c.loop_hz, 0)} Hz achieved (ticks ${f(hz, 0)} Hz apart)`,
-        Number.isFinite(hz) && c.loop_hz < 0.95 * hz && c.loop_hz > 0 ? `loop rate ${f(c.loop_hz, 0)} Hz below ${f(hz, 0)} Hz` : null],
-      ["Loop lag", `${f(c.lag_ms)} ms now, p99 ${f(c.lag_p99_ms)} ms (10 s)`,
-        c.lag_p99_ms > 20 ? `loop lag p99 ${f(c.lag_p99_ms)} ms` : null],
+      ["Loop rate", `${num(c.loop_hz, 0)} Hz achieved (ticks ${num(hz, 0)} Hz apart)`,
+        Number.isFinite(hz) && c.loop_hz < 0.95 * hz && c.loop_hz > 0 ? `loop rate ${num(c.loop_hz, 0)} Hz below ${num(hz, 0)} Hz` : null],
+      ["Loop lag", `${num(c.lag_ms)} ms now, p99 ${num(c.lag_p99_ms)} ms (10 s)`,
+        c.lag_p99_ms > 20 ? `loop lag p99 ${num(c.lag_p99_ms)} ms` : null],
       ["Late ticks", `${c.late_ticks ?? "—"}`, null],
-      ["Real-time factor", `${f(c.rtf, 3)} (sim time / wall time)`,
-        c.rtf > 0 && c.rtf < 0.95 ? `real-time factor ${f(c.rtf, 2)}` : null],
-      ["Telemetry frames", `${f(r.fps)} frames/s, ${f(r.tps, 0)} ticks/s received`, null],
+      ["Real-time factor", `${num(c.rtf, 3)} (sim time / wall time)`,
+        c.rtf > 0 && c.rtf < 0.95 ? `real-time factor ${num(c.rtf, 2)}` : null],
+      ["Telemetry frames", `${num(r.fps)} frames/s, ${num(r.tps, 0)} ticks/s received`, null],
       ["Frames lost", `${this.stats.lost} since the page opened (${lost10} in the last 10 s; gaps in seq)`,
         lost10 > 0 ? `${lost10} telemetry frames lost` : null],
       ["Ticks dropped by the server", `${this.stats.droppedTicks}`, null],
-      ["Longest gap between frames", `${f(r.gapMs, 0)} ms (last 10 s; frames come every ~33 ms)`,
-        r.gapMs > 500 ? `telemetry stalled ${f(r.gapMs, 0)} ms` : null],
+      ["Longest gap between frames", `${num(r.gapMs, 0)} ms (last 10 s; frames come every ~33 ms)`,
+        r.gapMs > 500 ? `telemetry stalled ${num(r.gapMs, 0)} ms` : null],
       this.latencyRow(r),
-      ["Drawing the trends", `p50 ${f(pct(draw, 0.5))} ms, p95 ${f(pct(draw, 0.95))} ms per redraw`,
-        pct(draw, 0.95) > 16 ? `trend drawing p95 ${f(pct(draw, 0.95), 0)} ms` : null],
+      ["Drawing the trends", `p50 ${num(pct(draw, 0.5))} ms, p95 ${num(pct(draw, 0.95))} ms per redraw`,
+        pct(draw, 0.95) > 16 ? `trend drawing p95 ${num(pct(draw, 0.95), 0)} ms` : null],
       ["Ticks kept for the trends", `${this.ring.size} of ${this.ring.capacity} (ring buffer)`, null],
     ];
     if (store.telemetry.state !== "live") rows.unshift(["Telemetry", store.telemetry.state, `telemetry ${store.telemetry.state}`]);
@@ -72,11 +72,11 @@ export class Diagnostics {
   latencyRow(r) {
     const t = this.stats.transitStats();
     if (t) {
-      return ["Frame latency", `p50 ${f(t.p50)} ms, p95 ${f(t.p95)} ms, max ${f(t.max)} ms from the server's send to this page (${t.n} frames, last 10 s)`,
-        t.p95 > 250 ? `frame latency p95 ${f(t.p95, 0)} ms` : null];
+      return ["Frame latency", `p50 ${num(t.p50)} ms, p95 ${num(t.p95)} ms, max ${num(t.max)} ms from the server's send to this page (${t.n} frames, last 10 s)`,
+        t.p95 > 250 ? `frame latency p95 ${num(t.p95, 0)} ms` : null];
     }
-    return ["Frame latency", `${f(r.latency)} ms above the quickest frame of the last 2 s (estimated: the clocks of the server and this screen differ)`,
-      r.latency > 250 ? `frame latency ${f(r.latency, 0)} ms` : null];
+    return ["Frame latency", `${num(r.latency)} ms above the quickest frame of the last 2 s (estimated: the clocks of the server and this screen differ)`,
+      r.latency > 250 ? `frame latency ${num(r.latency, 0)} ms` : null];
   }
 
   issues() {

@@ -258,7 +258,7 @@ def test_the_tick_ring_is_made_resident_without_losing_a_row() -> None:
         line = next(x for x in status.read_text().splitlines() if x.startswith("VmRSS:"))
         return int(line.split()[1]) * 1024
 
-    buf = TickBuffer(capacity=1 << 17)  # the loop's default: 45 MB of zeroed, untouched pages
+    buf = TickBuffer(capacity=1 << 17)  # the loop's default: 44 MB of zeroed, untouched pages
     row = np.arange(float(N_COLUMNS))
     for _ in range(3):
         buf.append(row)
