@@ -39,6 +39,7 @@ from app.settings import VIEWER_HOST
 WS_MAX_BYTES = 50 * 1024 * 1024  # viser's own message limit; uvicorn's ws_max_size must match
 SESSION_CHECK_S = 2.0  # how often an open view's session is checked (expired, revoked)
 UPSTREAM_TIMEOUT_S = 10.0
+UPSTREAM_ATTEMPTS = 2  # a GET whose connection failed before an answer is asked once more
 CLIENT_MESSAGE_MAX_BYTES = 64 * 1024  # a camera pose is ~200 bytes
 FORWARDED_CLIENT_MESSAGES = frozenset({"ViewerCameraMessage"})
 # What of viser's HTTP answer goes to the browser (its own Date/Server/Connection stay behind).
@@ -70,6 +71,16 @@ def _upstream(conn: Request | WebSocket) -> Upstream | None:
 
 
 # --- HTTP ----------------------------------------------------------------------------------------
+async def _get(up: Upstream, target: str, headers: dict[str, str]) -> tuple[httpx.Response, bytes]:
+    asked = up.http.build_request("GET", target, headers=headers)
+    answer = await up.http.send(asked, stream=True)
+    try:
+        body = b"".join([chunk async for chunk in answer.aiter_raw()])
+    finally:
+        await answer.aclose()
+    return answer, body
+
+
 @router.get("/viewer")
 async def viewer_page_slash(_: Viewer) -> RedirectResponse:
     return RedirectResponse("/viewer/", status_code=307)
@@ -85,15 +96,19 @@ async def viewer_page(path: str, request: Request, _: Viewer) -> Response:
         target += "?" + request.url.query
     # viser gzips when asked: ask as the browser did, and hand its bytes on untouched.
     headers = {"accept-encoding": request.headers.get("accept-encoding", "identity")}
-    try:
-        asked = up.http.build_request("GET", target, headers=headers)
-        answer = await up.http.send(asked, stream=True)
+    for attempt in range(UPSTREAM_ATTEMPTS):
         try:
-            body = b"".join([chunk async for chunk in answer.aiter_raw()])
-        finally:
-            await answer.aclose()
-    except httpx.HTTPError:
-        raise HTTPException(502, "the 3D view is not answering") from None
+            answer, body = await _get(up, target, headers)
+            break
+        except httpx.TimeoutException:
+            raise HTTPException(502, "the 3D view is not answering (timed out)") from None
+        except httpx.HTTPError as exc:
+            # A connection that failed before an answer (refused, reset, closed by viser as it
+            # was taken): a GET is safe to ask again, once, on a new connection.
+            if attempt + 1 == UPSTREAM_ATTEMPTS:
+                raise HTTPException(
+                    502, f"the 3D view is not answering ({type(exc).__name__})"
+                ) from None
     out = {k: v for k, v in answer.headers.items() if k.lower() in RESPONSE_HEADERS}
     out["cache-control"] = "no-store"  # behind a session: no shared cache keeps it
     out["vary"] = "Accept-Encoding"

@@ -269,3 +269,55 @@ def test_origins() -> None:
     assert origin_allowed("https://hmi.plant", host, allowed)
     with pytest.raises(pydantic.ValidationError, match="scheme://host"):
         Settings(allowed_origins=["hmi.plant"])
+
+
+def test_a_connection_viser_drops_before_answering_is_asked_again_once() -> None:
+    """A GET whose connection is closed before an answer (viser closing it as it was taken) goes
+    to viser once more on a new connection; a second failure is a 502 that names it."""
+    from types import SimpleNamespace
+
+    from fastapi import HTTPException
+    from starlette.requests import Request
+
+    from app.api.viewer_proxy import Upstream, viewer_page
+
+    async def scenario(drop: int) -> tuple[int, bytes, int]:
+        seen = 0
+
+        async def handle(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+            nonlocal seen
+            seen += 1
+            await reader.readuntil(b"\r\n\r\n")
+            if seen <= drop:
+                writer.close()  # closed with the request read and no answer
+                return
+            body = b"<html>viser</html>"
+            writer.write(
+                b"HTTP/1.1 200 OK\r\nContent-Type: text/html\r\n"
+                + f"Content-Length: {len(body)}\r\n\r\n".encode()
+                + body
+            )
+            await writer.drain()
+            writer.close()
+
+        server = await asyncio.start_server(handle, "127.0.0.1", 0)
+        port = server.sockets[0].getsockname()[1]
+        up = Upstream(port)
+        app = SimpleNamespace(state=SimpleNamespace(viewer_upstream=up))
+        scope = {
+            "type": "http", "method": "GET", "path": "/viewer/", "query_string": b"",
+            "headers": [], "app": app, "server": ("127.0.0.1", 80), "scheme": "http",
+        }  # fmt: skip
+        try:
+            answer = await viewer_page("", Request(scope), None)
+            return answer.status_code, bytes(answer.body), seen
+        except HTTPException as exc:
+            return exc.status_code, str(exc.detail).encode(), seen
+        finally:
+            await up.aclose()
+            server.close()
+            await server.wait_closed()
+
+    assert asyncio.run(scenario(drop=1)) == (200, b"<html>viser</html>", 2)
+    status, detail, seen = asyncio.run(scenario(drop=2))
+    assert (status, seen) == (502, 2) and b"the 3D view is not answering (" in detail, detail
