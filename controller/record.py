@@ -59,8 +59,9 @@ class TickBuffer:
     def prefault(self) -> None:
         """Write every page of the ring now, so that it is resident from the start: a live loop
         then takes no page fault as its ticks first reach them, and the process's memory does
-        not grow by the ring's size over its first minutes (44 MB with the loop's default capacity,
-        262 s of ticks at 500 Hz). Headless runs skip it: they are short, and many of them share one process."""
+        not grow by the ring's size over its first minutes (44 MB with the loop's default
+        capacity, 262 s of ticks at 500 Hz). Headless runs skip it: they are short, and many of
+        them share one process."""
         with self._lock:
             if self._written < self._cap:  # rows not yet written: zeros already, touched now
                 self._buf[self._written :] = 0.0
