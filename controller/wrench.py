@@ -94,15 +94,19 @@ class LowPass:
         self._zl = None
         self._primed = True
 
-    def update_list(self, x: list[float]) -> list[float]:
-        """The same filter on a list of floats (state shape must match len(x)), on Python floats:
-        for a handful of channels, numpy's per-call cost exceeds the arithmetic."""
+    def _list_state(self, x: list[float]) -> tuple[list[float], list[float]]:
+        """The state as lists for `update_list` and `update9`, primed on x the first time."""
         if not self._primed:
             self.reset(np.array(x))
         if self._zl is None:
             self._zl = (self._z1.tolist(), self._z2.tolist())
+        return self._zl
+
+    def update_list(self, x: list[float]) -> list[float]:
+        """The same filter on a list of floats (state shape must match len(x)), on Python floats:
+        for a handful of channels, numpy's per-call cost exceeds the arithmetic."""
+        z1, z2 = self._list_state(x)
         b0, b1, b2, a1, a2 = self.b0, self.b1, self.b2, self.a1, self.a2
-        z1, z2 = self._zl
         # One pass over the channels (measured: half the time of three comprehensions).
         y: list[float] = []
         n1: list[float] = []
@@ -120,12 +124,8 @@ class LowPass:
         """`update_list` for nine channels (the wrench's), written out channel by channel: the
         same arithmetic in the same order, so the same values to the bit, without the loop and
         its appends (measured in isolation: 8.1 -> 3.6 us a tick)."""
-        if not self._primed:
-            self.reset(np.array(x))
-        if self._zl is None:
-            self._zl = (self._z1.tolist(), self._z2.tolist())
+        z1, z2 = self._list_state(x)
         b0, b1, b2, a1, a2 = self.b0, self.b1, self.b2, self.a1, self.a2
-        z1, z2 = self._zl
         x0, x1, x2, x3, x4, x5, x6, x7, x8 = x
         y0, y1, y2 = b0 * x0 + z1[0], b0 * x1 + z1[1], b0 * x2 + z1[2]
         y3, y4, y5 = b0 * x3 + z1[3], b0 * x4 + z1[4], b0 * x5 + z1[5]
