@@ -84,8 +84,6 @@ class FTSensor:
             self._acc += raw_sum
             self._n_acc += n_steps
             return
-        period = self._period
-        due = 1 + int((t - next_t) / period)
         if self._n_acc:
             acc = self._acc
             acc += raw_sum
@@ -104,13 +102,19 @@ class FTSensor:
         self._noise_i = i + 1
         if faults is not None and faults.any:
             sample = faults.apply(sample, self.value, t_s)
+        self._sampled(sample, t, t_s)
+
+    def _sampled(self, sample: np.ndarray, t: float, t_s: float) -> None:
+        """Publish `sample`, taken at cell time t_s, and move the clock past t (t_s plus a hair):
+        the sequence number advances by the samples due since the last, and after a pause no
+        burst of samples is owed."""
         self.value = sample
-        self.seq += due
         self.t_sample_s = t_s
+        next_t, period = self._next_t, self._period
+        due = 1 + int((t - next_t) / period)
+        self.seq += due
         next_t += due * period
-        if next_t < t_s:  # never owe a burst of samples after a pause
-            next_t = t_s + period
-        self._next_t = next_t
+        self._next_t = next_t if next_t >= t_s else t_s + period
 
 
 class FTSensorPair:
@@ -161,17 +165,5 @@ class FTSensorPair:
         sample = raw_sum * (1.0 / n_steps)
         sample += self._noise[i]
         a._noise_i = b._noise_i = i + 1
-        a.value = sample[0:6]
-        b.value = sample[6:12]
-        a.t_sample_s = b.t_sample_s = t_s
-        # Each sensor's clock as in `accumulate` (written out twice: a loop costs more here).
-        next_t, period = a._next_t, a._period
-        due = 1 + int((t - next_t) / period)
-        a.seq += due
-        next_t += due * period
-        a._next_t = next_t if next_t >= t_s else t_s + period  # never owe a burst after a pause
-        next_t, period = b._next_t, b._period
-        due = 1 + int((t - next_t) / period)
-        b.seq += due
-        next_t += due * period
-        b._next_t = next_t if next_t >= t_s else t_s + period
+        a._sampled(sample[0:6], t, t_s)
+        b._sampled(sample[6:12], t, t_s)
