@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import enum
 import math
+from typing import overload
 
 import numpy as np
 
@@ -39,11 +40,19 @@ class FeatureSet(enum.StrEnum):
 DEFAULT_FEATURES = FeatureSet.NOCOPY
 
 PASSES = "passes"  # the nocopy feature: times round the circle since the first contact
+_PER_TURN = 1.0 / (2 * math.pi)
 
 
+@overload
+def passes(phase_rad: float) -> float: ...
+@overload
+def passes(phase_rad: np.ndarray) -> np.ndarray: ...
 def passes(phase_rad: float | np.ndarray) -> float | np.ndarray:
-    """How many times round the circle since the first contact, from the unwrapped phase."""
-    return np.abs(phase_rad) * (1.0 / (2 * math.pi))
+    """How many times round the circle since the first contact, from the unwrapped phase (a
+    trial's array, or the live tick's float, without a numpy call on the float)."""
+    if isinstance(phase_rad, np.ndarray):
+        return np.abs(phase_rad) * _PER_TURN
+    return abs(phase_rad) * _PER_TURN
 
 
 def feature_names(fs: FeatureSet, surfaces: tuple[str, ...] = ()) -> list[str]:
@@ -97,5 +106,5 @@ def live_features(
         return pos_rel.tolist() + vel.tolist() + f_env.tolist() + [mu]
     head = [float(pos_rel[0]), float(pos_rel[1]), math.cos(phase_rad), math.sin(phase_rad)]
     if with_passes:
-        head.append(abs(phase_rad) * (1.0 / (2 * math.pi)))
+        head.append(passes(phase_rad))
     return head + surface_onehot

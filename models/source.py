@@ -44,13 +44,13 @@ class LearnedSource:
         self.out_of_range = False  # the last tick's inputs were outside the training range
         self.last_flagged: list[str] = []
         self._names = artifact.feature_names
-        self._with_passes = PASSES in self._names
         # Beyond the passes it was shown, the model goes on as in the last of them: the pass count
         # is held within the training range (the other inputs are flagged when outside theirs).
-        self._passes_at = self._names.index(PASSES) if self._with_passes else -1
-        if self._with_passes:
-            i = self._passes_at
-            self._passes_lo, self._passes_hi = float(self._in_lo[i]), float(self._in_hi[i])
+        # (its index, the range's low and high end), or None for a model without it
+        self._passes: tuple[int, float, float] | None = None
+        if PASSES in self._names:
+            i = self._names.index(PASSES)
+            self._passes = (i, float(self._in_lo[i]), float(self._in_hi[i]))
 
     def reset(self) -> None:
         self.out_of_range_ticks = 0
@@ -66,11 +66,11 @@ class LearnedSource:
             x.mu,
             x.phase_rad,
             self._onehot,
-            self._with_passes,
+            self._passes is not None,
         )
-        if self._with_passes:
-            i = self._passes_at
-            feats[i] = min(max(feats[i], self._passes_lo), self._passes_hi)
+        if self._passes is not None:
+            i, lo_p, hi_p = self._passes
+            feats[i] = min(max(feats[i], lo_p), hi_p)
         lo, hi = self._in_lo_m, self._in_hi_m
         outside = [i for i, v in enumerate(feats) if v < lo[i] or v > hi[i]]
         self.out_of_range = bool(outside)
