@@ -119,7 +119,13 @@ class Drift(_Fault):
 
     fault: Literal["drift"]
     sensor: Sensor
-    rate_n_per_s: float = Field(ge=-100.0, le=100.0, allow_inf_nan=False)
+    rate_n_per_s: float = Field(
+        ge=-100.0,
+        le=100.0,
+        allow_inf_nan=False,
+        description="non-zero",
+        json_schema_extra={"not": {"const": 0}},  # the schema says what the validator refuses
+    )
     axis: Axis = "z"
     duration_s: Duration = None
 
@@ -168,17 +174,23 @@ class Yank(_Fault):
     fault: Literal["yank"]
     magnitude_n: float = Field(default=150.0, gt=0.0, le=500.0, allow_inf_nan=False)
     direction: tuple[Component, Component, Component] = Field(
-        default=(1.0, 0.0, 0.0), description="world frame; scaled to unit length"
+        default=(1.0, 0.0, 0.0),
+        description="world frame, not all zero; scaled to unit length",
+        json_schema_extra={"not": {"prefixItems": [{"const": 0}, {"const": 0}, {"const": 0}]}},
     )
     duration_s: float = Field(default=0.05, gt=0.0, le=2.0, allow_inf_nan=False)
 
     @field_validator("direction")
     @classmethod
     def _unit(cls, v: tuple[float, float, float]) -> tuple[float, float, float]:
-        n = math.sqrt(sum(c * c for c in v))
-        if not math.isfinite(n) or n < 1e-6:
-            raise ValueError(f"direction must be a non-zero, finite 3-vector, got {list(v)}")
-        return (v[0] / n, v[1] / n, v[2] / n)
+        # Scaled by its largest component first, so that a tiny direction (down to the smallest
+        # float) is still a direction: its squares would underflow to a zero length.
+        big = max(abs(c) for c in v)
+        if big == 0.0:
+            raise ValueError(f"direction must not be the zero vector, got {list(v)}")
+        x, y, z = v[0] / big, v[1] / big, v[2] / big
+        n = math.sqrt(x * x + y * y + z * z)
+        return (x / n, y / n, z / n)
 
 
 class ControlError(_Fault):

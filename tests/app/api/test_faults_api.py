@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import jsonschema_rs
 import numpy as np
 import pytest
 
@@ -71,32 +72,73 @@ def test_engineers_inject_and_clear_anyone_who_sees_the_cell_reads(server) -> No
     assert r.status_code == 200 and r.json()["detail"] == "cleared: no fault was injected"
 
 
+BAD_FAULTS: list[tuple[dict[str, Any], list[str]]] = [
+    ({}, ["body"]),
+    ({"fault": "melt"}, ["body"]),
+    ({"fault": "spikes", "sensor": "handle"}, ["body", "spikes", "magnitude_n"]),
+    ({"fault": "spikes", "sensor": "wrist", "magnitude_n": 5}, ["body", "spikes", "sensor"]),
+    (
+        {"fault": "drift", "sensor": "flange", "rate_n_per_s": 0},
+        ["body", "drift", "rate_n_per_s"],
+    ),
+    ({"fault": "nan", "sensor": "flange", "duration_s": 0}, ["body", "nan", "duration_s"]),
+    ({"fault": "lost_commands", "fraction": 2}, ["body", "lost_commands", "fraction"]),
+    ({"fault": "yank", "direction": [0, 0, 0]}, ["body", "yank", "direction"]),
+    ({"fault": "yank", "after_s": -1}, ["body", "yank", "after_s"]),
+    ({"fault": "dropout", "sensor": "handle", "colour": 1}, ["body", "dropout", "colour"]),
+    ({"fault": "none", "sensor": "handle"}, ["body", "none", "sensor"]),
+]
+
+
 @SQLITE
-@pytest.mark.parametrize(
-    ("body", "loc"),
-    [
-        ({}, ["body"]),
-        ({"fault": "melt"}, ["body"]),
-        ({"fault": "spikes", "sensor": "handle"}, ["body", "spikes", "magnitude_n"]),
-        ({"fault": "spikes", "sensor": "wrist", "magnitude_n": 5}, ["body", "spikes", "sensor"]),
-        (
-            {"fault": "drift", "sensor": "flange", "rate_n_per_s": 0},
-            ["body", "drift", "rate_n_per_s"],
-        ),
-        ({"fault": "nan", "sensor": "flange", "duration_s": 0}, ["body", "nan", "duration_s"]),
-        ({"fault": "lost_commands", "fraction": 2}, ["body", "lost_commands", "fraction"]),
-        ({"fault": "yank", "direction": [0, 0, 0]}, ["body", "yank", "direction"]),
-        ({"fault": "yank", "after_s": -1}, ["body", "yank", "after_s"]),
-        ({"fault": "dropout", "sensor": "handle", "colour": 1}, ["body", "dropout", "colour"]),
-        ({"fault": "none", "sensor": "handle"}, ["body", "none", "sensor"]),
-    ],
-)
+@pytest.mark.parametrize(("body", "loc"), BAD_FAULTS)
 def test_a_bad_fault_gets_a_422_naming_the_field(server, body: dict, loc: list[str]) -> None:
     client, keys, _ = server
     r = client.post(URL, json=body, headers=keys["engineer"])
     assert r.status_code == 422, r.text
     assert any(e["loc"] == loc for e in r.json()["detail"]), r.json()
     assert _faults(client, keys["viewer"]) == [], "a refused fault injects nothing"
+
+
+def _published_body_schema(client: Any) -> dict[str, Any]:
+    """The request body's schema as the server publishes it, its references resolvable."""
+    doc = client.get("/openapi.json").json()
+    body = doc["paths"][URL]["post"]["requestBody"]["content"]["application/json"]["schema"]
+    return {**body, "components": doc["components"]}
+
+
+@SQLITE
+def test_the_published_schema_refuses_what_the_server_refuses_and_takes_the_edges(server) -> None:
+    """A client that checks its body against the OpenAPI schema is never surprised by a 422: a
+    zero drift rate and a zero yank direction are refused by the schema too, and the smallest
+    directions and rates it admits are taken (a direction scaled without underflow)."""
+    client, keys, _ = server
+    schema = jsonschema_rs.Draft202012Validator(_published_body_schema(client))
+    for body, _ in BAD_FAULTS:
+        assert not schema.is_valid(body), f"the schema admits {body}, which the server refuses"
+    edges: list[tuple[dict[str, Any], dict[str, Any]]] = [
+        (
+            {"fault": "yank", "direction": [5e-324, 0, 0], "after_s": 3600},
+            {"direction": [1.0, 0.0, 0.0]},
+        ),
+        (
+            {"fault": "yank", "direction": [0, -1e-300, 1e-300], "after_s": 3600},
+            {"direction": [0.0, -(0.5**0.5), 0.5**0.5]},
+        ),
+        (
+            {"fault": "drift", "sensor": "flange", "rate_n_per_s": -5e-324, "after_s": 3600},
+            {"rate_n_per_s": -5e-324},
+        ),
+    ]
+    for body, expected in edges:
+        assert schema.is_valid(body), body
+        r = client.post(URL, json=body, headers=keys["engineer"])
+        assert r.status_code == 200, r.text
+        (held,) = r.json()["faults"]
+        for name, value in expected.items():
+            assert held["spec"][name] == pytest.approx(value, rel=1e-12), held
+        assert client.delete(URL, headers=keys["engineer"]).status_code == 200
+        assert _faults(client, keys["viewer"]) == []
 
 
 @SQLITE
