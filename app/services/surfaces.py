@@ -1,5 +1,6 @@
-"""Surfaces: names are unique, a surface in use (by runs or as the cell's workpiece) stays, and
-the cell's state shows a renamed workpiece by its new name. Blocking: call from a worker thread."""
+"""Surfaces: names are unique, a surface in use (by runs, work orders or as the cell's workpiece)
+stays, and the cell's state shows a renamed workpiece by its new name. Blocking: call from a worker
+thread."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ from sqlmodel import Session, select
 
 from app.services.cell import CellService
 from app.services.errors import Conflict, NotFound
-from app.tables import ModelActivation, Run, Surface
+from app.tables import ModelActivation, Run, Surface, WorkOrder
 
 
 def _get(s: Session, surface_id: int) -> Surface:
@@ -51,9 +52,21 @@ def update(
 
 def delete(s: Session, svc: CellService, surface_id: int) -> None:
     row = _get(s, surface_id)
-    used = s.exec(select(Run).where(Run.surface_id == surface_id)).first()
-    if used is not None or svc.surface_id == surface_id:
-        raise Conflict(f"surface {row.name!r} is in use (runs or the cell's workpiece)")
+    # Everything that refers to a surface keeps it: a delete would orphan those records.
+    uses = [
+        what
+        for what, used in (
+            ("runs", s.exec(select(Run.id).where(Run.surface_id == surface_id)).first()),
+            (
+                "work orders",
+                s.exec(select(WorkOrder.id).where(WorkOrder.surface_id == surface_id)).first(),
+            ),
+            ("the cell's workpiece", surface_id if svc.surface_id == surface_id else None),
+        )
+        if used is not None
+    ]
+    if uses:
+        raise Conflict(f"surface {row.name!r} is in use ({', '.join(uses)})")
     for a in s.exec(select(ModelActivation).where(ModelActivation.surface_id == surface_id)):
         s.delete(a)  # its activation history goes with it
     s.delete(row)

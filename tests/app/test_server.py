@@ -84,6 +84,13 @@ def test_surfaces_crud_with_clear_errors(server) -> None:
     assert r.json()["label"] == "float glass"
     assert client.delete(f"/api/v1/surfaces/{sid}", headers=eng).status_code == 204
     assert client.delete(f"/api/v1/surfaces/{sid}", headers=eng).status_code == 404
+    # A surface a work order names stays (the order would be orphaned): 409 saying why.
+    sid = client.post("/api/v1/surfaces", json=new, headers=eng).json()["id"]
+    order = {"order_id": "WO-glass", "surface": "glass", "cycles": 1}
+    assert client.post("/api/v1/work-orders", json=order, headers=eng).status_code == 201
+    r = client.delete(f"/api/v1/surfaces/{sid}", headers=eng)
+    assert r.status_code == 409 and "in use (work orders)" in r.json()["detail"], r.text
+    assert sid in [s["id"] for s in client.get("/api/v1/surfaces", headers=eng).json()]
 
 
 def test_the_cell_names_its_workpiece_by_the_surface_s_new_name(server) -> None:
