@@ -6,7 +6,9 @@ from __future__ import annotations
 
 import asyncio
 import math
+import re
 from collections.abc import AsyncIterator, Awaitable, Callable, Sequence
+from datetime import datetime
 from typing import Annotated, Any, NamedTuple, TypeVar
 from urllib.parse import urlsplit
 
@@ -16,7 +18,7 @@ from fastapi import Depends, HTTPException, Request, WebSocket
 from fastapi import Path as FastPath
 from fastapi.dependencies.models import Dependant
 from fastapi.responses import JSONResponse
-from pydantic import Field
+from pydantic import BeforeValidator, Field
 from sqlalchemy import Engine
 from sqlmodel import Session
 from starlette.requests import HTTPConnection
@@ -288,6 +290,22 @@ EngineerInControl = Annotated[Role, Depends(require_control(Role.ENGINEER))]
 # --- typed parameters ----------------------------------------------------------------------------
 Id = Annotated[int, FastPath(ge=1, le=2**31 - 1)]
 DbId = Annotated[int, Field(ge=1, le=2**31 - 1)]
+
+_DATE_AND_TIME = re.compile(r"\d{4}-\d{2}-\d{2}[Tt ]\d{2}:\d{2}")
+
+
+def _date_and_time(value: object) -> object:
+    """A date-time in a query is a date and a time of day: on its own pydantic also takes a number
+    (seconds since 1970) or a bare date, which the schema's `date-time` does not admit."""
+    if isinstance(value, str) and not _DATE_AND_TIME.match(value):
+        raise ValueError(
+            f"expected an ISO 8601 date and time such as 2026-12-18T09:00:00Z (naive is UTC), "
+            f"got {value[:40]!r}"
+        )
+    return value
+
+
+DateTime = Annotated[datetime, BeforeValidator(_date_and_time)]
 OrderId = Annotated[str, FastPath(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9_.:-]+$")]
 FileName = Annotated[
     str, FastPath(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9_-]+(\.[A-Za-z0-9_-]+)*$")

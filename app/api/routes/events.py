@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-from datetime import datetime
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, Query, Response
 
-from app.api.deps import ERRORS, Db, Viewer
+from app.api.deps import ERRORS, DateTime, Db, Viewer
 from app.api.schemas import EventPublic
 from app.services import events
 
@@ -33,8 +32,8 @@ def list_events(
         str | None, Query(max_length=64, description="a safety event's reason (safety only)")
     ] = None,
     run_id: Annotated[int | None, Query(ge=1, le=2**31 - 1)] = None,
-    since: Annotated[datetime | None, Query(description="at or after (ISO; naive is UTC)")] = None,
-    until: Annotated[datetime | None, Query(description="at or before (ISO)")] = None,
+    since: Annotated[DateTime | None, Query(description="at or after (ISO; naive is UTC)")] = None,
+    until: Annotated[DateTime | None, Query(description="at or before (ISO)")] = None,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
     offset: Annotated[int, Query(ge=0, le=2**31 - 1)] = 0,
 ) -> list[EventPublic]:

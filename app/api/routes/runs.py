@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from datetime import datetime
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, HTTPException, Query, Response
@@ -11,6 +10,7 @@ from sqlmodel import Session
 
 from app.api.deps import (
     ERRORS,
+    DateTime,
     Db,
     DbEngine,
     Engineer,
@@ -108,8 +108,8 @@ def list_runs(
     operator: str | None = None,
     kind: Literal["demonstration", "autonomous"] | None = None,
     status: RunStatus | None = None,
-    since: Annotated[datetime | None, Query(description="started at or after (ISO)")] = None,
-    until: Annotated[datetime | None, Query(description="started at or before (ISO)")] = None,
+    since: Annotated[DateTime | None, Query(description="started at or after (ISO)")] = None,
+    until: Annotated[DateTime | None, Query(description="started at or before (ISO)")] = None,
     limit: Annotated[int, Query(ge=1, le=1000)] = 1000,
     offset: Annotated[int, Query(ge=0, le=2**31 - 1)] = 0,
     order: Literal["asc", "desc"] = "asc",

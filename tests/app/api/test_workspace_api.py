@@ -191,6 +191,14 @@ def test_runs_are_paged_and_filtered_by_the_server_with_the_total(server) -> Non
     # Instants past the calendar's ends once in UTC are held there, not an error.
     assert _page(client, viewer, since="0001-01-01T00:00:00+05:00", limit=1)[1] == 1000
     assert _page(client, viewer, until="9999-12-31T23:00:00-05:00", limit=1)[1] == 1000
+    # A bound is a date and a time of day, as the schema's date-time says: not seconds since
+    # 1970, not a bare date (pydantic alone would take both), on runs and events alike.
+    for route in ("/api/v1/runs", "/api/v1/events"):
+        for bad in ("0.5", "1700000000", "2026-12-18", "yesterday"):
+            r = client.get(route, params={"until": bad}, headers=viewer)
+            assert r.status_code == 422, (route, bad, r.text)
+            assert r.json()["detail"][0]["loc"] == ["query", "until"], r.text
+            assert "ISO 8601 date and time" in r.json()["detail"][0]["msg"], r.text
     want_op = [f["id"] for f in facts if f["operator_label"] == "bob" and f["status"] == "stopped"]
     assert _page(client, viewer, operator="bob", status="stopped") == (want_op, len(want_op))
     # The facets: what the runs hold, blank operator labels left out.
