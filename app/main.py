@@ -21,6 +21,7 @@ from fastapi.staticfiles import StaticFiles
 from sqlalchemy import Engine
 
 from app.api import viewer_proxy
+from app.api.fallback import ApiFallback
 from app.api.limits import RequestGate, guarded_routes
 from app.api.routes import alarms, cell, control, learning, orders, reports, runs, session, surfaces
 from app.api.routes import events as event_log
@@ -196,7 +197,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         ]
         return JSONResponse(status_code=422, content={"detail": detail})
 
-    app.mount("/", StaticFiles(directory=FRONTEND, html=True), name="frontend")
+    # Last: what no route took. API paths get their 405 (with every method of the path) or 404;
+    # the rest is the console's files.
+    files = StaticFiles(directory=FRONTEND, html=True)
+    app.mount("/", ApiFallback(app.router.routes, files), name="frontend")
     return app
 
 

@@ -146,12 +146,12 @@ def _run_by_id(db: Session, run_id: int) -> RunPublic:
     return run_public(db, _get_run(db, run_id))
 
 
-@router.get("/runs/{run_id}", response_model=RunPublic, responses=ERRORS)
+@router.get("/runs/{run_id:int}", response_model=RunPublic, responses=ERRORS)
 def get_run(run_id: Id, db: Db, _: Viewer) -> RunPublic:
     return _run_by_id(db, run_id)
 
 
-@router.post("/runs/{run_id}/stop", response_model=RunPublic, responses=ERRORS)
+@router.post("/runs/{run_id:int}/stop", response_model=RunPublic, responses=ERRORS)
 async def stop_run(run_id: Id, engine: DbEngine, svc: Service, _: Operator) -> RunPublic:
     """Never waits for a run being started: it goes onto the loop's queue at once."""
     if svc.active_run != run_id:
@@ -160,7 +160,7 @@ async def stop_run(run_id: Id, engine: DbEngine, svc: Service, _: Operator) -> R
     return await run_blocking(in_session, engine, _run_by_id, run_id)
 
 
-@router.patch("/runs/{run_id}", response_model=RunPublic, responses=ERRORS)
+@router.patch("/runs/{run_id:int}", response_model=RunPublic, responses=ERRORS)
 def relabel_run(run_id: Id, body: RunUpdate, db: Db, _: Operator) -> RunPublic:
     run = _get_run(db, run_id)
     run.operator_label = body.operator_label
@@ -170,7 +170,7 @@ def relabel_run(run_id: Id, body: RunUpdate, db: Db, _: Operator) -> RunPublic:
     return run_public(db, run)
 
 
-@router.delete("/runs/{run_id}", status_code=204, responses=ERRORS)
+@router.delete("/runs/{run_id:int}", status_code=204, responses=ERRORS)
 def delete_run(run_id: Id, db: Db, _: Engineer) -> Response:
     """Engineers only: a recording and its samples are gone for good."""
     delete_run_record(db, run_id)
@@ -178,7 +178,7 @@ def delete_run(run_id: Id, db: Db, _: Engineer) -> Response:
 
 
 @router.get(
-    "/runs/{run_id}/samples",
+    "/runs/{run_id:int}/samples",
     response_model=Samples,
     responses={
         **ERRORS,
@@ -219,7 +219,7 @@ def run_samples(
     )
 
 
-@router.get("/runs/{run_id}/envelope", response_model=EnvelopePublic, responses=ERRORS)
+@router.get("/runs/{run_id:int}/envelope", response_model=EnvelopePublic, responses=ERRORS)
 def run_envelope(
     run_id: Id,
     db: Db,
@@ -253,7 +253,7 @@ def run_envelope(
     )
 
 
-@router.get("/runs/{run_id}/path", response_model=ContactPathPublic, responses=ERRORS)
+@router.get("/runs/{run_id:int}/path", response_model=ContactPathPublic, responses=ERRORS)
 def run_path(
     run_id: Id,
     db: Db,
@@ -274,7 +274,7 @@ def run_path(
     )
 
 
-@router.get("/runs/{run_id}/ink", response_model=InkMapPublic, responses=ERRORS)
+@router.get("/runs/{run_id:int}/ink", response_model=InkMapPublic, responses=ERRORS)
 def run_ink(run_id: Id, when: InkWhen, db: Db, _: Viewer) -> InkMapPublic:
     """The workpiece's ink map as the run started (before: as the loop took the start, the
     spindle still off) or ended (after), the same shape as GET /cell/ink; 404 for a run recorded
