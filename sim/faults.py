@@ -71,7 +71,9 @@ from dataclasses import dataclass, replace
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import ConfigDict, Field, field_validator
+
+from controller.json_input import JsonInput
 
 Sensor = Literal["handle", "flange"]
 Axis = Literal["x", "y", "z"]
@@ -83,7 +85,7 @@ Duration = Annotated[
 ]
 
 
-class _Fault(BaseModel):
+class _Fault(JsonInput):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     after_s: float = Field(
@@ -199,7 +201,7 @@ class ControlError(_Fault):
     fault: Literal["control_error"]
 
 
-class NoFault(BaseModel):
+class NoFault(JsonInput):
     """Clear every injected fault."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)

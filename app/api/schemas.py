@@ -1,5 +1,6 @@
 """Every request and answer body of the API, in one place, and the functions that make answers
-from database rows. Base/Create/Public/Update split, `extra="forbid"` on what clients send."""
+from database rows. Base/Create/Public/Update split; what clients send forbids extra fields and is
+a `JsonInput` (its numbers and booleans are JSON's, as the schema says)."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from app.api.deps import DbId
 from app.jobs.training import progress_of
 from app.services.learning import ModelFacts
 from app.tables import ModelRow, Run, Surface, TrainingRun, WorkOrder
+from controller.json_input import JsonInput
 from models.features import DEFAULT_FEATURES
 
 # --- schemas -------------------------------------------------------------------------------------
@@ -38,7 +40,7 @@ class Health(BaseModel):
     loop: LoopState
 
 
-class SurfaceBase(BaseModel):
+class SurfaceBase(JsonInput):
     model_config = ConfigDict(extra="forbid")
 
     name: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.-]+$")
@@ -58,7 +60,7 @@ class SurfacePublic(SurfaceBase):
     created_at: datetime
 
 
-class SurfaceUpdate(BaseModel):
+class SurfaceUpdate(JsonInput):
     model_config = ConfigDict(extra="forbid")
 
     name: str | None = Field(
@@ -67,7 +69,7 @@ class SurfaceUpdate(BaseModel):
     label: str | None = Field(default=None, max_length=200)
 
 
-class DemonstrationCreate(BaseModel):
+class DemonstrationCreate(JsonInput):
     model_config = ConfigDict(extra="forbid")
 
     surface: str = Field(min_length=1, max_length=64)
@@ -101,7 +103,7 @@ class RunFacets(BaseModel):
     statuses: list[str]
 
 
-class RunUpdate(BaseModel):
+class RunUpdate(JsonInput):
     model_config = ConfigDict(extra="forbid")
 
     operator_label: str = Field(max_length=100)
@@ -141,7 +143,7 @@ class ContactPathPublic(BaseModel):
     fenv_n: list[float | None] = Field(description="pressing force F_env,n (N) at each point")
 
 
-class HumanForce(BaseModel):
+class HumanForce(JsonInput):
     model_config = ConfigDict(extra="forbid")
 
     force: list[HandForce] = Field(
@@ -151,14 +153,14 @@ class HumanForce(BaseModel):
     sector_deg: list[Degrees] | None = Field(default=None, min_length=2, max_length=2)
 
 
-class Workpiece(BaseModel):
+class Workpiece(JsonInput):
     model_config = ConfigDict(extra="forbid")
 
     surface: str = Field(min_length=1, max_length=64)
     dense_arc_deg: list[Degrees] | None = Field(default=None, min_length=2, max_length=2)
 
 
-class ControllerParams(BaseModel):
+class ControllerParams(JsonInput):
     model_config = ConfigDict(extra="forbid")
 
     mass_kg: list[Positive] = Field(min_length=3, max_length=3)
@@ -271,7 +273,7 @@ class ControlPublic(BaseModel):
     changed_by: str = Field(description="the role that handed control over")
 
 
-class ControlChange(BaseModel):
+class ControlChange(JsonInput):
     model_config = ConfigDict(extra="forbid")
 
     location: Literal["local", "remote"]
@@ -292,13 +294,13 @@ class SessionPublic(BaseModel):
     )
 
 
-class SessionCreate(BaseModel):
+class SessionCreate(JsonInput):
     model_config = ConfigDict(extra="forbid")
 
     api_key: str = Field(min_length=1, max_length=200)
 
 
-class TrainingCreate(BaseModel):
+class TrainingCreate(JsonInput):
     model_config = ConfigDict(extra="forbid")
 
     surfaces: list[str] | None = Field(default=None, max_length=20)
@@ -379,7 +381,7 @@ class ModelPublic(BaseModel):
     loop_gain: LoopGainPublic
 
 
-class Activate(BaseModel):
+class Activate(JsonInput):
     model_config = ConfigDict(extra="forbid")
 
     surface: str = Field(min_length=1, max_length=64)
@@ -407,7 +409,7 @@ class ActivationRecord(BaseModel):
     at: datetime
 
 
-class AutonomousCreate(BaseModel):
+class AutonomousCreate(JsonInput):
     model_config = ConfigDict(extra="forbid")
 
     surface: str = Field(min_length=1, max_length=64)
@@ -415,7 +417,7 @@ class AutonomousCreate(BaseModel):
     cycles: float = Field(default=5.0, gt=0.0, le=100.0)
 
 
-class WorkOrderCreate(BaseModel):
+class WorkOrderCreate(JsonInput):
     model_config = ConfigDict(extra="forbid")
 
     order_id: str = Field(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9_.:/-]+$")
@@ -440,7 +442,7 @@ class WorkOrderPublic(BaseModel):
     ended_at: datetime | None
 
 
-class ReportCreate(BaseModel):
+class ReportCreate(JsonInput):
     model_config = ConfigDict(extra="forbid")
 
     quick: bool = Field(default=True, description="fewer training epochs (about a minute)")
