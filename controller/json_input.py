@@ -3,9 +3,11 @@ simulated faults). A number is a JSON number and a boolean a JSON boolean, as th
 says: `true` is not taken for 1, `"3"` not for 3, `0` not for false.
 
 Pydantic's lax mode takes all three, so a client that sent a boolean by mistake was answered as if
-it had sent a number, and the schema and the server disagreed on what is valid. Here every integer,
-number and boolean in the model's validation schema is made strict (a number still takes an
-integer, as JSON does); strings, arrays, enumerations and date-times stay as they were."""
+it had sent a number, and the schema and the server disagreed on what is valid. Here, in the model's
+validation schema, every number and boolean is strict (a number still takes an integer), and an
+integer takes a JSON number with no fractional part (54.0 is an integer to JSON Schema, and to
+clients that write every number as a float) but no boolean or string. Strings, arrays,
+enumerations and date-times stay as they were."""
 
 from __future__ import annotations
 
@@ -13,20 +15,35 @@ import copy
 from typing import Any
 
 from pydantic import BaseModel, GetCoreSchemaHandler
-from pydantic_core import CoreSchema
-
-_STRICT = ("int", "float", "bool")
+from pydantic_core import CoreSchema, PydanticCustomError
 
 
-def _strict_scalars(node: Any) -> None:
+def _json_number(value: Any) -> Any:
+    """Only a number reaches the integer's own validation (which refuses a fractional part)."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise PydanticCustomError("int_type", "Input should be a valid integer")
+    return value
+
+
+def _json_scalars(node: Any) -> None:
     if isinstance(node, dict):
-        if node.get("type") in _STRICT:
+        kind = node.get("type")
+        if kind in ("float", "bool"):
             node["strict"] = True
+        elif kind == "int":
+            inner = dict(node)
+            node.clear()
+            node.update(
+                type="function-before",
+                function={"type": "no-info", "function": _json_number},
+                schema=inner,
+            )
+            return
         for value in node.values():
-            _strict_scalars(value)
+            _json_scalars(value)
     elif isinstance(node, list | tuple):
         for value in node:
-            _strict_scalars(value)
+            _json_scalars(value)
 
 
 class JsonInput(BaseModel):
@@ -36,5 +53,5 @@ class JsonInput(BaseModel):
     ) -> CoreSchema:
         # A copy: the schemas of nested models may be shared with their own classes.
         schema = copy.deepcopy(handler(source))
-        _strict_scalars(schema)
+        _json_scalars(schema)
         return schema

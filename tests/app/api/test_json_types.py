@@ -56,10 +56,17 @@ def test_a_wrong_json_type_is_a_422_naming_the_field(
 
 
 @SQLITE
-def test_integers_still_serve_as_numbers(server) -> None:
+def test_integers_serve_as_numbers_and_whole_numbers_as_integers(server) -> None:
+    """As in JSON Schema: 1 is a number, and 40335.0 an integer (40335.5 is not)."""
     client, keys, _ = server
     r = client.post("/api/v1/surfaces", json={**SURFACE, "friction_mean": 1}, headers=keys["admin"])
     assert r.status_code == 201 and r.json()["friction_mean"] == 1.0, r.text
+    body = {**SURFACE, "name": "tz", "friction_seed": 40335.0}
+    r = client.post("/api/v1/surfaces", json=body, headers=keys["admin"])
+    assert r.status_code == 201 and r.json()["friction_seed"] == 40335, r.text
+    body = {**SURFACE, "name": "tz2", "friction_seed": 40335.5}
+    r = client.post("/api/v1/surfaces", json=body, headers=keys["admin"])
+    assert r.status_code == 422 and "fractional part" in r.text, r.text
 
 
 def test_fault_specs_built_in_code_follow_the_same_rule() -> None:
