@@ -11,6 +11,7 @@ import csv
 import io
 import time
 from collections.abc import Iterator
+from datetime import date, timedelta
 from pathlib import Path
 from typing import Any
 
@@ -96,6 +97,16 @@ def test_the_runs_table_filters_on_the_server_and_a_run_opens_with_plots_and_col
     assert page.locator(f"#runs-table tr[data-run='{naive}']").count() == 1
     assert "1–1 of 1" in page.inner_text("#runs-page")
     page.select_option("#rf-operator", "")
+    page.wait_for_function(f"{ROWS} == 3")
+    # The date range goes to the server as date-times (a bare date would be refused there).
+    today = date.today()
+    page.fill("#rf-since", (today - timedelta(days=1)).isoformat())
+    page.fill("#rf-until", (today + timedelta(days=1)).isoformat())
+    page.wait_for_function(f"{ROWS} == 3")
+    page.fill("#rf-since", (today + timedelta(days=2)).isoformat())
+    page.wait_for_function(f"{ROWS} == 0")
+    page.fill("#rf-since", "")
+    page.fill("#rf-until", "")
     page.wait_for_function(f"{ROWS} == 3")
 
     expert = cell["runs"]["expert"][0]
