@@ -55,13 +55,18 @@ export async function loadFacets() {
   fillSelect($("rf-status"), r.data.statuses, "every status");
 }
 
-/** The page of runs the filters select, newest first. */
+let tableAsked = 0; // which request for the table is the latest
+
+/** The page of runs the filters select, newest first. Only the latest request's answer is shown:
+ * filters changed in quick succession can be answered out of order. */
 export async function loadRunsTable() {
   const q = filters();
   q.set("order", "desc");
   q.set("limit", String(PAGE));
   q.set("offset", String(state.offset));
+  const mine = ++tableAsked;
   const r = await call("GET", `/api/v1/runs?${q}`);
+  if (mine !== tableAsked) return; // a later request's answer is, or will be, shown
   if (!r.ok) {
     say($("runs-msg"), r);
     return;
