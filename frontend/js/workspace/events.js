@@ -7,6 +7,8 @@ const $ = (id) => document.getElementById(id);
 const PAGE = 50;
 const state = { offset: 0, total: 0 };
 
+let eventsAsked = 0; // which request for the list is the latest
+
 export async function loadEvents() {
   const q = new URLSearchParams({ limit: String(PAGE), offset: String(state.offset) });
   const kind = $("ev-kind").value;
@@ -15,7 +17,9 @@ export async function loadEvents() {
   if (kind) q.set("kind", kind);
   if (reason) q.set("reason", reason);
   if (run) q.set("run_id", run);
+  const mine = ++eventsAsked;
   const r = await call("GET", `/api/v1/events?${q}`);
+  if (mine !== eventsAsked) return; // a later request's answer is, or will be, shown
   if (!r.ok) {
     say($("ev-msg"), r);
     return;
