@@ -329,7 +329,9 @@ def test_orders_and_events_are_listed(browser, cell) -> None:
             break
         time.sleep(0.5)
     page.click(".tab[data-view=orders]")
-    row = page.wait_for_selector("#orders-table tr[data-order='WO-page-1']")
+    # A locator, not a handle: the table is redrawn as it refreshes, and a handle goes stale.
+    row = page.locator("#orders-table tr[data-order='WO-page-1']")
+    row.wait_for()
     page.wait_for_function(
         "s => document.querySelector(\"#orders-table tr[data-order='WO-page-1']\")"
         ".textContent.includes(s)",
@@ -339,7 +341,7 @@ def test_orders_and_events_are_listed(browser, cell) -> None:
         assert "%" in row.inner_text()
     else:
         assert order["error"] and order["error"][:30] in row.inner_text()
-    assert row.query_selector("button[data-cancel]").is_disabled()
+    assert row.locator("button[data-cancel]").is_disabled()
     shot(page, "orders")
     w.check()
     page.close()
