@@ -53,6 +53,17 @@ export async function call(method, path, body) {
 }
 
 export const get = (path) => call("GET", path);
+
+/** For a view that reloads on every change, whose requests can be answered out of order: make
+ * one `const turn = latest()`, then per load `const current = turn()` before the request and
+ * `if (!current()) return;` after it, so only the latest request's answer is shown. */
+export function latest() {
+  let asked = 0;
+  return () => {
+    const mine = ++asked;
+    return () => mine === asked;
+  };
+}
 export const post = (path, body) => call("POST", path, body === undefined ? {} : body);
 export const patch = (path, body) => call("PATCH", path, body);
 export const del = (path) => call("DELETE", path);

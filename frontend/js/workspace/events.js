@@ -1,13 +1,13 @@
 // Events: the safety events and the runs' starts and ends, newest first, filtered and paged by the
 // server, each with the run it belongs to.
 
-import { call, clock, esc, parseTime, say } from "../api.js";
+import { call, clock, esc, latest, parseTime, say } from "../api.js";
 
 const $ = (id) => document.getElementById(id);
 const PAGE = 50;
 const state = { offset: 0, total: 0 };
 
-let eventsAsked = 0; // which request for the list is the latest
+const turn = latest(); // only the latest request for the list is shown
 
 export async function loadEvents() {
   const q = new URLSearchParams({ limit: String(PAGE), offset: String(state.offset) });
@@ -17,9 +17,9 @@ export async function loadEvents() {
   if (kind) q.set("kind", kind);
   if (reason) q.set("reason", reason);
   if (run) q.set("run_id", run);
-  const mine = ++eventsAsked;
+  const current = turn();
   const r = await call("GET", `/api/v1/events?${q}`);
-  if (mine !== eventsAsked) return; // a later request's answer is, or will be, shown
+  if (!current()) return; // a later request's answer is, or will be, shown
   if (!r.ok) {
     say($("ev-msg"), r);
     return;

@@ -3,7 +3,7 @@
 // after (accepted, warned, or refused with the reason); deactivate, roll back, who did each and
 // when; download.
 
-import { act, clock, esc, get, num, parseTime, post } from "../api.js";
+import { act, clock, esc, get, latest, num, parseTime, post } from "../api.js";
 import { roleRank, store } from "../state.js";
 
 const $ = (id) => document.getElementById(id);
@@ -83,16 +83,16 @@ function renderSurfaceActions() {
   $("why-md-actions").textContent = may ? "" : "needs the engineer role";
 }
 
-let activationsAsked = 0; // which request for the table is the latest
+const turn = latest(); // only the latest request for the table is shown
 
 /** The chosen surface's activations; only the latest request's answer is shown (a change of
  * surface right after an activation can be answered out of order). */
 export async function loadActivations() {
   const s = $("md-surface").value;
   if (!s) return;
-  const mine = ++activationsAsked;
+  const current = turn();
   const r = await get(`/api/v1/surfaces/${encodeURIComponent(s)}/activations`);
-  if (mine !== activationsAsked) return; // a later request's answer is, or will be, shown
+  if (!current()) return; // a later request's answer is, or will be, shown
   const body = document.querySelector("#activations-table tbody");
   if (!r.ok) {
     body.innerHTML = `<tr><td colspan="4">${esc(r.error)}</td></tr>`;

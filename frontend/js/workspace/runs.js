@@ -2,7 +2,7 @@
 // statistics, relabel, delete and export, its plots from the server's min/max decimation (drag to
 // zoom down to the full rate), its force colormap and the ink map before and after it.
 
-import { act, call, clock, esc, get, num, parseTime, say } from "../api.js";
+import { act, call, clock, esc, get, latest, num, parseTime, say } from "../api.js";
 import { Chart } from "../chart.js";
 import { ForceMap } from "../colormap.js";
 import { roleRank, store, update } from "../state.js";
@@ -55,7 +55,7 @@ export async function loadFacets() {
   fillSelect($("rf-status"), r.data.statuses, "every status");
 }
 
-let tableAsked = 0; // which request for the table is the latest
+const turn = latest(); // only the latest request for the table is shown
 
 /** The page of runs the filters select, newest first. Only the latest request's answer is shown:
  * filters changed in quick succession can be answered out of order. */
@@ -64,9 +64,9 @@ export async function loadRunsTable() {
   q.set("order", "desc");
   q.set("limit", String(PAGE));
   q.set("offset", String(state.offset));
-  const mine = ++tableAsked;
+  const current = turn();
   const r = await call("GET", `/api/v1/runs?${q}`);
-  if (mine !== tableAsked) return; // a later request's answer is, or will be, shown
+  if (!current()) return; // a later request's answer is, or will be, shown
   if (!r.ok) {
     say($("runs-msg"), r);
     return;
