@@ -67,7 +67,8 @@ class InkMap:
         th = np.zeros_like(ang)
         for k in range(1, 7):
             th += rng.normal(0, 1) * np.cos(np.radians(ang) * k + rng.uniform(0, 2 * np.pi))
-        th = th / max(np.std(th), 1e-9) * spec.thickness_variation
+        th_std = float(np.std(th))
+        th = th / max(th_std, 1e-9) * spec.thickness_variation
         h0 = spec.thickness_um * np.clip(1.0 + th, 0.3, None)
         self._dense = np.zeros(self._idx.size, dtype=bool)
         if spec.dense_arc_deg is not None:

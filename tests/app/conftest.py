@@ -30,12 +30,13 @@ def _postgres_url(name: str) -> str:
     return f"postgresql+psycopg://postgres@127.0.0.1:5432/{name}"
 
 
-@pytest.fixture(params=["sqlite", "postgresql"])
+@pytest.fixture
 def server(
     request: pytest.FixtureRequest, tmp_path: Path
 ) -> Iterator[tuple[TestClient, dict[str, dict[str, str]], Settings]]:
+    """The app in a TestClient on SQLite; on PostgreSQL too for tests marked BOTH_DATABASES."""
     url = None
-    if request.param == "postgresql":
+    if getattr(request, "param", "sqlite") == "postgresql":
         url = _postgres_url(f"polishcell_test_{abs(hash(request.node.nodeid)) % 10**8}")
     settings = Settings(data_dir=tmp_path, pacing="headless", database_url=url, viewer=False)
     upgrade(settings.db_url())
