@@ -14,6 +14,8 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import NamedTuple
 
+from app.subprocs import popen_owned, stop_group
+
 
 class Served(NamedTuple):
     base: str  # http://127.0.0.1:<port>
@@ -47,7 +49,7 @@ def served(**settings: str) -> Iterator[Served]:
     with tempfile.TemporaryDirectory() as tmp:
         env = {**os.environ, "POLISHCELL_DATA_DIR": tmp, "POLISHCELL_PORT": str(port)}
         env.update({f"POLISHCELL_{k.upper()}": v for k, v in settings.items()})
-        proc = subprocess.Popen(
+        proc = popen_owned(
             [sys.executable, "-m", "app.cli", "serve", "--dev-admin-key"],
             env=env,
             stdout=subprocess.PIPE,
@@ -70,5 +72,4 @@ def served(**settings: str) -> Iterator[Served]:
             wait_healthy(base, deadline)
             yield Served(base, key, proc.pid)
         finally:
-            proc.terminate()
-            proc.wait(10)
+            stop_group(proc)

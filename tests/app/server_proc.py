@@ -18,6 +18,7 @@ import httpx
 from app.db import make_engine, upgrade
 from app.services.auth import create_key
 from app.settings import Settings
+from app.subprocs import popen_owned, stop_group
 from app.tables import Role
 from tests.app.live import free_port
 
@@ -57,7 +58,9 @@ def server_process(data: Path, pacing: str = "live", **env: str) -> Iterator[Ser
         **env,
     }
     with log.open("w") as out:
-        proc = subprocess.Popen(
+        # A session of its own, ended as a group at teardown, and SIGTERM as its death signal:
+        # the server ends with this process even when teardown never runs (pytest killed).
+        proc = popen_owned(
             [sys.executable, "-m", "app.cli", "serve"],
             env=full_env,
             stdout=out,
@@ -81,10 +84,4 @@ def server_process(data: Path, pacing: str = "live", **env: str) -> Iterator[Ser
             time.sleep(0.1)
         yield server
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(15)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(5)
+        stop_group(proc)
