@@ -240,7 +240,9 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "server":
         from bench.server import run as bench_server
 
-        report = bench_server(seconds=args.seconds, db_rps=args.db_rps)
+        report = bench_server(
+            seconds=args.seconds, db_rps=args.db_rps, control_hz=args.control_hz
+        )
         print(json.dumps(report, indent=2) if args.json else report["text"])
         return 0
     if args.what == "viewer":

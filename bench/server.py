@@ -146,6 +146,7 @@ async def _load(
         "ws_fps": [f / wall for f in frames],
         "ws_ticks_per_s": [t / wall for t in ticks],
         "sim_over_wall": sim / wall,
+        "control_hz": after["control_hz"],
         "loop_hz": after["loop_hz"],
         "lag_ms": after["lag_ms"],
         "lag_p99_ms": after["lag_p99_ms"],
@@ -161,15 +162,20 @@ async def _load(
 
 
 def run(
-    seconds: float = 20.0, rps: float = 50.0, n_ws: int = 10, db_rps: float = 10.0
+    seconds: float = 20.0,
+    rps: float = 50.0,
+    n_ws: int = 10,
+    db_rps: float = 10.0,
+    control_hz: float = 500.0,
 ) -> dict[str, Any]:
-    with served() as srv:
+    with served(control_hz=f"{control_hz:g}") as srv:
         res = asyncio.run(_load(srv.base, srv.key, seconds, rps, n_ws, db_rps))
+    hz = res["control_hz"]  # the rate the server reports it was configured with
     fps = res["ws_fps"]
     lag = res["lag_sampled_ms"]
     res["text"] = "\n".join(
         [
-            f"server live at 500 Hz, a demonstration running; {n_ws} telemetry clients, "
+            f"server live at {hz:g} Hz, a demonstration running; {n_ws} telemetry clients, "
             f"{rps:g} REST requests/s, {res['seconds']:.0f} s",
             f"REST GET /api/v1/cell: p50 {res['rest_p50_ms']:.1f} ms, "
             f"p99 {res['rest_p99_ms']:.1f} ms (target p99 <= 50 ms), "
@@ -180,7 +186,7 @@ def run(
             f"{res['health_p99_ms']:.1f} ms, max {res['health_max_ms']:.1f} ms",
             f"telemetry: {min(fps):.1f}-{max(fps):.1f} frames/s per client, "
             f"{np.mean(res['ws_ticks_per_s']):.0f} ticks/s delivered per client",
-            f"loop: {res['loop_hz']:.0f} Hz achieved (target 500), "
+            f"loop: {res['loop_hz']:.0f} Hz achieved (target {hz:g}), "
             f"sim/wall {res['sim_over_wall']:.3f} (target within 1 %), "
             f"lag p99 {res['lag_p99_ms']:.1f} ms over the last 10 s (target <= 20 ms), "
             f"{res['late_ticks']} ticks skipped, real-time factor {res['rtf']:.3f}",

@@ -248,7 +248,8 @@ class CellState(BaseModel):
     mu: float
     in_contact: bool
     ink_removed: float | None
-    loop_hz: float
+    control_hz: float = Field(description="the control loop's configured rate")
+    loop_hz: float = Field(description="the rate the loop achieved over its recent ticks")
     rtf: float
     lag_ms: float
     lag_p99_ms: float

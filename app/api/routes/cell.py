@@ -92,6 +92,7 @@ async def cell(svc: Service, request: Request, _: Viewer) -> CellState:
         mu=snap.mu if math.isfinite(snap.mu) else 0.0,
         in_contact=snap.in_contact,
         ink_removed=ink if math.isfinite(ink) else None,
+        control_hz=svc.loop.config.control_hz,
         loop_hz=snap.timing.achieved_hz,
         rtf=snap.timing.rtf,
         lag_ms=snap.timing.lag_ms,
