@@ -31,6 +31,8 @@ def test_compose_runs_the_cell_on_postgres_with_real_settings() -> None:
     # Only the app's port is published: the 3D view is proxied under /viewer/, viser's own port
     # (no authentication) stays on the container's loopback.
     assert [p.split(":")[-1].split()[0] for p in cell["ports"]] == [str(s.port)]
-    # The image installs the CPU torch first and then the project that the server imports.
+    # The image installs the lock (with torch's CPU index) and then the project, resolving nothing.
     docker = (ROOT / "Dockerfile").read_text()
-    assert docker.index("torch==2.13.0") < docker.index("pip install -e .")
+    lock = docker.index("pip install --no-deps -r requirements.lock")
+    assert "download.pytorch.org/whl/cpu" in docker.splitlines()[docker[:lock].count("\n")]
+    assert lock < docker.index("pip install --no-deps --no-build-isolation -e .")
