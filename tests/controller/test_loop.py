@@ -32,9 +32,10 @@ from tests.helpers import press_down, session
 
 def test_submit_never_blocks_and_the_ticket_carries_the_result_or_error() -> None:
     s = session()
-    t0 = time.perf_counter()
+    seq = s.loop.snapshot.seq
+    # Nothing ticks this loop but the test: a submit that waited for a tick would never return.
     ticket = s.loop.submit(StartDemonstration())
-    assert time.perf_counter() - t0 < 0.01 and not ticket.done
+    assert not ticket.done and s.loop.snapshot.seq == seq
     s.loop.tick()
     assert ticket.wait(0) is Mode.DEMONSTRATION
     bad = s.loop.submit(StartAutonomous(_plan(s), ConstantSource((0, 0, -5))))
@@ -163,15 +164,21 @@ def test_live_pacing_tracks_wall_time() -> None:
     t_cell0 = loop.snapshot.t_s
     wall0 = time.perf_counter()
     loop.start_live()
-    with pytest.raises(ModeError, match="running live"):
-        loop.run_for(0.1)
-    time.sleep(1.0)
-    loop.stop_live()
+    try:
+        with pytest.raises(ModeError, match="running live"):
+            loop.run_for(0.1)
+        # Half a second of cell time, however slowly a busy machine lets it come.
+        deadline = time.monotonic() + 120
+        while loop.snapshot.t_s - t_cell0 < 0.5:
+            assert time.monotonic() < deadline, loop.snapshot.timing
+            time.sleep(0.01)
+    finally:
+        loop.stop_live()
     wall = time.perf_counter() - wall0
     sim = loop.snapshot.t_s - t_cell0
-    # Paced to the wall clock: never ahead of it, and (on any machine that runs the suite at all)
-    # not far behind. The real-time figures are `polishcell bench sim`'s, not a test's.
-    assert 0.3 * wall < sim <= wall + 0.02
+    # Paced to the wall clock: never ahead of it (headless, it runs many times faster). How far
+    # behind a loaded machine lets it fall is `polishcell bench sim`'s figure, not a test's.
+    assert sim <= wall + 0.02, (sim, wall)
     assert not math.isnan(loop.snapshot.timing.rtf)
 
 

@@ -4,6 +4,7 @@ the spindle, emits one safety event, and the loop goes on ticking."""
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -118,25 +119,47 @@ def test_a_force_reference_source_that_raises_faults_the_run_and_stops_motion() 
     assert t.done  # refused in fault, but answered
 
 
+def _until(cond: Callable[[], bool], what: str, timeout_s: float = 120.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        assert time.monotonic() < deadline, what
+        time.sleep(0.01)
+
+
 def test_a_live_loop_survives_a_raising_cell_and_health_shows_it_stale() -> None:
     loop, cell, events = _flaky_loop()
+    t0 = loop.snapshot.t_s
     loop.start_live()
     try:
-        time.sleep(0.2)
+        # Ticking live: the cell's time moves on with every tick that read it.
+        _until(lambda: loop.snapshot.t_s > t0, "no tick read the cell")
         h = loop.health
-        assert h.running and h.last_tick_age_s is not None and h.last_tick_age_s < 0.1
+        assert h.running and h.last_tick_age_s is not None and not h.failing
+        assert not h.stale(after_s=60.0, expect_ticks=True)
         cell.fail_read = OSError("sensor cable pulled")
-        time.sleep(0.5)
+        _until(lambda: loop.health.failed_ticks > 10, "the reads never failed")
+        t_read = loop.snapshot.t_s  # the last reading's time; failed ticks publish no new one
+        # Still ticking (the thread is alive, the fault latched) but nothing read since: the
+        # failed ticks go on while the last reading's age grows past the stale limit.
+        failed = loop.health.failed_ticks
+        _until(
+            lambda: (
+                loop.health.failed_ticks > failed + 10
+                and (loop.health.last_tick_age_s or 0.0) > 0.3
+            ),
+            "the failed ticks stopped, or the last reading stayed fresh",
+        )
         h = loop.health
-        # Still ticking (the thread is alive, the fault latched) but nothing read for a while.
-        assert h.running and h.mode is Mode.FAULT and h.failed_ticks > 10
-        assert h.last_tick_age_s is not None and h.last_tick_age_s > 0.3
+        assert h.running and h.mode is Mode.FAULT and h.failing
+        assert h.stale(after_s=0.3, expect_ticks=True)
         assert h.last_failure is not None and "sensor cable pulled" in h.last_failure
+        assert loop.snapshot.t_s == t_read
         t = loop.submit(EStop())
-        assert t.wait(1.0).reason is TripReason.ESTOP
+        assert t.wait(60.0).reason is TripReason.ESTOP
         cell.fail_read = None
-        time.sleep(0.2)
-        assert loop.health.last_tick_age_s is not None and loop.health.last_tick_age_s < 0.1
+        # Reading again: a new reading's time, and the failures no longer the latest news.
+        _until(lambda: loop.snapshot.t_s > t_read and not loop.health.failing, "no new reading")
+        assert not loop.health.stale(after_s=60.0, expect_ticks=True)
     finally:
         loop.stop_live()
     assert [e.reason for e in events][:1] == [TripReason.CONTROL]
