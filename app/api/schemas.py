@@ -13,7 +13,7 @@ from sqlmodel import Session, select
 from app.api.deps import DbId
 from app.jobs.training import progress_of
 from app.services.learning import ModelFacts
-from app.tables import ModelRow, Run, Surface, TrainingRun, WorkOrder
+from app.tables import ModelRow, OrderState, Run, Surface, TrainingRun, WorkOrder
 from controller.json_input import JsonInput
 from models.features import DEFAULT_FEATURES
 
@@ -441,6 +441,11 @@ class WorkOrderPublic(BaseModel):
     created_at: datetime
     started_at: datetime | None
     ended_at: datetime | None
+    waiting_for: str | None = Field(
+        default=None,
+        description="while waiting: what the dispatcher found in the way when it last looked, "
+        "e.g. Local (the cell's screen) has control; null until it has looked since the order came",
+    )
 
 
 class ReportCreate(JsonInput):
@@ -513,7 +518,7 @@ def model_public(db: Session, m: ModelRow, facts: ModelFacts) -> ModelPublic:
     )
 
 
-def order_public(db: Session, o: WorkOrder) -> WorkOrderPublic:
+def order_public(db: Session, o: WorkOrder, waiting_for: str | None = None) -> WorkOrderPublic:
     surface = db.get(Surface, o.surface_id)
     return WorkOrderPublic(
         order_id=o.order_id,
@@ -527,6 +532,7 @@ def order_public(db: Session, o: WorkOrder) -> WorkOrderPublic:
         created_at=o.created_at,
         started_at=o.started_at,
         ended_at=o.ended_at,
+        waiting_for=waiting_for if o.state == OrderState.WAITING.value else None,
     )
 
 

@@ -2,7 +2,8 @@
 
 The dispatcher starts the oldest waiting order whenever the cell is idle and free and Remote (the
 MES) has control; while the cell's screen has it, orders wait. It copies the run's outcome into the
-order when the run ends.
+order when the run ends. Each look that starts nothing keeps why (`waiting_for`), so an order
+queued before that look can say what it waits for.
 """
 
 from __future__ import annotations
@@ -22,6 +23,8 @@ from app.services.runs import surface_named
 from app.tables import ModelRow, OrderState, Run, RunStatus, Surface, WorkOrder
 from controller.modes import Mode
 
+LOCAL_HAS_CONTROL = "Local (the cell's screen) has control"
+
 RUN_TO_ORDER = {
     RunStatus.COMPLETED.value: OrderState.COMPLETED,
     RunStatus.STOPPED.value: OrderState.ABORTED,
@@ -38,6 +41,7 @@ class Dispatcher:
         self.activation = activation  # (svc, artifact) -> Activation
         self._task: asyncio.Task[None] | None = None
         self._lock: asyncio.Lock | None = None
+        self._held: tuple[datetime, str] | None = None  # the last look's start and why it waited
 
     def start(self) -> None:
         self._lock = asyncio.Lock()
@@ -71,33 +75,58 @@ class Dispatcher:
         async with self._lock:
             await run_blocking(self._settle, self.svc.engine)
 
+    def waiting_for(self, queued_at: datetime) -> str | None:
+        """Why an order queued at `queued_at` has not started, as the dispatcher's last look found
+        it; None if that look began before the order was queued, or found nothing in the way."""
+        held = self._held
+        if held is None:
+            return None
+        at, reason = held
+        queued = queued_at if queued_at.tzinfo else queued_at.replace(tzinfo=UTC)  # stored as UTC
+        return reason if at > queued else None
+
     async def step(self) -> None:
         assert self._lock is not None
         async with self._lock:
-            busy = await run_blocking(self._settle, self.svc.engine)
-            snap = self.svc.loop.snapshot
-            if busy or self.svc.active_run is not None or snap is None:
-                return
-            if snap.mode is not Mode.IDLE or self.svc.owner.locked():
-                return
-            if self.svc.control.location is not Location.REMOTE:
-                return  # the cell's screen has control: orders wait
-            nxt = await run_blocking(self._next, self.svc.engine)
-            if nxt is None or self.svc.control.location is not Location.REMOTE:
-                return
-            order_pk, surface, model_id, artifact = nxt
-            try:
-                # Each order is a new part: in simulation, a freshly marked workpiece.
-                run = await self.svc.start_autonomous(
-                    surface, model_id, artifact, order_pk.cycles, fresh=True
-                )
-            except Conflict:
-                return  # the cell got busy meanwhile: try again later
-            order_id = int(order_pk.id or 0)
-            if not await run_blocking(self._started, self.svc.engine, order_id, run, model_id):
-                # Cancelled while its run was starting: the order stays aborted, the run stops.
-                with contextlib.suppress(Conflict):
-                    await self.svc.stop_run(int(run.id or 0))
+            began = datetime.now(UTC)
+            reason = await self._look()
+            self._held = None if reason is None else (began, reason)
+
+    async def _look(self) -> str | None:
+        """Start the oldest waiting order if the cell may take it; otherwise why not."""
+        busy = await run_blocking(self._settle, self.svc.engine)
+        snap = self.svc.loop.snapshot
+        if busy:
+            return "an order is running"
+        if self.svc.active_run is not None:
+            return "a run is recording"
+        if snap is None:
+            return "the control loop has not started"
+        if snap.mode is not Mode.IDLE:
+            return f"the cell is in {snap.mode.name.lower()}"
+        if self.svc.owner.locked():
+            return "another start is under way"
+        if self.svc.control.location is not Location.REMOTE:
+            return LOCAL_HAS_CONTROL
+        nxt = await run_blocking(self._next, self.svc.engine)
+        if nxt is None:
+            return None
+        if self.svc.control.location is not Location.REMOTE:
+            return LOCAL_HAS_CONTROL
+        order_pk, surface, model_id, artifact = nxt
+        try:
+            # Each order is a new part: in simulation, a freshly marked workpiece.
+            run = await self.svc.start_autonomous(
+                surface, model_id, artifact, order_pk.cycles, fresh=True
+            )
+        except Conflict:
+            return "the cell got busy"  # try again on the next look
+        order_id = int(order_pk.id or 0)
+        if not await run_blocking(self._started, self.svc.engine, order_id, run, model_id):
+            # Cancelled while its run was starting: the order stays aborted, the run stops.
+            with contextlib.suppress(Conflict):
+                await self.svc.stop_run(int(run.id or 0))
+        return None
 
     @staticmethod
     def _settle(engine: Any) -> bool:

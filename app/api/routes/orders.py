@@ -30,9 +30,9 @@ def create_work_order(
 
 
 @router.get("/work-orders", response_model=list[WorkOrderPublic], responses=ERRORS)
-def list_work_orders(db: Db, _: Viewer) -> list[WorkOrderPublic]:
+def list_work_orders(db: Db, dispatcher: Dispatch, _: Viewer) -> list[WorkOrderPublic]:
     rows = db.exec(select(WorkOrder).order_by(col(WorkOrder.id))).all()
-    return [order_public(db, o) for o in rows]
+    return [order_public(db, o, dispatcher.waiting_for(o.created_at)) for o in rows]
 
 
 def _order_by_id(db: Session, order_id: str) -> WorkOrderPublic:
@@ -40,8 +40,9 @@ def _order_by_id(db: Session, order_id: str) -> WorkOrderPublic:
 
 
 @router.get("/work-orders/{order_id}", response_model=WorkOrderPublic, responses=ERRORS)
-def get_work_order(order_id: OrderId, db: Db, _: Viewer) -> WorkOrderPublic:
-    return _order_by_id(db, order_id)
+def get_work_order(order_id: OrderId, db: Db, dispatcher: Dispatch, _: Viewer) -> WorkOrderPublic:
+    o = order_named(db, order_id)
+    return order_public(db, o, dispatcher.waiting_for(o.created_at))
 
 
 @router.post("/work-orders/{order_id}/cancel", response_model=WorkOrderPublic, responses=ERRORS)

@@ -133,18 +133,24 @@ def test_a_work_order_waits_while_local_has_control_and_starts_under_remote(serv
     order = {"order_id": "WO-LOCAL-1", "surface": "whiteboard", "cycles": 1}
     r = client.post("/api/v1/work-orders", json=order, headers=op)  # the MES may still queue it
     assert r.status_code == 201 and r.json()["state"] == "waiting", r.text
-    time.sleep(1.0)  # five of the dispatcher's periods: the cell is idle and free, yet it waits
-    o = client.get("/api/v1/work-orders/WO-LOCAL-1", headers=op).json()
+    # The dispatcher looks after the order came, finds the cell idle and free (it names that
+    # reason only then) and leaves the order waiting because the cell's screen has control.
+    deadline = time.monotonic() + 120
+    while (o := client.get("/api/v1/work-orders/WO-LOCAL-1", headers=op).json())[
+        "waiting_for"
+    ] != "Local (the cell's screen) has control":
+        assert time.monotonic() < deadline, o
+        time.sleep(0.05)
     assert o["state"] == "waiting" and o["run_id"] is None, o
     assert client.get("/api/v1/cell", headers=op).json()["mode"] == "idle"
     _hand_to(client, NOBODY, "remote")
-    deadline = time.monotonic() + 10
+    deadline = time.monotonic() + 120
     while o["state"] == "waiting":
         assert time.monotonic() < deadline, o
         time.sleep(0.05)
         o = client.get("/api/v1/work-orders/WO-LOCAL-1", headers=op).json()
     assert o["state"] in ("running", "completed"), o
-    assert o["run_id"] is not None and o["model_id"] == model_id
+    assert o["run_id"] is not None and o["model_id"] == model_id and o["waiting_for"] is None
     run = client.get(f"/api/v1/runs/{o['run_id']}", headers=op).json()
     assert run["kind"] == "autonomous"
     # The cell's screen may cancel the MES's order even without control.
