@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import time
+from datetime import UTC, datetime
 from pathlib import Path
 
 import msgpack
@@ -18,12 +19,13 @@ from app.services.auth import create_key
 from app.settings import Settings
 from app.tables import Role
 from controller.commands import EStop, Reset
+from tests.app.databases import BOTH_DATABASES
 from tests.app.waits import wait_mode
 
 
 def _alarms(client: TestClient, headers: dict[str, str], n: int, **params) -> list[dict]:
     """The alarms once at least `n` are stored (the recorder stores events every 250 ms)."""
-    deadline = time.monotonic() + 10
+    deadline = time.monotonic() + 60
     while True:
         got = client.get("/api/v1/alarms", params=params, headers=headers)
         assert got.status_code == 200, got.text
@@ -32,6 +34,7 @@ def _alarms(client: TestClient, headers: dict[str, str], n: int, **params) -> li
         time.sleep(0.05)
 
 
+@BOTH_DATABASES
 def test_three_estops_three_alarms_acknowledged_once_and_cleared_by_the_reset(server) -> None:
     client, keys, _ = server
     op, viewer = keys["operator"], keys["viewer"]
@@ -51,7 +54,10 @@ def test_three_estops_three_alarms_acknowledged_once_and_cleared_by_the_reset(se
     newest = alarms[0]["id"]
     acked = client.post(f"/api/v1/alarms/{newest}/ack", headers=op).json()
     assert acked["acknowledged"] and acked["acknowledged_by"] == "operator" and acked["active"]
-    time.sleep(0.01)
+    # The clock past the first acknowledgement: a second one that wrote would say a later time.
+    acked_at = datetime.fromisoformat(acked["acknowledged_at"]).replace(tzinfo=UTC)
+    while datetime.now(UTC) <= acked_at:
+        time.sleep(0.001)
     again = client.post(f"/api/v1/alarms/{newest}/ack", headers=keys["admin"]).json()
     assert again == acked
     r = client.post("/api/v1/alarms/999999/ack", headers=op)
@@ -91,15 +97,16 @@ def test_a_trip_that_begins_right_after_a_reset_stays_active(server) -> None:
     assert client.post("/api/v1/safety/estop", headers=viewer).status_code == 200
     wait_mode(client, viewer, "fault")
     # A reset, and a new STOP before the reset's clearing reaches the recorder.
-    svc.loop.submit(Reset()).wait()
-    svc.loop.submit(EStop()).wait()
-    assert svc.recorder.clear_alarms("operator").result(10) == 1
+    svc.loop.submit(Reset()).wait(60)
+    svc.loop.submit(EStop()).wait(60)
+    assert svc.recorder.clear_alarms("operator").result(60) == 1
     old, new = sorted(_alarms(client, viewer, 2), key=lambda a: a["id"])
     assert not old["active"] and old["first_out"]
     assert new["active"] and new["first_out"]
     assert client.get("/api/v1/cell", headers=viewer).json()["mode"] == "fault"
 
 
+@BOTH_DATABASES
 def test_an_alarm_is_announced_on_the_events_socket(server) -> None:
     client, keys, _ = server
     viewer = keys["viewer"]

@@ -20,18 +20,21 @@ from app.services.auth import create_key
 from app.settings import Settings
 from app.tables import Role, Run, RunStatus, SampleChunk
 from controller.record import COL
+from tests.app.databases import BOTH_DATABASES
 from tests.app.waits import wait_events, wait_mode
 
 
+@BOTH_DATABASES
 def test_every_safety_event_is_stored_three_estops_and_a_force_limit(server) -> None:
     client, keys, _ = server
     op, viewer = keys["operator"], keys["viewer"]
-    for _ in range(3):
+    for i in range(3):
         assert client.post("/api/v1/safety/estop", headers=viewer).status_code == 200
         wait_mode(client, op, "fault")
         assert client.post("/api/v1/safety/reset", headers=op).status_code == 200
         wait_mode(client, op, "idle")
-        time.sleep(0.3)  # more than one of the recorder's chunk periods between them
+        # Each stored before the next is raised: one recorder step per event, not one for all.
+        assert len(wait_events(client, op, i + 1, timeout_s=60)) == i + 1
     # A person yanks the handle during a demonstration: the force limit trips.
     body = {"surface": "whiteboard", "operator_label": "tester"}
     run = client.post("/api/v1/demonstrations", json=body, headers=op).json()
@@ -40,18 +43,19 @@ def test_every_safety_event_is_stored_three_estops_and_a_force_limit(server) -> 
     )
     assert r.status_code == 200
     wait_mode(client, op, "fault")
-    events = wait_events(client, op, 4)
+    events = wait_events(client, op, 4, timeout_s=60)
     reasons = sorted(e["reason"] for e in events)
     assert reasons == ["estop", "estop", "estop", "force_limit"], events
     limit = next(e for e in events if e["reason"] == "force_limit")
     assert limit["run_id"] == run["id"] and "over 80 N" in limit["detail"]
-    deadline = time.monotonic() + 10
+    deadline = time.monotonic() + 60
     while client.get(f"/api/v1/runs/{run['id']}", headers=op).json()["status"] == "recording":
         assert time.monotonic() < deadline
         time.sleep(0.05)
     assert client.get(f"/api/v1/runs/{run['id']}", headers=op).json()["status"] == "faulted"
 
 
+@BOTH_DATABASES
 def test_the_database_refuses_a_second_chunk_with_the_same_number(server) -> None:
     client, keys, settings = server
     engine = make_engine(settings.db_url())
@@ -169,7 +173,7 @@ def test_health_answers_503_when_the_loop_cannot_read_the_cell(server) -> None:
     flaky.fail_read = OSError("sensor cable pulled")
     # Paced headless, an idle loop reads nothing; asking for a tare makes it read the cell.
     client.post("/api/v1/sensors/tare", headers=keys["operator"])
-    deadline = time.monotonic() + 10
+    deadline = time.monotonic() + 60
     r = client.get("/api/v1/health")
     while r.status_code != 503 and time.monotonic() < deadline:
         time.sleep(0.05)
@@ -182,11 +186,11 @@ def test_health_answers_503_when_the_loop_cannot_read_the_cell(server) -> None:
     cell = client.get("/api/v1/cell", headers=keys["viewer"]).json()
     assert cell["mode"] == "fault" and "sensor cable pulled" in cell["tripped"]
     assert client.post("/api/v1/safety/estop", headers=keys["viewer"]).status_code == 200
-    events = wait_events(client, keys["viewer"], 2)
+    events = wait_events(client, keys["viewer"], 2, timeout_s=60)
     assert [e["reason"] for e in events][-1] == "control_error"
     flaky.fail_read = None
     assert client.post("/api/v1/safety/reset", headers=keys["operator"]).status_code == 200
-    deadline = time.monotonic() + 10
+    deadline = time.monotonic() + 60
     while client.get("/api/v1/health").status_code != 200:
         assert time.monotonic() < deadline
         time.sleep(0.05)

@@ -18,7 +18,7 @@ def test_view_serves_on_localhost_and_follows_the_tool() -> None:
     s = session()
     viewer = Viewer(s.loop, "127.0.0.1", free_port())
     try:
-        page = urllib.request.urlopen(f"http://127.0.0.1:{viewer.port}/", timeout=10).read()
+        page = urllib.request.urlopen(f"http://127.0.0.1:{viewer.port}/", timeout=60).read()
         assert b"<html" in page.lower()
         s.loop.run_for(0.1)
         assert viewer.update()
