@@ -40,7 +40,7 @@ def test_the_ink_map_is_the_marked_ring_and_a_demonstration_removes_ink(server) 
     # A new part is freshly marked again, from the loop's next snapshot on.
     r = client.post("/api/v1/sim/workpiece", json={"surface": "whiteboard"}, headers=op)
     assert r.status_code == 200, r.text
-    deadline = time.monotonic() + 2.0
+    deadline = time.monotonic() + 60
     while not np.all(np.array(_ink(client, viewer)["left"]) == 1.0):
         assert time.monotonic() < deadline, "the new part's ink map never showed"
         time.sleep(0.02)

@@ -21,7 +21,6 @@ from controller.modes import Mode
 from controller.record import COL
 from tests.app.waits import wait_mode, wait_status
 
-SQLITE = pytest.mark.parametrize("server", ["sqlite"], indirect=True)
 URL = "/api/v1/sim/faults"
 
 
@@ -34,7 +33,7 @@ def _faults(client: Any, headers: dict[str, str]) -> list[dict[str, Any]]:
 
 def _events(client: Any, headers: dict[str, str], reason: str) -> list[dict[str, Any]]:
     """The stored events of a reason, once there is one (the recorder stores every 250 ms)."""
-    deadline = time.monotonic() + 10
+    deadline = time.monotonic() + 60
     while True:
         events = client.get("/api/v1/safety/events", headers=headers).json()
         found = [e for e in events if e["reason"] == reason]
@@ -43,7 +42,6 @@ def _events(client: Any, headers: dict[str, str], reason: str) -> list[dict[str,
         time.sleep(0.05)
 
 
-@SQLITE
 def test_engineers_inject_and_clear_anyone_who_sees_the_cell_reads(server) -> None:
     client, keys, _ = server
     body = {"fault": "spikes", "sensor": "handle", "magnitude_n": 60, "duration_s": 2}
@@ -90,7 +88,6 @@ BAD_FAULTS: list[tuple[dict[str, Any], list[str]]] = [
 ]
 
 
-@SQLITE
 @pytest.mark.parametrize(("body", "loc"), BAD_FAULTS)
 def test_a_bad_fault_gets_a_422_naming_the_field(server, body: dict, loc: list[str]) -> None:
     client, keys, _ = server
@@ -107,7 +104,6 @@ def _published_body_schema(client: Any) -> dict[str, Any]:
     return {**body, "components": doc["components"]}
 
 
-@SQLITE
 def test_the_published_schema_refuses_what_the_server_refuses_and_takes_the_edges(server) -> None:
     """A client that checks its body against the OpenAPI schema is never surprised by a 422: a
     zero drift rate and a zero yank direction are refused by the schema too, and the smallest
@@ -141,7 +137,6 @@ def test_the_published_schema_refuses_what_the_server_refuses_and_takes_the_edge
         assert _faults(client, keys["viewer"]) == []
 
 
-@SQLITE
 def test_a_cell_that_is_not_the_simulation_answers_409(server) -> None:
     from tests.fakes import HardwareLikeCell
 
@@ -162,7 +157,11 @@ def test_a_fault_during_a_demonstration_is_stored_and_the_reset_says_what_it_cle
     op, eng, viewer = keys["operator"], keys["engineer"], keys["viewer"]
     body = {"surface": "whiteboard", "operator_label": "tester", "virtual_operator": "expert"}
     run = client.post("/api/v1/demonstrations", json=body, headers=op).json()
-    time.sleep(0.3)
+    # Some of the run stored before the fault comes.
+    deadline = time.monotonic() + 60
+    while client.get(f"/api/v1/runs/{run['id']}", headers=viewer).json()["n_samples"] <= 50:
+        assert time.monotonic() < deadline, "the run stored no samples"
+        time.sleep(0.02)
     r = client.post(URL, json={"fault": "nan", "sensor": "flange"}, headers=eng)
     assert r.status_code == 200, r.text
     wait_mode(client, viewer, "fault")
@@ -193,7 +192,6 @@ def test_a_fault_during_a_demonstration_is_stored_and_the_reset_says_what_it_cle
     assert answer["detail"].endswith("; 1 alarm(s) cleared; no faults injected")
 
 
-@SQLITE
 def test_a_reset_with_a_fault_still_injected_names_it(server) -> None:
     client, keys, _ = server
     op, eng, viewer = keys["operator"], keys["engineer"], keys["viewer"]
@@ -213,7 +211,12 @@ def test_a_reset_with_a_fault_still_injected_names_it(server) -> None:
     wait_mode(client, viewer, "fault")
     (trip,) = _events(client, viewer, "force_limit")
     assert trip["backoff"]
-    time.sleep(0.5)  # the retraction runs its course
+    # The retraction runs its course: the tool backs off, then the phase ends (still latched).
+    deadline = time.monotonic() + 60
+    while (cell := client.get("/api/v1/cell", headers=viewer).json())["phase"] != "none":
+        assert cell["phase"] == "backoff" and time.monotonic() < deadline, cell
+        time.sleep(0.02)
+    assert cell["mode"] == "fault", cell
     r = client.post("/api/v1/safety/reset", headers=op)
     assert r.status_code == 200, r.text
     answer = r.json()
@@ -224,7 +227,6 @@ def test_a_reset_with_a_fault_still_injected_names_it(server) -> None:
     )
 
 
-@SQLITE
 def test_an_injected_control_error_latches_through_the_guard(server) -> None:
     client, keys, _ = server
     eng, viewer = keys["engineer"], keys["viewer"]

@@ -11,7 +11,6 @@ from pydantic import TypeAdapter, ValidationError
 
 from sim.faults import FaultRequest
 
-SQLITE = pytest.mark.parametrize("server", ["sqlite"], indirect=True)
 SURFACE = {"name": "glass", "friction_mean": 0.3, "ink_removal_per_pa": 1e-10}
 
 CASES: list[tuple[str, str, dict[str, Any], list[str | int]]] = [
@@ -41,7 +40,6 @@ CASES: list[tuple[str, str, dict[str, Any], list[str | int]]] = [
 ]
 
 
-@SQLITE
 @pytest.mark.parametrize(("method", "url", "body", "loc"), CASES)
 def test_a_wrong_json_type_is_a_422_naming_the_field(
     server, method: str, url: str, body: dict[str, Any], loc: list[str | int]
@@ -55,7 +53,6 @@ def test_a_wrong_json_type_is_a_422_naming_the_field(
     assert client.get("/api/v1/sim/faults", headers=keys["viewer"]).json()["faults"] == []
 
 
-@SQLITE
 def test_integers_serve_as_numbers_and_whole_numbers_as_integers(server) -> None:
     """As in JSON Schema: 1 is a number, and 40335.0 an integer (40335.5 is not)."""
     client, keys, _ = server

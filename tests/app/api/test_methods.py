@@ -6,9 +6,6 @@ from __future__ import annotations
 import re
 from typing import Any
 
-import pytest
-
-SQLITE = pytest.mark.parametrize("server", ["sqlite"], indirect=True)
 METHODS = ("GET", "POST", "PUT", "PATCH", "DELETE")
 
 
@@ -28,7 +25,6 @@ def _concrete(path: str, doc: dict[str, Any]) -> str:
     return re.sub(r"\{(\w+)\}", value, path)
 
 
-@SQLITE
 def test_every_path_answers_a_method_it_lacks_with_405_and_its_methods(server) -> None:
     client, keys, _ = server
     doc = client.get("/openapi.json").json()
@@ -45,7 +41,6 @@ def test_every_path_answers_a_method_it_lacks_with_405_and_its_methods(server) -
     assert checked > 100
 
 
-@SQLITE
 def test_a_literal_path_beside_an_id_path_keeps_its_own_methods(server) -> None:
     """/runs/facets is not run "facets": a PATCH or DELETE there is a 405, not a 422 for an id."""
     client, keys, _ = server
@@ -59,7 +54,6 @@ def test_a_literal_path_beside_an_id_path_keeps_its_own_methods(server) -> None:
         assert r.status_code == 404 and r.json()["detail"] == f"no route {url}", r.text
 
 
-@SQLITE
 def test_unknown_api_paths_are_404_and_the_console_is_served_around_them(server) -> None:
     client, keys, _ = server
     r = client.get("/api/v1/nothing-here", headers=keys["viewer"])
