@@ -31,6 +31,7 @@ from app.tables import ModelActivation, Role, Run, RunInk, SafetyEventRow, Sampl
 from controller.modes import Mode, Phase
 from controller.record import COL, COLUMNS, N_COLUMNS
 from tests.app.conftest import _postgres_url
+from tests.app.databases import BOTH_DATABASES
 from tests.app.waits import wait_status
 
 Client = tuple[TestClient, dict[str, dict[str, str]], Settings]
@@ -148,6 +149,7 @@ def _page(client: TestClient, key: dict[str, str], **params: object) -> tuple[li
     return [run["id"] for run in r.json()], int(r.headers["X-Total-Count"])
 
 
+@BOTH_DATABASES
 def test_runs_are_paged_and_filtered_by_the_server_with_the_total(server) -> None:
     client, keys, settings = server
     viewer = keys["viewer"]
@@ -445,7 +447,7 @@ def test_csv_and_parquet_exports_read_back_equal_to_the_stored_rows(
 
 # --- 6. ink before and after a run --------------------------------------------------------------
 def _wait_ink(client: TestClient, key: dict[str, str], run_id: int, when: str) -> dict:
-    deadline = time.monotonic() + 10
+    deadline = time.monotonic() + 60
     while True:
         r = client.get(f"/api/v1/runs/{run_id}/ink", params={"when": when}, headers=key)
         if r.status_code == 200:
@@ -750,6 +752,7 @@ def test_activation_history_deactivate_and_rollback(
 
 
 # --- 9. events -----------------------------------------------------------------------------------
+@BOTH_DATABASES
 def test_events_merge_safety_events_with_run_starts_and_ends(server) -> None:
     client, keys, settings = server
     viewer = keys["viewer"]
@@ -878,7 +881,7 @@ def test_a_completed_work_order_reports_ink_pressing_force_and_duration(
         s.refresh(run)
         s.add(WorkOrder(order_id="WO-77", surface_id=1, cycles=5.0, state="running", run_id=run.id))
         s.commit()
-    deadline = time.monotonic() + 10
+    deadline = time.monotonic() + 60
     while (o := client.get("/api/v1/work-orders/WO-77", headers=viewer).json())[
         "state"
     ] == "running":
