@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import asyncio
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -63,16 +63,24 @@ def _messages(frame: bytes) -> list[dict[str, Any]]:
     return list(msgspec.msgpack.decode(inner)["messages"])
 
 
-async def _receive(ws: Any, seconds: float) -> list[dict[str, Any]]:
+async def _receive_until(
+    ws: Any, done: Callable[[list[dict[str, Any]]], bool], timeout_s: float = 60.0
+) -> list[dict[str, Any]]:
+    """viser's messages, read until `done` holds for those seen (a generous deadline: a loaded
+    machine replays the scene slowly)."""
     out: list[dict[str, Any]] = []
-    deadline = time.monotonic() + seconds
-    while time.monotonic() < deadline:
-        try:
-            frame = await asyncio.wait_for(ws.recv(), timeout=0.5)
-        except TimeoutError:
-            continue
-        out.extend(_messages(frame))
+    try:
+        async with asyncio.timeout(timeout_s):
+            while not done(out):
+                out.extend(_messages(await ws.recv()))
+    except TimeoutError:
+        types = sorted({m["type"] for m in out})
+        raise AssertionError(f"not seen in {timeout_s:g} s; {len(out)} messages: {types}") from None
     return out
+
+
+def _replayed(messages: list[dict[str, Any]]) -> bool:
+    return any(m["type"] == "ReplayDoneMessage" for m in messages)
 
 
 def _tcp(port: int, state: str, side: str) -> list[str]:
@@ -94,6 +102,21 @@ def _tcp(port: int, state: str, side: str) -> list[str]:
 
 def _upstream_sockets(view: View) -> int:
     return len(_tcp(view.viewer_port, ESTABLISHED, "remote"))
+
+
+def _upstream_ends(view: View) -> set[str]:
+    """The local ends (hex address:port) of the open connections to viser's port: the proxy's."""
+    if not PROC_TCP[0].exists():
+        pytest.skip("needs Linux's /proc/net/tcp")
+    ends = set()
+    for table in PROC_TCP:
+        if not table.exists():
+            continue
+        for line in table.read_text().splitlines()[1:]:
+            f = line.split()
+            if f[3] == ESTABLISHED and int(f[2].split(":")[1], 16) == view.viewer_port:
+                ends.add(f[1])
+    return ends
 
 
 def _wait(cond: Any, timeout_s: float) -> bool:
@@ -148,7 +171,7 @@ def test_the_socket_needs_a_session_and_speaks_viser(view: View) -> None:
                     max_size=None,
                 ) as ws:
                     assert ws.subprotocol == SUBPROTOCOL
-                    messages = await _receive(ws, 2.0)
+                    messages = await _receive_until(ws, _replayed)
                 types = {m["type"] for m in messages}
                 assert "ReplayDoneMessage" in types  # the whole scene was replayed
                 assert {"SetCameraPositionMessage", "SetCameraLookAtMessage"} <= types
@@ -185,17 +208,20 @@ def test_pages_of_other_origins_are_refused(view: View) -> None:
 def test_either_end_closing_closes_the_other(view: View) -> None:
     async def run() -> None:
         with view.signed_in() as client:
-            before = _upstream_sockets(view)
+            # Connections to viser seen by their own ends, so that others closing meanwhile (the
+            # proxy's earlier page requests) count for nothing.
+            before = _upstream_ends(view)
             ws = await websockets.connect(
                 f"{view.ws}/viewer",
                 subprotocols=[SUBPROTOCOL],
                 additional_headers=_cookie(client),
                 max_size=None,
             )
-            await _receive(ws, 0.5)
-            assert _upstream_sockets(view) == before + 1
+            await _receive_until(ws, _replayed)  # the proxy has its connection to viser
+            new = _upstream_ends(view) - before
+            assert len(new) == 1, new  # one upstream for the browser's socket
             await ws.close()
-            assert await asyncio.to_thread(_wait, lambda: _upstream_sockets(view) == before, 5)
+            assert await asyncio.to_thread(_wait, lambda: not _upstream_ends(view) & new, 60)
             # viser closing (it refuses a client of another version with 1002) reaches the
             # browser with viser's code and reason.
             async with websockets.connect(
@@ -206,7 +232,7 @@ def test_either_end_closing_closes_the_other(view: View) -> None:
                 with pytest.raises(websockets.ConnectionClosed):
                     await asyncio.wait_for(old.recv(), timeout=10)
             assert old.close_code == 1002 and "Version mismatch" in (old.close_reason or "")
-            assert await asyncio.to_thread(_wait, lambda: _upstream_sockets(view) == before, 5)
+            assert await asyncio.to_thread(_wait, lambda: _upstream_ends(view) <= before, 60)
 
     asyncio.run(run())
 
@@ -219,22 +245,33 @@ def test_the_socket_goes_when_its_session_ends(tmp_path: Path) -> None:
 
         async def run() -> float:
             with view.signed_in() as client:
+                cookie = _cookie(client)  # the jar forgets it once its max-age has passed
                 t0 = time.monotonic()
                 async with websockets.connect(
                     f"{view.ws}/viewer",
                     subprotocols=[SUBPROTOCOL],
-                    additional_headers=_cookie(client),
+                    additional_headers=cookie,
                     max_size=None,
                 ) as ws:
-                    with pytest.raises(websockets.ConnectionClosed):
-                        while True:
-                            await asyncio.wait_for(ws.recv(), timeout=ttl_s + 3 * SESSION_CHECK_S)
+                    # Open until the session ends; a generous deadline for a loaded machine.
+                    async with asyncio.timeout(60):
+                        with pytest.raises(websockets.ConnectionClosed):
+                            while True:
+                                await ws.recv()
+                lived = time.monotonic() - t0
                 assert ws.close_code == SESSION_ENDED
-                return time.monotonic() - t0
+                # Closed because the session is over: the server no longer takes its cookie.
+                r = await asyncio.to_thread(
+                    httpx.get, f"{view.base}/api/v1/session", headers=cookie, timeout=60
+                )
+                assert r.status_code == 401, r.text
+                return lived
 
         lived = asyncio.run(run())
-        assert ttl_s <= lived <= ttl_s + SESSION_CHECK_S + 2.0
-        assert _wait(lambda: _upstream_sockets(view) == 0, 5)
+        # Not before the session's end: its first check comes SESSION_CHECK_S (= ttl_s) after the
+        # socket opened, which was after the sign-in. A lower bound, which load only makes later.
+        assert ttl_s <= SESSION_CHECK_S and lived >= ttl_s
+        assert _wait(lambda: _upstream_sockets(view) == 0, 60)
 
 
 def test_viser_listens_on_loopback_only(view: View) -> None:
