@@ -133,6 +133,8 @@ async def settle(conn: HTTPConnection, role: Role | None, *, slow: bool = True) 
         return Caller(None)
     delay = throttle.failed(client)
     if delay > 0:
+        # Said as the hold begins, so that a client guessing keys shows in the log meanwhile.
+        print(f"authentication failed again from {client}: answered in {delay:g} s", flush=True)
         await asyncio.sleep(delay)
     return Caller(None, delay)
 
