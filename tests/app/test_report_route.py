@@ -8,10 +8,12 @@ import pytest
 
 from app.usecases.results import UsecaseReport
 
-pytestmark = pytest.mark.timeout(600)
+pytestmark = pytest.mark.timeout(900)
 
 
-def _wait(client, headers, job_id: int, timeout_s: float = 400.0) -> dict:
+def _wait(client, headers, job_id: int, timeout_s: float = 800.0) -> dict:
+    """The job once it has ended. A quick report takes about three minutes on a busy 2-core
+    machine; the deadline leaves room for one several times slower."""
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout_s:
         st = client.get(f"/api/v1/usecase-reports/{job_id}", headers=headers).json()
@@ -21,7 +23,6 @@ def _wait(client, headers, job_id: int, timeout_s: float = 400.0) -> dict:
     raise AssertionError(f"report {job_id} still {st['status']} after {timeout_s} s")
 
 
-@pytest.mark.parametrize("server", ["sqlite"], indirect=True)
 def test_an_engineer_runs_the_report_in_the_background_and_anyone_reads_it(server) -> None:
     client, keys, settings = server
     eng, viewer = keys["engineer"], keys["viewer"]
@@ -63,7 +64,6 @@ def test_an_engineer_runs_the_report_in_the_background_and_anyone_reads_it(serve
     assert (settings.data_dir / "reports" / str(job["id"]) / "report.md").exists()
 
 
-@pytest.mark.parametrize("server", ["sqlite"], indirect=True)
 def test_a_running_report_can_be_cancelled(server) -> None:
     client, keys, _ = server
     eng = keys["engineer"]
