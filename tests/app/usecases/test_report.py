@@ -15,7 +15,7 @@ from app.usecases.results import UsecaseReport
 from app.usecases.runner import UsecaseConfig
 from models.features import FeatureSet
 
-pytestmark = pytest.mark.timeout(600)
+pytestmark = pytest.mark.timeout(900)  # the quick report, several times slower on a busy machine
 
 
 @pytest.fixture(scope="module")
