@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import io
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -19,12 +21,30 @@ from app.services.auth import create_key
 from app.settings import Settings
 from app.tables import Role, Run, RunStatus
 from controller.safety import SafetyLimits
-from tests.app.waits import wait_mode, wait_status
+from tests.app.databases import BOTH_DATABASES
+from tests.app.waits import wait_events, wait_mode, wait_status
+
+DEADLINE_S = 120.0  # a wait longer than this is a hang, not a busy machine
+
+
+def _poll(
+    get: Callable[[], Any], until: Callable[[Any], bool], what: str, timeout_s: float = DEADLINE_S
+) -> Any:
+    """What `get` returns once `until` holds of it."""
+    deadline = time.monotonic() + timeout_s
+    got = get()
+    while not until(got):
+        assert time.monotonic() < deadline, f"{what}: still {got} after {timeout_s:g} s"
+        time.sleep(0.05)
+        got = get()
+    return got
 
 
 def test_health_needs_no_key_and_everything_else_does(server) -> None:
     client, keys, _ = server
-    h = client.get("/api/v1/health").json()
+    # A loaded machine may leave the loop's thread unscheduled for the health check's half second
+    # (503, stale): it is well once it comes round.
+    h = _poll(lambda: client.get("/api/v1/health"), lambda r: r.status_code == 200, "health").json()
     assert h["status"] == "ok" and h["loop"]["running"] and h["loop"]["mode"] == "idle"
     assert h["loop"]["failed_ticks"] == 0 and h["loop"]["last_failure"] is None
     r = client.get("/api/v1/cell")
@@ -64,6 +84,7 @@ def test_a_browser_signs_in_with_an_http_only_cookie(server) -> None:
     assert client.post("/api/v1/session", json={"api_key": "wrong"}).status_code == 401
 
 
+@BOTH_DATABASES  # names are unique, and a surface others refer to stays
 def test_surfaces_crud_with_clear_errors(server) -> None:
     client, keys, _ = server
     eng = keys["engineer"]
@@ -93,6 +114,7 @@ def test_surfaces_crud_with_clear_errors(server) -> None:
     assert sid in [s["id"] for s in client.get("/api/v1/surfaces", headers=eng).json()]
 
 
+@BOTH_DATABASES  # a rename to a name taken is refused
 def test_the_cell_names_its_workpiece_by_the_surface_s_new_name(server) -> None:
     client, keys, _ = server
     eng = keys["engineer"]
@@ -109,6 +131,9 @@ def test_the_cell_names_its_workpiece_by_the_surface_s_new_name(server) -> None:
     assert r.status_code == 409 and "exists" in r.json()["detail"]
 
 
+# On both databases: the recorder's chunks, read back while and after it writes them; a run
+# deleted with the chunks and ink maps that refer to it.
+@BOTH_DATABASES
 def test_demonstration_records_samples_and_stats_and_exports(server) -> None:
     client, keys, _ = server
     op = keys["operator"]
@@ -124,7 +149,7 @@ def test_demonstration_records_samples_and_stats_and_exports(server) -> None:
     assert client.delete(f"/api/v1/runs/{run['id']}", headers=op).status_code == 403
     eng = keys["engineer"]
     assert client.delete(f"/api/v1/runs/{run['id']}", headers=eng).status_code == 409
-    done = wait_status(client, run["id"], op)
+    done = wait_status(client, run["id"], op, timeout_s=DEADLINE_S)
     assert done["status"] == "completed"
     assert done["n_samples"] > 1000
     assert len(done["cycle_stats"]["max_fh_n"]) == 1
@@ -154,22 +179,23 @@ def test_stop_estop_reset_and_safety_events(server) -> None:
     op = keys["operator"]
     body = {"surface": "chipboard", "virtual_operator": "expert", "cycles": 5}
     run = client.post("/api/v1/demonstrations", json=body, headers=op).json()
-    time.sleep(0.5)
+    # The stop comes to a run under way: some of it stored.
+    _poll(
+        lambda: client.get(f"/api/v1/runs/{run['id']}", headers=op).json(),
+        lambda r: r["n_samples"] > 0,
+        "the demonstration's first samples",
+    )
     stopped = client.post(f"/api/v1/runs/{run['id']}/stop", headers=op).json()
     assert stopped["status"] == "stopped"
     assert client.post(f"/api/v1/runs/{run['id']}/stop", headers=op).status_code == 409
     assert client.post("/api/v1/safety/estop", headers=keys["viewer"]).status_code == 200
-    wait_mode(client, op, "fault")
+    wait_mode(client, op, "fault", timeout_s=DEADLINE_S)
     r = client.post("/api/v1/demonstrations", json=body, headers=op)
     assert r.status_code == 409
     assert client.post("/api/v1/safety/reset", headers=op).status_code == 200
-    wait_mode(client, op, "idle")
+    wait_mode(client, op, "idle", timeout_s=DEADLINE_S)
     # Events reach the database with the recorder's next chunk (every 250 ms).
-    deadline = time.monotonic() + 10
-    events = []
-    while time.monotonic() < deadline and not events:
-        events = client.get("/api/v1/safety/events", headers=op).json()
-        time.sleep(0.05)
+    events = wait_events(client, op, 1, timeout_s=DEADLINE_S)
     assert events and events[0]["reason"] == "estop"
 
 
@@ -290,13 +316,13 @@ def _train(client: TestClient, eng: dict[str, str], body: dict) -> dict:
     r = client.post("/api/v1/training-runs", json=body, headers=eng)
     assert r.status_code == 202, r.text
     tr_id = r.json()["id"]
-    deadline = time.monotonic() + 180
-    while time.monotonic() < deadline:
-        tr = client.get(f"/api/v1/training-runs/{tr_id}", headers=eng).json()
-        if tr["status"] in ("completed", "failed", "cancelled"):
-            return tr
-        time.sleep(0.3)
-    raise AssertionError(f"training run {tr_id} still {tr['status']}")
+    tr: dict = _poll(
+        lambda: client.get(f"/api/v1/training-runs/{tr_id}", headers=eng).json(),
+        lambda tr: tr["status"] in ("completed", "failed", "cancelled"),
+        f"training run {tr_id}",
+        timeout_s=180,  # a training job's process starts, imports and trains
+    )
+    return tr
 
 
 def test_end_to_end_demonstrate_train_activate_polish_and_fulfil_a_work_order(server) -> None:
@@ -307,7 +333,7 @@ def test_end_to_end_demonstrate_train_activate_polish_and_fulfil_a_work_order(se
         body = {"surface": "whiteboard", "virtual_operator": "expert", "cycles": 2, "seed": seed}
         r = client.post("/api/v1/demonstrations", json=body, headers=op)
         assert r.status_code == 201, r.text
-        done = wait_status(client, r.json()["id"], op)
+        done = wait_status(client, r.json()["id"], op, timeout_s=DEADLINE_S)
         assert done["status"] == "completed"
         assert len(done["cycle_stats"]["max_fh_n"]) == 2
         run_ids.append(done["id"])
@@ -336,7 +362,7 @@ def test_end_to_end_demonstrate_train_activate_polish_and_fulfil_a_work_order(se
     assert r.status_code == 200, r.text
     r = client.post("/api/v1/autonomous", json={"surface": "whiteboard", "cycles": 2}, headers=op)
     assert r.status_code == 201, r.text
-    auto = wait_status(client, r.json()["id"], op, timeout_s=120)
+    auto = wait_status(client, r.json()["id"], op, timeout_s=DEADLINE_S)
     assert auto["status"] == "completed", auto
     meta = auto["meta"]
     assert meta["cycles_done"] >= 2.0 and meta["ink_removed"] > 0.3, meta
@@ -349,12 +375,11 @@ def test_end_to_end_demonstrate_train_activate_polish_and_fulfil_a_work_order(se
     order = {"order_id": "WO-E2E-1", "surface": "whiteboard", "cycles": 2}
     r = client.post("/api/v1/work-orders", json=order, headers=op)
     assert r.status_code == 201, r.text
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline:
-        o = client.get("/api/v1/work-orders/WO-E2E-1", headers=op).json()
-        if o["state"] in ("completed", "failed", "cancelled"):
-            break
-        time.sleep(0.3)
+    o = _poll(
+        lambda: client.get("/api/v1/work-orders/WO-E2E-1", headers=op).json(),
+        lambda o: o["state"] not in ("waiting", "running"),
+        "work order WO-E2E-1",
+    )
     assert o["state"] == "completed", o
     res = o["result"]
     assert res["run_status"] == "completed" and res["cycles"] >= 2.0
@@ -371,7 +396,7 @@ def test_activation_follows_the_loop_gain_rules_with_the_reason(server) -> None:
     for seed in (1, 2):
         body = {"surface": "whiteboard", "virtual_operator": "expert", "cycles": 2, "seed": seed}
         r = client.post("/api/v1/demonstrations", json=body, headers=op)
-        run_ids.append(wait_status(client, r.json()["id"], op)["id"])
+        run_ids.append(wait_status(client, r.json()["id"], op, timeout_s=DEADLINE_S)["id"])
     tr = _train(client, eng, {"run_ids": run_ids, "features": "thesis", "epochs": 200})
     assert tr["status"] == "completed", tr
     model = client.get(f"/api/v1/models/{tr['model_id']}", headers=op).json()
@@ -397,6 +422,7 @@ def test_activation_follows_the_loop_gain_rules_with_the_reason(server) -> None:
     assert both.status_code == 202  # named runs and a surface's runs, together
 
 
+@BOTH_DATABASES  # an order id is unique: the same order again is the same job
 def test_work_orders_are_idempotent_queued_and_fail_without_a_model(server) -> None:
     client, keys, _ = server
     op = keys["operator"]
@@ -408,27 +434,35 @@ def test_work_orders_are_idempotent_queued_and_fail_without_a_model(server) -> N
     other = client.post("/api/v1/work-orders", json={**body, "cycles": 3}, headers=op)
     assert other.status_code == 409
     assert len(client.get("/api/v1/work-orders", headers=op).json()) == 1
-    deadline = time.monotonic() + 10
-    while time.monotonic() < deadline:
-        o = client.get("/api/v1/work-orders/WO-1001", headers=op).json()
-        if o["state"] != "waiting":
-            break
-        time.sleep(0.1)
+
+    def order(order_id: str) -> dict:
+        got: dict = client.get(f"/api/v1/work-orders/{order_id}", headers=op).json()
+        return got
+
+    o = _poll(lambda: order("WO-1001"), lambda o: o["state"] != "waiting", "WO-1001")
     assert o["state"] == "failed" and "no active model" in o["error"]
     c = client.post("/api/v1/work-orders/WO-1001/cancel", headers=op)
     assert c.status_code == 409 and "is failed" in c.json()["detail"]
-    # While the cell is busy an order waits; cancelled then, it is aborted and never runs.
-    demo = {"surface": "whiteboard", "virtual_operator": "expert", "cycles": 5}
+    # While the cell is busy an order waits; cancelled then, it is aborted and never runs. The
+    # demonstration is stopped by the test: long enough never to end by itself before.
+    demo = {"surface": "whiteboard", "virtual_operator": "expert", "cycles": 20}
     run = client.post("/api/v1/demonstrations", json=demo, headers=op).json()
     r = client.post("/api/v1/work-orders", json={**body, "order_id": "WO-1002"}, headers=op)
-    time.sleep(0.5)  # more than the dispatcher's period: it saw the order and left it waiting
-    assert client.get("/api/v1/work-orders/WO-1002", headers=op).json()["state"] == "waiting"
+    assert r.status_code == 201, r.text
+    # The dispatcher looked after the order came, found the run in the way and left it waiting.
+    o = _poll(lambda: order("WO-1002"), lambda o: o["waiting_for"] is not None, "WO-1002")
+    assert o["state"] == "waiting" and o["waiting_for"] == "a run is recording", o
     c = client.post("/api/v1/work-orders/WO-1002/cancel", headers=op)
     assert c.status_code == 200 and c.json()["state"] == "aborted", c.text
     assert client.post("/api/v1/work-orders/WO-1002/cancel", headers=op).status_code == 409
     assert client.post(f"/api/v1/runs/{run['id']}/stop", headers=op).status_code == 200
-    time.sleep(0.5)
-    got = client.get("/api/v1/work-orders/WO-1002", headers=op).json()
+    # The cell free again, the dispatcher takes the oldest waiting order: an order queued after
+    # the aborted one is taken (and fails: no model) only once the aborted one was passed over.
+    r = client.post("/api/v1/work-orders", json={**body, "order_id": "WO-1003"}, headers=op)
+    assert r.status_code == 201, r.text
+    o = _poll(lambda: order("WO-1003"), lambda o: o["state"] != "waiting", "WO-1003")
+    assert o["state"] == "failed" and "no active model" in o["error"], o
+    got = order("WO-1002")
     assert got["state"] == "aborted" and got["run_id"] is None
     assert client.get("/api/v1/work-orders/WO-404", headers=op).status_code == 404
 
@@ -443,7 +477,7 @@ def test_events_report_run_start_and_end(server) -> None:
         body = {"surface": "whiteboard", "virtual_operator": "expert", "cycles": 1}
         run_id = client.post("/api/v1/demonstrations", json=body, headers=op).json()["id"]
         seen = []
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + DEADLINE_S
         completed = idle_after = False
         while time.monotonic() < deadline and not (completed and idle_after):
             msg = msgpack.unpackb(evs.receive_bytes())
