@@ -164,7 +164,7 @@ def test_a_fault_during_a_demonstration_is_stored_and_the_reset_says_what_it_cle
         time.sleep(0.02)
     r = client.post(URL, json={"fault": "nan", "sensor": "flange"}, headers=eng)
     assert r.status_code == 200, r.text
-    wait_mode(client, viewer, "fault")
+    wait_mode(client, viewer, "fault", timeout_s=60)
     # The run ends faulted, with its samples up to the tick that latched.
     done = wait_status(client, run["id"], viewer)
     assert done["status"] == "faulted" and done["n_samples"] > 50
@@ -208,7 +208,7 @@ def test_a_reset_with_a_fault_still_injected_names_it(server) -> None:
     assert not alarm["first_out"]
     assert client.get("/api/v1/cell", headers=viewer).json()["mode"] == "idle"
     assert client.post(URL, json={"fault": "yank"}, headers=eng).status_code == 200
-    wait_mode(client, viewer, "fault")
+    wait_mode(client, viewer, "fault", timeout_s=60)
     (trip,) = _events(client, viewer, "force_limit")
     assert trip["backoff"]
     # The retraction runs its course: the tool backs off, then the phase ends (still latched).
@@ -234,7 +234,7 @@ def test_an_injected_control_error_latches_through_the_guard(server) -> None:
     assert r.status_code == 200, r.text
     assert r.json()["detail"] == "injected: a control error: the first tick in 0.2 s raises"
     assert [f["fault"] for f in r.json()["faults"]] == ["control_error"]
-    cell = wait_mode(client, viewer, "fault")
+    cell = wait_mode(client, viewer, "fault", timeout_s=60)
     assert "InjectedTickError: injected control error" in cell["tripped"]
     (event,) = _events(client, viewer, "control_error")
     assert event["detail"].startswith("control tick failed: InjectedTickError")

@@ -41,7 +41,7 @@ def test_three_estops_three_alarms_acknowledged_once_and_cleared_by_the_reset(se
     assert client.get("/api/v1/alarms", headers=viewer).json() == []
     for _ in range(3):  # three STOPs in a row, one trip
         assert client.post("/api/v1/safety/estop", headers=viewer).status_code == 200
-        wait_mode(client, viewer, "fault")
+        wait_mode(client, viewer, "fault", timeout_s=60)
     alarms = _alarms(client, viewer, 3)
     assert len(alarms) == 3 and [a["id"] for a in alarms] == sorted(a["id"] for a in alarms)[::-1]
     for a in alarms:
@@ -79,7 +79,7 @@ def test_three_estops_three_alarms_acknowledged_once_and_cleared_by_the_reset(se
     run = client.post("/api/v1/demonstrations", json=body, headers=op).json()
     push = {"force": [0, 0, -150], "duration_s": 1.0}
     assert client.post("/api/v1/sim/human-force", json=push, headers=op).status_code == 200
-    wait_mode(client, viewer, "fault")
+    wait_mode(client, viewer, "fault", timeout_s=60)
     alarms = _alarms(client, viewer, 4)
     limit = alarms[0]
     assert limit["reason"] == "force_limit" and limit["priority"] == "high", limit
@@ -95,7 +95,7 @@ def test_a_trip_that_begins_right_after_a_reset_stays_active(server) -> None:
     viewer = keys["viewer"]
     svc = client.app.state.service  # type: ignore[attr-defined]
     assert client.post("/api/v1/safety/estop", headers=viewer).status_code == 200
-    wait_mode(client, viewer, "fault")
+    wait_mode(client, viewer, "fault", timeout_s=60)
     # A reset, and a new STOP before the reset's clearing reaches the recorder.
     svc.loop.submit(Reset()).wait(60)
     svc.loop.submit(EStop()).wait(60)

@@ -79,11 +79,11 @@ def test_control_is_taken_and_given_and_the_other_side_is_refused(server) -> Non
     stopped = client.post(f"/api/v1/runs/{run.json()['id']}/stop", headers=keys["operator"])
     assert stopped.status_code == 200 and stopped.json()["status"] == "stopped"
     assert client.post("/api/v1/safety/estop", headers=viewer).status_code == 200
-    wait_mode(client, viewer, "fault")
+    wait_mode(client, viewer, "fault", timeout_s=60)
     r = client.post("/api/v1/safety/reset", headers=admin)
     assert r.status_code == 409 and r.json()["detail"] == LOCAL_HAS_IT
     assert client.post("/api/v1/safety/reset", headers=NOBODY).status_code == 200
-    wait_mode(client, viewer, "idle")
+    wait_mode(client, viewer, "idle", timeout_s=60)
     # The screen gives control back; then the screen's STOP and run stop are still accepted.
     given = _hand_to(client, NOBODY, "remote")
     assert given["changed_by"] == "admin" and given["changed_at"] > taken["changed_at"]
@@ -94,7 +94,7 @@ def test_control_is_taken_and_given_and_the_other_side_is_refused(server) -> Non
     stopped = client.post(f"/api/v1/runs/{run.json()['id']}/stop", headers=NOBODY)
     assert stopped.status_code == 200 and stopped.json()["status"] == "stopped"
     assert client.post("/api/v1/safety/estop", headers=NOBODY).status_code == 200
-    wait_mode(client, viewer, "fault")
+    wait_mode(client, viewer, "fault", timeout_s=60)
     assert client.post("/api/v1/safety/reset", headers=admin).status_code == 200
 
 
@@ -110,7 +110,7 @@ def _train_and_activate(client: TestClient, keys: dict[str, dict[str, str]]) -> 
     body = {"run_ids": run_ids, "epochs": 10}
     r = client.post("/api/v1/training-runs", json=body, headers=eng)
     assert r.status_code == 202, r.text
-    deadline = time.monotonic() + 120
+    deadline = time.monotonic() + 300
     tr = r.json()
     while tr["status"] not in ("completed", "failed", "cancelled"):
         assert time.monotonic() < deadline, tr

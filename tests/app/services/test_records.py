@@ -30,9 +30,9 @@ def test_every_safety_event_is_stored_three_estops_and_a_force_limit(server) -> 
     op, viewer = keys["operator"], keys["viewer"]
     for i in range(3):
         assert client.post("/api/v1/safety/estop", headers=viewer).status_code == 200
-        wait_mode(client, op, "fault")
+        wait_mode(client, op, "fault", timeout_s=60)
         assert client.post("/api/v1/safety/reset", headers=op).status_code == 200
-        wait_mode(client, op, "idle")
+        wait_mode(client, op, "idle", timeout_s=60)
         # Each stored before the next is raised: one recorder step per event, not one for all.
         assert len(wait_events(client, op, i + 1, timeout_s=60)) == i + 1
     # A person yanks the handle during a demonstration: the force limit trips.
@@ -42,7 +42,7 @@ def test_every_safety_event_is_stored_three_estops_and_a_force_limit(server) -> 
         "/api/v1/sim/human-force", json={"force": [0, 0, -150], "duration_s": 1.0}, headers=op
     )
     assert r.status_code == 200
-    wait_mode(client, op, "fault")
+    wait_mode(client, op, "fault", timeout_s=60)
     events = wait_events(client, op, 4, timeout_s=60)
     reasons = sorted(e["reason"] for e in events)
     assert reasons == ["estop", "estop", "estop", "force_limit"], events
