@@ -2,12 +2,14 @@
 and restarted on the same database: a real SQLite file, and PostgreSQL on 127.0.0.1:5432 (a fresh
 database per test; skipped with the reason where it is absent).
 
-- A demonstration recorded live keeps its samples up to the chunk the recorder was writing when
-  the kill came; the restart marks it interrupted; the database is intact.
+- A demonstration recorded live keeps every sample the recorder had stored when the kill came (at
+  least those the run reported stored just before it); the restart marks it interrupted; the
+  database is intact.
 - A training run killed with its server fails at the restart, saying why; its process did not
   outlive the server; a new training on the same runs completes.
 
-The figures (rows kept of rows recorded) are printed; the bounds asserted count ticks."""
+The figures (rows kept, rows reported stored, the chunks) are printed; what is asserted counts
+rows."""
 
 from __future__ import annotations
 
@@ -64,10 +66,10 @@ def _kill(srv: ServerProcess) -> None:
 # --- a demonstration ------------------------------------------------------------------------
 
 
-async def _record_then_kill(srv: ServerProcess) -> tuple[int, float]:
-    """Start a live demonstration with a telemetry socket open, let it record RECORD_TICKS ticks,
-    then SIGKILL the server right after a telemetry frame. The run's id and the cell time of the
-    last tick seen before the kill."""
+async def _record_then_kill(srv: ServerProcess) -> tuple[int, int]:
+    """Start a live demonstration with a telemetry socket open, let it record RECORD_TICKS ticks
+    and the recorder store at least as many, then SIGKILL the server while it still records. The
+    run's id and the samples it said were stored just before the kill."""
     import websockets
 
     from app.services.telemetry import unpack_frame
@@ -84,16 +86,24 @@ async def _record_then_kill(srv: ServerProcess) -> tuple[int, float]:
             assert r.status_code == 201, r.text
             run_id = int(r.json()["id"])
             demo_ticks = 0
-            last_t = float("nan")
             deadline = time.monotonic() + HANG_S
             while demo_ticks < RECORD_TICKS:
                 assert time.monotonic() < deadline, "the demonstration did not record"
                 _, rows = unpack_frame(await asyncio.wait_for(ws.recv(), HANG_S))  # type: ignore[arg-type]
                 if len(rows):
                     demo_ticks += int((rows[:, COL["mode"]] == float(Mode.DEMONSTRATION)).sum())
-                    last_t = float(rows[-1, COL["t_s"]])
+            # The recorder stores as the run goes: what was seen live is stored while it records.
+            deadline = time.monotonic() + HANG_S
+            while True:
+                run = (await client.get(f"/api/v1/runs/{run_id}")).json()
+                assert run["status"] == RunStatus.RECORDING.value, run
+                stored = int(run["n_samples"])
+                if stored >= RECORD_TICKS:
+                    break
+                assert time.monotonic() < deadline, f"{stored} samples stored, not {RECORD_TICKS}"
+                await asyncio.sleep(0.05)
             _kill(srv)
-    return run_id, last_t
+    return run_id, stored
 
 
 def _check_intact(db_url: str, run_id: int) -> tuple[list[SampleChunk], np.ndarray]:
@@ -143,23 +153,22 @@ def test_a_killed_server_keeps_the_demonstration_up_to_its_last_chunk(
     database: str, tmp_path: Path
 ) -> None:
     with server_process(tmp_path) as srv:
-        run_id, last_seen_t = asyncio.run(_record_then_kill(srv))
+        run_id, stored = asyncio.run(_record_then_kill(srv))
         db_url = srv.db_url
     assert srv.proc.returncode == -9
     chunks, rows = _check_intact(db_url, run_id)
-    assert len(chunks) >= 2, "the recorder stored nothing before the kill"
     t = rows[:, COL["t_s"]]
-    recorded = int(round((last_seen_t - t[0]) * CONTROL_HZ)) + 1  # ticks of the run seen live
     kept = len(rows)
-    lost = recorded - kept
-    # What the kill can take: the chunk being written at that moment (CHUNK_S of ticks and the
-    # ticks that came while the one before it was written) and the ticks since it was taken.
-    assert 0 <= lost <= 2 * CHUNK_ROWS, (kept, recorded)
+    # What the kill can take is only what was not stored yet (the chunk being written, the ticks
+    # since it was read): every sample the run said was stored is still there.
+    assert kept >= stored >= RECORD_TICKS, (kept, stored)
+    # How many rows were in flight depends on where the recorder's wall-clock cadence stood at
+    # the kill: printed, not asserted.
     largest = max(c.n_rows for c in chunks)
     print(
-        f"\n{database}: kept {kept} of {recorded} rows recorded before the kill "
-        f"({lost} lost = {lost / CONTROL_HZ * 1e3:.0f} ms of cell time; {len(chunks)} chunks, "
-        f"median {int(np.median([c.n_rows for c in chunks]))} rows, largest {largest})"
+        f"\n{database}: kept {kept} rows, {stored} reported stored before the kill; "
+        f"{len(chunks)} chunks, median {int(np.median([c.n_rows for c in chunks]))} rows "
+        f"({CHUNK_ROWS} at the recorder's pace), largest {largest}"
     )
 
     with server_process(tmp_path) as srv2:
@@ -318,7 +327,7 @@ def test_a_training_run_dies_with_its_server_and_fails_at_the_restart(
         _wait_training(srv2, tr_id3, _training_underway)
         children = _children_of(srv2.proc.pid)
         assert len(children) == 1, children
-        srv2.terminate()
+        srv2.terminate(timeout_s=HANG_S * 2)  # how long it took is no concern of this test
         # uvicorn re-raises SIGTERM once its shutdown is complete
         assert "Application shutdown complete" in srv2.log.read_text()
         _wait_gone(children[0])
