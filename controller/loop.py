@@ -415,7 +415,7 @@ class ControlLoop:
 
     def start_live(self, wake_s: float = 0.005) -> None:
         """Run in a thread paced to the wall clock (its tick ring made resident first)."""
-        if self.running:
+        if self._still_running():
             return  # not prefaulted: that would hold the ring's lock while the loop appends
         self.buffer.prefault()
         self._start(pacing.run_live, wake_s)
@@ -424,8 +424,19 @@ class ControlLoop:
         """Run in a thread as fast as the CPU allows while anything happens; sleep when idle."""
         self._start(pacing.run_headless, idle_sleep_s, batch)
 
+    def _still_running(self, stopping_timeout_s: float = 10.0) -> bool:
+        """Running and not asked to stop. A thread asked to stop is waited for, so that a new one
+        never ticks beside it; ModeError if it does not end in time."""
+        if not self.running:
+            return False
+        if self._running.is_set():
+            return True
+        if not self.stop_live(stopping_timeout_s):
+            raise ModeError("the loop's previous thread has not ended; it cannot start again yet")
+        return False
+
     def _start(self, target: Callable[..., None], *args: Any) -> None:
-        if self.running:
+        if self._still_running():
             return
         self._running.set()
         self._thread = threading.Thread(
@@ -433,11 +444,18 @@ class ControlLoop:
         )
         self._thread.start()
 
-    def stop_live(self, timeout_s: float = 2.0) -> None:
+    def stop_live(self, timeout_s: float = 2.0) -> bool:
+        """Ask the loop's thread to stop and wait up to `timeout_s` for it; True once it ended.
+        A thread still finishing its tick stays the loop's (`running` stays true until it ends),
+        so that no second thread can start ticking beside it."""
         self._running.clear()
-        if self._thread is not None:
-            self._thread.join(timeout_s)
+        thread = self._thread
+        if thread is not None:
+            thread.join(timeout_s)
+            if thread.is_alive():
+                return False
             self._thread = None
+        return True
 
     def busy(self) -> bool:
         """Anything to do: a run, a fault's motion, a pending tare, a queued command, a person's

@@ -3,18 +3,20 @@ the spindle, emits one safety event, and the loop goes on ticking."""
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Callable
 
 import numpy as np
 
-from controller.cell import Cell
+from controller.cell import Cell, CellReading
 from controller.commands import EStop, Reset, SetSpindle, StartAutonomous, Stop
 from controller.config import AutonomousPlan
 from controller.loop import ControlLoop
 from controller.modes import Mode
 from controller.reference import ReferenceInput
 from controller.safety import SafetyEvent, TripReason
+from sim.cell import MujocoCell
 from tests.fakes import FlakyCell
 from tests.helpers import session
 
@@ -163,3 +165,47 @@ def test_a_live_loop_survives_a_raising_cell_and_health_shows_it_stale() -> None
     finally:
         loop.stop_live()
     assert [e.reason for e in events][:1] == [TripReason.CONTROL]
+
+
+class StallingCell(FlakyCell):
+    """A cell whose read can be held (a driver stuck in a call): the loop's thread stays in its
+    tick until the test lets it go."""
+
+    def __init__(self, inner: MujocoCell) -> None:
+        super().__init__(inner)
+        self.release = threading.Event()
+        self.release.set()
+        self.stalled = threading.Event()
+
+    def read(self) -> CellReading:
+        if not self.release.is_set():
+            self.stalled.set()
+            self.release.wait(120)
+        return super().read()
+
+
+def _loop_threads() -> list[threading.Thread]:
+    return [t for t in threading.enumerate() if t.name == "control-loop" and t.is_alive()]
+
+
+def test_a_thread_still_in_its_tick_stays_the_loops_and_no_second_one_starts_beside_it() -> None:
+    s = session()
+    cell = StallingCell(s.cell)
+    loop = ControlLoop(cell, s.loop.config)
+    loop.run_for(0.3)
+    before = len(_loop_threads())
+    cell.release.clear()
+    loop.start_live()
+    assert cell.stalled.wait(60)
+    # Asked to stop while stuck in its tick: not ended, and still the loop's.
+    assert loop.stop_live(timeout_s=0.01) is False
+    assert loop.running
+    # A start meanwhile waits for the old thread to end instead of starting a second one.
+    starter = threading.Thread(target=loop.start_live)
+    starter.start()
+    cell.release.set()
+    starter.join(60)
+    assert not starter.is_alive()
+    assert loop.running and len(_loop_threads()) == before + 1
+    assert loop.stop_live(timeout_s=60) is True
+    assert not loop.running and len(_loop_threads()) == before
