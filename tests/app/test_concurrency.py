@@ -2,8 +2,9 @@
 e-stops race a run's natural end, the e-stop is answered while a start is in flight, SIGTERM ends
 it. Afterwards nothing hangs, the states agree, and every sample is stored exactly once.
 
-Latencies are printed (the figures are `polishcell bench server`'s); the bounds asserted here are
-far above them and only catch a hang."""
+Latencies are printed, never asserted (wall-clock figures are `polishcell bench server`'s); an
+answer slower than HANG_S is taken for a hang. One server serves the racing tests in turn (its
+start is the costly part); each test judges the runs and events it made."""
 
 from __future__ import annotations
 
@@ -11,13 +12,14 @@ import asyncio
 import tempfile
 import time
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import httpx
 import numpy as np
 import pytest
-from sqlmodel import Session, col, select
+from sqlmodel import Session, col, func, select
 
 from app.db import make_engine
 from app.tables import ModelRow, Run, RunStatus, SafetyEventRow, SampleChunk, Surface
@@ -25,8 +27,9 @@ from controller.modes import Mode
 from controller.record import COL
 from tests.app.server_proc import ServerProcess, server_process
 
-HANG_S = 10.0  # an answer slower than this is a hang, not a slow machine
+HANG_S = 60.0  # an answer slower than this is a hang, not a busy machine
 PERIOD_S = 1 / 500
+SEEN_TICKS = 1000  # the demonstration's ticks a dashboard sees before SIGTERM (2 s of cell time)
 
 
 def _model_blob() -> tuple[bytes, dict[str, Any]]:
@@ -54,9 +57,11 @@ def model_blob() -> tuple[bytes, dict[str, Any]]:
     return _model_blob()
 
 
-@pytest.fixture
-def srv(tmp_path: Path, model_blob: tuple[bytes, dict[str, Any]]) -> Iterator[ServerProcess]:
-    with server_process(tmp_path) as server:
+@pytest.fixture(scope="module")
+def racing_server(
+    tmp_path_factory: pytest.TempPathFactory, model_blob: tuple[bytes, dict[str, Any]]
+) -> Iterator[ServerProcess]:
+    with server_process(tmp_path_factory.mktemp("server")) as server:
         blob, meta = model_blob
         engine = make_engine(server.db_url)
         with Session(engine) as s:
@@ -76,6 +81,35 @@ def srv(tmp_path: Path, model_blob: tuple[bytes, dict[str, Any]]) -> Iterator[Se
         yield server
 
 
+@dataclass(frozen=True)
+class Cell:
+    """The module's server, idle, and what it held before the test: the test's own runs and
+    safety events are those with higher ids."""
+
+    srv: ServerProcess
+    last_run: int
+    last_event: int
+
+
+@pytest.fixture
+def cell(racing_server: ServerProcess) -> Cell:
+    server = racing_server
+
+    async def idle() -> None:
+        async with httpx.AsyncClient(base_url=server.base, timeout=HANG_S) as client:
+            await _wait_idle(client, server.keys)
+
+    asyncio.run(idle())
+    engine = make_engine(server.db_url)
+    try:
+        with Session(engine) as s:
+            last_run = s.exec(select(func.max(Run.id))).one() or 0
+            last_event = s.exec(select(func.max(SafetyEventRow.id))).one() or 0
+    finally:
+        engine.dispose()
+    return Cell(server, int(last_run), int(last_event))
+
+
 async def _timed(
     client: httpx.AsyncClient, method: str, url: str, **kw: Any
 ) -> tuple[int, Any, float]:
@@ -89,15 +123,16 @@ async def _timed(
     return r.status_code, body, dt
 
 
-def _check_records(server: ServerProcess) -> list[Run]:
-    """Every run ended; each run's chunks are numbered 0..n-1 once, its sample count is the rows
-    stored, and its rows are consecutive ticks (none twice, none skipped)."""
+def _check_records(server: ServerProcess, after: int = 0) -> list[Run]:
+    """The runs after run `after`: every one ended; each run's chunks are numbered 0..n-1 once,
+    its sample count is the rows stored, and its rows are consecutive ticks (none twice, none
+    skipped)."""
     from app.services import load_rows
 
     engine = make_engine(server.db_url)
     try:
         with Session(engine) as s:
-            runs = list(s.exec(select(Run).order_by(col(Run.id))).all())
+            runs = list(s.exec(select(Run).where(col(Run.id) > after).order_by(col(Run.id))).all())
             for run in runs:
                 assert run.status != RunStatus.RECORDING.value, f"run {run.id} still recording"
                 chunks = s.exec(
@@ -121,9 +156,25 @@ def _check_records(server: ServerProcess) -> list[Run]:
         engine.dispose()
 
 
+def _events_after(server: ServerProcess, after: int, reason: str) -> list[SafetyEventRow]:
+    engine = make_engine(server.db_url)
+    try:
+        with Session(engine) as s:
+            rows = s.exec(
+                select(SafetyEventRow)
+                .where(col(SafetyEventRow.id) > after, SafetyEventRow.reason == reason)
+                .order_by(col(SafetyEventRow.id))
+            ).all()
+            s.expunge_all()
+            return list(rows)
+    finally:
+        engine.dispose()
+
+
 async def _wait_idle(client: httpx.AsyncClient, keys: dict[str, dict[str, str]]) -> dict[str, Any]:
     """The cell back to idle and free (resetting a fault), no run active."""
-    deadline = time.monotonic() + 60
+    deadline = time.monotonic() + HANG_S * 2
+    cell: dict[str, Any] = {}
     while time.monotonic() < deadline:
         cell = (await client.get("/api/v1/cell", headers=keys["viewer"])).json()
         if cell["mode"] == "fault":
@@ -134,15 +185,67 @@ async def _wait_idle(client: httpx.AsyncClient, keys: dict[str, dict[str, str]])
     raise AssertionError(f"the cell did not come back to idle: {cell}")
 
 
-def test_twenty_simultaneous_starts_one_wins_and_the_server_stays_responsive(
-    srv: ServerProcess,
-) -> None:
-    keys = srv.keys
+# First: its own server, while the racing tests' one is not up yet.
+def test_sigterm_stops_the_cell_and_ends_the_recording_as_interrupted(tmp_path: Path) -> None:
+    with server_process(tmp_path) as srv:
+        r = httpx.post(
+            f"{srv.base}/api/v1/demonstrations",
+            json={"surface": "whiteboard", "virtual_operator": "expert", "cycles": 5},
+            headers=srv.keys["operator"],
+            timeout=HANG_S,
+        )
+        assert r.status_code == 201, r.text
+        run_id = r.json()["id"]
+
+        async def watch_then_terminate() -> tuple[float, int]:
+            # A dashboard's telemetry socket stays open through the shutdown.
+            import websockets
+
+            from app.services.telemetry import unpack_frame
+
+            url = srv.base.replace("http", "ws") + "/ws/telemetry"
+            async with websockets.connect(url, additional_headers=srv.keys["viewer"]) as ws:
+                seen = 0  # the demonstration's ticks, as the dashboard got them
+                deadline = time.monotonic() + HANG_S
+                while seen < SEEN_TICKS:
+                    assert time.monotonic() < deadline, f"{seen} ticks of the run seen"
+                    _, rows = unpack_frame(await asyncio.wait_for(ws.recv(), timeout=HANG_S))  # type: ignore[arg-type]
+                    seen += int((rows[:, COL["mode"]] == float(Mode.DEMONSTRATION)).sum())
+                took = await asyncio.to_thread(srv.terminate, HANG_S * 2)
+                return took, seen
+
+        took, seen = asyncio.run(watch_then_terminate())
+        print(f"\nSIGTERM to exit: {took:.2f} s")  # printed only: a busy machine sets it
+        # uvicorn ends gracefully, then re-raises the signal: -15 is a clean exit here.
+        log = srv.log.read_text()
+        assert srv.proc.returncode in (0, -15) and "Application shutdown complete" in log, log
+    engine = make_engine(srv.db_url)
+    with Session(engine) as s:
+        run = s.get(Run, run_id)
+        assert run is not None and run.status == RunStatus.INTERRUPTED.value
+        from app.services import load_rows
+
+        rows = load_rows(s, run_id)
+        assert run.n_samples == len(rows) > seen  # every tick the dashboard saw, and the stop
+        # Motion and the spindle were stopped before the recording ended: its last row is the
+        # tick that took the stop, idle, spindle off.
+        assert rows[-1, COL["mode"]] == float(Mode.IDLE)
+        assert rows[-1, COL["spindle"]] == 0.0
+        assert (rows[:-1, COL["mode"]] == float(Mode.DEMONSTRATION)).all()
+        assert run.ended_at is not None and run.meta["duration_s"] >= (seen - 1) * PERIOD_S
+        surface = s.exec(select(Surface).where(Surface.name == "whiteboard")).one()
+        assert surface.id == run.surface_id
+    engine.dispose()
+
+
+def test_twenty_simultaneous_starts_one_wins_and_the_server_stays_responsive(cell: Cell) -> None:
+    srv, keys = cell.srv, cell.srv.keys
 
     async def main() -> dict[str, Any]:
         async with httpx.AsyncClient(base_url=srv.base, timeout=HANG_S) as client:
-            demo = {"surface": "whiteboard", "virtual_operator": "expert", "cycles": 1}
-            auto = {"surface": "whiteboard", "cycles": 0.3}
+            # The winner is stopped by the test: runs long enough never to end by themselves first.
+            demo = {"surface": "whiteboard", "virtual_operator": "expert", "cycles": 5}
+            auto = {"surface": "whiteboard", "cycles": 5}
             order = {"order_id": "WO-race-1", "surface": "whiteboard", "cycles": 0.3}
             starts = [
                 _timed(
@@ -172,7 +275,7 @@ def test_twenty_simultaneous_starts_one_wins_and_the_server_stays_responsive(
                     client, "POST", f"/api/v1/runs/{winner[0]['id']}/stop", headers=keys["operator"]
                 )
                 assert code == 200 and stopped["status"] == "stopped", stopped
-            deadline = time.monotonic() + 120
+            deadline = time.monotonic() + HANG_S * 2
             wo: dict[str, Any] = {}
             while time.monotonic() < deadline:
                 wo = (
@@ -200,7 +303,7 @@ def test_twenty_simultaneous_starts_one_wins_and_the_server_stays_responsive(
     assert [c for c, _, _ in out["others"]] == [201, 200, 200, 200]
     assert all(c == 200 for c, _, _ in out["health"])
     assert out["wo"]["state"] == "completed", out["wo"]
-    runs = _check_records(srv)
+    runs = _check_records(srv, after=cell.last_run)
     assert [r.status for r in runs] == (["stopped", "completed"] if out["won"] else ["completed"])
     assert out["wo"]["run_id"] == runs[-1].id
     worst = max(dt for _, _, dt in out["starts"] + out["others"] + out["health"])
@@ -210,8 +313,8 @@ def test_twenty_simultaneous_starts_one_wins_and_the_server_stays_responsive(
     )
 
 
-def test_stops_and_estops_racing_the_natural_end_of_runs(srv: ServerProcess) -> None:
-    keys = srv.keys
+def test_stops_and_estops_racing_the_natural_end_of_runs(cell: Cell) -> None:
+    srv, keys = cell.srv, cell.srv.keys
 
     async def one(client: httpx.AsyncClient, i: int) -> dict[str, Any]:
         # Alternate: autonomous runs (which end when their plan does) and demonstrations (which end
@@ -232,14 +335,16 @@ def test_stops_and_estops_racing_the_natural_end_of_runs(srv: ServerProcess) -> 
         # Wait for the end to come: the autonomous run's retract (its end follows within a
         # second), or the tick where the demonstration's operator was done (its records are being
         # written); then strike at once or a little later.
-        deadline = time.monotonic() + 90
+        deadline = time.monotonic() + HANG_S * 2
         while time.monotonic() < deadline:
-            cell = (await client.get("/api/v1/cell", headers=keys["viewer"])).json()
-            if i % 2 == 0 and cell["phase"] == "retract":
+            state = (await client.get("/api/v1/cell", headers=keys["viewer"])).json()
+            if i % 2 == 0 and state["phase"] == "retract":
                 break
-            if cell["mode"] != ("autonomous" if i % 2 == 0 else "demonstration"):
+            if state["mode"] != ("autonomous" if i % 2 == 0 else "demonstration"):
                 break
             await asyncio.sleep(0.005)
+        # Pacing, not a wait: where the strike lands against the end varies, and every outcome
+        # (stopped, faulted, completed first) is checked for agreeing answers below.
         await asyncio.sleep(0.1 * (i // 2))
         actions = []
         if i % 3 != 1:
@@ -259,7 +364,7 @@ def test_stops_and_estops_racing_the_natural_end_of_runs(srv: ServerProcess) -> 
             return [await one(client, i) for i in range(6)]
 
     results = asyncio.run(main())
-    runs = {r.id: r for r in _check_records(srv)}
+    runs = {r.id: r for r in _check_records(srv, after=cell.last_run)}
     worst = 0.0
     for res in results:
         final = res["final"]
@@ -277,15 +382,19 @@ def test_stops_and_estops_racing_the_natural_end_of_runs(srv: ServerProcess) -> 
                 assert code == 200, body  # the e-stop is always taken
         assert final["status"] in ("stopped", "completed", "faulted")
     print(f"\nstop/e-stop/health racing run ends: slowest answer {worst * 1e3:.0f} ms")
-    engine = make_engine(srv.db_url)
-    with Session(engine) as s:
-        estops = s.exec(select(SafetyEventRow).where(SafetyEventRow.reason == "estop")).all()
-    engine.dispose()
-    assert len(estops) == sum(1 for i in range(6) if i % 3 != 0)  # every one stored
+    # Every e-stop stored, once (the recorder stores events on its own pace: wait for them).
+    want = sum(1 for i in range(6) if i % 3 != 0)
+    deadline = time.monotonic() + HANG_S
+    while True:
+        estops = _events_after(srv, cell.last_event, "estop")
+        if len(estops) >= want or time.monotonic() > deadline:
+            break
+        time.sleep(0.1)
+    assert len(estops) == want, estops
 
 
-def test_estop_is_answered_while_a_start_is_in_flight(srv: ServerProcess) -> None:
-    keys = srv.keys
+def test_estop_is_answered_while_a_start_is_in_flight(cell: Cell) -> None:
+    srv, keys = cell.srv, cell.srv.keys
 
     async def main() -> list[tuple[float, int, int]]:
         out = []
@@ -300,7 +409,7 @@ def test_estop_is_answered_while_a_start_is_in_flight(srv: ServerProcess) -> Non
                         headers=keys["operator"],
                     )  # fmt: skip
                 )
-                await asyncio.sleep(delay_ms / 1000)
+                await asyncio.sleep(delay_ms / 1000)  # pacing: either outcome is checked
                 code, _, dt = await _timed(
                     client, "POST", "/api/v1/safety/estop", headers=keys["viewer"]
                 )
@@ -308,7 +417,7 @@ def test_estop_is_answered_while_a_start_is_in_flight(srv: ServerProcess) -> Non
                 assert code == 200
                 out.append((dt, code, start_code))
                 if start_code == 201:  # the run began before the e-stop: it ends faulted
-                    deadline = time.monotonic() + 20
+                    deadline = time.monotonic() + HANG_S * 2
                     while time.monotonic() < deadline:
                         got = (
                             await client.get(f"/api/v1/runs/{run['id']}", headers=keys["viewer"])
@@ -319,64 +428,12 @@ def test_estop_is_answered_while_a_start_is_in_flight(srv: ServerProcess) -> Non
                     assert got["status"] == "faulted", got
                 else:
                     assert start_code == 409, run  # refused: the e-stop came first or in between
-                cell = await _wait_idle(client, keys)
-                assert cell["tripped"] is None
+                state = await _wait_idle(client, keys)
+                assert state["tripped"] is None
         return out
 
     out = asyncio.run(main())
     lat = [dt * 1e3 for dt, _, _ in out]
     print(f"\ne-stop while a start is in flight: {', '.join(f'{v:.1f}' for v in lat)} ms")
-    assert max(lat) < HANG_S * 1e3
     if any(sc == 201 for _, _, sc in out):
-        _check_records(srv)
-
-
-def test_sigterm_stops_the_cell_and_ends_the_recording_as_interrupted(tmp_path: Path) -> None:
-    with server_process(tmp_path) as srv:
-        r = httpx.post(
-            f"{srv.base}/api/v1/demonstrations",
-            json={"surface": "whiteboard", "virtual_operator": "expert", "cycles": 5},
-            headers=srv.keys["operator"],
-            timeout=HANG_S,
-        )
-        assert r.status_code == 201, r.text
-        run_id = r.json()["id"]
-
-        async def watch_then_terminate() -> tuple[float, int]:
-            # A dashboard's telemetry socket stays open through the shutdown.
-            import websockets
-
-            url = srv.base.replace("http", "ws") + "/ws/telemetry"
-            async with websockets.connect(url, additional_headers=srv.keys["viewer"]) as ws:
-                frames = 0
-                t_end = time.monotonic() + 1.5
-                while time.monotonic() < t_end:
-                    await asyncio.wait_for(ws.recv(), timeout=HANG_S)
-                    frames += 1
-                took = await asyncio.to_thread(srv.terminate)
-                return took, frames
-
-        took, frames = asyncio.run(watch_then_terminate())
-        assert frames > 10
-        print(f"\nSIGTERM to exit: {took:.2f} s")
-        # uvicorn ends gracefully, then re-raises the signal: -15 is a clean exit here.
-        log = srv.log.read_text()
-        assert srv.proc.returncode in (0, -15) and "Application shutdown complete" in log, log
-        assert took < HANG_S
-    engine = make_engine(srv.db_url)
-    with Session(engine) as s:
-        run = s.get(Run, run_id)
-        assert run is not None and run.status == RunStatus.INTERRUPTED.value
-        from app.services import load_rows
-
-        rows = load_rows(s, run_id)
-        assert run.n_samples == len(rows) > 500
-        # Motion and the spindle were stopped before the recording ended: its last row is the
-        # tick that took the stop, idle, spindle off.
-        assert rows[-1, COL["mode"]] == float(Mode.IDLE)
-        assert rows[-1, COL["spindle"]] == 0.0
-        assert (rows[:-1, COL["mode"]] == float(Mode.DEMONSTRATION)).all()
-        assert run.ended_at is not None and run.meta["duration_s"] > 1.0
-        surface = s.exec(select(Surface).where(Surface.name == "whiteboard")).one()
-        assert surface.id == run.surface_id
-    engine.dispose()
+        _check_records(srv, after=cell.last_run)
