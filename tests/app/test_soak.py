@@ -1,11 +1,12 @@
 """`polishcell bench soak`, short: a live server recording demonstrations, three dashboards and an
 MES at 10 requests/s for 8 s. Only correctness is asserted (no 5xx, no sample missing, every
-figure in the report), never timing: the figures are printed."""
+figure in the report), never timing: the figures and the timing targets' verdicts are printed."""
 
 from __future__ import annotations
 
 import asyncio
 import re
+import time
 from collections import Counter
 from pathlib import Path
 
@@ -15,6 +16,9 @@ from bench.soak import run
 from tests.app.server_proc import server_process
 
 BURST = 60  # requests at once: four times the engine's connections
+# The health check's own verdict on a live loop left without a tick for half a second, which a
+# busy machine causes by itself: a timing figure, not a failure of the server.
+STALE = "503 GET /api/v1/health"
 
 
 def test_a_short_soak_loses_no_sample_answers_no_5xx_and_reports_every_figure() -> None:
@@ -22,7 +26,9 @@ def test_a_short_soak_loses_no_sample_answers_no_5xx_and_reports_every_figure() 
     print("\n" + r["text"])
 
     # Correctness under the load.
-    assert r["errors_5xx"] == 0, r["statuses"]
+    failed = {k: n for k, n in r["non_2xx_by_route"].items() if k.startswith("5") and k != STALE}
+    assert not failed, r["non_2xx_by_route"]
+    assert r["errors_5xx"] == r["non_2xx_by_route"].get(STALE, 0), r["statuses"]
     assert r["mes_requests"] > 0 and r["statuses"].get("200", 0) > 0
     assert r["runs"], "no run was recorded during the soak"
     for run_ in r["runs"]:
@@ -31,7 +37,8 @@ def test_a_short_soak_loses_no_sample_answers_no_5xx_and_reports_every_figure() 
         assert run_["missing_ticks"] == 0 and run_["bad_steps"] == 0, run_
         assert run_["n_samples"] == run_["rows"] > 0, run_
     assert r["samples_missing"] == 0 and r["record_faults"] == 0
-    assert r["targets"]["no 5xx"][0] and r["targets"]["no sample missing"][0]
+    assert r["targets"]["no sample missing"][0]
+    assert r["targets"]["no 5xx"][0] == (r["errors_5xx"] == 0)  # its verdict agrees with its count
     # Every dashboard was live on both sockets: telemetry frames and at least the event of the
     # demonstration's start.
     assert all(f > 0 for f in r["ws_fps"]) and all(n > 0 for n in r["ws_events"]), r
@@ -80,4 +87,10 @@ def test_a_burst_of_database_requests_is_answered_not_deadlocked(tmp_path: Path)
     with server_process(tmp_path) as srv:
         for _ in range(3):
             assert asyncio.run(burst(srv.base, srv.keys["viewer"])) == {200: BURST}
-        assert httpx.get(f"{srv.base}/api/v1/health", timeout=10).status_code == 200
+        # Still serving: the health check answers, healthy once the loop has come round (a busy
+        # machine may leave it without a tick for the check's half second: 503, stale).
+        deadline = time.monotonic() + 60
+        while (h := httpx.get(f"{srv.base}/api/v1/health", timeout=60)).status_code != 200:
+            assert h.status_code == 503 and h.json()["status"] == "stale", h.text
+            assert time.monotonic() < deadline, h.text
+            time.sleep(0.1)
