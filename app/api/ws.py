@@ -45,21 +45,26 @@ async def _serve(ws: WebSocket, clients: set[Client], queue_size: int) -> None:
 
     async def drain_incoming() -> None:
         # Notice a client that goes away even while nothing is being sent to it.
+        while (await ws.receive())["type"] != "websocket.disconnect":
+            pass
+
+    async def send_frames() -> None:
         while True:
-            await ws.receive()
+            await ws.send_bytes(await client.queue.get())
 
     reader = asyncio.create_task(drain_incoming())
+    sender = asyncio.create_task(send_frames())
     try:
-        while True:
-            frame = await client.queue.get()
-            await ws.send_bytes(frame)
-    except (WebSocketDisconnect, RuntimeError):
-        pass
+        # The first to end ends the socket: the client gone, or a send that failed. Waiting on the
+        # sender alone kept a socket whose client had left until the next frame came, and an idle
+        # cell sends none (the server's shutdown waited on it).
+        await asyncio.wait({reader, sender}, return_when=asyncio.FIRST_COMPLETED)
     finally:
         clients.discard(client)
-        reader.cancel()
-        with contextlib.suppress(asyncio.CancelledError, Exception):
-            await reader
+        for task in (reader, sender):
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError, WebSocketDisconnect, RuntimeError):
+                await task
 
 
 @router.websocket("/ws/telemetry")
