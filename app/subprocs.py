@@ -80,9 +80,10 @@ def popen_owned(args: list[str], **kwargs: Any) -> subprocess.Popen[Any]:
     )
 
 
-def stop_group(proc: subprocess.Popen[Any], timeout_s: float = 15.0) -> int:
+def stop_group(proc: subprocess.Popen[Any], timeout_s: float = 60.0) -> int:
     """SIGTERM to the child's whole process group, SIGKILL to what is left after `timeout_s`;
-    returns the child's exit status."""
+    returns the child's exit status. The deadlines are for a loaded machine: a server's shutdown
+    there can take many seconds, and even a killed process ends only once the kernel has it run."""
     if proc.poll() is None:
         _signal_group(proc, signal.SIGTERM)
         try:
@@ -91,7 +92,7 @@ def stop_group(proc: subprocess.Popen[Any], timeout_s: float = 15.0) -> int:
             pass
     # The group may outlive its leader (a child the server started): nothing of it stays.
     _signal_group(proc, signal.SIGKILL)
-    return proc.wait(5)
+    return proc.wait(60)
 
 
 def _signal_group(proc: subprocess.Popen[Any], sig: int) -> None:
