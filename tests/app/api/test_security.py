@@ -32,7 +32,7 @@ from tests.app.server_proc import ServerProcess, server_process
 MIB = 1024 * 1024
 ANSWER_TIMEOUT_S = 30.0  # a hang, not a slow machine
 # The real server's slowing of failed authentication: two free, then 0.4, 0.8, 1.6, 1.6 ... s.
-SRV_FREE, SRV_DELAY_MS, SRV_MAX_MS = 2, 400, 1600
+SRV_FREE, SRV_DELAY_MS, SRV_MAX_MS = 2, 400, 6400
 
 
 @pytest.fixture(scope="module")
@@ -235,12 +235,13 @@ def test_a_held_failure_holds_nobody_else_and_a_valid_key_is_answered_at_once(
 ) -> None:
     ok = srv.keys["viewer"]
     assert httpx.get(f"{srv.base}/api/v1/cell", headers=ok, timeout=10).status_code == 200
-    delays = [_delay_ms(_wrong(srv.base)) for _ in range(4)]
-    assert delays == [0, 0, SRV_DELAY_MS, 2 * SRV_DELAY_MS]
-    # The next failure is held 1.6 s; meanwhile the same address, with its valid key, and the
-    # health check are answered: they come back while the failure is still unanswered.
+    delays = [_delay_ms(_wrong(srv.base)) for _ in range(6)]
+    assert delays == [0, 0, SRV_DELAY_MS, 2 * SRV_DELAY_MS, 4 * SRV_DELAY_MS, 8 * SRV_DELAY_MS]
+    # The next failure is held 6.4 s; meanwhile the same address, with its valid key, and the
+    # health check are answered: they come back while the failure is still unanswered. (The
+    # hold is long so that a loaded machine's slow answers still come well inside it.)
     host, port = srv.base.removeprefix("http://").split(":")
-    hold_s = 4 * SRV_DELAY_MS / 1000
+    hold_s = 16 * SRV_DELAY_MS / 1000
     held_line = f"authentication failed again from {host}: answered in {hold_s:g} s"
     logged = _log_count(srv, held_line)
     with socket.create_connection((host, int(port)), timeout=ANSWER_TIMEOUT_S) as held:
@@ -259,7 +260,7 @@ def test_a_held_failure_holds_nobody_else_and_a_valid_key_is_answered_at_once(
         while b"\r\n\r\n" not in answer:
             answer += held.recv(65536)
     head = answer.decode("latin-1").lower()
-    assert head.startswith("http/1.1 401") and f"x-auth-delay-ms: {4 * SRV_DELAY_MS}" in head
+    assert head.startswith("http/1.1 401") and f"x-auth-delay-ms: {16 * SRV_DELAY_MS}" in head
     # The valid key in between forgot the failures: the next wrong key is free again.
     assert _delay_ms(_wrong(srv.base)) == 0
 
