@@ -8,7 +8,7 @@ from __future__ import annotations
 import re
 import shutil
 import time
-from collections.abc import Collection, Iterator
+from collections.abc import Callable, Collection, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -21,7 +21,19 @@ from tests.app.waits import wait_mode, wait_status
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 ARTIFACTS = Path(__file__).resolve().parents[2] / "artifacts"
-ARGS = ["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"]
+# WebGL (the 3D view) through SwiftShader; the page itself composited in software. Compositing
+# through SwiftShader too costs the GPU process a good part of a core for every frame of a page
+# that repaints, and a screenshot waits for such a frame: on a busy machine it took many seconds.
+ARGS = [
+    "--no-sandbox",
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
+    "--disable-gpu-compositing",
+]
+# Generous on purpose: a machine kept busy by other work is several times slower, and every wait
+# here is on a condition, so a long limit costs nothing where the condition comes quickly.
+WAIT_MS = 90_000
+SHOT_MS = 180_000  # a screenshot of the 3D view waits for a frame drawn in software
 pytestmark = pytest.mark.timeout(600)
 
 
@@ -43,7 +55,43 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, dict
 
 
 def api(base: str, key: str) -> httpx.Client:
-    return httpx.Client(base_url=base, headers={"X-API-Key": key}, timeout=30)
+    return httpx.Client(base_url=base, headers={"X-API-Key": key}, timeout=60)
+
+
+def poll(
+    fetch: Callable[[], dict], done: Callable[[dict], bool], timeout_s: float, what: str
+) -> dict:
+    """fetch() again until done(answer) holds; fails naming `what` and the last answer."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        got = fetch()
+        if done(got):
+            return got
+        if time.monotonic() > deadline:
+            raise AssertionError(f"{what} after {timeout_s:g} s: {got}")
+        time.sleep(0.25)
+
+
+def ended(job: dict) -> bool:
+    """A training run or report job that is no longer queued or running."""
+    return job["status"] not in ("queued", "running")
+
+
+def after_cell_time(client: httpx.Client, dt_s: float) -> dict:
+    """The cell once its clock has run `dt_s` simulated seconds past now (every tick up to then is
+    recorded), or once no run is active any more."""
+    t0 = client.get("/api/v1/cell").json()["t_s"]
+    return poll(
+        lambda: client.get("/api/v1/cell").json(),
+        lambda c: c["t_s"] >= t0 + dt_s or c["active_run"] is None,
+        120,
+        f"the cell's clock did not pass t = {t0 + dt_s:.2f} s",
+    )
+
+
+def shot(page: Any, path: Path, **kw: Any) -> None:
+    ARTIFACTS.mkdir(exist_ok=True)
+    page.screenshot(path=str(path), timeout=SHOT_MS, animations="disabled", **kw)
 
 
 @pytest.fixture(scope="module")
@@ -60,16 +108,16 @@ def model(server) -> int:
             body["seed"] = seed
             r = op.post("/api/v1/demonstrations", json=body)
             assert r.status_code == 201, r.text
-            assert wait_status(op, r.json()["id"], {}, timeout_s=120)["status"] == "completed"
+            assert wait_status(op, r.json()["id"], {}, timeout_s=180)["status"] == "completed"
             run_ids.append(r.json()["id"])
         r = eng.post("/api/v1/training-runs", json={"run_ids": run_ids, "epochs": 40})
         assert r.status_code == 202, r.text
-        deadline = time.monotonic() + 240
-        while time.monotonic() < deadline:
-            tr = eng.get(f"/api/v1/training-runs/{r.json()['id']}").json()
-            if tr["status"] not in ("queued", "running"):
-                break
-            time.sleep(0.5)
+        tr = poll(
+            lambda: eng.get(f"/api/v1/training-runs/{r.json()['id']}").json(),
+            ended,
+            300,
+            "the training run has not ended",
+        )
         assert tr["status"] == "completed", tr
         r = eng.post(f"/api/v1/models/{tr['model_id']}/activate", json={"surface": "whiteboard"})
         assert r.status_code == 200, r.text
@@ -95,6 +143,8 @@ class Watched:
 
 def open_page(browser: Any, width: int = 1280, height: int = 800) -> Watched:
     page = browser.new_page(viewport={"width": width, "height": height})
+    page.set_default_timeout(WAIT_MS)
+    page.set_default_navigation_timeout(WAIT_MS)
     w = Watched(page)
     page.on("console", lambda m: w.errors.append(m.text) if m.type == "error" else None)
     page.on("pageerror", lambda e: w.errors.append(f"uncaught: {e}"))
@@ -112,8 +162,8 @@ def sign_in(page: Any, base: str, key: str) -> None:
     page.wait_for_selector("#signin", state="visible")
     page.fill("#key", key)
     page.click("#signin button[type=submit]")
-    page.wait_for_selector("#app", state="visible", timeout=10000)
-    page.wait_for_function("document.getElementById('mode').textContent !== '—'", timeout=10000)
+    page.wait_for_selector("#app", state="visible")
+    page.wait_for_function("document.getElementById('mode').textContent !== '—'")
 
 
 def test_the_page_asks_for_a_key_then_shows_the_cell(browser, server) -> None:
@@ -153,10 +203,8 @@ def test_the_page_asks_for_a_key_then_shows_the_cell(browser, server) -> None:
     # The role is the server's (GET /api/v1/session), not what the browser remembers.
     page.evaluate("localStorage.setItem('polishcell.role', 'admin')")
     page.reload()
-    page.wait_for_selector("#app", state="visible", timeout=10000)
-    page.wait_for_function(
-        "document.getElementById('role').textContent === 'signed in as viewer'", timeout=10000
-    )
+    page.wait_for_selector("#app", state="visible")
+    page.wait_for_function("document.getElementById('role').textContent === 'signed in as viewer'")
     assert page.evaluate("localStorage.getItem('polishcell.role')") == "viewer"
     assert page.is_disabled("#demo-start")
     w.check({(401, "api/v1/session")})
@@ -175,6 +223,15 @@ def console(page: Any, expr: str) -> Any:
     return page.evaluate(f"(() => {{ const c = window.__console; return {expr}; }})()")
 
 
+# Every trend chart drawn at its present size (a column per pixel of its plot), with ticks in it.
+TRENDS_DRAWN = """(() => {
+  const tr = window.__console.trends;
+  const w = Math.max(200, tr.root.clientWidth - 14);
+  return tr.charts.length > 0 && tr.charts.every(
+    (t) => t.u.width === w && t.env && t.env.x.length === t.bins && t.env.ticks > 0);
+})()"""
+
+
 def test_a_lost_telemetry_socket_shows_and_reconnects_with_a_fresh_ticket(browser, server) -> None:
     base, keys = server
     w = open_page(browser)
@@ -188,7 +245,7 @@ def test_a_lost_telemetry_socket_shows_and_reconnects_with_a_fresh_ticket(browse
     page.on("request", request)
     sign_in(page, base, keys["viewer"])
     live = "document.getElementById('connection').textContent === 'live'"
-    page.wait_for_function(live, timeout=10000)
+    page.wait_for_function(live)
     # Frames stream while the cell moves (an idle headless cell does not tick): the MES starts a
     # demonstration.
     op = api(base, keys["operator"])
@@ -198,30 +255,31 @@ def test_a_lost_telemetry_socket_shows_and_reconnects_with_a_fresh_ticket(browse
     r = op.post("/api/v1/demonstrations", json=body)
     assert r.status_code == 201, r.text
     run_id = r.json()["id"]
-    page.wait_for_function("window.__console.stats.frames > 0", timeout=10000)
+    page.wait_for_function("window.__console.stats.frames > 0")
     before = len(tickets)
-    # The socket drops (closed from the page's side): the status bar says so at once.
+    # The socket drops (closed from the page's side): the status bar says so before it is live
+    # again. The observer records every text it shows, with its class, so that a reconnection
+    # quicker than a look at the page still leaves its trace.
     page.evaluate(
         """(() => {
         const el = document.getElementById('connection');
         window.__seen = [];
-        new MutationObserver(() => window.__seen.push(el.textContent))
-          .observe(el, { childList: true, characterData: true, subtree: true });
+        new MutationObserver(() => window.__seen.push([el.textContent, el.className])).observe(
+          el, { childList: true, characterData: true, subtree: true, attributes: true });
         window.__oldWs = window.__console.telemetry.ws;
         window.__oldWs.close();
     })()"""
     )
-    page.wait_for_function(
-        "document.getElementById('connection').textContent.startsWith('LOST')", timeout=5000
-    )
-    assert "abn-high" in page.get_attribute("#connection", "class")
+    page.wait_for_function("window.__seen.some(([t]) => t.startsWith('LOST'))")
+    lost = [c for t, c in page.evaluate("window.__seen") if t.startswith("LOST")]
+    assert "abn-high" in lost[0], lost
     # ...then it is live again by itself, on a new socket with a fresh ticket, and frames arrive.
-    page.wait_for_function(live, timeout=15000)
+    page.wait_for_function(live)
     assert page.evaluate("window.__console.telemetry.ws !== window.__oldWs")
     assert len(tickets) > before, tickets
     frames = console(page, "c.stats.frames")
-    page.wait_for_function(f"window.__console.stats.frames > {frames}", timeout=10000)
-    seen = page.evaluate("window.__seen")
+    page.wait_for_function(f"window.__console.stats.frames > {frames}")
+    seen = [t for t, _ in page.evaluate("window.__seen")]
     assert any(t.startswith("LOST · retry") for t in seen) and seen[-1] == "live", seen
     assert op.post(f"/api/v1/runs/{run_id}/stop").status_code == 200
     assert wait_status(op, run_id, {})["status"] == "stopped"
@@ -249,23 +307,23 @@ def test_a_virtual_expert_demonstration_starts_streams_and_stops_from_the_page(
     assert page.is_disabled("#demo-start")
     assert page.inner_text("#why-f-demo") == "stop the demonstration first"
     # The trends' data grow, tick by tick, and the colormap fills.
-    page.wait_for_function("window.__console.liveMap.points > 50", timeout=30000)
+    page.wait_for_function("window.__console.liveMap.points > 50")
     ticks0 = console(page, "c.ring.written")
     points0 = console(page, "c.liveMap.points")
-    page.wait_for_timeout(1500)
-    assert console(page, "c.ring.written") > ticks0
-    assert console(page, "c.liveMap.points") > points0
+    page.wait_for_function(
+        "([t, p]) => window.__console.ring.written > t && window.__console.liveMap.points > p",
+        arg=[ticks0, points0],
+    )
     assert console(page, "c.trends.charts.every((t) => t.env && t.env.ticks > 0)")
     assert console(page, "c.stats.lost") == 0
     legend = page.inner_text("#plot-fenvn")
     assert "F_env,n" in legend and " N" in legend and "limit 80 N" in legend
-    ARTIFACTS.mkdir(exist_ok=True)
     page.evaluate("window.scrollTo(0, 0)")
-    page.wait_for_timeout(3000)
-    page.screenshot(path=str(ARTIFACTS / "console-operate-streaming-1280x800.png"))
+    page.wait_for_function(TRENDS_DRAWN)
+    shot(page, ARTIFACTS / "console-operate-streaming-1280x800.png")
     page.set_viewport_size({"width": 1920, "height": 1080})
-    page.wait_for_timeout(2000)
-    page.screenshot(path=str(ARTIFACTS / "console-operate-streaming-1920x1080.png"))
+    page.wait_for_function(TRENDS_DRAWN)
+    shot(page, ARTIFACTS / "console-operate-streaming-1920x1080.png")
     page.set_viewport_size({"width": 1280, "height": 800})
     run_id = int(re.search(r"demonstration (\d+) recording", page.inner_text("#demo-msg"))[1])
     page.click("#run-stop")
@@ -303,7 +361,7 @@ def test_my_own_hand_pushes_from_the_page_and_the_push_is_recorded(browser, serv
     assert "pushing [10.0, 0.0, 0.0] N for 1 s" in page.inner_text("#push-msg")
     run_id = int(re.search(r"demonstration (\d+) recording", page.inner_text("#demo-msg"))[1])
     with api(base, keys["operator"]) as op:
-        time.sleep(1.0)  # headless pacing: a simulated second is far less than that
+        after_cell_time(op, 1.0)  # the whole push, on the cell's own clock
         page.click("#run-stop")
         assert wait_status(op, run_id, {})["status"] == "stopped"
         samples = op.get(f"/api/v1/runs/{run_id}/samples").json()
@@ -326,17 +384,15 @@ def test_the_active_model_polishes_from_the_page_and_a_push_gets_in(browser, ser
     page.wait_for_selector("#auto-msg.ok")
     run_id = int(re.search(r"autonomous run (\d+) started", page.inner_text("#auto-msg"))[1])
     page.wait_for_function("document.getElementById('mode').textContent === 'AUTONOMOUS'")
-    page.wait_for_function(
-        "document.getElementById('phase').textContent === 'phase: polish'", timeout=60000
-    )
+    page.wait_for_function("document.getElementById('phase').textContent === 'phase: polish'")
     page.fill("#push-force", "8")
     page.fill("#push-duration", "2")
     page.click("#push-py")
     page.wait_for_selector("#push-msg.ok")
-    time.sleep(1.0)
-    page.click("#run-stop")
     with api(base, keys["operator"]) as op:
-        run = wait_status(op, run_id, {}, timeout_s=60)
+        after_cell_time(op, 2.0)  # the whole push, on the cell's own clock
+        page.click("#run-stop")
+        run = wait_status(op, run_id, {}, timeout_s=120)
         samples = op.get(f"/api/v1/runs/{run_id}/samples?every=2").json()
     assert run["kind"] == "autonomous" and run["status"] == "stopped", run
     hand_y = [r[samples["columns"].index("hand_y")] for r in samples["rows"]]
@@ -354,17 +410,19 @@ def test_stop_latches_reset_needs_a_confirmation_and_control_is_local(browser, s
     assert "ISO 13850" in page.inner_text("#stop") and "Esc" in page.inner_text("#stop")
     page.keyboard.press("Escape")
     with api(base, keys["viewer"]) as viewer:
-        cell = wait_mode(viewer, {}, "fault")
+        cell = wait_mode(viewer, {}, "fault", timeout_s=120)
         assert cell["tripped"]
         page.wait_for_function("document.getElementById('mode').textContent === 'STOPPED'")
         assert cell["tripped"] in page.inner_text("#tripped")
         # The alarm, its priority in a word and its first-out, acknowledged from the page.
         page.click(".tab[data-view=alarms]")
         if "/api/v1/alarms" in httpx.get(f"{base}/openapi.json").json()["paths"]:
-            row = page.wait_for_selector("#alarms-table tr[data-alarm]")
+            # A locator, not a handle: the table is redrawn when the alarms change.
+            row = page.locator("#alarms-table tr[data-alarm]").first
+            row.wait_for()
             text = row.inner_text()
             assert "Medium" in text and "FIRST OUT" in text and "unacknowledged" in text
-            row.query_selector("button[data-ack]").click()
+            row.locator("button[data-ack]").click()
             page.wait_for_function(
                 "document.querySelector('#alarms-table tr[data-alarm]').textContent"
                 ".includes('acknowledged by')"
@@ -379,7 +437,7 @@ def test_stop_latches_reset_needs_a_confirmation_and_control_is_local(browser, s
         assert viewer.get("/api/v1/cell").json()["mode"] == "fault"
         page.click("#reset")
         page.click("#reset-confirm")
-        wait_mode(viewer, {}, "idle")
+        wait_mode(viewer, {}, "idle", timeout_s=120)
     page.wait_for_function("document.getElementById('mode').textContent === 'IDLE'")
     # The validator's refusal of unstable parameters, word for word, next to Apply.
     page.click(".tab[data-view=operate]")
@@ -412,54 +470,76 @@ def test_the_3d_view_comes_from_the_app_s_origin_behind_the_session(browser, ser
     )
     frame = page.query_selector("#viewer-frame").content_frame()
     assert frame.url.startswith(f"{base}/viewer/"), frame.url  # viser may add a query
-    frame.wait_for_selector("canvas", timeout=30000)  # viser's scene, drawn in the page
+    frame.wait_for_selector("canvas")  # viser's scene, drawn in the page
     assert "through this app" in page.inner_text("#viewer-note")
     assert httpx.get(f"{base}/viewer/").status_code == 401
     w.check()
     page.close()
 
 
-VIEWS = [
-    "operate",
-    "alarms",
-    "runs",
-    "training",
-    "models",
-    "analysis",
-    "orders",
-    "events",
-    "reports",
-    "viewer3d",
-    "diagnostics",
-]
+# Each view once it shows what it loads (an empty answer shows too, in words), so that the width
+# is measured and the photograph taken on the view as it stands.
+_D = "document.getElementById"
+VIEWS = {
+    "operate": "document.querySelectorAll('#plots .uplot').length"
+    " === window.__console.trends.charts.length && !window.__console.liveMap.dirty",
+    "alarms": "document.querySelector('#alarms-table tbody tr') !== null"
+    f" || {_D}('alarms-msg').classList.contains('missing')",
+    "runs": f"{_D}('runs-page').textContent !== ''",
+    "training": f"""(() => {{
+      if (!document.querySelector('#tr-table tbody tr')) return false;
+      if ({_D}('tr-table').textContent.includes('no training runs yet')) return true;
+      if ({_D}('tr-progress-text').textContent.includes(': completed'))
+        return {_D}('tr-fig-note').textContent !== '';
+      return document.querySelector('#tr-folds tbody tr') !== null;
+    }})()""",
+    "models": "document.querySelector('#models-table tbody tr') !== null"
+    " && document.querySelector('#activations-table tbody tr') !== null",
+    "analysis": f"""{_D}('an-note').textContent.startsWith('Tick')
+      || (['a', 'b'].every((k) => {_D}(`an-map-${{k}}-title`).textContent.includes(':'))
+          && {_D}('an-fig43-note').textContent !== '')""",
+    "orders": "document.querySelector('#orders-table tbody tr') !== null",
+    "events": f"{_D}('ev-page').textContent !== ''",
+    "reports": f"{_D}('reports').textContent !== 'none yet'",
+    "viewer3d": f"!{_D}('viewer-frame').hidden",
+    "diagnostics": "document.querySelector('#diag-table tbody tr') !== null",
+}
+# The run opened in the runs view: its path, its four plots and its ink maps.
+RUN_OPENED = f"""{_D}('run-map-note').textContent.includes('points')
+  && document.querySelectorAll('#run-plots .uplot').length === 4
+  && !{_D}('run-plots').textContent.includes('loading…')
+  && {_D}('ink-after-note').textContent !== ''"""
 
 
 @pytest.mark.parametrize("size", [(1280, 800), (1920, 1080)])
 def test_every_view_fits_the_screen_and_is_photographed(browser, server, size) -> None:
     base, keys = server
     width, height = size
-    ARTIFACTS.mkdir(exist_ok=True)
     w = open_page(browser, width, height)
     page = w.page
     sign_in(page, base, keys["operator"])
     take_control(page)
     with api(base, keys["operator"]) as op:
         runs = op.get("/api/v1/runs").json()
-    for view in VIEWS:
+    for view, ready in VIEWS.items():
         page.click(f".tab[data-view={view}]")
+        page.wait_for_function(ready)
         if view == "runs" and runs:
             page.check(f"input[data-pick='{runs[0]['id']}']")
             page.click(f"button[data-open='{runs[0]['id']}']")
-            page.wait_for_function(
-                "document.getElementById('run-map-note').textContent.includes('points')"
-            )
-        page.wait_for_timeout(800)
+            page.wait_for_function(RUN_OPENED)
+        if view == "viewer3d":  # viser's page up, its scene's canvas in it
+            page.frame_locator("#viewer-frame").locator("canvas").first.wait_for()
         assert page.evaluate("document.documentElement.scrollWidth") <= width, view
-        page.screenshot(path=str(ARTIFACTS / f"console-{view}-{width}x{height}.png"))
+        shot(page, ARTIFACTS / f"console-{view}-{width}x{height}.png")
     page.click("#theme")
     page.click(".tab[data-view=operate]")
-    page.wait_for_timeout(500)
-    page.screenshot(path=str(ARTIFACTS / f"console-operate-dark-{width}x{height}.png"))
+    # The charts are built again in the dark palette at once; the live map is drawn in it when
+    # the operate view's next animation frame comes.
+    page.wait_for_function(
+        "document.documentElement.dataset.theme === 'dark' && !window.__console.liveMap.dirty"
+    )
+    shot(page, ARTIFACTS / f"console-operate-dark-{width}x{height}.png")
     assert page.evaluate("localStorage.getItem('polishcell.theme')") == "dark"
     page.click("#theme")
     # Targets for gloved hands: every button at least 15 mm (57 CSS px) high and wide.
@@ -473,6 +553,12 @@ def test_every_view_fits_the_screen_and_is_photographed(browser, server, size) -
     page.close()
 
 
+# A quick report runs every use-case of the thesis in its own process (several CPU-minutes); on a
+# machine kept busy by other work it takes several times as long.
+REPORT_S = 2400
+
+
+@pytest.mark.timeout(REPORT_S + 300)
 def test_a_quick_report_started_from_the_page_opens_with_its_checks_and_figures(
     browser, server
 ) -> None:
@@ -490,14 +576,17 @@ def test_a_quick_report_started_from_the_page_opens_with_its_checks_and_figures(
     page.wait_for_function(
         f"document.getElementById('reports').textContent.includes('report {job_id}')"
     )
-    deadline = time.monotonic() + 400
-    while time.monotonic() < deadline:
-        st = httpx.get(f"{base}/api/v1/usecase-reports/{job_id}", headers=eng).json()
-        if st["status"] not in ("queued", "running"):
-            break
-        time.sleep(1.0)
+    with httpx.Client(base_url=base, headers=eng, timeout=60) as c:
+        st = poll(
+            lambda: c.get(f"/api/v1/usecase-reports/{job_id}").json(),
+            ended,
+            REPORT_S,
+            f"report {job_id} has not ended",
+        )
     assert st["status"] == "completed", st
-    link = page.wait_for_selector("#reports a[href$='report.html']", timeout=15000)
+    # A locator, not a handle: the list is redrawn every few seconds while the view is open.
+    link = page.locator(f"#reports a[href='/api/v1/usecase-reports/{job_id}/files/report.html']")
+    link.wait_for()
     assert f"{st['checks_passed']} of {st['checks_total']} checks hold" in page.inner_text(
         "#reports"
     )
@@ -505,12 +594,10 @@ def test_a_quick_report_started_from_the_page_opens_with_its_checks_and_figures(
         f"document.querySelectorAll('#checks-table tbody tr').length === {st['checks_total']}"
     )
     assert page.locator("#checks-figures a").count() >= 1
-    shot_name = ARTIFACTS / "reports-checks.png"
-    ARTIFACTS.mkdir(exist_ok=True)
-    page.screenshot(path=str(shot_name), full_page=True)
+    shot(page, ARTIFACTS / "reports-checks.png", full_page=True)
     w.check()
     link.click()
-    page.wait_for_load_state("load")
+    page.wait_for_url(f"**/usecase-reports/{job_id}/files/report.html")  # and its load
     assert page.title() == "polishcell use-case report"
     widths = page.eval_on_selector_all("img", "els => els.map(e => e.naturalWidth)")
     assert len(widths) == len(st["files"]) - 3 and all(w > 0 for w in widths), widths

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import csv
 import io
-import time
 from collections.abc import Iterator
 from datetime import date, timedelta
 from pathlib import Path
@@ -19,8 +18,9 @@ import httpx
 import pytest
 
 from tests.app.live import live_server
-from tests.app.test_frontend import ARTIFACTS, Watched, open_page, sign_in
+from tests.app.test_frontend import ARTIFACTS, Watched, ended, open_page, poll, sign_in
 from tests.app.test_frontend import browser as browser  # the same Chromium fixture
+from tests.app.test_frontend import shot as photograph
 from tests.app.waits import wait_status
 
 pytestmark = pytest.mark.timeout(900)
@@ -32,7 +32,7 @@ def cell(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
     the naive operator, two cycles each) and one on another surface, recorded by the MES."""
     with live_server(Path(tmp_path_factory.mktemp("workspace"))) as (base, keys):
         runs: dict[str, list[int]] = {"expert": [], "naive": [], "other": []}
-        with httpx.Client(base_url=base, headers={"X-API-Key": keys["engineer"]}, timeout=30) as c:
+        with httpx.Client(base_url=base, headers={"X-API-Key": keys["engineer"]}, timeout=60) as c:
             assert c.post("/api/v1/control", json={"location": "remote"}).status_code == 200
             surfaces = [s["name"] for s in c.get("/api/v1/surfaces").json()]
             other = next(s for s in surfaces if s != "whiteboard")
@@ -52,14 +52,13 @@ def cell(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
                 }
                 r = c.post("/api/v1/demonstrations", json=body)
                 assert r.status_code == 201, r.text
-                assert wait_status(c, r.json()["id"], {}, timeout_s=180)["status"] == "completed"
+                assert wait_status(c, r.json()["id"], {}, timeout_s=300)["status"] == "completed"
                 runs[who].append(int(r.json()["id"]))
         yield {"base": base, "keys": keys, "runs": runs, "other": other}
 
 
 def shot(page: Any, name: str) -> None:
-    ARTIFACTS.mkdir(exist_ok=True)
-    page.screenshot(path=str(ARTIFACTS / f"workspace-{name}.png"), full_page=True)
+    photograph(page, ARTIFACTS / f"workspace-{name}.png", full_page=True)
 
 
 def engineer_page(browser: Any, cell: dict[str, Any]) -> Watched:
@@ -146,7 +145,7 @@ def test_a_run_exports_as_csv_and_parquet_and_both_read_back(browser, cell, tmp_
     page = w.page
     run = cell["runs"]["expert"][1]
     page.click(".tab[data-view=runs]")
-    page.wait_for_selector(f"button[data-open='{run}']").click()
+    page.click(f"button[data-open='{run}']")  # by selector: the table may redraw meanwhile
     title = "document.getElementById('run-title').textContent"
     page.wait_for_function(f"{title}.includes('Run {run}')")
     with page.expect_download() as got:
@@ -182,13 +181,20 @@ def test_training_from_the_page_progresses_to_its_end_and_shows_folds_and_fig_4_
     page.fill("#tr-epochs", "300")
     page.click("#tr-start")
     page.wait_for_function("document.getElementById('tr-msg').textContent.includes('started')")
-    seen: list[float] = []
-    deadline = time.monotonic() + 600
-    while time.monotonic() < deadline:
-        seen.append(float(page.eval_on_selector("#tr-progress", "e => e.value")))
-        if "completed" in page.inner_text("#tr-progress-text"):
-            break
-        time.sleep(0.2)
+    # Every value the bar shows from here on, as the page sets it (not sampled).
+    page.evaluate(
+        """(() => {
+        const bar = document.getElementById('tr-progress');
+        window.__bar = [bar.value];
+        new MutationObserver(() => window.__bar.push(bar.value))
+          .observe(bar, { attributes: true, attributeFilter: ['value'] });
+    })()"""
+    )
+    page.wait_for_function(
+        "document.getElementById('tr-progress-text').textContent.includes('completed')",
+        timeout=600_000,  # 300 epochs per fold, on two cores that others may keep busy
+    )
+    seen = [float(v) for v in page.evaluate("window.__bar")]
     text = page.inner_text("#tr-progress-text")
     assert "completed" in text and "100 %" in text, text
     between = sorted(set(seen))
@@ -220,18 +226,22 @@ def test_a_model_is_activated_from_the_page_and_a_refused_one_says_why(browser, 
         json={"surfaces": ["whiteboard"], "features": "nocopy", "epochs": 40},
     )
     assert r.status_code == 202, r.text
-    deadline = time.monotonic() + 300
-    while time.monotonic() < deadline:
-        tr = httpx.get(f"{base}/api/v1/training-runs/{r.json()['id']}", headers=eng).json()
-        if tr["status"] not in ("queued", "running"):
-            break
-        time.sleep(0.5)
+    tr = poll(
+        lambda: httpx.get(
+            f"{base}/api/v1/training-runs/{r.json()['id']}", headers=eng, timeout=60
+        ).json(),
+        ended,
+        600,
+        "the training run has not ended",
+    )
     assert tr["status"] == "completed", tr
     model = tr["model_id"]
     w = engineer_page(browser, cell)
     page = w.page
     page.click(".tab[data-view=models]")
-    row = page.wait_for_selector(f"#models-table tr[data-model='{model}']")
+    # A locator, not a handle: the table is redrawn when the models or their decisions change.
+    row = page.locator(f"#models-table tr[data-model='{model}']")
+    row.wait_for()
     assert "n/a, no fed-back inputs" in row.inner_text()
     # Its inputs, and its cross-validated RMSE beside the baselines', as the API stores them.
     stored = httpx.get(f"{base}/api/v1/models/{model}", headers=eng).json()
@@ -322,12 +332,14 @@ def test_orders_and_events_are_listed(browser, cell) -> None:
         json={"order_id": "WO-page-1", "surface": "whiteboard", "cycles": 1},
     )
     assert r.status_code in (201, 202), r.text
-    deadline = time.monotonic() + 180
-    while time.monotonic() < deadline:
-        order = httpx.get(f"{cell['base']}/api/v1/work-orders/WO-page-1", headers=mes).json()
-        if order["state"] not in ("waiting", "running"):
-            break
-        time.sleep(0.5)
+    order = poll(
+        lambda: httpx.get(
+            f"{cell['base']}/api/v1/work-orders/WO-page-1", headers=mes, timeout=60
+        ).json(),
+        lambda o: o["state"] not in ("waiting", "running"),
+        600,
+        "the work order has not ended",
+    )
     page.click(".tab[data-view=orders]")
     # A locator, not a handle: the table is redrawn as it refreshes, and a handle goes stale.
     row = page.locator("#orders-table tr[data-order='WO-page-1']")
