@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -37,11 +38,19 @@ def server(
     """The app in a TestClient on SQLite; on PostgreSQL too for tests marked BOTH_DATABASES."""
     url = None
     if getattr(request, "param", "sqlite") == "postgresql":
-        url = _postgres_url(f"polishcell_test_{abs(hash(request.node.nodeid)) % 10**8}")
+        name = f"polishcell_test_{abs(hash(request.node.nodeid)) % 10**8}_{os.getpid()}"
+        url = _postgres_url(name)
     settings = Settings(data_dir=tmp_path, pacing="headless", database_url=url, viewer=False)
     upgrade(settings.db_url())
     engine = make_engine(settings.db_url())
     keys = {r.name.lower(): {"X-API-Key": create_key(engine, r)} for r in Role}
     engine.dispose()
-    with TestClient(create_app(settings)) as client:
-        yield client, keys, settings
+    try:
+        with TestClient(create_app(settings)) as client:
+            yield client, keys, settings
+    finally:
+        if url is not None:  # the database goes with the test (a name is used once)
+            import psycopg
+
+            with psycopg.connect(PG_ADMIN_URL, autocommit=True, connect_timeout=3) as conn:
+                conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')

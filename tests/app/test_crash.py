@@ -51,7 +51,7 @@ def database(
     fresh PostgreSQL database (through POLISHCELL_DATABASE_URL, which the server processes
     inherit)."""
     if request.param == "postgresql":
-        name = f"polishcell_crash_{abs(hash(request.node.nodeid)) % 10**8}"
+        name = f"polishcell_crash_{abs(hash(request.node.nodeid)) % 10**8}_{os.getpid()}"
         monkeypatch.setenv("POLISHCELL_DATABASE_URL", _postgres_url(name))
     else:
         monkeypatch.delenv("POLISHCELL_DATABASE_URL", raising=False)

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import io
 import json
+import os
 import time
 from collections.abc import Iterator
 from datetime import UTC, datetime, timedelta, timezone
@@ -68,7 +69,8 @@ def _url(backend: str, tmp_path: Path, name: str) -> str:
 
 @pytest.mark.parametrize("backend", ["sqlite", "postgresql"])
 def test_migration_0006_applies_on_a_database_with_data(backend: str, tmp_path: Path) -> None:
-    url = _url(backend, tmp_path, "polishcell_test_migration_0006")
+    # The process id in the name: two test runs on one PostgreSQL never drop each other's.
+    url = _url(backend, tmp_path, f"polishcell_test_migration_0006_{os.getpid()}")
     command.upgrade(alembic_config(url), "0005")
     engine = make_engine(url)
     try:
