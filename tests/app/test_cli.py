@@ -111,3 +111,13 @@ def test_demo_on_a_user_defined_surface_from_a_json_file(tmp_path: Path) -> None
     bad.write_text(json.dumps({**spec, "friction_mean": -1}))
     p = _run("demo", "--surface", str(bad), "--out", str(tmp_path / "b.csv"))
     assert p.returncode == 2 and "cannot use surface file" in p.stderr
+
+
+def test_bench_server_runs_the_server_at_the_rate_asked_and_prints_it() -> None:
+    p = _run("bench", "server", "--control-hz", "250", "--seconds", "2", "--db-rps", "0", "--json")
+    assert p.returncode == 0, p.stderr
+    report = json.loads(p.stdout)
+    # The rate the server itself reports, not the flag echoed back.
+    assert report["control_hz"] == 250.0
+    assert report["text"].startswith("server live at 250 Hz")
+    assert "(target 250)" in report["text"]
