@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import re
 import shutil
-import time
 from collections.abc import Callable, Collection, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -16,6 +15,7 @@ from typing import Any
 import httpx
 import pytest
 
+from tests.app import waits
 from tests.app.live import free_port, live_server
 from tests.app.waits import wait_mode, wait_status
 
@@ -61,15 +61,9 @@ def api(base: str, key: str) -> httpx.Client:
 def poll(
     fetch: Callable[[], dict], done: Callable[[dict], bool], timeout_s: float, what: str
 ) -> dict:
-    """fetch() again until done(answer) holds; fails naming `what` and the last answer."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        got = fetch()
-        if done(got):
-            return got
-        if time.monotonic() > deadline:
-            raise AssertionError(f"{what} after {timeout_s:g} s: {got}")
-        time.sleep(0.25)
+    """fetch() again, every 0.25 s, until done(answer) holds (the shared wait's order of
+    arguments as these tests call it)."""
+    return waits.poll(fetch, done, what, timeout_s, every_s=0.25)
 
 
 def ended(job: dict) -> bool:

@@ -4,9 +4,7 @@ from __future__ import annotations
 
 import io
 import time
-from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -22,29 +20,16 @@ from app.settings import Settings
 from app.tables import Role, Run, RunStatus
 from controller.safety import SafetyLimits
 from tests.app.databases import BOTH_DATABASES
-from tests.app.waits import wait_events, wait_mode, wait_status
+from tests.app.waits import poll, wait_events, wait_mode, wait_status
 
 DEADLINE_S = 120.0  # a wait longer than this is a hang, not a busy machine
-
-
-def _poll(
-    get: Callable[[], Any], until: Callable[[Any], bool], what: str, timeout_s: float = DEADLINE_S
-) -> Any:
-    """What `get` returns once `until` holds of it."""
-    deadline = time.monotonic() + timeout_s
-    got = get()
-    while not until(got):
-        assert time.monotonic() < deadline, f"{what}: still {got} after {timeout_s:g} s"
-        time.sleep(0.05)
-        got = get()
-    return got
 
 
 def test_health_needs_no_key_and_everything_else_does(server) -> None:
     client, keys, _ = server
     # A loaded machine may leave the loop's thread unscheduled for the health check's half second
     # (503, stale): it is well once it comes round.
-    h = _poll(lambda: client.get("/api/v1/health"), lambda r: r.status_code == 200, "health").json()
+    h = poll(lambda: client.get("/api/v1/health"), lambda r: r.status_code == 200, "health").json()
     assert h["status"] == "ok" and h["loop"]["running"] and h["loop"]["mode"] == "idle"
     assert h["loop"]["failed_ticks"] == 0 and h["loop"]["last_failure"] is None
     r = client.get("/api/v1/cell")
@@ -180,7 +165,7 @@ def test_stop_estop_reset_and_safety_events(server) -> None:
     body = {"surface": "chipboard", "virtual_operator": "expert", "cycles": 5}
     run = client.post("/api/v1/demonstrations", json=body, headers=op).json()
     # The stop comes to a run under way: some of it stored.
-    _poll(
+    poll(
         lambda: client.get(f"/api/v1/runs/{run['id']}", headers=op).json(),
         lambda r: r["n_samples"] > 0,
         "the demonstration's first samples",
@@ -316,7 +301,7 @@ def _train(client: TestClient, eng: dict[str, str], body: dict) -> dict:
     r = client.post("/api/v1/training-runs", json=body, headers=eng)
     assert r.status_code == 202, r.text
     tr_id = r.json()["id"]
-    tr: dict = _poll(
+    tr: dict = poll(
         lambda: client.get(f"/api/v1/training-runs/{tr_id}", headers=eng).json(),
         lambda tr: tr["status"] in ("completed", "failed", "cancelled"),
         f"training run {tr_id}",
@@ -375,7 +360,7 @@ def test_end_to_end_demonstrate_train_activate_polish_and_fulfil_a_work_order(se
     order = {"order_id": "WO-E2E-1", "surface": "whiteboard", "cycles": 2}
     r = client.post("/api/v1/work-orders", json=order, headers=op)
     assert r.status_code == 201, r.text
-    o = _poll(
+    o = poll(
         lambda: client.get("/api/v1/work-orders/WO-E2E-1", headers=op).json(),
         lambda o: o["state"] not in ("waiting", "running"),
         "work order WO-E2E-1",
@@ -439,7 +424,7 @@ def test_work_orders_are_idempotent_queued_and_fail_without_a_model(server) -> N
         got: dict = client.get(f"/api/v1/work-orders/{order_id}", headers=op).json()
         return got
 
-    o = _poll(lambda: order("WO-1001"), lambda o: o["state"] != "waiting", "WO-1001")
+    o = poll(lambda: order("WO-1001"), lambda o: o["state"] != "waiting", "WO-1001")
     assert o["state"] == "failed" and "no active model" in o["error"]
     c = client.post("/api/v1/work-orders/WO-1001/cancel", headers=op)
     assert c.status_code == 409 and "is failed" in c.json()["detail"]
@@ -450,7 +435,7 @@ def test_work_orders_are_idempotent_queued_and_fail_without_a_model(server) -> N
     r = client.post("/api/v1/work-orders", json={**body, "order_id": "WO-1002"}, headers=op)
     assert r.status_code == 201, r.text
     # The dispatcher looked after the order came, found the run in the way and left it waiting.
-    o = _poll(lambda: order("WO-1002"), lambda o: o["waiting_for"] is not None, "WO-1002")
+    o = poll(lambda: order("WO-1002"), lambda o: o["waiting_for"] is not None, "WO-1002")
     assert o["state"] == "waiting" and o["waiting_for"] == "a run is recording", o
     c = client.post("/api/v1/work-orders/WO-1002/cancel", headers=op)
     assert c.status_code == 200 and c.json()["state"] == "aborted", c.text
@@ -460,7 +445,7 @@ def test_work_orders_are_idempotent_queued_and_fail_without_a_model(server) -> N
     # the aborted one is taken (and fails: no model) only once the aborted one was passed over.
     r = client.post("/api/v1/work-orders", json={**body, "order_id": "WO-1003"}, headers=op)
     assert r.status_code == 201, r.text
-    o = _poll(lambda: order("WO-1003"), lambda o: o["state"] != "waiting", "WO-1003")
+    o = poll(lambda: order("WO-1003"), lambda o: o["state"] != "waiting", "WO-1003")
     assert o["state"] == "failed" and "no active model" in o["error"], o
     got = order("WO-1002")
     assert got["state"] == "aborted" and got["run_id"] is None

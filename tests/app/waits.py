@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from typing import Any
 
 
@@ -39,3 +40,20 @@ def wait_events(client: Any, headers: dict[str, str], n: int, timeout_s: float =
             return events
         time.sleep(0.05)
     return events
+
+
+def poll(
+    get: Callable[[], Any],
+    until: Callable[[Any], bool],
+    what: str,
+    timeout_s: float = 120.0,
+    every_s: float = 0.05,
+) -> Any:
+    """What `get` returns once `until` holds of it; fails naming `what` and the last answer."""
+    deadline = time.monotonic() + timeout_s
+    got = get()
+    while not until(got):
+        assert time.monotonic() < deadline, f"{what}: still {got} after {timeout_s:g} s"
+        time.sleep(every_s)
+        got = get()
+    return got
