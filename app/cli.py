@@ -240,9 +240,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "server":
         from bench.server import run as bench_server
 
-        report = bench_server(
-            seconds=args.seconds, db_rps=args.db_rps, control_hz=args.control_hz
-        )
+        report = bench_server(seconds=args.seconds, db_rps=args.db_rps, control_hz=args.control_hz)
         print(json.dumps(report, indent=2) if args.json else report["text"])
         return 0
     if args.what == "viewer":
@@ -338,17 +336,167 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_keys(args: argparse.Namespace) -> int:
+def _settings_engine() -> Any:
     from app.db import make_engine, upgrade
-    from app.services.auth import create_key
     from app.settings import Settings
-    from app.tables import Role
 
     settings = Settings()
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     upgrade(settings.db_url())
-    key = create_key(make_engine(settings.db_url()), Role[args.role.upper()], args.name)
-    print(key)
+    return settings, make_engine(settings.db_url())
+
+
+def _read_pin(args: argparse.Namespace) -> str | None:
+    """The PIN for `keys create`: from standard input (--pin-stdin), typed twice (--pin), or
+    none."""
+    import getpass
+
+    from app.services.auth import check_pin
+
+    if args.pin_stdin:
+        pin = sys.stdin.readline().strip()
+    elif args.pin:
+        pin = getpass.getpass("PIN (4 to 12 digits): ")
+        if getpass.getpass("the same PIN again: ") != pin:
+            raise SystemExit("the two PINs differ: nothing was created")
+    else:
+        return None
+    try:
+        return check_pin(pin)
+    except ValueError as exc:
+        raise SystemExit(f"{exc}: nothing was created") from None
+
+
+def _cmd_keys(args: argparse.Namespace) -> int:
+    from sqlmodel import Session, select
+
+    from app.services.auth import KeyKind, create_key, revoke_key
+    from app.tables import ApiKey, Role
+
+    if args.keys_command == "create":
+        pin = _read_pin(args)
+        if pin is not None and args.system:
+            raise SystemExit("a system signs in by its key only: --pin is for a person")
+        _, engine = _settings_engine()
+        kind = KeyKind.SYSTEM if args.system else KeyKind.PERSON
+        key = create_key(engine, Role[args.role.upper()], args.name, kind=kind, pin=pin)
+        print(key)
+        detail = {"name": args.name, "role": args.role, "kind": kind.value, "pin_set": bool(pin)}
+        _audit_cli(engine, "polishcell keys create", f"key {key[:10]}…", detail)
+        return 0
+    _, engine = _settings_engine()
+    if args.keys_command == "revoke":
+        try:
+            row = revoke_key(engine, args.which)
+        except LookupError as exc:
+            print(f"polishcell keys revoke: {exc}", file=sys.stderr)
+            return 1
+        print(f"revoked key {row.id} ({row.prefix}…) of {row.name}")
+        _audit_cli(
+            engine, "polishcell keys revoke", f"key {row.id} ({row.prefix}…)", {"name": row.name}
+        )
+        return 0
+    with Session(engine) as s:
+        rows = s.exec(select(ApiKey).order_by(ApiKey.id)).all()  # type: ignore[arg-type]
+        for r in rows:
+            state = "revoked" if r.revoked else "active"
+            pin = "PIN" if r.pin_hash else "-"
+            print(
+                f"{r.id}\t{r.prefix}…\t{Role(r.role).name.lower()}\t{r.kind}\t{pin}\t{state}"
+                f"\t{r.name}"
+            )
+    return 0
+
+
+def _audit_cli(engine: Any, action: str, target: str, detail: dict[str, Any]) -> None:
+    """Record a change made on the command line in the audit log: by the account that ran it, on
+    this host. A failure to record is said, and the change stands."""
+    import getpass
+    import socket
+
+    from app.services import audit
+    from app.settings import Settings
+
+    try:
+        user = getpass.getuser()
+    except (OSError, KeyError):  # no login name in the environment or the password database
+        user = audit.UNKNOWN
+    try:
+        audit.append(
+            engine,
+            Settings().cell_id,
+            who=f"{user} (command line)",
+            role=None,
+            location="local",
+            address=socket.gethostname(),
+            via="cli",
+            action=action,
+            target=target,
+            outcome="ok",
+            detail=detail,
+        )
+    except Exception as exc:
+        print(f"warning: done, but not recorded in the audit log: {exc}", file=sys.stderr)
+
+
+def _cmd_audit(args: argparse.Namespace) -> int:
+    from sqlalchemy import make_url
+    from sqlalchemy.exc import SQLAlchemyError
+
+    from app.db import make_engine
+    from app.services.audit import verify
+    from app.settings import Settings
+
+    settings = Settings()
+    cell = args.cell_id or settings.cell_id
+    url = settings.db_url()
+    shown = make_url(url).render_as_string(hide_password=True)
+    database = make_url(url).database
+    if url.startswith("sqlite") and database and not Path(database).exists():
+        print(f"error: there is no database at {shown}", file=sys.stderr)
+        return 2
+    engine = make_engine(url)
+    try:
+        check = verify(engine, cell)
+    except SQLAlchemyError as exc:
+        print(f"error: cannot read the audit log at {shown}: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        engine.dispose()
+    print(check.text(cell))
+    return 0 if check.intact else 1
+
+
+def _cmd_stations(args: argparse.Namespace) -> int:
+    from sqlmodel import Session, select
+
+    from app.services.auth import create_station, revoke_station
+    from app.tables import Station
+
+    settings, engine = _settings_engine()
+    try:
+        if args.stations_command == "add":
+            token = create_station(engine, args.name)
+            _audit_cli(engine, "polishcell stations add", f"station {args.name}", {})
+            print(token)
+            print(
+                f"station {args.name!r}: open the console on it and enter this token once; its "
+                f"address must also be in POLISHCELL_LOCAL_STATIONS (now "
+                f"{','.join(settings.local_stations)})",
+                file=sys.stderr,
+            )
+            return 0
+        if args.stations_command == "revoke":
+            row = revoke_station(engine, args.name)
+            _audit_cli(engine, "polishcell stations revoke", f"station {row.name}", {})
+            print(f"revoked station {row.name}")
+            return 0
+    except (LookupError, ValueError) as exc:
+        print(f"polishcell stations {args.stations_command}: {exc}", file=sys.stderr)
+        return 1
+    with Session(engine) as s:
+        for st in s.exec(select(Station).order_by(Station.id)).all():  # type: ignore[arg-type]
+            print(f"{st.id}\t{'revoked' if st.revoked else 'active'}\t{st.name}")
     return 0
 
 
@@ -406,12 +554,47 @@ def build_parser() -> argparse.ArgumentParser:
     )
     srv.set_defaults(fn=_cmd_serve)
 
-    keys = sub.add_parser("keys", help="API keys")
+    keys = sub.add_parser("keys", help="API keys of named people and systems")
     keys_sub = keys.add_subparsers(dest="keys_command", required=True)
     kc = keys_sub.add_parser("create", help="create a key and print it once")
     kc.add_argument("--role", choices=["viewer", "operator", "engineer", "admin"], required=True)
-    kc.add_argument("--name", default="")
+    kc.add_argument(
+        "--name",
+        type=_name,
+        required=True,
+        help='the person or system the key belongs to, e.g. "A. Operator" or "MES line 3"',
+    )
+    kc.add_argument("--system", action="store_true", help="the key is a system's (the MES)")
+    pin = kc.add_mutually_exclusive_group()
+    pin.add_argument("--pin", action="store_true", help="ask for a PIN for local stations")
+    pin.add_argument("--pin-stdin", action="store_true", help="read the PIN from standard input")
     kc.set_defaults(fn=_cmd_keys)
+    keys_sub.add_parser(
+        "list", help="every key: id, prefix, role, kind, PIN, state, name"
+    ).set_defaults(fn=_cmd_keys)
+    kr = keys_sub.add_parser("revoke", help="revoke a key (by id, prefix or name)")
+    kr.add_argument("which")
+    kr.set_defaults(fn=_cmd_keys)
+
+    stations = sub.add_parser("stations", help="local stations reached over a network")
+    st_sub = stations.add_subparsers(dest="stations_command", required=True)
+    sa = st_sub.add_parser("add", help="add a station and print its token once")
+    sa.add_argument("name", type=_name)
+    sa.set_defaults(fn=_cmd_stations)
+    st_sub.add_parser("list", help="every station").set_defaults(fn=_cmd_stations)
+    sr = st_sub.add_parser("revoke", help="revoke a station's token")
+    sr.add_argument("name")
+    sr.set_defaults(fn=_cmd_stations)
+
+    au = sub.add_parser("audit", help="the audit log")
+    au_sub = au.add_subparsers(dest="audit_command", required=True)
+    av = au_sub.add_parser(
+        "verify",
+        help="check the hash chain: exit 0 when intact, 1 naming the first entry edited or "
+        "deleted, 2 when the log cannot be read",
+    )
+    av.add_argument("--cell-id", default=None, help="the cell's chain (default POLISHCELL_CELL_ID)")
+    av.set_defaults(fn=_cmd_audit)
 
     bench = sub.add_parser("bench", help="benchmarks that print figures")
     bench.add_argument(
@@ -434,6 +617,15 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--json", action="store_true")
     bench.set_defaults(fn=_cmd_bench)
     return p
+
+
+def _name(text: str) -> str:
+    from app.services.names import check_name
+
+    try:
+        return check_name(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def _positive_int(text: str) -> int:

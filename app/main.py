@@ -24,6 +24,7 @@ from app.api import viewer_proxy
 from app.api.fallback import ApiFallback
 from app.api.limits import RequestGate, guarded_routes
 from app.api.routes import alarms, cell, control, learning, orders, reports, runs, session, surfaces
+from app.api.routes import audit as audit_log
 from app.api.routes import events as event_log
 from app.api.routes import faults as fault_injection
 from app.api.ws import router as ws_router
@@ -32,7 +33,16 @@ from app.jobs.reports import ReportManager
 from app.jobs.training import TrainingManager, fail_abandoned
 from app.services import CellService, Conflict, NotFound, mark_interrupted, seed_surfaces
 from app.services.alarms import clear_left_active
-from app.services.auth import FailureThrottle, KeyCache, TokenStore
+from app.services.audit import AuditWriter
+from app.services.audit import head as audit_head
+from app.services.auth import (
+    FailureThrottle,
+    KeyCache,
+    KeyIdCache,
+    LocalStations,
+    StationCache,
+    TokenStore,
+)
 from app.services.dispatcher import Dispatcher
 from app.services.learning import activation
 from app.services.telemetry import TelemetryHub
@@ -87,6 +97,18 @@ async def _watch_jobs(training: TrainingManager) -> None:
             print(f"training watcher: {exc!r}")
 
 
+async def _log_audit_head(engine: Engine, cell_id: str, every_s: float) -> None:
+    """The audit chain's head in the server's log, at start-up and every `every_s`: deleting the
+    newest entries together with the head row is found against it."""
+    while True:
+        try:
+            seq, digest = await run_blocking(audit_head, engine, cell_id)
+            print(f"audit head {cell_id} #{seq} {digest}", flush=True)
+        except Exception as exc:  # a database hiccup: say so, look again next time
+            print(f"audit head {cell_id}: not read: {exc!r}", flush=True)
+        await asyncio.sleep(every_s)
+
+
 @asynccontextmanager
 async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     settings: Settings = app.state.settings
@@ -102,8 +124,14 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     app.state.reports = parts.reports
     app.state.engine = engine
     app.state.service = service
+    audit_writer = AuditWriter(engine, settings.cell_id)  # before the first request can come
+    audit_writer.start()
+    app.state.audit = audit_writer
     app.state.tokens = TokenStore()
     app.state.keys = KeyCache(engine, settings.key_cache_s)
+    app.state.key_ids = KeyIdCache(engine, settings.key_cache_s)
+    app.state.stations = LocalStations(settings.local_stations, settings.station_tokens)
+    app.state.station_tokens = StationCache(engine, settings.key_cache_s)
     app.state.auth_throttle = FailureThrottle(
         free=settings.auth_free_failures,
         window_s=settings.auth_failure_window_s,
@@ -121,6 +149,9 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     app.state.dispatcher = dispatcher
     dispatcher.start()
     watcher = asyncio.create_task(_watch_jobs(training))
+    head_log = asyncio.create_task(
+        _log_audit_head(engine, settings.cell_id, settings.audit_head_log_s)
+    )
     # Everything made so far lives as long as the server: keep the collector from walking it on
     # every full collection (a pause that stops the loop's thread with all the others).
     gc.collect()
@@ -146,6 +177,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
             await service.shutdown()
         finally:
             watcher.cancel()
+            head_log.cancel()
             await dispatcher.stop()
             await hub.stop()
             if upstream is not None:
@@ -154,6 +186,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
                 await run_blocking(viewer.stop)
             await run_blocking(training.close)
             await run_blocking(parts.reports.close)
+            await run_blocking(audit_writer.stop)  # what is queued is appended first
             engine.dispose()
 
 
@@ -163,9 +196,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     for module in (cell, control, alarms, surfaces, runs, session, learning, orders, reports):
         app.include_router(module.router)
     app.include_router(event_log.router)
+    app.include_router(audit_log.router)
     app.include_router(fault_injection.router)  # fault injection in the simulated cell
     app.include_router(ws_router)
     app.include_router(viewer_proxy.router)  # /viewer/: before the frontend's catch-all mount
+    # Every command is recorded once answered (app/api/routes/audit.py); inside the gate, so that
+    # what it refuses unread never reaches the log.
+    app.add_middleware(audit_log.AuditTrail, max_body_bytes=settings.max_body_bytes)
     # Bodies over the limit, and keyless requests to routes that need a role, are refused before
     # their bodies are read.
     app.add_middleware(
@@ -220,4 +257,8 @@ def serve(settings: Settings | None = None) -> None:
         # uvicorn would take X-Forwarded-For from any peer on 127.0.0.1 as the client's address;
         # the app reads it itself, only from POLISHCELL_TRUSTED_PROXIES.
         proxy_headers=False,
+        # HTTPS of its own when given a certificate (else plain HTTP, behind a TLS proxy or on
+        # the cell's own network).
+        ssl_certfile=str(settings.tls_certfile) if settings.tls_certfile else None,
+        ssl_keyfile=str(settings.tls_keyfile) if settings.tls_keyfile else None,
     )

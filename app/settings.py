@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import enum
+import json
 from ipaddress import ip_network
 from pathlib import Path
+from typing import Annotated, Literal
 from urllib.parse import urlsplit
 
 from pydantic import Field, field_validator, model_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 VIEWER_HOST = "127.0.0.1"  # viser's port: loopback only, reached through the app's proxy
 
@@ -31,6 +33,20 @@ class Settings(BaseSettings):
     control_hz: float = Field(default=500.0, ge=125.0, le=1000.0)
     surface: str = "whiteboard"
     seed: int = 0
+    cell_id: str = Field(
+        default="cell-1",
+        min_length=1,
+        max_length=64,
+        pattern=r"^[A-Za-z0-9_.:-]+$",
+        description="the cell's name in the audit log: one hash chain per cell",
+    )
+    audit_head_log_s: float = Field(
+        default=60.0,
+        gt=0.0,
+        le=86400.0,
+        description="how often the audit chain's head (seq and hash) is written to the server's "
+        "log, so that deleting the newest entries together with the head is found",
+    )
     chunk_s: float = Field(default=0.25, gt=0.0, le=5.0, description="sample chunk length")
     session_ttl_s: float = Field(default=12 * 3600, gt=0)
     auth: bool = Field(default=True, description="off only for a local demo without keys")
@@ -109,6 +125,68 @@ class Settings(BaseSettings):
         description="client addresses whose failures are remembered (the least recent are "
         "forgotten first)",
     )
+    # Bounded work: beyond each bound a start is answered 429 (a socket closed with 1013).
+    training_queue: int = Field(
+        default=4,
+        ge=0,
+        le=100,
+        description="training runs that may wait behind the one that trains (one at a time)",
+    )
+    report_queue: int = Field(
+        default=4,
+        ge=0,
+        le=100,
+        description="use-case reports that may wait behind the one that runs (one at a time)",
+    )
+    work_order_queue: int = Field(
+        default=50,
+        ge=1,
+        le=10_000,
+        description="work orders not yet ended (waiting or running) at once",
+    )
+    ws_clients_max: int = Field(
+        default=32,
+        ge=1,
+        le=10_000,
+        description="telemetry and event websockets open at once, in all",
+    )
+    ws_clients_per_key: int = Field(
+        default=8,
+        ge=1,
+        le=10_000,
+        description="telemetry and event websockets open at once per credential (an API key "
+        "and the sessions made from it; the client's address without one)",
+    )
+
+    local_stations: Annotated[list[str], NoDecode] = Field(
+        default_factory=lambda: ["127.0.0.1"],
+        description="the screens at the cell: addresses or CIDR networks, comma-separated (JSON "
+        "list also taken); a browser session from one of them is Local, from anywhere else "
+        "Remote; a request with an API key is always Remote",
+    )
+    station_tokens: Literal["network", "always", "never"] = Field(
+        default="network",
+        description="when a local station also needs its token (`polishcell stations add`): "
+        "network (an address beyond loopback), always, or never",
+    )
+    console_lock_s: float = Field(
+        default=600.0,
+        gt=0.0,
+        le=86400.0,
+        description="a browser session without a command or the operator's touch for this long "
+        "is locked: it still reads, and the STOP works, but commands need the PIN (or key) again",
+    )
+    local_absent_s: float = Field(
+        default=60.0,
+        gt=0.0,
+        le=86400.0,
+        description="Remote may take control from Local only when no Local session has been seen "
+        "for this long and no run is active",
+    )
+    tls_certfile: Path | None = Field(
+        default=None, description="serve HTTPS with this certificate (PEM); with tls_keyfile"
+    )
+    tls_keyfile: Path | None = Field(default=None, description="the certificate's private key")
 
     @field_validator("control_hz")
     @classmethod
@@ -143,6 +221,29 @@ class Settings(BaseSettings):
             out.append(o)
         return out
 
+    @field_validator("local_stations", mode="before")
+    @classmethod
+    def _stations_text(cls, v: object) -> object:
+        if isinstance(v, str):
+            text = v.strip()
+            if text.startswith("["):
+                return json.loads(text)
+            return [part for part in (p.strip() for p in text.split(",")) if part]
+        return v
+
+    @field_validator("local_stations")
+    @classmethod
+    def _stations(cls, v: list[str]) -> list[str]:
+        out = []
+        for station in v:
+            try:
+                out.append(str(ip_network(station.strip(), strict=False)))
+            except ValueError:
+                raise ValueError(
+                    f"a local station is an IP address or a CIDR network, got {station!r}"
+                ) from None
+        return out
+
     @field_validator("trusted_proxies")
     @classmethod
     def _proxies(cls, v: list[str]) -> list[str]:
@@ -158,6 +259,8 @@ class Settings(BaseSettings):
 
     @model_validator(mode="after")
     def _delays(self) -> Settings:
+        if (self.tls_certfile is None) != (self.tls_keyfile is None):
+            raise ValueError("TLS needs both tls_certfile and tls_keyfile, or neither")
         if self.auth_delay_max_s < self.auth_delay_s:
             raise ValueError(
                 f"auth_delay_max_s ({self.auth_delay_max_s:g} s) is below auth_delay_s "

@@ -6,7 +6,7 @@ import enum
 from datetime import UTC, datetime
 from typing import Any
 
-from sqlalchemy import JSON, Column, LargeBinary, UniqueConstraint
+from sqlalchemy import JSON, Column, LargeBinary, Text, UniqueConstraint
 from sqlmodel import Field, SQLModel
 
 
@@ -122,15 +122,33 @@ class RunInk(SQLModel, table=True):
 
 
 class ApiKey(SQLModel, table=True):
+    """A key, and the named person or system it belongs to. A person may also have a PIN, for
+    signing in at a local station (salted PBKDF2, `app.services.auth.hash_pin`)."""
+
     __tablename__ = "api_key"
 
     id: int | None = Field(default=None, primary_key=True)
     name: str = Field(default="", max_length=100)
+    kind: str = Field(default="person", max_length=16)  # "person" or "system" (the MES)
     prefix: str = Field(index=True, max_length=16)
     key_hash: str = Field(unique=True, max_length=128)
+    pin_hash: str | None = Field(default=None, max_length=200)
     role: int
     created_at: datetime = Field(default_factory=utcnow)
     revoked: bool = False
+    revoked_at: datetime | None = None
+
+
+class Station(SQLModel, table=True):
+    """A screen at the cell that reaches it over a network: its token (hashed) makes its sessions
+    Local, together with its address in POLISHCELL_LOCAL_STATIONS. Revoked, it is Remote."""
+
+    id: int | None = Field(default=None, primary_key=True)
+    name: str = Field(unique=True, max_length=64)
+    token_hash: str = Field(unique=True, max_length=128)
+    created_at: datetime = Field(default_factory=utcnow)
+    revoked: bool = False
+    revoked_at: datetime | None = None
 
 
 class TrainingStatus(enum.StrEnum):
@@ -216,3 +234,41 @@ class WorkOrder(SQLModel, table=True):
     created_at: datetime = Field(default_factory=utcnow)
     started_at: datetime | None = None
     ended_at: datetime | None = None
+
+
+class AuditEntry(SQLModel, table=True):
+    """One command that changed the cell or its data: who, from where, when, what, the outcome.
+
+    Append-only (triggers refuse UPDATE and DELETE) and hash-chained per cell: `hash` is the
+    SHA-256 of every other column and `prev_hash`, the hash of the cell's entry before
+    (`app.services.audit`)."""
+
+    __tablename__ = "audit_entry"
+    __table_args__ = (UniqueConstraint("cell_id", "seq", name="uq_audit_entry_cell_seq"),)
+
+    id: int | None = Field(default=None, primary_key=True)
+    cell_id: str = Field(max_length=64)
+    seq: int  # 1, 2, 3, ... per cell
+    at: datetime = Field(index=True)
+    who: str = Field(max_length=200)
+    role: str | None = Field(default=None, max_length=16)
+    location: str = Field(max_length=16)  # local, remote, open (no authentication), unknown
+    address: str = Field(max_length=100)
+    via: str | None = Field(default=None, max_length=16)
+    action: str = Field(max_length=300)
+    target: str = Field(max_length=300)
+    outcome: str = Field(max_length=400)
+    detail: str = Field(sa_column=Column(Text, nullable=False))  # canonical JSON text
+    prev_hash: str = Field(max_length=64)
+    hash: str = Field(max_length=64)
+
+
+class AuditHead(SQLModel, table=True):
+    """The head of a cell's audit chain: its newest entry's seq and hash. Appending locks this
+    row, so that two writers never take the same seq."""
+
+    __tablename__ = "audit_head"
+
+    cell_id: str = Field(primary_key=True, max_length=64)
+    seq: int
+    hash: str = Field(max_length=64)

@@ -33,7 +33,7 @@ class Stop:
 
 @dataclass(frozen=True)
 class EStop:
-    pass
+    by: str = ""  # who pressed it, for the trip's detail (the event log and the alarm)
 
 
 @dataclass(frozen=True)

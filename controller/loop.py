@@ -117,8 +117,8 @@ class ControlLoop:
             case Stop():
                 c.stop()
                 return c.mode
-            case EStop():
-                event = c.estop()
+            case EStop(by=by):
+                event = c.estop(by)
                 self._on_event(event)
                 return event
             case Reset():

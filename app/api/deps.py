@@ -26,14 +26,27 @@ from starlette.requests import HTTPConnection
 from app.jobs.reports import ReportManager
 from app.jobs.training import TrainingManager
 from app.services import CellService, await_ticket
-from app.services.auth import FailureThrottle, KeyCache, TokenStore, client_address
+from app.services.auth import (
+    FailureThrottle,
+    Grant,
+    Holder,
+    KeyCache,
+    KeyIdCache,
+    LocalStations,
+    StationCache,
+    TokenStore,
+    client_address,
+)
 from app.services.control import Location
 from app.services.dispatcher import Dispatcher
 from app.services.errors import NotFound
+from app.services.identity import OPEN_NAME, Principal, Via
 from app.tables import Role
 from controller.errors import ControllerError
 
 SESSION_COOKIE = "polishcell_session"
+STATION_COOKIE = "polishcell_station"  # a local station's token, set once on its browser
+NOBODY_AT_STATION = "nobody signed in"
 T = TypeVar("T")
 
 
@@ -110,8 +123,13 @@ def has_credential(conn: HTTPConnection) -> bool:
 
 
 class Caller(NamedTuple):
-    role: Role | None  # None: not authenticated
+    principal: Principal | None  # None: not authenticated
     delay_s: float = 0.0  # how long this refusal was held (repeated failures are slowed)
+    locked: bool = False  # a browser session idle past console_lock_s: it reads, and may STOP
+
+    @property
+    def role(self) -> Role | None:
+        return self.principal.role if self.principal is not None else None
 
 
 def client_of(conn: HTTPConnection) -> str:
@@ -121,16 +139,38 @@ def client_of(conn: HTTPConnection) -> str:
     return client_address(peer, conn.headers.get("x-forwarded-for"), settings.trusted_proxies)
 
 
-async def settle(conn: HTTPConnection, role: Role | None, *, slow: bool = True) -> Caller:
-    """The outcome of a credential the caller sent: a success clears its address's failures; a
-    failure is counted and, after the first few, held (asyncio.sleep: the event loop runs on)."""
-    throttle: FailureThrottle = conn.app.state.auth_throttle
-    client = client_of(conn)
-    if role is not None:
-        throttle.succeeded(client)
-        return Caller(role)
+async def station_of(conn: HTTPConnection) -> str | None:
+    """The name of the local station a request comes from, or None: its address is one of
+    POLISHCELL_LOCAL_STATIONS and, where the station needs one, it carries its token's cookie."""
+    stations: LocalStations = conn.app.state.stations
+    address = client_of(conn)
+    if not stations.listed(address):
+        return None
+    if not stations.needs_token(address):
+        return f"station {address}"
+    token = conn.cookies.get(STATION_COOKIE)
+    if not token:
+        return None
+    cache: StationCache = conn.app.state.station_tokens
+    return await cache.get(token)
+
+
+async def settle(
+    conn: HTTPConnection, principal: Principal | None, *, slow: bool = True, locked: bool = False
+) -> Caller:
+    """The outcome of a credential the caller sent: a success is answered at once; a failure is
+    counted and, after the first few, held (asyncio.sleep: the event loop runs on). A success
+    neither waits nor forgets the address's failures: only their window does."""
+    if principal is not None:
+        # Somebody at the cell's screen (a locked console is nobody: it cannot answer Remote).
+        if principal.location is Location.LOCAL and not locked:
+            svc: CellService = conn.app.state.service
+            svc.control.seen_local()
+        return Caller(principal, locked=locked)
     if not slow:
         return Caller(None)
+    throttle: FailureThrottle = conn.app.state.auth_throttle
+    client = client_of(conn)
     delay = throttle.failed(client)
     if delay > 0:
         # Said as the hold begins, so that a client guessing keys shows in the log meanwhile.
@@ -139,19 +179,47 @@ async def settle(conn: HTTPConnection, role: Role | None, *, slow: bool = True) 
     return Caller(None, delay)
 
 
+def _principal(
+    holder: Holder, location: Location, address: str, via: Via, station: str | None
+) -> Principal:
+    return Principal(holder.name, holder.role, location, address, via, holder.key_id, station)
+
+
+async def key_principal(conn: HTTPConnection, key: str) -> Principal | None:
+    """Whom an API key belongs to, as a caller: always Remote (the MES, a script)."""
+    keys: KeyCache = conn.app.state.keys
+    holder = await keys.get(key)
+    if holder is None:
+        return None
+    return _principal(holder, Location.REMOTE, client_of(conn), Via.KEY, None)
+
+
 async def identify(conn: HTTPConnection, *, slow: bool = True) -> Caller:
-    """Who a request or a websocket is, by its API key or session cookie (the key first). Without
-    any credential nothing was guessed: no failure is counted."""
+    """Who a request or a websocket is, by its API key or session cookie (the key first). A key
+    is Remote; a session is Local only from a local station. Without any credential nothing was
+    guessed: no failure is counted."""
     if not conn.app.state.settings.auth:
-        return Caller(Role.ADMIN)
+        return Caller(Principal(OPEN_NAME, Role.ADMIN, None, client_of(conn), Via.OPEN))
     key = _api_key(conn)
     if key:
-        keys: KeyCache = conn.app.state.keys
-        return await settle(conn, await keys.role(key), slow=slow)
+        return await settle(conn, await key_principal(conn, key), slow=slow)
     cookie = conn.cookies.get(SESSION_COOKIE)
     if cookie:
         tokens: TokenStore = conn.app.state.tokens
-        return await settle(conn, tokens.role(cookie), slow=slow)
+        granted = tokens.get(cookie, Grant.SESSION)
+        if granted is not None and granted.holder.key_id:
+            # The key the session was made from, revoked meanwhile: the session ends with it.
+            key_ids: KeyIdCache = conn.app.state.key_ids
+            if await key_ids.get(str(granted.holder.key_id)) is None:
+                tokens.revoke(cookie)
+                granted = None
+        if granted is None:
+            return await settle(conn, None, slow=slow)
+        station = await station_of(conn)
+        location = Location.LOCAL if station is not None else Location.REMOTE
+        principal = _principal(granted.holder, location, client_of(conn), Via.SESSION, station)
+        locked = granted.idle_s > conn.app.state.settings.console_lock_s
+        return await settle(conn, principal, slow=slow, locked=locked)
     return Caller(None)
 
 
@@ -166,6 +234,16 @@ def not_authenticated(caller: Caller, detail: str = NOT_AUTHENTICATED) -> HTTPEx
     return HTTPException(401, detail, headers=headers)
 
 
+def locked_out(conn: HTTPConnection) -> HTTPException:
+    minutes = conn.app.state.settings.console_lock_s / 60
+    return HTTPException(
+        401,
+        f"this console locked after {minutes:g} min without use: sign in again (PIN or key); "
+        "the STOP still works",
+        headers={"X-Console-Locked": "1"},
+    )
+
+
 async def caller_role(request: HTTPConnection) -> Role | None:
     """The role of a request or a websocket, or None without a valid key or session."""
     return (await identify(request)).role
@@ -174,24 +252,68 @@ async def caller_role(request: HTTPConnection) -> Role | None:
 _ROLE_CHECKS: set[Callable[..., Any]] = set()  # the dependencies that refuse a caller without one
 
 
-def require(role: Role) -> Callable[..., Awaitable[Role]]:
+def _admit(request: Request, caller: Caller, command: bool = True) -> Principal:
+    """The caller, authenticated and (for a command) not locked, remembered on the request; a
+    command from a session restarts its idle time."""
+    principal = caller.principal
+    if principal is None:
+        raise not_authenticated(caller)
+    request.state.principal = principal
+    if command and request.method not in SAFE_METHODS:
+        if caller.locked:
+            raise locked_out(request)
+        cookie = request.cookies.get(SESSION_COOKIE)
+        if principal.via is Via.SESSION and cookie:
+            tokens: TokenStore = request.app.state.tokens
+            tokens.touch(cookie)
+    return principal
+
+
+def require(role: Role, command: bool = True) -> Callable[..., Awaitable[Principal]]:
+    """The caller with at least `role`; a POST that changes nothing (`command=False`: a
+    websocket's ticket) is allowed to a locked console too."""
+
     # Async, so that checking a key never takes a worker thread from the pool the database uses.
-    async def dep(request: Request) -> Role:
-        caller = await identify(request)
-        if caller.role is None:
-            raise not_authenticated(caller)
+    async def dep(request: Request) -> Principal:
+        principal = _admit(request, await identify(request), command)
         origin = cross_site_command(request)
         if origin is not None:
             raise HTTPException(403, f"pages from {origin} may not send commands with this session")
-        if caller.role < role:
+        if principal.role < role:
             raise HTTPException(
                 403,
-                f"this needs the {role.name.lower()} role; the key has {caller.role.name.lower()}",
+                f"this needs the {role.name.lower()} role; "
+                f"{principal.name} has {principal.role.name.lower()}",
             )
-        return caller.role
+        return principal
 
     _ROLE_CHECKS.add(dep)
     return dep
+
+
+async def stopper(request: Request) -> Principal:
+    """Who presses the STOP: anyone authenticated (a locked console too, and never slowed for a
+    valid key), or anyone at a local station, signed in or not."""
+    caller = await identify(request)
+    if caller.principal is None:
+        station = await station_of(request)
+        if station is None:
+            raise not_authenticated(caller)
+        caller = Caller(
+            Principal(
+                NOBODY_AT_STATION,
+                Role.VIEWER,
+                Location.LOCAL,
+                client_of(request),
+                Via.STATION,
+                None,
+                station,
+            )
+        )
+    principal = caller.principal
+    assert principal is not None
+    request.state.principal = principal
+    return principal
 
 
 def needs_role(dependant: Dependant) -> bool:
@@ -253,23 +375,14 @@ async def refuse_socket(ws: WebSocket, status: int, detail: str, close_code: int
         await ws.close(code=close_code, reason=detail.encode()[:120].decode(errors="ignore"))
 
 
-def caller_location(request: Request) -> Location | None:
-    """Where a caller is, by how it signed in (the same key-first rule as its role): an API key is
-    Remote (the MES), the session cookie Local (the cell's screen); None without authentication
-    (a local demo), which holds control."""
-    if not request.app.state.settings.auth:
-        return None
-    return Location.REMOTE if _api_key(request) else Location.LOCAL
-
-
-def require_control(role: Role) -> Callable[..., Awaitable[Role]]:
-    """The role, then control: a motion command from the location without it is refused (409)."""
+def require_control(role: Role) -> Callable[..., Awaitable[Principal]]:
+    """The role, then control: a command from the location without it is refused (409)."""
     check_role = require(role)
 
-    async def dep(request: Request) -> Role:
+    async def dep(request: Request) -> Principal:
         got = await check_role(request)
         svc: CellService = request.app.state.service
-        svc.control.check(caller_location(request))
+        svc.control.check(got.location)
         return got
 
     _ROLE_CHECKS.add(dep)
@@ -282,12 +395,18 @@ Db = Annotated[Session, Depends(get_db)]
 Dispatch = Annotated[Dispatcher, Depends(get_dispatcher)]
 Training = Annotated[TrainingManager, Depends(get_training)]
 Reports = Annotated[ReportManager, Depends(get_reports)]
-Viewer = Annotated[Role, Depends(require(Role.VIEWER))]
-Operator = Annotated[Role, Depends(require(Role.OPERATOR))]
-Engineer = Annotated[Role, Depends(require(Role.ENGINEER))]
-# Motion commands: the role, and the caller's location must hold control.
-OperatorInControl = Annotated[Role, Depends(require_control(Role.OPERATOR))]
-EngineerInControl = Annotated[Role, Depends(require_control(Role.ENGINEER))]
+Viewer = Annotated[Principal, Depends(require(Role.VIEWER))]
+# A viewer's request that changes nothing, though it is a POST (a websocket's ticket): a locked
+# console may still watch.
+Watcher = Annotated[Principal, Depends(require(Role.VIEWER, command=False))]
+Operator = Annotated[Principal, Depends(require(Role.OPERATOR))]
+Engineer = Annotated[Principal, Depends(require(Role.ENGINEER))]
+Admin = Annotated[Principal, Depends(require(Role.ADMIN))]
+# Commands that move or change the cell: the role, and the caller's location must hold control.
+OperatorInControl = Annotated[Principal, Depends(require_control(Role.OPERATOR))]
+EngineerInControl = Annotated[Principal, Depends(require_control(Role.ENGINEER))]
+# The STOP: anyone signed in, or anyone at a local station.
+Stopper = Annotated[Principal, Depends(stopper)]
 
 # --- typed parameters ----------------------------------------------------------------------------
 Id = Annotated[int, FastPath(ge=1, le=2**31 - 1)]

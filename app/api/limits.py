@@ -9,14 +9,22 @@
   request that carries a credential: whether it is valid is the route's to decide.
 
 A pure ASGI middleware: it passes the app's own messages through untouched and never buffers.
+
+And the bounds on work that routes apply (settings `training_queue`, `report_queue`,
+`work_order_queue`, `ws_clients_max`, `ws_clients_per_key`): a start beyond its queue is a 429
+naming the queue, with Retry-After; a telemetry or event socket beyond its bound is accepted and
+closed at once with 1013 (try again later) and the bound in its reason, which a browser's
+WebSocket can read (a refusal in HTTP reaches a page only as a bare error).
 """
 
 from __future__ import annotations
 
 import json
+from collections import Counter
 from collections.abc import Sequence
+from typing import Any
 
-from fastapi import FastAPI
+from fastapi import FastAPI, HTTPException
 from fastapi.routing import APIRoute, RouteContext, iter_route_contexts
 from starlette.datastructures import Headers
 from starlette.requests import HTTPConnection
@@ -24,6 +32,7 @@ from starlette.routing import Match
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.api.deps import NOT_AUTHENTICATED, has_credential, needs_role
+from app.jobs.queue import QueueFull
 
 API_PREFIX = "/api/"
 
@@ -128,3 +137,48 @@ class RequestGate:
         except BodyTooLarge:
             if not answered:
                 raise
+
+
+# --- bounded work --------------------------------------------------------------------------------
+BUSY: dict[int | str, dict[str, Any]] = {
+    429: {"description": "its queue is full; Retry-After says when a place should free"},
+}
+
+
+def queue_full(exc: QueueFull) -> HTTPException:
+    """The 429 for a start its queue has no place for."""
+    return HTTPException(429, str(exc), headers={"Retry-After": str(exc.retry_after_s)})
+
+
+TRY_AGAIN_LATER = 1013  # the websocket close code: the server is overloaded, try again later
+
+
+class SocketSlots:
+    """The telemetry and event websockets open at once: at most `total` in all and `per_owner`
+    for one owner (whom the socket's credential belongs to, or its address). Use from the event
+    loop only: taking a slot is one step, with no await between the count and the take."""
+
+    def __init__(self, total: int, per_owner: int) -> None:
+        self.total = total
+        self.per_owner = per_owner
+        self._open: Counter[str] = Counter()
+
+    def __len__(self) -> int:
+        return self._open.total()
+
+    def take(self, owner: str) -> str | None:
+        """Take a slot for `owner`; None when taken, else why not (the close reason)."""
+        if self._open[owner] >= self.per_owner:
+            return (
+                f"too many sockets: {self.per_owner} open for this credential "
+                "(POLISHCELL_WS_CLIENTS_PER_KEY)"
+            )
+        if self._open.total() >= self.total:
+            return f"too many sockets: {self.total} open in all (POLISHCELL_WS_CLIENTS_MAX)"
+        self._open[owner] += 1
+        return None
+
+    def give_back(self, owner: str) -> None:
+        self._open[owner] -= 1
+        if self._open[owner] <= 0:
+            del self._open[owner]

@@ -4,15 +4,17 @@ a `JsonInput` (its numbers and booleans are JSON's, as the schema says)."""
 
 from __future__ import annotations
 
+import re
 from datetime import datetime
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, WithJsonSchema
 from sqlmodel import Session, select
 
 from app.api.deps import DbId
 from app.jobs.training import progress_of
 from app.services.learning import ModelFacts
+from app.services.names import LABEL_PATTERN, NAME_MAX, NAME_PATTERN, SURFACE_PATTERN, check_name
 from app.tables import ModelRow, OrderState, Run, Surface, TrainingRun, WorkOrder
 from controller.json_input import JsonInput
 from models.features import DEFAULT_FEATURES
@@ -25,6 +27,37 @@ Degrees = Annotated[float, Field(ge=-360.0, le=720.0, allow_inf_nan=False)]
 
 
 Positive = Annotated[float, Field(gt=0.0, le=1e5, allow_inf_nan=False)]
+
+
+# --- names ---------------------------------------------------------------------------------------
+# The rules live in app.services.names, which the command line shares.
+
+
+def _check_label(value: str) -> str:
+    return value if value == "" else check_name(value)
+
+
+def _check_surface_name(value: str) -> str:
+    check_name(value)
+    if not re.fullmatch(SURFACE_PATTERN, value):
+        raise ValueError(
+            "a surface name is letters, digits, '_', '.' and '-' (it is part of the URLs)"
+        )
+    return value
+
+
+def _string(pattern: str, min_length: int) -> WithJsonSchema:
+    return WithJsonSchema(
+        {"type": "string", "minLength": min_length, "maxLength": NAME_MAX, "pattern": pattern}
+    )
+
+
+# A surface's or an operator's name.
+Name = Annotated[str, AfterValidator(check_name), _string(NAME_PATTERN, 1)]
+# A surface's name is also part of URLs (/surfaces/{name}/...): a narrower alphabet.
+SurfaceName = Annotated[str, AfterValidator(_check_surface_name), _string(SURFACE_PATTERN, 1)]
+# An operator's label on a run: a name, or "" for none given.
+OperatorLabel = Annotated[str, AfterValidator(_check_label), _string(LABEL_PATTERN, 0)]
 
 
 class LoopState(BaseModel):
@@ -43,7 +76,7 @@ class Health(BaseModel):
 class SurfaceBase(JsonInput):
     model_config = ConfigDict(extra="forbid")
 
-    name: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.-]+$")
+    name: SurfaceName
     label: str = Field(default="", max_length=200)
     friction_mean: float = Field(gt=0.0, le=3.0)
     friction_std: float = Field(default=0.0, ge=0.0, le=1.0)
@@ -63,9 +96,7 @@ class SurfacePublic(SurfaceBase):
 class SurfaceUpdate(JsonInput):
     model_config = ConfigDict(extra="forbid")
 
-    name: str | None = Field(
-        default=None, min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.-]+$"
-    )
+    name: SurfaceName | None = None
     label: str | None = Field(default=None, max_length=200)
 
 
@@ -73,7 +104,7 @@ class DemonstrationCreate(JsonInput):
     model_config = ConfigDict(extra="forbid")
 
     surface: str = Field(min_length=1, max_length=64)
-    operator_label: str = Field(default="", max_length=100)
+    operator_label: OperatorLabel = ""
     virtual_operator: Literal["expert", "naive"] | None = None
     cycles: int = Field(default=5, ge=1, le=100)
     seed: int = Field(default=0, ge=0, le=2**31 - 1)
@@ -106,7 +137,7 @@ class RunFacets(BaseModel):
 class RunUpdate(JsonInput):
     model_config = ConfigDict(extra="forbid")
 
-    operator_label: str = Field(max_length=100)
+    operator_label: OperatorLabel
 
 
 class Samples(BaseModel):
@@ -201,14 +232,16 @@ class SafetyEventPublic(BaseModel):
 
 
 class EventPublic(BaseModel):
-    """A safety event, or a run's start or end."""
+    """A safety event, a run's start or end, or a command that stopped, reset or handed over
+    the cell (with who gave it)."""
 
-    id: str = Field(description="safety-12, run-5-start, run-5-end")
+    id: str = Field(description="safety-12, run-5-start, run-5-end, command-7 (audit entry 7)")
     at: datetime
-    kind: Literal["safety", "run"]
+    kind: Literal["safety", "run", "command"]
     what: str = Field(
-        description="a safety event's reason, or the run's kind and what happened to it "
-        "(demonstration started, autonomous completed, ...)"
+        description="a safety event's reason, the run's kind and what happened to it "
+        "(demonstration started, autonomous completed, ...), or the command (protective stop "
+        "pressed, reset, control to Remote, ...)"
     )
     detail: str
     run_id: int | None
@@ -266,18 +299,33 @@ class InkMapPublic(BaseModel):
     left: list[float] = Field(description="fraction of each cell's ink still there (0..1)")
 
 
+class ControlRequestPublic(BaseModel):
+    by: str = Field(description="the Remote person or system asking for control")
+    at: datetime
+
+
 class ControlPublic(BaseModel):
     location: Literal["local", "remote"] = Field(
-        description="local: the cell's screen (session cookie); remote: the MES (API key)"
+        description="local: a screen at the cell (a local station's session); remote: the MES, "
+        "scripts (API keys) and browsers elsewhere"
     )
     changed_at: datetime
-    changed_by: str = Field(description="the role that handed control over")
+    changed_by: str = Field(description="the person or system that handed control over")
+    request: ControlRequestPublic | None = Field(
+        default=None, description="Remote's open request for control, for Local to answer"
+    )
 
 
 class ControlChange(JsonInput):
     model_config = ConfigDict(extra="forbid")
 
     location: Literal["local", "remote"]
+
+
+class ControlAnswer(JsonInput):
+    model_config = ConfigDict(extra="forbid")
+
+    accept: bool
 
 
 class Message(BaseModel):
@@ -293,12 +341,54 @@ class SessionPublic(BaseModel):
     role: Literal["viewer", "operator", "engineer", "admin"] = Field(
         description="the role of the caller's key or session cookie"
     )
+    name: str = Field(description="the person or system the credential belongs to")
+    location: Literal["local", "remote", "open"] = Field(
+        description="local: a session at a local station; remote: anything else"
+    )
+    via: Literal["key", "session", "open"]
+    station: str | None = Field(description="the local station, where the caller is at one")
+    locked: bool = Field(description="a session locked for idleness: it reads, and may STOP")
+    lock_after_s: float = Field(description="a session locks after this long without use")
+    by_pin: bool = Field(description="the session was signed in by a PIN (it unlocks by PIN)")
 
 
-class SessionCreate(JsonInput):
+class SessionByKey(JsonInput):
+    """Sign in by an API key (anywhere)."""
+
     model_config = ConfigDict(extra="forbid")
 
     api_key: str = Field(min_length=1, max_length=200)
+
+
+class SessionByPin(JsonInput):
+    """Sign in by a person's name and PIN (at a local station only)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    name: str = Field(min_length=1, max_length=100)
+    pin: str = Field(pattern=r"^[0-9]{4,12}$")
+
+
+SessionCreate = SessionByKey | SessionByPin
+
+
+class SessionUnlock(JsonInput):
+    model_config = ConfigDict(extra="forbid")
+
+    pin: str = Field(pattern=r"^[0-9]{4,12}$")
+
+
+class StationPublic(BaseModel):
+    address: str = Field(description="this client's address, as the server sees it")
+    listed: bool = Field(description="the address is one of POLISHCELL_LOCAL_STATIONS")
+    token_required: bool = Field(description="a station at this address also needs its token")
+    station: str | None = Field(description="the local station this client is, or None")
+
+
+class StationRegister(JsonInput):
+    model_config = ConfigDict(extra="forbid")
+
+    token: str = Field(min_length=1, max_length=200)
 
 
 class TrainingCreate(JsonInput):
@@ -421,7 +511,13 @@ class AutonomousCreate(JsonInput):
 class WorkOrderCreate(JsonInput):
     model_config = ConfigDict(extra="forbid")
 
-    order_id: str = Field(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9_.:/-]+$")
+    order_id: str = Field(
+        min_length=1,
+        max_length=100,
+        pattern=r"^[A-Za-z0-9_.:-]*[A-Za-z0-9_:-][A-Za-z0-9_.:-]*$",
+        description="the MES's id, as its URL takes it (/work-orders/{order_id}): letters, "
+        "digits, '_', '.', ':' and '-', not only dots",
+    )
     surface: str = Field(min_length=1, max_length=64)
     cycles: float = Field(default=5.0, gt=0.0, le=100.0)
 
@@ -568,3 +664,24 @@ class ResetPublic(Message):
     cleared_detail: str | None
     alarms_cleared: int | None = Field(description="none: the database had not answered yet")
     faults_injected: list[FaultPublic]
+
+
+# --- the audit log --------------------------------------------------------------------------------
+class AuditEntryPublic(BaseModel):
+    """One command in the audit log: who, from where, when, what, and what came of it."""
+
+    id: int
+    cell_id: str
+    seq: int = Field(description="1, 2, 3, ... per cell: a gap is a deleted entry")
+    at: datetime
+    who: str = Field(description="the person or system, or unknown (not identified)")
+    role: str | None
+    location: str = Field(description="local, remote, open (authentication off) or unknown")
+    address: str
+    via: str | None = Field(description="the credential: key, session, ticket, station, open")
+    action: str = Field(description='e.g. "POST /api/v1/safety/estop: estop"')
+    target: str = Field(description='the path parameters, e.g. "run 12"')
+    outcome: str = Field(description='"ok 200", "refused 409: <why>", "failed 500: <why>"')
+    detail: Any = Field(description="the request body, secret fields shown as ***")
+    prev_hash: str
+    hash: str

@@ -1,7 +1,12 @@
 """Websocket routes. Browsers cannot set headers on a websocket: they authenticate by the session
 cookie or by a short-lived, single-use ticket in the query string (`POST /api/v1/ws-ticket`); other
 clients may send an API key. A browser's socket must come from the app's own pages (or
-`allowed_origins`): a page elsewhere is refused even with the visitor's cookie."""
+`allowed_origins`): a page elsewhere is refused even with the visitor's cookie.
+
+The sockets open at once are bounded, in all (`ws_clients_max`) and per credential
+(`ws_clients_per_key`): one beyond is accepted and closed with 1013 (try again later) and the bound
+in its reason, which a browser's WebSocket reads from its close event (a refusal in HTTP reaches
+a page only as a bare error)."""
 
 from __future__ import annotations
 
@@ -10,20 +15,35 @@ import contextlib
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
-from app.api.deps import foreign_origin, identify, refuse_socket, settle
-from app.services.auth import TokenStore
+from app.api.deps import (
+    SESSION_COOKIE,
+    _api_key,
+    client_of,
+    foreign_origin,
+    identify,
+    refuse_socket,
+    settle,
+)
+from app.api.limits import TRY_AGAIN_LATER, SocketSlots
+from app.services.auth import Grant, Granted, TokenStore, hash_key
+from app.services.identity import Principal, Via
 from app.services.telemetry import QUEUE_EVENTS, QUEUE_FRAMES, Client, TelemetryHub
-from app.tables import Role
 
 router = APIRouter()
 
 
-async def _ws_role(ws: WebSocket, ticket: str | None, ticket_role: Role | None) -> Role | None:
-    if not ws.app.state.settings.auth:
-        return Role.ADMIN
+async def _ws_principal(
+    ws: WebSocket, ticket: str | None, granted: Granted | None
+) -> Principal | None:
+    """Who opens the socket: by its ticket (only a ticket: a session cookie's value is no ticket),
+    else by its API key or session cookie."""
     if ticket:
-        return (await settle(ws, ticket_role)).role
-    return (await identify(ws)).role
+        who = None
+        if granted is not None:
+            h = granted.holder
+            who = Principal(h.name, h.role, None, client_of(ws), Via.TICKET, h.key_id)
+        return (await settle(ws, who)).principal
+    return (await identify(ws)).principal
 
 
 async def _serve(ws: WebSocket, clients: set[Client], queue_size: int) -> None:
@@ -31,14 +51,50 @@ async def _serve(ws: WebSocket, clients: set[Client], queue_size: int) -> None:
     # path with its query string.
     ticket = ws.query_params.get("ticket")
     tokens: TokenStore = ws.app.state.tokens
-    ticket_role = tokens.role(ticket, consume=True) if ticket else None
+    granted = tokens.get(ticket, Grant.TICKET, consume=True) if ticket else None
     origin = foreign_origin(ws)
     if origin is not None:
         await refuse_socket(ws, 403, f"pages from {origin} may not open this socket", 1008)
         return
-    if await _ws_role(ws, ticket, ticket_role) is None:
+    who = await _ws_principal(ws, ticket, granted)
+    if who is None:
         await ws.close(code=4401, reason="a ticket, session cookie or API key is required")
         return
+    slots = _slots(ws)
+    owner = _owner(ws, who, ticket)
+    refused = slots.take(owner)
+    if refused is not None:
+        await ws.accept()
+        await ws.close(code=TRY_AGAIN_LATER, reason=refused)
+        return
+    try:
+        await _stream(ws, clients, queue_size)
+    finally:
+        slots.give_back(owner)
+
+
+def _slots(ws: WebSocket) -> SocketSlots:
+    slots: SocketSlots | None = getattr(ws.app.state, "socket_slots", None)
+    if slots is None:  # made on the event loop, on first use
+        settings = ws.app.state.settings
+        slots = SocketSlots(settings.ws_clients_max, settings.ws_clients_per_key)
+        ws.app.state.socket_slots = slots
+    return slots
+
+
+def _owner(ws: WebSocket, who: Principal, ticket: str | None) -> str:
+    """Whose socket it is, for the bound per credential: the key's id (the sessions and tickets
+    made from a key are its own), else the digest of the key or cookie it came by, else its
+    address (a ticket is spent once: its own digest would bound nothing)."""
+    if who.key_id is not None:
+        return f"key {who.key_id}"
+    credential = None if ticket else (_api_key(ws) or ws.cookies.get(SESSION_COOKIE))
+    if credential:
+        return f"credential {hash_key(credential)}"
+    return f"address {who.address}"
+
+
+async def _stream(ws: WebSocket, clients: set[Client], queue_size: int) -> None:
     await ws.accept()
     client = Client(queue_size)
     clients.add(client)

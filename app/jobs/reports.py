@@ -1,5 +1,6 @@
 """Use-case reports started from the server: a child process runs `polishcell usecases` into
-`<data dir>/reports/<id>/`, reporting progress in that directory's status.json.
+`<data dir>/reports/<id>/`, reporting progress in that directory's status.json. One runs at a
+time; the others wait in a bounded queue (app/jobs/queue.py), and a start beyond it is refused.
 
 The child runs its own simulated cells (never the server's), at a lower priority; the control loop
 keeps its core. A child that exits without finishing its status is marked failed; one whose server
@@ -23,14 +24,11 @@ from pathlib import Path
 from typing import Any
 
 from app.jobs.child import Children, background_priority
+from app.jobs.queue import JobQueue, QueueFull, retry_after
 
 STATUS = "status.json"
 LOCK = ".status.lock"
 ACTIVE = ("queued", "running")
-
-
-class Busy(Exception):
-    """A report job is already running."""
 
 
 def _now() -> str:
@@ -94,7 +92,8 @@ def child_main(job_dir: str, quick: bool, seed: int, parent_pid: int) -> None:
         done += 1
 
     try:
-        write_status(out, status="running", started_at=_now(), pid=os.getpid())
+        if write_status(out, True, status="running", started_at=_now(), pid=os.getpid()) is None:
+            return  # cancelled before it began
         report = write_report(out, cfg, progress)
         passed = sum(1 for c in report.checks if c.passed)
         write_status(
@@ -114,14 +113,23 @@ def child_main(job_dir: str, quick: bool, seed: int, parent_pid: int) -> None:
         traceback.print_exc()
 
 
+WATCH_S = 0.5  # how often the watcher looks for a job that has ended
+
+
 class ReportManager:
-    """Starts, lists, watches and cancels use-case report jobs (one at a time)."""
+    """Starts, lists, watches and cancels use-case report jobs: one runs at a time, and the ones
+    started meanwhile wait their turn in a bounded queue (`Settings.report_queue`), each "queued"
+    until its process starts. A watcher thread notices a job's end and starts the next."""
 
     def __init__(self, root: Path) -> None:
         self.root = Path(root)
         self.root.mkdir(parents=True, exist_ok=True)
         self._children = Children()
-        self._lock = threading.Lock()  # one start at a time
+        self.queue = JobQueue(self._spawn, self._not_started)
+        self._params: dict[int, tuple[bool, int]] = {}  # a queued job's (quick, seed)
+        self._lock = threading.Lock()  # one start at a time (its check, directory and place)
+        self._closing = threading.Event()
+        self._watcher: threading.Thread | None = None
         for job_id in self.ids():  # a job left running by a server that stopped
             write_status(
                 self.dir(job_id),
@@ -142,56 +150,76 @@ class ReportManager:
         alive = self._children.alive()
         return alive[0] if alive else None
 
-    def start(self, quick: bool, seed: int) -> dict[str, Any]:
-        """Start a job; Busy when one is running."""
+    def start(self, quick: bool, seed: int, limit: int) -> dict[str, Any]:
+        """Start a job, or queue it behind the one that runs; QueueFull, with nothing made, when
+        one runs and `limit` wait. Starts are made one at a time: the queue's order is the ids'."""
         self.reap()
         with self._lock:
-            alive = self._children.alive()
-            if alive:
-                raise Busy(f"use-case report {alive[0]} is still running; one at a time")
-            job_id = max(self.ids(), default=0) + 1
-            while True:  # another server on the same data directory may have taken the number
-                try:
-                    self.dir(job_id).mkdir()
-                    break
-                except FileExistsError:
-                    job_id += 1
-            job = self.dir(job_id)
-            status = write_status(
-                job,
-                id=job_id,
-                status="queued",
-                quick=quick,
-                seed=seed,
-                created_at=_now(),
-                ended_at=None,
-                error="",
-                step="",
-                steps_done=0,
-                steps_total=0,
-                checks_passed=None,
-                checks_total=None,
-                files=[],
-            )
-            self._children.spawn(job_id, child_main, str(job), quick, seed, os.getpid())
-        assert status is not None
+            full = self.queue.full(limit)
+            if full is not None:
+                eta = retry_after(self._eta_of(self.queue.occupancy().running))
+                raise QueueFull("use-case report", *full, "POLISHCELL_REPORT_QUEUE", eta)
+            job_id, status = self._record(quick, seed)
+            self._params[job_id] = (quick, seed)
+            started = self.queue.add(job_id)
+        self._watch()
+        if started:
+            status = self._mark_running(job_id) or status
         return status
+
+    def _record(self, quick: bool, seed: int) -> tuple[int, dict[str, Any]]:
+        job_id = max(self.ids(), default=0) + 1
+        while True:  # another server on the same data directory may have taken the number
+            try:
+                self.dir(job_id).mkdir()
+                break
+            except FileExistsError:
+                job_id += 1
+        status = write_status(
+            self.dir(job_id),
+            id=job_id,
+            status="queued",
+            quick=quick,
+            seed=seed,
+            created_at=_now(),
+            ended_at=None,
+            error="",
+            step="",
+            steps_done=0,
+            steps_total=0,
+            checks_passed=None,
+            checks_total=None,
+            files=[],
+        )
+        if status is None:  # written unconditionally: never None
+            raise RuntimeError(f"use-case report {job_id}: its status was not written")
+        return job_id, status
 
     def status(self, job_id: int) -> dict[str, Any] | None:
         self.reap()
         return read_status(self.dir(job_id)) if job_id in self.ids() else None
 
     def cancel(self, job_id: int) -> bool:
-        """Cancel a running job; False when it is not running (or has just finished)."""
+        """Cancel a queued job (it leaves the queue) or a running one (its process ends, the next
+        starts); False when it is neither (or has just finished)."""
+        if self.queue.remove(job_id):
+            self._params.pop(job_id, None)
+            return (
+                write_status(self.dir(job_id), True, status="cancelled", ended_at=_now())
+                is not None
+            )
         if not self._children.is_alive(job_id):
             return False
         # Mark it first: the child stops writing once it is no longer active, and a job that
         # completed a moment ago keeps its result.
         marked = write_status(self.dir(job_id), True, status="cancelled", ended_at=_now())
         self._children.end(job_id)
+        self._next_after(job_id)
         return marked is not None
 
     def reap(self) -> None:
+        """A child that exited without finishing its status has failed; either way the next
+        queued job starts."""
         for job_id, code in self._children.reap():
             write_status(
                 self.dir(job_id),
@@ -200,8 +228,67 @@ class ReportManager:
                 ended_at=_now(),
                 error=f"the report process exited with code {code}",
             )
+            self._next_after(job_id)
 
     def close(self) -> None:
+        self._closing.set()
+        if self._watcher is not None:
+            self._watcher.join()
+        for job_id in self.queue.clear():
+            write_status(
+                self.dir(job_id),
+                True,
+                status="cancelled",
+                ended_at=_now(),
+                error="the server stopped before it started",
+            )
         for job_id in self._children.alive():
             write_status(self.dir(job_id), True, status="cancelled", ended_at=_now())
         self._children.close()
+
+    def _spawn(self, job_id: int) -> None:
+        quick, seed = self._params.pop(job_id)
+        self._children.spawn(job_id, child_main, str(self.dir(job_id)), quick, seed, os.getpid())
+
+    def _not_started(self, job_id: int, exc: Exception) -> None:
+        error = f"the report process did not start: {exc}"
+        write_status(self.dir(job_id), True, status="failed", ended_at=_now(), error=error)
+
+    def _mark_running(self, job_id: int) -> dict[str, Any] | None:
+        """Its process is started: "running" from now (a job that has ended meanwhile keeps its
+        state)."""
+        return write_status(self.dir(job_id), True, status="running")
+
+    def _next_after(self, job_id: int) -> None:
+        nxt = self.queue.ended(job_id)
+        if nxt is not None:
+            self._mark_running(nxt)
+
+    def _eta_of(self, job_id: int | None) -> float | None:
+        """The seconds a running job has left, from its pace so far; None until it has one."""
+        st = read_status(self.dir(job_id)) if job_id is not None else None
+        if not st or not st.get("started_at"):
+            return None
+        done, total = int(st.get("steps_done") or 0), int(st.get("steps_total") or 0)
+        if done <= 0 or total <= done:
+            return None
+        elapsed = (datetime.now(UTC) - datetime.fromisoformat(st["started_at"])).total_seconds()
+        return elapsed * (total - done) / done
+
+    def _watch(self) -> None:
+        """The watcher, from the first job on: nothing else notices a job's end while nobody
+        asks the API."""
+        with self._lock:
+            if self._watcher is not None or self._closing.is_set():
+                return
+            self._watcher = threading.Thread(
+                target=self._watch_loop, name="report-queue", daemon=True
+            )
+            self._watcher.start()
+
+    def _watch_loop(self) -> None:
+        while not self._closing.wait(WATCH_S):
+            try:
+                self.reap()
+            except Exception as exc:  # a full disk, say: look again next time, and say so
+                print(f"report watcher: {exc!r}", flush=True)

@@ -2,26 +2,30 @@
 
 The child opens the database itself, loads the runs' samples, cross-validates and fits the model,
 stores the artifact and reports progress in its training-run row. It runs at a lower priority with
-one thread. If it dies, the parent marks the training run failed. It never outlives the server
-(app/jobs/child.py): a server that stops, or is killed, leaves no training behind, and a training
-run it left queued or running is marked failed when it stops or, at the latest, when the next
-server starts.
+one thread. One trains at a time; the others wait in a bounded queue (app/jobs/queue.py), and a
+start beyond it is refused. If it dies, the parent marks the training run failed. It never
+outlives the server (app/jobs/child.py): a server that stops, or is killed, leaves no training
+behind, and a training run it left queued or running is marked failed when it stops or, at the
+latest, when the next server starts.
 """
 
 from __future__ import annotations
 
 import math
 import tempfile
+import threading
 import time
 import traceback
+from collections.abc import Callable
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from sqlmodel import Session, col, select
+from sqlmodel import Session, col, select, update
 
 from app.jobs.child import Children, background_priority
+from app.jobs.queue import JobQueue, QueueFull, retry_after
 from app.tables import ModelRow, Run, TrainingRun, TrainingStatus
 
 # --- progress ------------------------------------------------------------------------------------
@@ -173,7 +177,7 @@ def child_main(db_url: str, tr_id: int) -> None:
     try:
         with Session(engine) as s:
             tr = s.get(TrainingRun, tr_id)
-            if tr is None:
+            if tr is None or tr.status not in ACTIVE:  # cancelled or failed before it began
                 return
             tr.status = TrainingStatus.RUNNING.value
             tr.progress = {**(tr.progress or {}), "stage": "loading"}
@@ -279,24 +283,82 @@ def fail_abandoned(engine: Any) -> int:
 
 
 class TrainingManager:
-    """Starts, watches and cancels training processes."""
+    """Starts, watches and cancels training processes: one trains at a time, and the runs started
+    meanwhile wait their turn in a bounded queue (`Settings.training_queue`), each "queued" until
+    its process starts."""
 
     def __init__(self, engine: Any, db_url: str) -> None:
         self.engine = engine
         self.db_url = db_url
         self._children = Children()
+        self.queue = JobQueue(self._spawn, self._not_started)
+        self._starting = threading.Lock()  # a start's check, row and place as one step
         self.listeners: list[Any] = []
         self._last_seen: dict[int, tuple[str, str, int]] = {}
 
-    def start(self, tr_id: int) -> None:
-        self._last_seen[tr_id] = ("", "", -1)
-        self._children.spawn(tr_id, child_main, self.db_url, tr_id)
+    def start(self, limit: int, record: Callable[[], int]) -> int:
+        """Record a training run (`record` stores its row and returns its id) and start it, or
+        queue it behind the one that trains. QueueFull, with nothing recorded, when one trains and
+        `limit` wait. Starts are made one at a time, so the queue's order is the rows' order."""
+        with self._starting:
+            full = self.queue.full(limit)
+            if full is not None:
+                eta = retry_after(self._eta_of(self.queue.occupancy().running))
+                raise QueueFull("training", *full, "POLISHCELL_TRAINING_QUEUE", eta)
+            tr_id = record()
+            self._last_seen[tr_id] = ("", "", -1)
+            started = self.queue.add(tr_id)
+        if started:
+            self._mark_running(tr_id)
+        return tr_id
 
     def cancel(self, tr_id: int) -> bool:
+        """Cancel a queued training run (it leaves the queue) or a running one (its process
+        ends, the next starts); False when it is neither."""
+        if self.queue.remove(tr_id):
+            self._end_row(tr_id, TrainingStatus.CANCELLED)
+            return True
         if not self._children.end(tr_id):
+            # Not running, or its process had just exited unseen by the watcher: what it left
+            # unfinished failed, and the queue goes on.
+            self._end_row(tr_id, TrainingStatus.FAILED, "the training process had exited")
+            self._next_after(tr_id)
             return False
         self._end_row(tr_id, TrainingStatus.CANCELLED)
+        self._next_after(tr_id)
         return True
+
+    def _spawn(self, tr_id: int) -> None:
+        self._children.spawn(tr_id, child_main, self.db_url, tr_id)
+
+    def _not_started(self, tr_id: int, exc: Exception) -> None:
+        self._end_row(tr_id, TrainingStatus.FAILED, f"the training process did not start: {exc}")
+
+    def _next_after(self, tr_id: int) -> None:
+        nxt = self.queue.ended(tr_id)
+        if nxt is not None:
+            self._mark_running(nxt)
+
+    def _mark_running(self, tr_id: int) -> None:
+        """Its process is started: "running" from now (the child says so too once it has loaded;
+        a row that has moved on meanwhile keeps its state)."""
+        with Session(self.engine) as s:
+            s.exec(
+                update(TrainingRun)
+                .where(col(TrainingRun.id) == tr_id)
+                .where(col(TrainingRun.status) == TrainingStatus.QUEUED.value)
+                .values(status=TrainingStatus.RUNNING.value)
+            )
+            s.commit()
+
+    def _eta_of(self, tr_id: int | None) -> float | None:
+        """The seconds the training run has left, as its progress estimates; None if unknown."""
+        if tr_id is None:
+            return None
+        with Session(self.engine) as s:
+            tr = s.get(TrainingRun, tr_id)
+            eta = progress_of(tr).get("eta_s") if tr is not None else None
+        return float(eta) if isinstance(eta, int | float) else None
 
     def _end_row(self, tr_id: int, status: TrainingStatus, error: str = "") -> None:
         """End a training run that is still active (one that finished keeps its result)."""
@@ -338,14 +400,19 @@ class TrainingManager:
                     self._last_seen.pop(tr_id, None)
 
     def reap(self) -> None:
-        """A child that exited without finishing its row has failed (a crash, a kill)."""
+        """A child that exited without finishing its row has failed (a crash, a kill); either
+        way the next queued run starts."""
         for tr_id, code in self._children.reap():
             self._end_row(
                 tr_id, TrainingStatus.FAILED, f"the training process exited with code {code}"
             )
+            self._next_after(tr_id)
 
     def close(self) -> None:
-        """The server stops: its training processes end with it, and their runs fail."""
+        """The server stops: its training processes end with it, and their runs fail, the queued
+        ones too."""
+        for tr_id in self.queue.clear():
+            self._end_row(tr_id, TrainingStatus.FAILED, SERVER_STOPPED)
         for tr_id in self._children.close():
             self._end_row(tr_id, TrainingStatus.FAILED, SERVER_STOPPED)
 

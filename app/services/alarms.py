@@ -28,7 +28,7 @@ TITLES = {
     TripReason.TRAVEL_BELOW_CONTACT.value: "Travel below contact",
     TripReason.WATCHDOG.value: "Sensor watchdog",
     TripReason.NAN.value: "Reading not finite",
-    TripReason.ESTOP.value: "E-stop",
+    TripReason.ESTOP.value: "Protective stop",
     TripReason.CELL.value: "Cell error",
     TripReason.CONTROL.value: "Control error",
     TripReason.FROZEN.value: "Sensor frozen",

@@ -83,7 +83,8 @@ class CellService:
         self.loop = self.session.loop
         self.listeners: list[Any] = []  # called with event dicts, from any thread
         self.recorder = Recorder(engine, self.loop, settings.chunk_s, self._emit)
-        self.control = Control(self._emit)  # who may move the robot: Local or Remote
+        # who may move the robot: Local or Remote
+        self.control = Control(self._emit, settings.local_absent_s)
         self._owner: asyncio.Lock | None = None
 
     def _emit(self, msg: dict[str, Any]) -> None:

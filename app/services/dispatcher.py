@@ -3,19 +3,22 @@
 The dispatcher starts the oldest waiting order whenever the cell is idle and free and Remote (the
 MES) has control; while the cell's screen has it, orders wait. It copies the run's outcome into the
 order when the run ends. Each look that starts nothing keeps why (`waiting_for`), so an order
-queued before that look can say what it waits for.
+queued before that look can say what it waits for. The orders not yet ended are bounded
+(`work_order_queue`): one more is refused (`QueueFull`), so an MES cannot bury the cell in work.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import threading
 from datetime import UTC, datetime
 from typing import Any
 
-from sqlmodel import Session, col, select
+from sqlmodel import Session, col, func, select
 
 from app.db import run_blocking
+from app.jobs.queue import QueueFull
 from app.jobs.training import artifact_from_blob
 from app.services import CellService, Conflict, NotFound
 from app.services.control import Location
@@ -231,24 +234,48 @@ def _abort_waiting(engine: Any, order_id: str) -> int | None:
         raise Conflict(f"work order {order_id!r} is {o.state}")
 
 
+# Retry-After when the orders' queue is full: a fixed figure. An order runs for minutes (its
+# cycles), and the next place may free when the running one ends or when any is cancelled.
+ORDER_RETRY_AFTER_S = 30
+_QUEUING = threading.Lock()  # the count and the insert as one step (one server owns a cell's data)
+
+
 def queue_order(
-    s: Session, order_id: str, surface_name: str, cycles: float
+    s: Session, order_id: str, surface_name: str, cycles: float, limit: int
 ) -> tuple[WorkOrder, bool]:
     """Queue an order from the MES; (the order, whether it is new). The same order posted again
-    is the same job; the same id with other parameters is a conflict."""
+    is the same job; the same id with other parameters is a conflict. QueueFull when `limit`
+    orders have not ended (waiting or running)."""
     surface = surface_named(s, surface_name)
-    existing = s.exec(select(WorkOrder).where(WorkOrder.order_id == order_id)).first()
-    if existing is not None:
-        if existing.surface_id != surface.id or existing.cycles != cycles:
-            raise Conflict(f"work order {order_id!r} exists with other parameters")
-        return existing, False
-    order = WorkOrder(
-        order_id=order_id,
-        surface_id=int(surface.id or 0),
-        cycles=cycles,
-        state=OrderState.WAITING.value,
-    )
-    s.add(order)
-    s.commit()
+    with _QUEUING:
+        existing = s.exec(select(WorkOrder).where(WorkOrder.order_id == order_id)).first()
+        if existing is not None:
+            if existing.surface_id != surface.id or existing.cycles != cycles:
+                raise Conflict(f"work order {order_id!r} exists with other parameters")
+            return existing, False
+        running, waiting = _open_orders(s)
+        if running + waiting >= limit:
+            raise QueueFull(
+                "work order", running, waiting, "POLISHCELL_WORK_ORDER_QUEUE", ORDER_RETRY_AFTER_S
+            )
+        order = WorkOrder(
+            order_id=order_id,
+            surface_id=int(surface.id or 0),
+            cycles=cycles,
+            state=OrderState.WAITING.value,
+        )
+        s.add(order)
+        s.commit()
     s.refresh(order)
     return order, True
+
+
+def _open_orders(s: Session) -> tuple[int, int]:
+    """(running, waiting): the orders that have not ended."""
+    rows = s.exec(
+        select(WorkOrder.state, func.count())
+        .where(col(WorkOrder.state).in_((OrderState.RUNNING.value, OrderState.WAITING.value)))
+        .group_by(col(WorkOrder.state))
+    ).all()
+    counts = {state: int(n) for state, n in rows}
+    return counts.get(OrderState.RUNNING.value, 0), counts.get(OrderState.WAITING.value, 0)

@@ -1,19 +1,30 @@
 """The cell's event log for the workspace: the stored safety events merged with the runs' starts
-and ends (from the run table), newest first, filtered and paged in the database. Blocking: call
+and ends (from the run table) and the commands that stop, reset or hand over the cell (from the
+audit log, with who gave them), newest first, filtered and paged in the database. Blocking: call
 from a worker thread."""
 
 from __future__ import annotations
 
+import json
 from datetime import datetime
 from typing import Any, Literal, NamedTuple
 
-from sqlalchemy import func, literal, union_all
+from sqlalchemy import func, literal, or_, union_all
 from sqlmodel import Session, col, select
 
 from app.services.runs import utc
-from app.tables import Run, SafetyEventRow, Surface
+from app.tables import AuditEntry, Run, SafetyEventRow, Surface
 
-EventKind = Literal["safety", "run"]
+EventKind = Literal["safety", "run", "command"]
+
+# The audit log's commands that the event log shows, by the start of their action, in words.
+COMMANDS = {
+    "POST /api/v1/safety/estop": "protective stop pressed",
+    "POST /api/v1/safety/reset": "reset",
+    "POST /api/v1/control/request/answer": "control request answered",
+    "POST /api/v1/control/request": "control requested",
+    "POST /api/v1/control": "control handed over",
+}
 
 
 class Event(NamedTuple):
@@ -26,8 +37,8 @@ class Event(NamedTuple):
 
 
 # Each source in the union: its name, and where it sorts among events at one instant.
-_SAFETY, _START, _END = "safety", "start", "end"
-_ORDER = {_START: 0, _SAFETY: 1, _END: 2}
+_SAFETY, _START, _END, _COMMAND = "safety", "start", "end", "command"
+_ORDER = {_START: 0, _COMMAND: 1, _SAFETY: 2, _END: 3}
 
 
 def list_events(
@@ -68,6 +79,17 @@ def list_events(
             if run_id is not None:
                 q = q.where(col(Run.id) == run_id)
             parts.append(_between(q, at, since, until))
+    if kind in (None, "command") and reason is None and run_id is None:
+        q = select(
+            literal(_COMMAND).label("src"),
+            literal(_ORDER[_COMMAND]).label("rank"),
+            col(AuditEntry.id).label("id"),
+            col(AuditEntry.at).label("at"),
+        ).where(
+            col(AuditEntry.outcome).startswith("ok"),
+            or_(*(col(AuditEntry.action).startswith(a + ":") for a in COMMANDS)),
+        )
+        parts.append(_between(q, col(AuditEntry.at), since, until))
     if not parts:
         return [], 0
     u = union_all(*parts).subquery()
@@ -92,7 +114,11 @@ def _between(q: Any, at: Any, since: datetime | None, until: datetime | None) ->
 def _describe(s: Session, page: list[tuple[str, int]]) -> list[Event]:
     """The page's events in words, with two queries for the rows behind them."""
     safety_ids = [i for src, i in page if src == _SAFETY]
-    run_ids = {i for src, i in page if src != _SAFETY}
+    command_ids = [i for src, i in page if src == _COMMAND]
+    run_ids = {i for src, i in page if src in (_START, _END)}
+    commands = {
+        e.id: e for e in s.exec(select(AuditEntry).where(col(AuditEntry.id).in_(command_ids)))
+    }
     safety = {
         e.id: e
         for e in s.exec(select(SafetyEventRow).where(col(SafetyEventRow.id).in_(safety_ids)))
@@ -104,6 +130,10 @@ def _describe(s: Session, page: list[tuple[str, int]]) -> list[Event]:
         if src == _SAFETY:
             e = safety[i]
             out.append(Event(f"safety-{i}", e.at, "safety", e.reason, e.detail, e.run_id))
+            continue
+        if src == _COMMAND:
+            c = commands[i]
+            out.append(Event(f"command-{i}", c.at, "command", *_command(c), None))
             continue
         r = runs[i]
         where = f"run {i} on {names.get(r.surface_id, '?')}"
@@ -119,6 +149,22 @@ def _describe(s: Session, page: list[tuple[str, int]]) -> list[Event]:
                 )
             )
     return out
+
+
+def _command(c: AuditEntry) -> tuple[str, str]:
+    """What an audited command did, and who gave it from where."""
+    action = c.action.split(":", 1)[0]
+    what = COMMANDS.get(action, action)
+    try:
+        body = json.loads(c.detail or "{}")
+    except ValueError:
+        body = {}
+    body = body if isinstance(body, dict) else {}
+    if action == "POST /api/v1/control" and isinstance(body.get("location"), str):
+        what = f"control to {body['location'].capitalize()}"
+    elif action == "POST /api/v1/control/request/answer" and "accept" in body:
+        what = "control request accepted" if body["accept"] is True else "control request declined"
+    return what, f"by {c.who} ({c.location}, {c.address})"
 
 
 def _ended(where: str, r: Run) -> str:

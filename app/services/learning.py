@@ -13,16 +13,13 @@ from sqlalchemy.orm import QueryableAttribute, defer
 from sqlmodel import Session, col, select
 
 from app.jobs.training import CV_MIN_TRIALS, artifact_from_blob, initial_progress
-from app.services.auth import hash_key
 from app.services.cell import CellService
 from app.services.errors import Conflict, NotFound
 from app.services.runs import surface_named
 from app.tables import (
     ActivationAction,
-    ApiKey,
     ModelActivation,
     ModelRow,
-    Role,
     Run,
     RunKind,
     RunStatus,
@@ -340,19 +337,6 @@ def activations(db: Session, surface_name: str) -> list[ModelActivation]:
             .order_by(col(ModelActivation.id).desc())
         ).all()
     )
-
-
-def caller_label(db: Session, api_key: str | None, role: Role, authenticated: bool) -> str:
-    """Who made a change, for the record: the API key's name (or its prefix) and role, or
-    "session (role)" for the session cookie."""
-    r = role.name.lower()
-    if not authenticated:
-        return f"anyone ({r}: authentication is off)"
-    if api_key is None:
-        return f"session ({r})"
-    row = db.exec(select(ApiKey).where(ApiKey.key_hash == hash_key(api_key))).first()
-    name = (row.name or f"key {row.prefix}…") if row is not None else "an unknown key"
-    return f"{name} ({r})"
 
 
 def driving_model(

@@ -15,6 +15,9 @@ from app.services.auth import create_key
 from app.settings import Settings
 from app.tables import Role
 
+# Whom each role's test key belongs to.
+NAMES = {r: f"{r.name.title()} Tester" for r in Role}
+LOCAL_CLIENT = ("127.0.0.1", 50000)
 PG_ADMIN_URL = "postgresql://postgres@127.0.0.1:5432/postgres"
 
 
@@ -43,10 +46,12 @@ def server(
     settings = Settings(data_dir=tmp_path, pacing="headless", database_url=url, viewer=False)
     upgrade(settings.db_url())
     engine = make_engine(settings.db_url())
-    keys = {r.name.lower(): {"X-API-Key": create_key(engine, r)} for r in Role}
+    keys = {r.name.lower(): {"X-API-Key": create_key(engine, r, NAMES[r])} for r in Role}
     engine.dispose()
     try:
-        with TestClient(create_app(settings)) as client:
+        # The test client's address is the cell PC's own (a local station), so its session cookie
+        # is Local; a request with an API key is Remote.
+        with TestClient(create_app(settings), client=LOCAL_CLIENT) as client:
             yield client, keys, settings
     finally:
         if url is not None:  # the database goes with the test (a name is used once)

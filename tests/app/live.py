@@ -8,6 +8,7 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 import uvicorn
 
@@ -27,7 +28,11 @@ def free_port() -> int:
 
 @contextmanager
 def live_server(
-    data: Path, *, viewer_port: int | None = None, session_ttl_s: float | None = None
+    data: Path,
+    *,
+    viewer_port: int | None = None,
+    session_ttl_s: float | None = None,
+    **overrides: Any,
 ) -> Iterator[tuple[str, dict[str, str]]]:
     """The server (simulated cell, headless pacing, SQLite in `data`) and a key per role; with
     `viewer_port`, the 3D view on that port (proxied under /viewer/)."""
@@ -41,6 +46,8 @@ def live_server(
     )
     if session_ttl_s is not None:
         cfg = cfg.model_copy(update={"session_ttl_s": session_ttl_s})
+    if overrides:  # validated as the settings of a real start would be
+        cfg = Settings(**{**cfg.model_dump(), **overrides})
     upgrade(cfg.db_url())
     engine = make_engine(cfg.db_url())
     keys = {r.name.lower(): create_key(engine, r, r.name.lower()) for r in Role}
@@ -64,3 +71,15 @@ def live_server(
     finally:
         server.should_exit = True
         thread.join(10)
+
+
+def hand_to_remote(base: str, key: str) -> None:
+    """Give control to Remote the way the rules allow while a console is open at the cell: from
+    a Local session (a sign-in on 127.0.0.1, a local station), which may hand control over."""
+    import httpx
+
+    with httpx.Client(base_url=base, timeout=60) as screen:
+        r = screen.post("/api/v1/session", json={"api_key": key})
+        assert r.status_code == 200, r.text
+        r = screen.post("/api/v1/control", json={"location": "remote"})
+        assert r.status_code == 200 and r.json()["location"] == "remote", r.text

@@ -67,7 +67,8 @@ def server_process(data: Path, pacing: str = "live", **env: str) -> Iterator[Ser
             stderr=subprocess.STDOUT,
             text=True,
         )
-    base = f"http://127.0.0.1:{port}"
+    scheme = "https" if env.get("POLISHCELL_TLS_CERTFILE") else "http"
+    base = f"{scheme}://127.0.0.1:{port}"
     server = ServerProcess(proc, base, keys, url, log)
     try:
         deadline = time.monotonic() + 60
@@ -75,7 +76,9 @@ def server_process(data: Path, pacing: str = "live", **env: str) -> Iterator[Ser
             if proc.poll() is not None:
                 raise RuntimeError(f"the server exited at start:\n{log.read_text()}")
             try:
-                if httpx.get(f"{base}/api/v1/health", timeout=1).status_code == 200:
+                # A test's own certificate is self-signed: the health check does not verify it.
+                health = httpx.get(f"{base}/api/v1/health", timeout=1, verify=False)
+                if health.status_code == 200:
                     break
             except httpx.HTTPError:
                 pass

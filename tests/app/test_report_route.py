@@ -30,9 +30,11 @@ def test_an_engineer_runs_the_report_in_the_background_and_anyone_reads_it(serve
     assert r.status_code == 202, r.text
     job = r.json()
     assert job["status"] in ("queued", "running") and job["quick"] is True
-    # One at a time.
+    # One at a time: a second start waits in the queue, and leaves it when cancelled.
     again = client.post("/api/v1/usecase-reports", headers=eng, json={})
-    assert again.status_code == 409 and "still running" in again.json()["detail"]
+    assert again.status_code == 202 and again.json()["status"] == "queued", again.text
+    r = client.post(f"/api/v1/usecase-reports/{again.json()['id']}/cancel", headers=eng)
+    assert r.status_code == 200 and r.json()["status"] == "cancelled"
     # Files are not there before it completes.
     early = client.get(f"/api/v1/usecase-reports/{job['id']}/files/report.json", headers=viewer)
     assert early.status_code == 409
@@ -59,7 +61,7 @@ def test_an_engineer_runs_the_report_in_the_background_and_anyone_reads_it(serve
     assert client.get(f"{base}/nothere.png", headers=viewer).status_code == 404
     assert client.get(f"{base}/..%2Fstatus.json", headers=viewer).status_code in (404, 422)
     listed = client.get("/api/v1/usecase-reports", headers=viewer).json()
-    assert [j["id"] for j in listed] == [job["id"]]
+    assert [j["id"] for j in listed] == [job["id"], again.json()["id"]]
     # The files are on disk under the data directory.
     assert (settings.data_dir / "reports" / str(job["id"]) / "report.md").exists()
 

@@ -25,6 +25,6 @@ def list_alarms(
 
 
 @router.post("/alarms/{alarm_id}/ack", response_model=AlarmPublic, responses=ERRORS)
-def acknowledge(alarm_id: Id, db: Db, role: Operator) -> AlarmPublic:
+def acknowledge(alarm_id: Id, db: Db, who: Operator) -> AlarmPublic:
     """Acknowledge an alarm, from either side; again changes nothing."""
-    return AlarmPublic.model_validate(alarms.acknowledge(db, alarm_id, role.name.lower()))
+    return AlarmPublic.model_validate(alarms.acknowledge(db, alarm_id, who.name))

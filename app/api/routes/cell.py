@@ -17,6 +17,7 @@ from app.api.deps import (
     EngineerInControl,
     OperatorInControl,
     Service,
+    Stopper,
     Viewer,
     command,
 )
@@ -170,18 +171,19 @@ async def tare(svc: Service, _: OperatorInControl) -> Message:
 
 
 @router.post("/safety/estop", response_model=Message, responses=ERRORS)
-async def estop(svc: Service, _: Viewer) -> Message:
-    # Anyone who can see the cell may stop it.
-    await command(svc, EStop())
-    return Message(detail="e-stop latched; reset to continue")
+async def estop(svc: Service, who: Stopper) -> Message:
+    """The protective stop: anyone signed in may press it (a locked console too), and anyone at a
+    local station, signed in or not. The emergency stop is the hard-wired one."""
+    await command(svc, EStop(by=f"{who.name}, {who.where}"))
+    return Message(detail=f"protective stop latched by {who.name}; reset to continue")
 
 
 @router.post("/safety/reset", response_model=ResetPublic, responses=ERRORS)
-async def reset(svc: Service, role: OperatorInControl) -> ResetPublic:
+async def reset(svc: Service, who: OperatorInControl) -> ResetPublic:
     """Clear the latched trip; says which, how many alarms it cleared, and what a simulation still
     injects. Refused (409) while an injected fault would trip the cell again at once."""
     latched = svc.loop.controller.safety.tripped
-    cleared = await svc.reset(role.name.lower())
+    cleared = await svc.reset(who.name)
     alarms = f"{cleared} alarm(s) cleared" if cleared is not None else "alarms cleared once stored"
     what = f"cleared {latched.reason.value} ({latched.detail})" if latched is not None else ""
     still = faults.injected(svc)

@@ -27,7 +27,7 @@ def list_events(
     db: Db,
     response: Response,
     _: Viewer,
-    kind: Literal["safety", "run"] | None = None,
+    kind: Literal["safety", "run", "command"] | None = None,
     reason: Annotated[
         str | None, Query(max_length=64, description="a safety event's reason (safety only)")
     ] = None,
@@ -38,8 +38,9 @@ def list_events(
     offset: Annotated[int, Query(ge=0, le=2**31 - 1)] = 0,
 ) -> list[EventPublic]:
     """Safety events (what: the reason) merged with the runs' starts and ends (what: e.g.
-    "demonstration started", "autonomous completed"), newest first; `X-Total-Count` says how
-    many match in all."""
+    "demonstration started", "autonomous completed") and the commands that stopped, reset or
+    handed over the cell (kind "command", detail: who, from where), newest first;
+    `X-Total-Count` says how many match in all."""
     page, total = events.list_events(
         db,
         kind=kind,

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter
 
-from app.api.deps import ERRORS, Engineer, Service, Viewer
+from app.api.deps import ERRORS, EngineerInControl, OperatorInControl, Service, Viewer
 from app.api.schemas import FaultPublic, FaultsPublic
 from app.services import faults
 from sim.faults import FaultRequest, NoFault
@@ -30,13 +30,17 @@ async def list_faults(svc: Service, _: Viewer) -> FaultsPublic:
 
 
 @router.post("/sim/faults", response_model=FaultsPublic, responses=ERRORS)
-async def inject_fault(body: FaultRequest, svc: Service, _: Engineer) -> FaultsPublic:
-    """Switch a fault on (`{"fault": "none"}` switches every fault off)."""
+async def inject_fault(
+    body: FaultRequest, svc: Service, _: EngineerInControl
+) -> FaultsPublic:
+    """Switch a fault on (`{"fault": "none"}` switches every fault off); the engineer's side
+    must hold control, as for motion."""
     if isinstance(body, NoFault):
         return _answer(svc, await faults.clear(svc))
     return _answer(svc, await faults.inject(svc, body))
 
 
 @router.delete("/sim/faults", response_model=FaultsPublic, responses=ERRORS)
-async def clear_faults(svc: Service, _: Engineer) -> FaultsPublic:
+async def clear_faults(svc: Service, _: OperatorInControl) -> FaultsPublic:
+    """Switch every injected fault off: the side that holds control may, an operator too."""
     return _answer(svc, await faults.clear(svc))

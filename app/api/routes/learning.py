@@ -19,10 +19,10 @@ from app.api.deps import (
     Service,
     Training,
     Viewer,
-    _api_key,
     get_or_404,
     in_session,
 )
+from app.api.limits import BUSY, queue_full
 from app.api.schemas import (
     Activate,
     ActivationPublic,
@@ -39,19 +39,38 @@ from app.api.schemas import (
     training_public,
 )
 from app.db import run_blocking
+from app.jobs.queue import QueueFull
 from app.services import CellService, learning
-from app.tables import ModelRow, Role, TrainingRun
+from app.services.identity import Principal
+from app.services.names import SURFACE_PATTERN
+from app.tables import ModelRow, TrainingRun
 
 router = APIRouter(prefix="/api/v1")
 
 
-@router.post("/training-runs", response_model=TrainingPublic, status_code=202, responses=ERRORS)
-def start_training(body: TrainingCreate, db: Db, training: Training, _: Engineer) -> TrainingPublic:
+@router.post(
+    "/training-runs",
+    response_model=TrainingPublic,
+    status_code=202,
+    responses={**ERRORS, **BUSY},
+)
+def start_training(
+    body: TrainingCreate, request: Request, db: Db, training: Training, _: Engineer
+) -> TrainingPublic:
+    """Train now, or wait in the queue behind the run that trains (status "queued"); 429 with
+    Retry-After when the queue is full."""
     runs = learning.training_runs(db, body.run_ids, body.surfaces)
     settings = {"epochs": body.epochs, "learning_rate": body.learning_rate, "seed": body.seed}
-    tr = learning.new_training_run(db, runs, body.features, settings)
-    training.start(int(tr.id or 0))
-    return training_public(tr)
+
+    def record() -> int:
+        return int(learning.new_training_run(db, runs, body.features, settings).id or 0)
+
+    try:
+        tr_id = training.start(request.app.state.settings.training_queue, record)
+    except QueueFull as exc:
+        raise queue_full(exc) from None
+    db.expire_all()  # the row as the manager left it: "running" if it started at once
+    return training_public(learning.training_run(db, tr_id))
 
 
 @router.get("/training-runs", response_model=list[TrainingPublic], responses=ERRORS)
@@ -112,11 +131,9 @@ def download_model(model_id: Id, db: Db, _: Viewer) -> Response:
     )
 
 
-def _by(request: Request, db: Session, role: Role) -> str:
-    """Who is calling, for the activation history."""
-    return learning.caller_label(
-        db, _api_key(request), role, authenticated=request.app.state.settings.auth
-    )
+def _by(who: Principal) -> str:
+    """Who is calling, for the activation history: the person's or system's name and role."""
+    return f"{who.name} ({who.role.name.lower()})"
 
 
 def _activation(r: learning.ActivationResult) -> ActivationPublic:
@@ -125,33 +142,34 @@ def _activation(r: learning.ActivationResult) -> ActivationPublic:
 
 @router.post("/models/{model_id}/activate", response_model=ActivationPublic, responses=ERRORS)
 def activate_model(
-    model_id: Id, body: Activate, request: Request, db: Db, svc: Service, role: Engineer
+    model_id: Id, body: Activate, db: Db, svc: Service, who: Engineer
 ) -> ActivationPublic:
     """Make the model the surface's active one if its loop gains allow it now (409 with the
     reason if not); recorded in the surface's activation history."""
-    by = _by(request, db, role)
+    by = _by(who)
     return _activation(learning.activate(db, svc, model_id, body.surface, by))
 
 
-SurfaceName = Annotated[str, FastPath(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.-]+$")]
+# A surface's name in a path: the alphabet surfaces are named by ("." and ".." are none).
+SurfaceName = Annotated[str, FastPath(min_length=1, max_length=64, pattern=SURFACE_PATTERN)]
 
 
 @router.post("/surfaces/{name}/deactivate", response_model=DeactivationPublic, responses=ERRORS)
 def deactivate_surface(
-    name: SurfaceName, request: Request, db: Db, role: Engineer
+    name: SurfaceName, db: Db, who: Engineer
 ) -> DeactivationPublic:
     """The surface has no active model any more (409 if it had none)."""
-    surface, previous = learning.deactivate(db, name, _by(request, db, role))
+    surface, previous = learning.deactivate(db, name, _by(who))
     return DeactivationPublic(surface=surface, previous_model_id=previous)
 
 
 @router.post("/surfaces/{name}/rollback", response_model=ActivationPublic, responses=ERRORS)
 def rollback_surface(
-    name: SurfaceName, request: Request, db: Db, svc: Service, role: Engineer
+    name: SurfaceName, db: Db, svc: Service, who: Engineer
 ) -> ActivationPublic:
     """Re-activate the model active on the surface before the current one, through the same
     loop-gain check; 409 when there is none, or when it may not drive the robot now."""
-    return _activation(learning.rollback(db, svc, name, _by(request, db, role)))
+    return _activation(learning.rollback(db, svc, name, _by(who)))
 
 
 @router.get("/surfaces/{name}/activations", response_model=list[ActivationRecord], responses=ERRORS)

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Response
+from fastapi import APIRouter, Request, Response
 from sqlmodel import Session, col, select
 
 from app.api.deps import ERRORS, Db, DbEngine, Dispatch, Operator, OrderId, Viewer, in_session
+from app.api.limits import BUSY, queue_full
 from app.api.schemas import WorkOrderCreate, WorkOrderPublic, order_public
 from app.db import run_blocking
+from app.jobs.queue import QueueFull
 from app.services.dispatcher import order_named, queue_order
 from app.tables import WorkOrder
 
@@ -18,12 +20,22 @@ router = APIRouter(prefix="/api/v1")
     "/work-orders",
     response_model=WorkOrderPublic,
     status_code=201,
-    responses={**ERRORS, 200: {"model": WorkOrderPublic, "description": "already queued"}},
+    responses={
+        **ERRORS,
+        **BUSY,
+        200: {"model": WorkOrderPublic, "description": "already queued"},
+    },
 )
 def create_work_order(
-    body: WorkOrderCreate, db: Db, response: Response, _: Operator
+    body: WorkOrderCreate, request: Request, db: Db, response: Response, _: Operator
 ) -> WorkOrderPublic:
-    order, new = queue_order(db, body.order_id, body.surface, body.cycles)
+    """Queue an order; 429 with Retry-After when `work_order_queue` orders have not ended (the
+    same order posted again is still the same job)."""
+    limit = request.app.state.settings.work_order_queue
+    try:
+        order, new = queue_order(db, body.order_id, body.surface, body.cycles, limit)
+    except QueueFull as exc:
+        raise queue_full(exc) from None
     if not new:
         response.status_code = 200  # the same order posted again is the same job
     return order_public(db, order)

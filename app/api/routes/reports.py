@@ -5,12 +5,14 @@ from __future__ import annotations
 
 from typing import Any
 
-from fastapi import APIRouter, HTTPException
+from fastapi import APIRouter, HTTPException, Request
 from fastapi.responses import FileResponse
 
 from app.api.deps import ERRORS, Engineer, FileName, Id, Reports, Viewer
+from app.api.limits import BUSY, queue_full
 from app.api.schemas import ReportCreate, ReportPublic, report_public
-from app.jobs.reports import Busy, ReportManager
+from app.jobs.queue import QueueFull
+from app.jobs.reports import ReportManager
 
 router = APIRouter(prefix="/api/v1")
 MEDIA = {".png": "image/png", ".html": "text/html", ".md": "text/markdown",
@@ -24,12 +26,22 @@ def _status(reports: ReportManager, job_id: int) -> dict[str, Any]:
     return st
 
 
-@router.post("/usecase-reports", response_model=ReportPublic, status_code=202, responses=ERRORS)
-def start_report(body: ReportCreate, reports: Reports, _: Engineer) -> ReportPublic:
+@router.post(
+    "/usecase-reports",
+    response_model=ReportPublic,
+    status_code=202,
+    responses={**ERRORS, **BUSY},
+)
+def start_report(
+    body: ReportCreate, request: Request, reports: Reports, _: Engineer
+) -> ReportPublic:
+    """Run now, or wait in the queue behind the report that runs (status "queued"); 429 with
+    Retry-After when the queue is full."""
     try:
-        return report_public(reports.start(body.quick, body.seed))
-    except Busy as exc:
-        raise HTTPException(409, str(exc)) from None
+        limit = request.app.state.settings.report_queue
+        return report_public(reports.start(body.quick, body.seed, limit))
+    except QueueFull as exc:
+        raise queue_full(exc) from None
 
 
 @router.get("/usecase-reports", response_model=list[ReportPublic], responses=ERRORS)
@@ -51,7 +63,9 @@ def get_report(job_id: Id, reports: Reports, _: Viewer) -> ReportPublic:
 def cancel_report(job_id: Id, reports: Reports, _: Engineer) -> ReportPublic:
     st = _status(reports, job_id)
     if not reports.cancel(job_id):
-        raise HTTPException(409, f"use-case report {job_id} is {st['status']}, not running")
+        raise HTTPException(
+            409, f"use-case report {job_id} is {st['status']}, neither queued nor running"
+        )
     return report_public(_status(reports, job_id))
 
 

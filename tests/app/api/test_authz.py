@@ -7,14 +7,25 @@ import re
 import pytest
 
 from app.tables import Role
+from tests.app.conftest import NAMES
 
-PUBLIC = {("GET", "/api/v1/health"), ("POST", "/api/v1/session")}
+PUBLIC = {
+    ("GET", "/api/v1/health"),
+    ("POST", "/api/v1/session"),
+    ("DELETE", "/api/v1/session"),  # signing out: whatever cookie the caller has stops working
+    ("GET", "/api/v1/station"),  # is this client a local station
+    ("POST", "/api/v1/station"),  # register this browser by a station's token
+}
+# Routes that check their own credential: a session only (a key is refused as not one).
+SESSION_ONLY = {("POST", "/api/v1/session/activity"), ("POST", "/api/v1/session/unlock")}
 V, OP, E = Role.VIEWER, Role.OPERATOR, Role.ENGINEER
 REQUIRED: dict[tuple[str, str], Role] = {
     ("GET", "/api/v1/cell"): V,
     ("GET", "/api/v1/cell/ink"): V,
     ("GET", "/api/v1/control"): V,
     ("POST", "/api/v1/control"): OP,
+    ("POST", "/api/v1/control/request"): OP,
+    ("POST", "/api/v1/control/request/answer"): OP,
     ("GET", "/api/v1/surfaces"): V,
     ("POST", "/api/v1/surfaces"): E,
     ("PATCH", "/api/v1/surfaces/{surface_id}"): E,
@@ -31,15 +42,18 @@ REQUIRED: dict[tuple[str, str], Role] = {
     ("GET", "/api/v1/runs/{run_id}/path"): V,
     ("GET", "/api/v1/runs/{run_id}/ink"): V,
     ("GET", "/api/v1/events"): V,
+    ("GET", "/api/v1/audit"): E,
+    ("GET", "/api/v1/audit.csv"): E,
     ("POST", "/api/v1/sim/human-force"): OP,
     ("POST", "/api/v1/sim/workpiece"): OP,
     ("GET", "/api/v1/sim/faults"): V,
     ("POST", "/api/v1/sim/faults"): E,
-    ("DELETE", "/api/v1/sim/faults"): E,
+    ("DELETE", "/api/v1/sim/faults"): OP,  # the side in control clears what it injected
     ("GET", "/api/v1/controller/params"): V,
     ("PATCH", "/api/v1/controller/params"): E,
     ("POST", "/api/v1/sensors/tare"): OP,
-    ("POST", "/api/v1/safety/estop"): V,  # anyone who can see the cell may stop it
+    # Anyone who can see the cell may stop it; at a local station, anyone (see the test).
+    ("POST", "/api/v1/safety/estop"): V,
     ("POST", "/api/v1/safety/reset"): OP,
     ("GET", "/api/v1/safety/events"): V,
     ("GET", "/api/v1/safety/limits"): V,
@@ -76,7 +90,7 @@ def test_the_table_covers_every_route(server) -> None:
     client, _, _ = server
     spec = client.get("/openapi.json").json()
     routes = {(m.upper(), p) for p, ops in spec["paths"].items() for m in ops}
-    assert routes == set(REQUIRED) | PUBLIC
+    assert routes == set(REQUIRED) | PUBLIC | SESSION_ONLY
 
 
 @pytest.mark.parametrize("who", ["nobody", "viewer", "operator", "engineer", "admin"])
@@ -87,7 +101,11 @@ def test_every_route_for_every_role(server, who: str) -> None:
     for (method, path), need in REQUIRED.items():
         url = re.sub(r"\{[^}]+\}", "999999", path)
         r = client.request(method, url, headers=headers, json={})
-        if have is None:
+        if have is None and path == "/api/v1/safety/estop":
+            # The test client is the cell PC's own browser, a local station: its STOP needs no
+            # sign-in (from elsewhere it does: tests/app/test_authority.py).
+            assert r.status_code == 200 and "nobody signed in" in r.text, r.text
+        elif have is None:
             assert r.status_code == 401, (method, path, r.status_code)
         elif have < need:
             assert r.status_code == 403, (method, path, who, r.status_code)
@@ -99,7 +117,13 @@ def test_every_route_for_every_role(server, who: str) -> None:
     # clear refusal of a body without a key, and a sign-in for a key of any role.
     assert client.get("/api/v1/health", headers=headers).json()["status"] == "ok"
     r = client.post("/api/v1/session", headers=headers, json={})
-    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "api_key"]
+    # By a key, or by a name and PIN: each way's missing field is named.
+    locs = [e["loc"] for e in r.json()["detail"]]
+    assert r.status_code == 422 and ["body", "SessionByKey", "api_key"] in locs, r.text
+    assert ["body", "SessionByPin", "pin"] in locs, r.text
+    for method, path in SESSION_ONLY:  # a key is no session; nothing at all is not either
+        r = client.request(method, path, headers=headers, json={"pin": "1234"})
+        assert r.status_code == 401 and "session is required" in r.text, (path, r.text)
     r = client.post("/api/v1/session", json={"api_key": "pc_not-a-key"})
     assert r.status_code == 401 and "unknown" in r.json()["detail"]
     # The caller's own role, by its key; 401 without one.
@@ -107,9 +131,14 @@ def test_every_route_for_every_role(server, who: str) -> None:
     if have is None:
         assert r.status_code == 401, r.text
     else:
-        assert r.status_code == 200 and r.json() == {"role": who}, r.text
+        me = r.json()
+        assert r.status_code == 200 and me["role"] == who and me["via"] == "key", r.text
+        assert me["name"] == NAMES[Role[who.upper()]] and me["location"] == "remote", me
     if have is not None:
         r = client.post("/api/v1/session", json={"api_key": headers["X-API-Key"]})
-        assert r.status_code == 200 and r.json()["detail"] == f"signed in as {who}"
-        # ...and by the session cookie the sign-in left in the client.
-        assert client.get("/api/v1/session").json() == {"role": who}
+        name = NAMES[Role[who.upper()]]
+        assert r.status_code == 200 and r.json()["detail"] == f"signed in as {who}: {name}"
+        # ...and by the session cookie the sign-in left in the client, Local at this station.
+        me = client.get("/api/v1/session").json()
+        assert (me["role"], me["name"], me["via"]) == (who, name, "session"), me
+        assert me["location"] == "local" and me["station"] == "station 127.0.0.1", me

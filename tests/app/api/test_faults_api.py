@@ -42,14 +42,16 @@ def _events(client: Any, headers: dict[str, str], reason: str) -> list[dict[str,
         time.sleep(0.05)
 
 
-def test_engineers_inject_and_clear_anyone_who_sees_the_cell_reads(server) -> None:
+def test_engineers_inject_operators_clear_anyone_who_sees_the_cell_reads(server) -> None:
     client, keys, _ = server
     body = {"fault": "spikes", "sensor": "handle", "magnitude_n": 60, "duration_s": 2}
     assert client.post(URL, json=body).status_code == 401
     for role in ("viewer", "operator"):
         r = client.post(URL, json=body, headers=keys[role])
         assert r.status_code == 403 and "engineer" in r.json()["detail"], r.text
-        assert client.delete(URL, headers=keys[role]).status_code == 403
+    assert client.delete(URL, headers=keys["viewer"]).status_code == 403
+    # The side in control (Remote, for these keys) may clear: an operator too.
+    assert client.delete(URL, headers=keys["operator"]).status_code == 200
     assert client.get(URL).status_code == 401
     assert _faults(client, keys["viewer"]) == []
     r = client.post(URL, json=body, headers=keys["engineer"])

@@ -17,7 +17,15 @@ from tests.app.live import live_server as live
 
 @pytest.fixture(scope="module")
 def live_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, str]]:
-    with live(Path(tmp_path_factory.mktemp("fuzz"))) as (base, keys):
+    # No local station on loopback: schemathesis's ignored_auth check expects every guarded
+    # route refused without the key, and at a station the STOP needs no sign-in. Wrong keys
+    # are held only briefly: the fuzzer signs in with random keys in sequence.
+    settings = {
+        "local_stations": ["192.0.2.1"],  # TEST-NET: a setting only, nothing is sent there
+        "auth_delay_s": 0.001,
+        "auth_delay_max_s": 0.01,
+    }
+    with live(Path(tmp_path_factory.mktemp("fuzz")), **settings) as (base, keys):
         yield base, keys["admin"]
 
 

@@ -175,7 +175,7 @@ def test_keyless_requests_to_guarded_routes_are_refused_before_their_bodies(
     for method, path in (
         ("POST", "/api/v1/demonstrations"),
         ("PATCH", "/api/v1/controller/params"),
-        ("POST", "/api/v1/safety/estop"),
+        ("POST", "/api/v1/sensors/tare"),
     ):
         head = (
             f"{method} {path} HTTP/1.1\r\nHost: test\r\n"
@@ -210,8 +210,17 @@ def _log_count(srv: ServerProcess, line: str) -> int:
     return srv.log.read_text(errors="replace").count(line)
 
 
-def _wrong(base: str, headers: dict[str, str] | None = None) -> httpx.Response:
-    return httpx.get(
+def _from(address: str) -> httpx.Client:
+    """A client whose connections come from `address` (loopback answers all of 127.0.0.0/8): an
+    address of its own, whose failures no other test has counted (a valid key forgets none)."""
+    return httpx.Client(transport=httpx.HTTPTransport(local_address=address), timeout=10)
+
+
+def _wrong(
+    base: str, headers: dict[str, str] | None = None, client: httpx.Client | None = None
+) -> httpx.Response:
+    get = client.get if client is not None else httpx.get
+    return get(
         f"{base}/api/v1/cell", headers={"X-API-Key": "pc_wrong", **(headers or {})}, timeout=10
     )
 
@@ -223,46 +232,52 @@ def _delay_ms(r: httpx.Response) -> int:
 
 def test_x_forwarded_for_from_an_untrusted_peer_is_ignored(srv: ServerProcess) -> None:
     ok = srv.keys["viewer"]
-    assert httpx.get(f"{srv.base}/api/v1/cell", headers=ok, timeout=10).status_code == 200
-    # Each failure claims another client; the peer (no trusted proxy) is what counts.
-    delays = [_delay_ms(_wrong(srv.base, {"X-Forwarded-For": f"203.0.113.{i}"})) for i in range(4)]
-    assert delays == [0, 0, SRV_DELAY_MS, 2 * SRV_DELAY_MS]
-    assert httpx.get(f"{srv.base}/api/v1/cell", headers=ok, timeout=10).status_code == 200
+    with _from("127.0.0.3") as peer:
+        assert peer.get(f"{srv.base}/api/v1/cell", headers=ok).status_code == 200
+        # Each failure claims another client; the peer (no trusted proxy) is what counts.
+        delays = [
+            _delay_ms(_wrong(srv.base, {"X-Forwarded-For": f"203.0.113.{i}"}, peer))
+            for i in range(4)
+        ]
+        assert delays == [0, 0, SRV_DELAY_MS, 2 * SRV_DELAY_MS]
+        assert peer.get(f"{srv.base}/api/v1/cell", headers=ok).status_code == 200
 
 
 def test_a_held_failure_holds_nobody_else_and_a_valid_key_is_answered_at_once(
     srv: ServerProcess,
 ) -> None:
     ok = srv.keys["viewer"]
-    assert httpx.get(f"{srv.base}/api/v1/cell", headers=ok, timeout=10).status_code == 200
-    delays = [_delay_ms(_wrong(srv.base)) for _ in range(6)]
-    assert delays == [0, 0, SRV_DELAY_MS, 2 * SRV_DELAY_MS, 4 * SRV_DELAY_MS, 8 * SRV_DELAY_MS]
-    # The next failure is held 6.4 s; meanwhile the same address, with its valid key, and the
-    # health check are answered: they come back while the failure is still unanswered. (The
-    # hold is long so that a loaded machine's slow answers still come well inside it.)
-    host, port = srv.base.removeprefix("http://").split(":")
-    hold_s = 16 * SRV_DELAY_MS / 1000
-    held_line = f"authentication failed again from {host}: answered in {hold_s:g} s"
-    logged = _log_count(srv, held_line)
-    with socket.create_connection((host, int(port)), timeout=ANSWER_TIMEOUT_S) as held:
-        held.sendall(b"GET /api/v1/cell HTTP/1.1\r\nHost: test\r\nX-API-Key: pc_wrong\r\n\r\n")
-        # The server has counted it and holds it (it says so as the hold begins): only then the
-        # valid key, which would otherwise clear the count first.
-        deadline = time.monotonic() + 60
-        while _log_count(srv, held_line) == logged:
-            assert time.monotonic() < deadline, srv.log.read_text()[-2000:]
-            time.sleep(0.01)
-        r = httpx.get(f"{srv.base}/api/v1/cell", headers=ok, timeout=10)
-        assert r.status_code == 200 and "x-auth-delay-ms" not in r.headers
-        assert _health_answers(srv.base)
-        assert select.select([held], [], [], 0)[0] == [], "the failure was answered first"
-        answer = b""
-        while b"\r\n\r\n" not in answer:
-            answer += held.recv(65536)
+    me = "127.0.0.2"  # an address of its own
+    with _from(me) as client:
+        assert client.get(f"{srv.base}/api/v1/cell", headers=ok).status_code == 200
+        delays = [_delay_ms(_wrong(srv.base, client=client)) for _ in range(6)]
+        assert delays == [0, 0, SRV_DELAY_MS, 2 * SRV_DELAY_MS, 4 * SRV_DELAY_MS, 8 * SRV_DELAY_MS]
+        # The next failure is held 6.4 s; meanwhile the same address, with its valid key, and
+        # the health check are answered: they come back while the failure is still unanswered.
+        # (The hold is long so that a loaded machine's slow answers still come well inside it.)
+        host, port = srv.base.removeprefix("http://").split(":")
+        hold_s = 16 * SRV_DELAY_MS / 1000
+        held_line = f"authentication failed again from {me}: answered in {hold_s:g} s"
+        logged = _log_count(srv, held_line)
+        with socket.create_connection(
+            (host, int(port)), timeout=ANSWER_TIMEOUT_S, source_address=(me, 0)
+        ) as held:
+            held.sendall(b"GET /api/v1/cell HTTP/1.1\r\nHost: test\r\nX-API-Key: pc_wrong\r\n\r\n")
+            # The server has counted it and holds it (it says so as the hold begins): only then
+            # the valid key.
+            deadline = time.monotonic() + 60
+            while _log_count(srv, held_line) == logged:
+                assert time.monotonic() < deadline, srv.log.read_text()[-2000:]
+                time.sleep(0.01)
+            r = client.get(f"{srv.base}/api/v1/cell", headers=ok)
+            assert r.status_code == 200 and "x-auth-delay-ms" not in r.headers
+            assert _health_answers(srv.base)
+            assert select.select([held], [], [], 0)[0] == [], "the failure was answered first"
+            answer = b""
+            while b"\r\n\r\n" not in answer:
+                answer += held.recv(65536)
     head = answer.decode("latin-1").lower()
     assert head.startswith("http/1.1 401") and f"x-auth-delay-ms: {16 * SRV_DELAY_MS}" in head
-    # The valid key in between forgot the failures: the next wrong key is free again.
-    assert _delay_ms(_wrong(srv.base)) == 0
 
 
 # --- websockets: the app's own pages, or allowed_origins ------------------------------------------
@@ -395,35 +410,39 @@ def _ok(app: App, headers: dict[str, str] | None = None) -> None:
 
 
 def test_repeated_wrong_keys_are_slowed_and_say_so(app: App) -> None:
-    _ok(app)  # the proxy's own address starts clean
-    answers = [app.client.get("/api/v1/cell", headers={"X-API-Key": f"pc_{i}"}) for i in range(7)]
+    # Each part from a client address of its own behind the trusted proxy: a valid key forgets no
+    # failure, so no other test may have counted any from it.
+    me = {"X-Forwarded-For": "198.51.100.30"}
+    answers = [
+        app.client.get("/api/v1/cell", headers={**me, "X-API-Key": f"pc_{i}"}) for i in range(7)
+    ]
     assert all(r.status_code == 401 for r in answers)
     delays = [int(r.headers.get("x-auth-delay-ms", "0")) for r in answers]
     assert delays == [0, 0, 0, DELAY_MS, 2 * DELAY_MS, 4 * DELAY_MS, MAX_MS]
     assert [r.headers.get("retry-after") for r in answers] == [None] * 3 + ["1"] * 4
     assert all("API key" in r.json()["detail"] for r in answers)
-    # A valid key is answered without a wait and clears the count: the next failure is free.
-    _ok(app)
-    assert (
-        "x-auth-delay-ms" not in app.client.get("/api/v1/cell", headers={"X-API-Key": "x"}).headers
-    )
+    # A valid key is answered without a wait and forgets nothing: the next failure is held.
+    _ok(app, me)
+    r = app.client.get("/api/v1/cell", headers={**me, "X-API-Key": "x"})
+    assert r.headers["x-auth-delay-ms"] == str(MAX_MS)
     # Wrong keys by every way in count alike: the sign-in's body, a stale cookie, GET /session.
+    other = {"X-Forwarded-For": "198.51.100.31"}
     for _ in range(FREE):
-        assert app.client.post("/api/v1/session", json={"api_key": "pc_nope"}).status_code == 401
-    r = app.client.post("/api/v1/session", json={"api_key": "pc_nope"})
+        r = app.client.post("/api/v1/session", json={"api_key": "pc_nope"}, headers=other)
+        assert r.status_code == 401
+    r = app.client.post("/api/v1/session", json={"api_key": "pc_nope"}, headers=other)
     assert r.status_code == 401 and r.json()["detail"] == "unknown or revoked API key"
-    assert r.headers["x-auth-delay-ms"] == str(2 * DELAY_MS)
-    r = app.client.get("/api/v1/session", cookies={"polishcell_session": "stale"})
-    assert r.status_code == 401 and r.headers["x-auth-delay-ms"] == str(4 * DELAY_MS)
+    assert r.headers["x-auth-delay-ms"] == str(DELAY_MS)
+    r = app.client.get("/api/v1/session", cookies={"polishcell_session": "stale"}, headers=other)
+    assert r.status_code == 401 and r.headers["x-auth-delay-ms"] == str(2 * DELAY_MS)
     app.client.cookies.clear()
-    _ok(app)
     # No credential at all guesses nothing: never slowed, never counted.
+    third = {"X-Forwarded-For": "198.51.100.32"}
     for _ in range(FREE + 3):
-        r = app.client.get("/api/v1/cell")
+        r = app.client.get("/api/v1/cell", headers=third)
         assert r.status_code == 401 and "x-auth-delay-ms" not in r.headers
-    assert (
-        "x-auth-delay-ms" not in app.client.get("/api/v1/cell", headers={"X-API-Key": "x"}).headers
-    )
+    r = app.client.get("/api/v1/cell", headers={**third, "X-API-Key": "x"})
+    assert "x-auth-delay-ms" not in r.headers
 
 
 def test_a_trusted_proxy_s_x_forwarded_for_names_the_client(app: App) -> None:
@@ -438,9 +457,9 @@ def test_a_trusted_proxy_s_x_forwarded_for_names_the_client(app: App) -> None:
     # the guesser however it starts the header.
     spoofed = {"X-Forwarded-For": "192.0.2.1, 198.51.100.7", "X-API-Key": "pc_guess"}
     assert _delay_ms(app.client.get("/api/v1/cell", headers=spoofed)) == 4 * DELAY_MS
-    # Its valid key clears it; the other client's count stands.
+    # Its valid key clears nothing: the guesser's next guess is held the longest.
     _ok(app, {"X-Forwarded-For": "198.51.100.7"})
-    assert _delay_ms(app.client.get("/api/v1/cell", headers=guesser)) == 0
+    assert _delay_ms(app.client.get("/api/v1/cell", headers=guesser)) == MAX_MS
 
 
 def test_client_address_reads_forwarded_for_only_through_trusted_proxies() -> None:
@@ -474,9 +493,7 @@ def test_the_throttle_forgets_after_its_window_and_remembers_a_bounded_number() 
         t.failed(f"client-{i}")
     assert len(t) == 16  # the least recently failing were forgotten
     assert t.failed("a") == 0.0  # among them
-    t.failed("a")
-    t.succeeded("a")
-    assert t.failed("a") == 0.0
+    assert not hasattr(t, "succeeded")  # only the window forgets: a success does not
     with pytest.raises(ValueError, match="auth_delay_max_s"):
         Settings(auth_delay_s=2.0, auth_delay_max_s=1.0)
 
@@ -498,8 +515,11 @@ def test_without_authentication_nothing_is_refused_before_the_route() -> None:
     assert gate.kwargs["guarded"] == ()
     guarded = next(m for m in create_app(Settings()).user_middleware if m.cls is RequestGate)
     paths = {(r.path, tuple(sorted(r.methods))) for r in guarded.kwargs["guarded"]}
-    assert ("/api/v1/cell", ("GET",)) in paths and ("/api/v1/safety/estop", ("POST",)) in paths
-    assert not any(p in ("/api/v1/health", "/api/v1/session") for p, _ in paths)
+    assert ("/api/v1/cell", ("GET",)) in paths and ("/api/v1/sensors/tare", ("POST",)) in paths
+    # The STOP is not: at a local station it needs no sign-in.
+    assert not any(
+        p in ("/api/v1/health", "/api/v1/session", "/api/v1/safety/estop") for p, _ in paths
+    )
 
 
 def test_controller_damping_that_would_let_the_tool_drift_is_refused_with_the_rule(

@@ -741,7 +741,8 @@ def test_activation_history_deactivate_and_rollback(
         (a, "activate"),
     ]
     by = [h["by"] for h in history]
-    assert by[1] == "session (engineer)" and set(by) - {by[1]} == {"engineer-key (engineer)"}
+    # The session made from the key belongs to the same person: every entry names it.
+    assert set(by) == {"engineer-key (engineer)"}
     ats = [datetime.fromisoformat(h["at"]) for h in history]
     assert ats == sorted(ats, reverse=True)
     # Roles: an operator reads but does not change; unknown surfaces are 404.

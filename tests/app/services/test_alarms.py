@@ -46,14 +46,17 @@ def test_three_estops_three_alarms_acknowledged_once_and_cleared_by_the_reset(se
     assert len(alarms) == 3 and [a["id"] for a in alarms] == sorted(a["id"] for a in alarms)[::-1]
     for a in alarms:
         assert a["priority"] == "medium" and a["reason"] == "estop" and a["active"], a
-        assert a["text"] == "E-stop: e-stop pressed" and a["run_id"] is None
+        # The software STOP is a protective stop, and names who pressed it, from where.
+        assert a["text"].startswith("Protective stop: protective stop pressed by Viewer Tester, ")
+        assert a["run_id"] is None
         assert not a["acknowledged"] and a["acknowledged_at"] is None
     assert [a["first_out"] for a in alarms] == [False, False, True]  # the oldest
     assert client.get("/api/v1/alarms", params={"active": True}, headers=viewer).json() == alarms
     # Acknowledged once; again changes nothing.
     newest = alarms[0]["id"]
     acked = client.post(f"/api/v1/alarms/{newest}/ack", headers=op).json()
-    assert acked["acknowledged"] and acked["acknowledged_by"] == "operator" and acked["active"]
+    assert acked["acknowledged"] and acked["active"]
+    assert acked["acknowledged_by"] == "Operator Tester"  # the person the key belongs to
     # The clock past the first acknowledgement: a second one that wrote would say a later time.
     acked_at = datetime.fromisoformat(acked["acknowledged_at"]).replace(tzinfo=UTC)
     while datetime.now(UTC) <= acked_at:

@@ -1,7 +1,7 @@
-"""Control of the cell: Local (the cell's screen, signed in with the session cookie) or Remote (the
-MES, an API key). Motion commands from the side without control are refused with the holder's
-name; the STOP, a run's stop and a work order's cancel are accepted from either side; work orders
-wait while Local has control."""
+"""Control of the cell: Local (the cell's screen: a session cookie from a local station, here the
+test client on 127.0.0.1) or Remote (the MES, an API key). Commands from the side without control
+are refused with the holder's name; the STOP, a run's stop and a work order's cancel are accepted
+from either side; work orders wait while Local has control."""
 
 from __future__ import annotations
 
@@ -40,6 +40,8 @@ MOTION = [
     ("POST", "/api/v1/sensors/tare", None),
     ("POST", "/api/v1/safety/reset", None),
     ("PATCH", "/api/v1/controller/params", {"mass_kg": [3, 3, 10], "damping_n_s_per_m": [9, 9, 9]}),
+    ("POST", "/api/v1/sim/faults", {"fault": "dropout", "sensor": "handle"}),
+    ("DELETE", "/api/v1/sim/faults", None),
 ]
 
 
@@ -66,7 +68,7 @@ def test_control_is_taken_and_given_and_the_other_side_is_refused(server) -> Non
             msg = msgpack.unpackb(events.receive_bytes())
             if msg.get("type") == "control":
                 break
-    assert taken["changed_by"] == "admin"
+    assert taken["changed_by"] == "Admin Tester"  # the person the key belongs to
     assert msg == {"type": "control", **taken}
     again = _hand_to(client, NOBODY, "local")  # the same location again changes nothing
     assert again == taken
@@ -86,7 +88,7 @@ def test_control_is_taken_and_given_and_the_other_side_is_refused(server) -> Non
     wait_mode(client, viewer, "idle", timeout_s=60)
     # The screen gives control back; then the screen's STOP and run stop are still accepted.
     given = _hand_to(client, NOBODY, "remote")
-    assert given["changed_by"] == "admin" and given["changed_at"] > taken["changed_at"]
+    assert given["changed_by"] == "Admin Tester" and given["changed_at"] > taken["changed_at"]
     run = client.post("/api/v1/demonstrations", json=DEMO, headers=admin)
     assert run.status_code == 201, run.text
     r = client.post("/api/v1/demonstrations", json=DEMO, headers=NOBODY)
