@@ -32,6 +32,13 @@ export function words(status, data) {
   return text ? text : head;
 }
 
+const lockListeners = new Set();
+
+/** Call `fn` whenever the server answers that this console is locked. */
+export function onLocked(fn) {
+  lockListeners.add(fn);
+}
+
 /** fetch with JSON in and out; never throws. */
 export async function call(method, path, body) {
   const opt = { method, headers: {}, credentials: "same-origin" };
@@ -49,7 +56,11 @@ export async function call(method, path, body) {
   if ((r.headers.get("content-type") || "").includes("json")) {
     data = await r.json().catch(() => null);
   }
-  return { ok: r.ok, status: r.status, data, headers: r.headers, error: r.ok ? "" : words(r.status, data) };
+  // A session idle too long is refused every command (401 with X-Console-Locked): the lock bar
+  // shows at once, whichever control posted the command.
+  const locked = r.status === 401 && r.headers.get("x-console-locked") === "1";
+  if (locked) for (const fn of lockListeners) fn();
+  return { ok: r.ok, status: r.status, data, headers: r.headers, locked, error: r.ok ? "" : words(r.status, data) };
 }
 
 export const get = (path) => call("GET", path);

@@ -31,7 +31,13 @@ const RULES = {
   control: () => {
     const ctl = store.control;
     if (!ctl || ctl.missing) return null; // a server without control locations enforces none
-    return ctl.location === "local" ? null : "Remote (the MES) has control: take control first";
+    // This console's own side (GET /api/v1/session): a browser elsewhere is Remote.
+    const mine = store.me && store.me.location;
+    if (!mine || mine === "open") return null; // authentication off: every caller holds control
+    if (ctl.location === mine) return null;
+    return ctl.location === "local"
+      ? "Local (the cell's screen) has control: ask for control"
+      : "Remote (the MES) has control: take control first";
   },
 };
 

@@ -1,6 +1,6 @@
 // The console: sign-in, then the status bar, the views, the sockets and one animation loop.
 
-import { get, hasRoute, loadRoutes } from "./api.js";
+import { act, get, hasRoute, loadRoutes, post } from "./api.js";
 import { wireAlarms, loadAlarms, renderAlarms } from "./alarms.js";
 import { ForceMap } from "./colormap.js";
 import { gate, loadSurfacesAndModels, renderSurfaces, wireControls } from "./controls.js";
@@ -14,8 +14,8 @@ import { renderAnalysis, wireAnalysis } from "./workspace/analysis.js";
 import { loadOrders, wireOrders } from "./workspace/orders.js";
 import { loadEvents, wireEvents } from "./workspace/events.js";
 import { loadReports, wireReports } from "./reports.js";
-import { forget, signIn, storedRole, whoAmI } from "./session.js";
-import { pollCell, pollControl, renderStatus, setDiagnostics, wireStatus } from "./status.js";
+import { forget, registerStation, signIn, signInWithPin, signOut, storedRole, whereAmI, whoAmI } from "./session.js";
+import { pollCell, pollControl, pollSession, renderStatus, setControl, setDiagnostics, wireStatus } from "./status.js";
 import { store, subscribe, update } from "./state.js";
 import { FrameStats, Socket, frameRows } from "./telemetry.js";
 import { showViewer } from "./viewer3d.js";
@@ -161,7 +161,7 @@ function onTelemetry(msg) {
 
 function onTelemetryState(s) {
   update({ telemetry: { ...store.telemetry, ...s } });
-  if (s.state === "signed-out") signedOut("the session has ended: sign in again");
+  if (s.state === "signed-out") socketRefused(window.__console.telemetry);
 }
 
 function onEvent(msg) {
@@ -182,9 +182,11 @@ function onEvent(msg) {
     case "alarm":
       loadAlarms();
       break;
-    case "control":
-      pollControl();
+    case "control": {
+      const { type: _, ...control } = msg; // the same fields as GET /api/v1/control
+      setControl(control);
       break;
+    }
     case "training":
       onTrainingEvent(msg);
       if (msg.status !== "running" && msg.status !== "queued") loadSurfacesAndModels();
@@ -291,22 +293,68 @@ subscribe(() => {
 let started = false;
 const sockets = [];
 
+// A socket refused its ticket (401). A locked console is still signed in: the socket waits for
+// the unlock (the ticket is a command, which a locked session may not send). Else the session has
+// ended.
+function socketRefused(socket) {
+  if (socket) socket.refused = true;
+  if (store.me && store.me.locked) return;
+  forget();
+  signedOut("the session has ended: sign in again");
+}
+
+function unlocked() {
+  for (const s of sockets) {
+    if (s.refused) {
+      s.refused = false;
+      s.start();
+    }
+  }
+}
+
+// The sign-in view fits where this browser is: at a local station a name and PIN (and the STOP,
+// which works there signed out); at a station address without its token, registering the screen
+// first; elsewhere the API key only.
+let signinTurn = 0;
+async function showSignIn() {
+  const turn = ++signinTurn;
+  const here = await whereAmI();
+  if (turn !== signinTurn || !$("app").hidden) return;
+  const atStation = Boolean(here && here.station);
+  const register = Boolean(here && here.listed && here.token_required && !here.station);
+  $("signin-stop-box").hidden = !atStation;
+  $("station-form").hidden = !register;
+  $("signin-person").hidden = !atStation;
+  $("signin-key-head").hidden = !(atStation || register);
+  $("signin-where").textContent = atStation
+    ? `Operator console of the polishing cell. This screen is a local station of the cell (${here.station.includes(here.address) ? here.station : `${here.station}, ${here.address}`}): sign in with your name and PIN.`
+    : register
+      ? `Operator console of the polishing cell. This address (${here.address}) is a local station's: register this screen with the station's token to sign in with a PIN here.`
+      : `Operator console of the polishing cell. Sign in with your API key: it is exchanged for a session cookie that this browser keeps (the page itself never sees it).${here ? ` This browser (${here.address}) is Remote: it asks the cell's screen for control.` : ""}`;
+  const first = register ? "station-token" : atStation ? "signin-name" : "key";
+  if (!document.activeElement || document.activeElement === document.body) $(first).focus();
+}
+
 function signedOut(why) {
   for (const s of sockets) s.stop();
   sockets.length = 0;
   started = false;
+  update({ me: null });
   $("app").hidden = true;
   $("signin-view").hidden = false;
   $("signin-msg").textContent = why || "";
   $("signin-msg").className = why ? "msg err" : "msg";
-  $("key").focus();
+  $("signin-stop-msg").textContent = "";
+  $("signin-stop-msg").className = "msg";
+  document.activeElement?.blur();
+  showSignIn();
 }
 
 let wired = false;
 function wireOnce() {
   if (wired) return;
   wired = true;
-  wireStatus(showView);
+  wireStatus(showView, { signedOut, unlocked });
   wireControls(() => { pollCell(); loadInk(); });
   wireAlarms();
   wireRunsTable();
@@ -325,7 +373,11 @@ function wireOnce() {
     if (liveMap.inkMap) liveMap.setInk(liveMap.inkMap);
     liveMap.dirty = true;
   });
-  $("change-key").addEventListener("click", () => signedOut(""));
+  $("sign-out").addEventListener("click", async () => {
+    started = false; // no poll starts from here on, and the answer of one under way is ignored
+    const res = await signOut();
+    signedOut(res.ok ? "" : `signing out: ${res.error}`);
+  });
   $("window").addEventListener("change", (ev) => trends.setWindow(Number(ev.target.value)));
   $("pause").addEventListener("click", () => {
     if (trends.paused) trends.resume(); else trends.pause();
@@ -349,46 +401,85 @@ async function start() {
   $("app").hidden = false;
   wireOnce();
   // The role from the server, not from what this browser remembers.
-  update({ role: null });
+  update({ role: null, me: null });
   const me = await whoAmI();
   if (me.state === "signed-out") {
     forget();
     signedOut("the session has ended: sign in again");
     return;
   }
-  update({ role: me.state === "ok" ? me.role : null });
+  update({ role: me.state === "ok" ? me.role : null, me: me.state === "ok" ? me.me : null });
   trends.resize();
   await Promise.all([pollControl(), loadSurfacesAndModels(), loadRuns(), loadAlarms(), loadLimits()]);
   const tele = new Socket("/ws/telemetry", timed(onTelemetry), onTelemetryState);
-  const events = new Socket("/ws/events", onEvent, () => {});
+  const events = new Socket("/ws/events", onEvent, (s) => { if (s.state === "signed-out") socketRefused(events); });
   sockets.push(tele, events);
   window.__console.telemetry = tele;
   tele.start();
   events.start();
 }
 
-$("signin").addEventListener("submit", async (ev) => {
-  ev.preventDefault();
-  const res = await signIn($("key").value);
+async function signedInNow(res, clear) {
   const msg = $("signin-msg");
   msg.textContent = res.ok ? `${res.data.detail}` : `${res.error}`;
   msg.className = res.ok ? "msg ok" : "msg err";
+  if (!res.ok) return;
+  clear();
+  update({ role: res.role });
+  if ((await pollCell()) === "ok") start();
+}
+
+$("signin").addEventListener("submit", async (ev) => {
+  ev.preventDefault();
+  const res = await signIn($("key").value);
+  await signedInNow(res, () => { $("key").value = ""; });
+});
+
+$("signin-person").addEventListener("submit", async (ev) => {
+  ev.preventDefault();
+  const res = await signInWithPin($("signin-name").value.trim(), $("signin-pin").value);
+  $("signin-pin").value = "";
+  await signedInNow(res, () => { $("signin-name").value = ""; });
+});
+
+$("station-form").addEventListener("submit", async (ev) => {
+  ev.preventDefault();
+  const res = await registerStation($("station-token").value.trim());
+  const msg = $("signin-msg");
+  msg.textContent = res.ok ? `this screen is registered as the local station ${res.data.station}` : res.error;
+  msg.className = res.ok ? "msg ok" : "msg err";
   if (res.ok) {
-    $("key").value = "";
-    update({ role: res.role });
-    if ((await pollCell()) === "ok") start();
+    $("station-token").value = "";
+    showSignIn();
+  }
+});
+
+// The STOP on the sign-in view: straight to the API, no confirmation, as the status bar's.
+const stopSignedOut = () => act($("signin-stop"), $("signin-stop-msg"), () => post("/api/v1/safety/estop"));
+$("signin-stop").addEventListener("click", stopSignedOut);
+document.addEventListener("keydown", (ev) => {
+  if (ev.key === "Escape" && !ev.repeat && $("app").hidden && !$("signin-stop-box").hidden) {
+    ev.preventDefault();
+    stopSignedOut();
   }
 });
 
 // --- timers and the one animation loop ----------------------------------------------------------
 setInterval(async () => {
   if (!started) return;
-  if ((await pollCell()) === "signed-out") {
+  if ((await pollCell()) === "signed-out" && started) {
     forget();
     signedOut("the session has ended: sign in again");
   }
 }, 250);
-setInterval(() => { if (started) pollControl(); }, 2000);
+setInterval(() => { if (started) pollControl(); }, 2000); // the events socket's fallback
+// Who this browser is, and whether its console has locked (a refused command shows it at once).
+setInterval(async () => {
+  if (started && (await pollSession()) === "signed-out" && started) {
+    forget();
+    signedOut("the session has ended: sign in again");
+  }
+}, 5000);
 setInterval(() => { if (started) { loadSurfacesAndModels(); loadAlarms(); } }, 5000);
 setInterval(() => {
   if (!started || inkMissing) return;

@@ -1,7 +1,10 @@
 // The status bar: mode and phase, the latched safety reason, the connection, surface and active
-// model, the run and its elapsed time, who has control, one flag for diagnostics, STOP and reset.
+// model, the run and its elapsed time, who has control and the hand-over between Local and Remote,
+// the console's lock, one flag for diagnostics, STOP and reset. Who is signed in shows at the tabs'
+// end.
 
-import { act, esc, get, hasRoute, parseTime, post, say } from "./api.js";
+import { act, clock, esc, get, hasRoute, onLocked, parseTime, post, say } from "./api.js";
+import { noteActivity, signedInBy, unlock } from "./session.js";
 import { activeModel, store, update } from "./state.js";
 
 const $ = (id) => document.getElementById(id);
@@ -34,17 +37,110 @@ export async function pollCell() {
   return "ok";
 }
 
+// Bumped by every control state that is surely the newest (a hand-over's own answer, the event
+// of a change): a poll sent before it is answered with an older state, which must not show.
+let controlTurn = 0;
+
+/** A control state from an event or a command's answer: newer than any poll under way. */
+export function setControl(control) {
+  controlTurn += 1;
+  update({ control });
+}
+
 export async function pollControl() {
+  const turn = controlTurn;
   if (!hasRoute("GET", "/api/v1/control")) {
     update({ control: { missing: "this server has no control-location route (GET /api/v1/control)" } });
     return;
   }
   const r = await get("/api/v1/control");
+  if (turn !== controlTurn) return;
   if (r.status === 404) {
     update({ control: { missing: "this server has no control-location route (GET /api/v1/control answered 404)" } });
   } else if (r.ok) {
     update({ control: r.data });
   }
+}
+
+/** Who this browser is (GET /api/v1/session): "ok", "signed-out" or "error". */
+export async function pollSession() {
+  if (!hasRoute("GET", "/api/v1/session")) return "ok";
+  const r = await get("/api/v1/session");
+  if (r.status === 401) return "signed-out";
+  if (!r.ok || !r.data) return "error";
+  update({ me: r.data, role: r.data.role });
+  return "ok";
+}
+
+/** "A. Operator · operator · Local (station 127.0.0.1)": who is signed in, and where. */
+export function whoText(me) {
+  const where = me.location === "local" ? `Local (${me.station || "a local station"})`
+    : me.location === "remote" ? "Remote" : "authentication off";
+  return `${me.name} · ${me.role} · ${where}`;
+}
+
+// The Control item's one button, by where this session is and who holds control.
+const HANDOVER = {
+  take: { label: "Take control", call: () => post("/api/v1/control", { location: "local" }), ok: "this screen has control (Local)" },
+  "give-remote": { label: "Give to Remote", call: () => post("/api/v1/control", { location: "remote" }), ok: "control given to Remote" },
+  ask: { label: "Ask for control", call: () => post("/api/v1/control/request"), ok: "asked Local for control: Local answers on the cell's screen" },
+  withdraw: { label: "Withdraw request", call: () => post("/api/v1/control/request/answer", { accept: false }), ok: "request for control withdrawn" },
+  "give-local": { label: "Give to Local", call: () => post("/api/v1/control", { location: "local" }), ok: "control given to Local (the cell's screen)" },
+};
+
+function handoverAction(ctl, me) {
+  const local = ctl.location === "local";
+  if (me && me.location === "remote") {
+    if (!local) return "give-local";
+    return ctl.request ? "withdraw" : "ask";
+  }
+  // A Local session, or authentication off (which holds control anywhere).
+  return local ? "give-remote" : "take";
+}
+
+function renderHandover(ctl, me) {
+  const banner = $("handover-banner");
+  const text = $("handover-text");
+  const req = ctl && !ctl.missing ? ctl.request : null;
+  const remote = me && me.location === "remote";
+  let words = "";
+  if (req && !remote) {
+    const at = clock(parseTime(req.at));
+    words = `${req.by} asks for control (since ${at})`;
+  } else if (req) {
+    words = "waiting for Local to answer your request";
+  } else if (ctl && !ctl.missing) {
+    words = "no request for control open";
+  }
+  if (text.textContent !== words) text.textContent = words;
+  text.className = req ? "" : "small";
+  banner.classList.toggle("open", Boolean(req));
+  $("handover-accept").hidden = !req || remote;
+  $("handover-decline").hidden = !req || remote;
+}
+
+function minutes(s) {
+  if (!Number.isFinite(s)) return "a while";
+  if (s < 60) return `${s.toFixed(0)} s`;
+  const m = s / 60;
+  return `${Number.isInteger(m) ? m : m.toFixed(1)} min`;
+}
+
+function renderLock(me) {
+  const bar = $("lock-bar");
+  const locked = Boolean(me && me.locked);
+  if (bar.hidden === !locked) return;
+  bar.hidden = !locked;
+  if (!locked) {
+    $("unlock-pin").value = "";
+    $("unlock-msg").textContent = "";
+    $("unlock-msg").className = "msg";
+    return;
+  }
+  $("lock-what").textContent = `Locked after ${minutes(me.lock_after_s)} without use`;
+  const byPin = signedInBy() === "pin";
+  $("lock-pin-box").hidden = !byPin;
+  $("lock-sign-in").hidden = byPin;
 }
 
 const MODE_WORDS = { idle: "IDLE", demonstration: "DEMONSTRATION", autonomous: "AUTONOMOUS", fault: "STOPPED" };
@@ -101,8 +197,9 @@ export function renderStatus() {
     conn.textContent = t.state === "signed-out" ? "signed out" : "connecting…";
     conn.className = "v";
   }
-  // Control location.
+  // Control location, who handed it over, and the hand-over's one button.
   const ctl = store.control;
+  const me = store.me;
   const btn = $("take-control");
   if (!ctl) {
     $("control").textContent = "—";
@@ -113,10 +210,17 @@ export function renderStatus() {
   } else {
     const local = ctl.location === "local";
     $("control").textContent = local ? "Local" : "Remote";
-    $("control").title = ctl.changed_at ? `since ${ctl.changed_at} (${ctl.changed_by || "?"})` : "";
-    btn.textContent = local ? "Give to Remote" : "Take control";
+    const since = clock(parseTime(ctl.changed_at));
+    $("control").title = `since ${since}, handed over by ${ctl.changed_by || "?"}`;
+    $("control-by").textContent = ctl.changed_by ? `by ${ctl.changed_by}` : "";
+    $("control-by").title = `handed over by ${ctl.changed_by || "?"} at ${since}`;
+    const action = handoverAction(ctl, me);
+    btn.dataset.action = action;
+    if (btn.textContent !== HANDOVER[action].label) btn.textContent = HANDOVER[action].label;
     delete btn.dataset.missing;
   }
+  renderHandover(ctl, me);
+  renderLock(me);
   // One abnormal flag for diagnostics.
   const flag = $("diag-flag");
   const issues = diag ? diag.issues() : [];
@@ -127,7 +231,8 @@ export function renderStatus() {
     flag.textContent = "normal";
     flag.className = "";
   }
-  $("role").textContent = store.role ? `signed in as ${store.role}` : "role unknown: sign in again to see it";
+  const who = me ? whoText(me) : store.role ? `signed in as ${store.role}` : "role unknown: sign in again to see it";
+  if ($("role").textContent !== who) $("role").textContent = who;
 }
 
 // A confirmation in the status bar fades after a while; a refusal stays until the next action.
@@ -140,7 +245,11 @@ function fadeOk() {
   }, 10000);
 }
 
-export function wireStatus(showView) {
+/**
+ * Wire the status bar. `session.signedOut(why)` shows the sign-in view; `session.unlocked()`
+ * runs once a locked console is unlocked.
+ */
+export function wireStatus(showView, session) {
   new MutationObserver(fadeOk).observe($("status-msg"), { childList: true, characterData: true, subtree: true });
   const stop = () => {
     const out = $("status-msg");
@@ -172,10 +281,44 @@ export function wireStatus(showView) {
       say($("status-msg"), { ok: false, status: 404, error: "this server has no control-location route yet (POST /api/v1/control)" });
       return;
     }
-    const want = store.control && store.control.location === "local" ? "remote" : "local";
-    const res = await act(btn, $("status-msg"), () => post("/api/v1/control", { location: want }),
-      want === "local" ? "this screen has control (Local)" : "control given to Remote (the MES)");
-    if (res.ok) update({ control: res.data });
+    const what = HANDOVER[btn.dataset.action] || HANDOVER[handoverAction(store.control || {}, store.me)];
+    const res = await act(btn, $("status-msg"), what.call, what.ok);
+    if (res.ok) setControl(res.data);
+  });
+  const answer = async (button, accept) => {
+    const by = store.control && store.control.request ? store.control.request.by : "Remote";
+    const res = await act(button, $("status-msg"),
+      () => post("/api/v1/control/request/answer", { accept }),
+      accept ? `control given to ${by} (Remote), at its request` : `request from ${by} declined: Local keeps control`);
+    if (res.ok) setControl(res.data);
+  };
+  $("handover-accept").addEventListener("click", () => answer($("handover-accept"), true));
+  $("handover-decline").addEventListener("click", () => answer($("handover-decline"), false));
+
+  // The console's lock: a session idle past lock_after_s reads and may STOP, nothing else.
+  onLocked(() => {
+    if (store.me && !store.me.locked) update({ me: { ...store.me, locked: true } });
+    pollSession();
+  });
+  const touched = () => { if (!$("app").hidden) noteActivity(store.me); };
+  document.addEventListener("pointerdown", touched, true);
+  document.addEventListener("keydown", touched, true);
+  $("lock-bar").addEventListener("submit", async (ev) => {
+    ev.preventDefault();
+    const pin = $("unlock-pin").value;
+    const res = await act($("unlock"), $("unlock-msg"), () => unlock(pin));
+    $("unlock-pin").value = "";
+    if (res.ok) {
+      say($("status-msg"), res);
+      if (store.me) update({ me: { ...store.me, locked: false } });
+      session.unlocked();
+      pollSession();
+    } else if (res.status === 409) {
+      $("lock-sign-in").hidden = false; // no PIN to unlock with: the key signs in again
+    }
+  });
+  $("lock-sign-in").addEventListener("click", () => {
+    session.signedOut(`this console locked after ${minutes(store.me && store.me.lock_after_s)} without use: sign in again`);
   });
   $("diag-flag").addEventListener("click", () => showView("diagnostics"));
   setInterval(() => { if (store.cell && store.cell.active_run) renderStatus(); }, 1000);

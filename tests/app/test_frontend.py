@@ -16,7 +16,7 @@ import httpx
 import pytest
 
 from tests.app import waits
-from tests.app.live import free_port, live_server
+from tests.app.live import free_port, hand_to_remote, live_server
 from tests.app.waits import wait_mode, wait_status
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
@@ -94,7 +94,7 @@ def model(server) -> int:
     for the whiteboard. The MES does it: Remote takes control first."""
     base, keys = server
     with api(base, keys["operator"]) as op, api(base, keys["engineer"]) as eng:
-        assert op.post("/api/v1/control", json={"location": "remote"}).status_code == 200
+        hand_to_remote(base, keys["operator"])
         wait_mode(op, {}, "idle", timeout_s=60)
         run_ids = []
         for seed in (1, 2, 3):
@@ -174,7 +174,9 @@ def test_the_page_asks_for_a_key_then_shows_the_cell(browser, server) -> None:
     assert page.is_visible("#signin")  # still signed out
     sign_in(page, base, keys["viewer"])
     assert page.inner_text("#mode") == "IDLE"
-    assert page.inner_text("#role") == "signed in as viewer"
+    # Who is signed in: the key's name, its role, and Local (the browser is on the cell's PC).
+    me = "viewer · viewer · Local (station 127.0.0.1)"
+    page.wait_for_function(f"document.getElementById('role').textContent === '{me}'")
     # The limit lines come from the server's safety limits, and the notes name the route.
     # (The fallback's note names the route too, "defaults until GET ... answers": wait for the
     # answer itself.)
@@ -198,7 +200,7 @@ def test_the_page_asks_for_a_key_then_shows_the_cell(browser, server) -> None:
     page.evaluate("localStorage.setItem('polishcell.role', 'admin')")
     page.reload()
     page.wait_for_selector("#app", state="visible")
-    page.wait_for_function("document.getElementById('role').textContent === 'signed in as viewer'")
+    page.wait_for_function(f"document.getElementById('role').textContent === '{me}'")
     assert page.evaluate("localStorage.getItem('polishcell.role')") == "viewer"
     assert page.is_disabled("#demo-start")
     w.check({(401, "api/v1/session")})
@@ -243,7 +245,7 @@ def test_a_lost_telemetry_socket_shows_and_reconnects_with_a_fresh_ticket(browse
     # Frames stream while the cell moves (an idle headless cell does not tick): the MES starts a
     # demonstration.
     op = api(base, keys["operator"])
-    assert op.post("/api/v1/control", json={"location": "remote"}).status_code == 200
+    hand_to_remote(base, keys["operator"])
     wait_mode(op, {}, "idle", timeout_s=60)
     body = {"surface": "whiteboard", "virtual_operator": "expert", "cycles": 100}
     r = op.post("/api/v1/demonstrations", json=body)
