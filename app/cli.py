@@ -39,7 +39,7 @@ def _fault_arg(text: str) -> Any:
 
 def _inject_fault(session: Any, fault: Any) -> None:
     """Queue the fault for the demonstration's first tick (its after_s counts from there)."""
-    from controller.commands import SimInjectFault, SimTickError
+    from sim.commands import SimInjectFault, SimTickError
     from sim.faults import ControlError
 
     cmd = SimTickError(after_s=fault.after_s) if isinstance(fault, ControlError) else None

@@ -15,7 +15,8 @@ from typing import Any
 
 import mujoco
 
-from controller.commands import SetSpindle, SimAttachOperator, StartDemonstration
+from controller.commands import SetSpindle, StartDemonstration
+from sim.commands import SimAttachOperator
 
 
 def run(control_hz: float = 500.0, seconds: float = 20.0, repeats: int = 3) -> dict[str, Any]:

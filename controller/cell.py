@@ -1,15 +1,21 @@
 """The `Cell` protocol: what the control loop needs from a robot cell, simulated or real.
 
 The loop reads, computes, sends, then lets one control period pass (`step`). `send` returns what
-was actually applied after the cell's own clamping.
+was actually applied after the cell's own clamping. A backend with commands of its own (the
+simulation's pushes, faults, workpieces) is also `Extensible`: the loop hands it those commands
+without knowing their kinds.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import NamedTuple, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from controller.commands import Extension
+    from controller.modes import Mode
 
 
 class SensorSample(NamedTuple):
@@ -109,3 +115,22 @@ class Cell(Protocol):
         """Bring the tool to rest now (a protective stop)."""
 
     def close(self) -> None: ...
+
+
+@runtime_checkable
+class Extensible(Protocol):
+    """A cell with commands of its own beyond `Cell` (kinds of `controller.commands.Extension`).
+    Only the control loop calls these, between ticks."""
+
+    def apply_extension(self, command: Extension, mode: Mode) -> Any:
+        """Carry out one of the backend's own commands, the controller being in `mode`; returns
+        the command's result. A `ControllerError` (a `CellError`) refuses it: a kind this backend
+        does not know, or one that does not fit now."""
+
+    @property
+    def extension_busy(self) -> bool:
+        """Something these commands started still needs ticks (a push acting, a fault injected
+        or still to come), so a loop paced headless keeps ticking."""
+
+    def reset_blockers(self) -> list[str]:
+        """What would trip the cell again at once after a reset (e.g. an injected fault)."""

@@ -1,13 +1,15 @@
 """Commands for the control loop (plain data, queued, taken between ticks) and the ticket that
-carries each one's result back."""
+carries each one's result back.
+
+These are what any cell understands. A backend's own commands (the simulation's) are kinds of
+`Extension`, defined with the backend, so that a new backend adds no command, and no branch, here
+or in the loop."""
 
 from __future__ import annotations
 
 import threading
 from dataclasses import dataclass
-from typing import Any, Protocol, runtime_checkable
-
-import numpy as np
+from typing import Any
 
 from controller.admittance import AdmittanceParams
 from controller.config import AutonomousPlan
@@ -62,55 +64,11 @@ class SetSpindle:
 
 
 @dataclass(frozen=True)
-class SimAttachOperator:
-    kind: str
-    cycles: int
-    seed: int
-
-
-@dataclass(frozen=True)
-class SimDetachOperator:
-    """The virtual operator lets go of the handle."""
-
-
-@dataclass(frozen=True)
-class SimPush:
-    force_n: tuple[float, float, float]
-    duration_s: float
-    sector_deg: tuple[float, float] | None = None
-
-
-@dataclass(frozen=True)
-class SimSetWorkpiece:
-    surface: Any  # sim.surfaces.SurfaceSpec (the loop does not import sim)
-    ink: Any = None  # sim.ink.InkSpec | None
-
-
-@dataclass(frozen=True)
-class SimSensorFault:
-    which: str  # "handle" | "flange"
-    fault: str  # "none" | "freeze" | "nan"
-
-
-@dataclass(frozen=True)
-class SimInjectFault:
-    """Switch a fault on in the simulated cell."""
-
-    fault: Any  # sim.faults.Fault (the loop does not import sim)
-
-
-@dataclass(frozen=True)
-class SimClearFaults:
-    """Switch every fault injected into the simulated cell off."""
-
-
-@dataclass(frozen=True)
-class SimTickError:
-    """Fault injection in the loop itself: the next control tick raises (or the first one
-    `after_s` of cell time from now)."""
-
-    detail: str = "injected control error"
-    after_s: float = 0.0
+class Extension:
+    """A command of one backend's own, beyond what every cell understands (the simulation's
+    pushes, faults and workpieces: sim/commands.py). Each kind is a subclass. The loop takes it
+    between ticks like any other and hands it, unchanged, to the cell (`Extensible`), which
+    carries it out or refuses it; a cell with no commands of its own refuses every one."""
 
 
 Command = (
@@ -123,46 +81,8 @@ Command = (
     | SetAdmittance
     | SetSafetyLimits
     | SetSpindle
-    | SimAttachOperator
-    | SimDetachOperator
-    | SimPush
-    | SimSetWorkpiece
-    | SimSensorFault
-    | SimInjectFault
-    | SimClearFaults
-    | SimTickError
+    | Extension
 )
-
-
-@runtime_checkable
-class SimControls(Protocol):
-    """What a simulated cell offers beyond `Cell`."""
-
-    def attach_operator(self, kind: str, cycles: int, seed: int) -> Any: ...
-
-    def detach_operator(self) -> None: ...
-
-    def push(
-        self, force_n: np.ndarray, duration_s: float, sector_deg: tuple[float, float] | None = None
-    ) -> Any: ...
-
-    def set_workpiece(self, surface: Any, ink: Any = None) -> None: ...
-
-    def sensor_fault(self, which: str, fault: str) -> None: ...
-
-
-@runtime_checkable
-class SimFaults(Protocol):
-    """A simulated cell's fault injection (sim/faults.py)."""
-
-    def inject_fault(self, spec: Any) -> Any: ...
-
-    def clear_faults(self) -> tuple[Any, ...]: ...
-
-    @property
-    def active_faults(self) -> tuple[Any, ...]: ...
-
-    def faults_blocking_reset(self) -> list[str]: ...
 
 
 class Ticket:

@@ -18,24 +18,15 @@ from typing import Any
 import numpy as np
 
 from controller import pacing
-from controller.cell import Cell, CellCommand, CellReading
+from controller.cell import Cell, CellCommand, CellReading, Extensible
 from controller.commands import (
     Command,
     EStop,
+    Extension,
     Reset,
     SetAdmittance,
     SetSafetyLimits,
     SetSpindle,
-    SimAttachOperator,
-    SimClearFaults,
-    SimControls,
-    SimDetachOperator,
-    SimFaults,
-    SimInjectFault,
-    SimPush,
-    SimSensorFault,
-    SimSetWorkpiece,
-    SimTickError,
     StartAutonomous,
     StartDemonstration,
     Stop,
@@ -50,10 +41,6 @@ from controller.record import COL, N_COLUMNS, TickBuffer, tick_row
 from controller.safety import SafetyEvent, TripReason
 from controller.snapshot import LoopHealth, Snapshot
 from controller.timing import SECTIONS, CycleTimer
-
-
-class InjectedTickError(RuntimeError):
-    """The control tick raised because a fault injection asked it to (`SimTickError`)."""
 
 
 class ControlLoop:
@@ -90,8 +77,6 @@ class ControlLoop:
         self._last_tick_wall: float | None = None  # time.monotonic() of the last measured tick
         self._last_attempt_wall: float | None = None
         self._heartbeat: float | None = None  # time.monotonic() each time the thread comes round
-        # An injected control error: (what it says, the cell time from which a tick raises).
-        self._raise_at: tuple[str, float] | None = None
         if auto_tare:
             self.controller.request_tare()
 
@@ -138,65 +123,25 @@ class ControlLoop:
                 if on and c.mode is Mode.FAULT:
                     raise ModeError("cannot start the spindle in fault")
                 return self.cell.set_spindle(on)
-            case (
-                SimAttachOperator()
-                | SimDetachOperator()
-                | SimPush()
-                | SimSetWorkpiece()
-                | SimSensorFault()
-                | SimInjectFault()
-                | SimClearFaults()
-                | SimTickError()
-            ):
-                return self._apply_sim(cmd)
+            case Extension():
+                return self._extension(cmd)
         raise ControllerError(f"unknown command {cmd!r}")
 
-    def _apply_sim(self, cmd: Command) -> Any:
+    def _extension(self, cmd: Extension) -> Any:
+        """A backend's own command goes to the cell unchanged: the loop knows none of their
+        kinds, so a new backend adds no branch here."""
         cell = self.cell
-        if not (cell.info.simulated and isinstance(cell, SimControls)):
+        if not isinstance(cell, Extensible):
             raise CellError(
-                f"{type(cmd).__name__} needs a simulated cell; this is {cell.info.backend}"
+                f"{type(cmd).__name__} is not a command the {cell.info.backend} cell knows: "
+                "it takes only the commands every cell understands"
             )
-        match cmd:
-            case SimAttachOperator(kind=kind, cycles=cycles, seed=seed):
-                return cell.attach_operator(kind, cycles, seed)
-            case SimDetachOperator():
-                cell.detach_operator()
-                return None
-            case SimPush(force_n=f, duration_s=dur, sector_deg=sector):
-                return cell.push(np.asarray(f, dtype=float), dur, sector)
-            case SimSetWorkpiece(surface=surface, ink=ink):
-                if self.controller.mode in (Mode.DEMONSTRATION, Mode.AUTONOMOUS):
-                    raise ModeError("cannot change the workpiece during a run")
-                cell.set_workpiece(surface, ink)
-                return None
-            case SimSensorFault(which=which, fault=fault):
-                cell.sensor_fault(which, fault)
-                return None
-            case SimTickError(detail=detail, after_s=after_s):
-                snap = self._snapshot
-                now = snap.t_s + self.period_s if snap is not None else 0.0  # the next reading's
-                self._raise_at = (detail, now + after_s)
-                return None
-            case SimInjectFault(fault=fault):
-                return self._sim_faults().inject_fault(fault)
-            case SimClearFaults():
-                self._raise_at = None
-                return self._sim_faults().clear_faults()
-        raise ControllerError(f"unknown simulation command {cmd!r}")
-
-    def _sim_faults(self) -> SimFaults:
-        cell = self.cell
-        if not isinstance(cell, SimFaults):
-            raise CellError(f"the {cell.info.backend} cell has no fault injection")
-        return cell
+        return cell.apply_extension(cmd, self.controller.mode)
 
     def _reset_blockers(self) -> list[str]:
-        """Injected faults that would trip the cell again right after a reset."""
+        """What the cell says would trip it again right after a reset (an injected fault)."""
         cell = self.cell
-        if cell.info.simulated and isinstance(cell, SimFaults):
-            return cell.faults_blocking_reset()
-        return []
+        return cell.reset_blockers() if isinstance(cell, Extensible) else []
 
     def _drain_commands(self) -> None:
         while True:
@@ -271,12 +216,6 @@ class ControlLoop:
             self._failed_actions += 1
 
     @property
-    def injected_tick_error(self) -> tuple[str, float] | None:
-        """An injected control error still to come: (what it says, the cell time from which a
-        tick raises)."""
-        return self._raise_at
-
-    @property
     def health(self) -> LoopHealth:
         """What the loop is doing, for a health check: safe to call from any thread."""
         snap = self._snapshot
@@ -301,9 +240,6 @@ class ControlLoop:
         t1 = pc()
         reading = cell.read()
         t2 = pc()
-        if self._raise_at is not None and reading.t_s >= self._raise_at[1] - 1e-9:
-            detail, self._raise_at = self._raise_at[0], None
-            raise InjectedTickError(detail)
         out = self.controller.update(reading)
         if out.event is not None:
             self._on_event(out.event)
@@ -458,19 +394,16 @@ class ControlLoop:
         return True
 
     def busy(self) -> bool:
-        """Anything to do: a run, a fault's motion, a pending tare, a queued command, a person's
-        push still acting on a simulated cell, or a fault injected into it (or still to come);
-        otherwise the cell is at rest."""
+        """Anything to do: a run, a fault's motion, a pending tare, a queued command, or what a
+        backend's own command started (a person's push on a simulated cell, a fault injected into
+        it or still to come); otherwise the cell is at rest."""
         c = self.controller
-        snap = self._snapshot
         cell = self.cell
         return (
             c.mode is not Mode.IDLE
             or c.tare_pending
             or not self._queue.empty()
-            or (snap is not None and snap.truth is not None and snap.truth.pushing)
-            or self._raise_at is not None
-            or (isinstance(cell, SimFaults) and bool(cell.active_faults))
+            or (isinstance(cell, Extensible) and cell.extension_busy)
         )
 
     def beat(self) -> None:

@@ -20,6 +20,7 @@ Python calls where plain floats do.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -34,8 +35,21 @@ from controller.cell import (
     SensorSample,
     SimTruth,
 )
-from controller.errors import CellError
+from controller.commands import Extension
+from controller.errors import CellError, ModeError
+from controller.modes import Mode
 from sim import scene
+from sim.commands import (
+    InjectedTickError,
+    SimAttachOperator,
+    SimClearFaults,
+    SimDetachOperator,
+    SimInjectFault,
+    SimPush,
+    SimSensorFault,
+    SimSetWorkpiece,
+    SimTickError,
+)
 from sim.faults import (
     ActiveFault,
     ControlError,
@@ -177,6 +191,8 @@ class MujocoCell:
         )
         self._vmax = self._info.max_tcp_speed_m_s
         self.faults = FaultInjector(self.config.seed)
+        # An injected control error: (what it says, the cell time from which a reading raises).
+        self._raise_at: tuple[str, float] | None = None
         self._workpiece_geom = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "workpiece")
         self._workpiece_pos = m.geom_pos[self._workpiece_geom].copy()
         self.handle_sensor = FTSensor(
@@ -216,6 +232,10 @@ class MujocoCell:
 
     def read(self) -> CellReading:
         d = self.data
+        if self._raise_at is not None and float(d.time) >= self._raise_at[1] - 1e-9:
+            # Inside the control tick, as a driver's bug would: the tick's guard latches.
+            detail, self._raise_at = self._raise_at[0], None
+            raise InjectedTickError(detail)
         vel = self._vel_read
         mujoco.mj_objectVelocity(self.model, d, _SITE, self._tcp, vel, 0)
         hs, fs = self.handle_sensor, self.flange_sensor
@@ -426,6 +446,54 @@ class MujocoCell:
     def close(self) -> None:
         self.operator = None
         self._pushes.clear()
+
+    # --- the simulation's own commands (sim/commands.py), from the loop -------------------------
+    def apply_extension(self, command: Extension, mode: Mode) -> Any:
+        """Carry out one of the simulation's commands between ticks; a `CellError` refuses a
+        kind this cell does not know, a `ModeError` a new workpiece during a run."""
+        match command:
+            case SimAttachOperator(kind=kind, cycles=cycles, seed=seed):
+                return self.attach_operator(kind, cycles, seed)
+            case SimDetachOperator():
+                self.detach_operator()
+                return None
+            case SimPush(force_n=f, duration_s=dur, sector_deg=sector):
+                return self.push(np.asarray(f, dtype=float), dur, sector)
+            case SimSetWorkpiece(surface=surface, ink=ink):
+                if mode in (Mode.DEMONSTRATION, Mode.AUTONOMOUS):
+                    raise ModeError("cannot change the workpiece during a run")
+                self.set_workpiece(surface, ink)
+                return None
+            case SimSensorFault(which=which, fault=fault):
+                self.sensor_fault(which, fault)
+                return None
+            case SimTickError(detail=detail, after_s=after_s):
+                # From the next reading's time: the physics has stepped to it already.
+                self._raise_at = (detail, float(self.data.time) + after_s)
+                return None
+            case SimInjectFault(fault=fault):
+                return self.inject_fault(fault)
+            case SimClearFaults():
+                self._raise_at = None
+                return self.clear_faults()
+        raise CellError(
+            f"{type(command).__name__} is not a command the simulated cell knows "
+            "(its own are in sim/commands.py)"
+        )
+
+    @property
+    def extension_busy(self) -> bool:
+        """A person's push still acts, or a fault is injected (or still to come)."""
+        return bool(self._pushes) or self._raise_at is not None or bool(self.active_faults)
+
+    def reset_blockers(self) -> list[str]:
+        return self.faults_blocking_reset()
+
+    @property
+    def injected_tick_error(self) -> tuple[str, float] | None:
+        """A control error still to come: (what it says, the cell time from which a tick
+        raises)."""
+        return self._raise_at
 
     # --- simulation controls (only a simulated cell has these) -----------------------------------
     def attach_operator(self, kind: str, cycles: int, seed: int) -> VirtualOperator:

@@ -12,7 +12,8 @@ controller knows nothing of them and meets each as it would meet the real thing:
   and keeps its last set-point; the driver is not told;
 - `workpiece_removed`: the workpiece is taken away from under the pad;
 - `yank`: a person yanks the handle, `magnitude_n` (150 N) for `duration_s` (50 ms);
-- `control_error`: the next control tick raises.
+- `control_error`: the next control tick raises (the cell's reading raises inside it, as a
+  driver's bug would).
 
 Each may wait `after_s` before it starts; sensor faults and lost commands may last `duration_s`.
 The reactions (tests/controller/test_fault_reactions.py), in ticks from the first tick whose reading
@@ -196,7 +197,8 @@ class Yank(_Fault):
 
 
 class ControlError(_Fault):
-    """The next control tick raises (the loop's guard latches a fault)."""
+    """The next control tick raises: the cell's reading raises inside it (`SimTickError`), and
+    the tick's guard latches a fault."""
 
     fault: Literal["control_error"]
 

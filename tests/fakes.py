@@ -4,9 +4,6 @@ and changes only what its test is about."""
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
-
-import numpy as np
 
 from controller.cell import CellCommand, CellInfo, CellReading
 from sim.cell import MujocoCell
@@ -45,9 +42,9 @@ class WrappedCell:
 
 
 class HardwareLikeCell(WrappedCell):
-    """The simulated cell presented as a real one: `simulated=False` and no simulator truth in its
-    readings. Its simulation controls are still there, so whatever refuses a simulation command
-    does so on the flag, not on a missing method."""
+    """The simulated cell presented as a real one: `simulated=False`, no simulator truth in its
+    readings, and none of the simulation's own commands (it is not `Extensible`: every
+    `Extension` it is handed is refused)."""
 
     def __init__(self, inner: MujocoCell) -> None:
         super().__init__(inner)
@@ -59,23 +56,6 @@ class HardwareLikeCell(WrappedCell):
 
     def read(self) -> CellReading:
         return self.inner.read()._replace(truth=None)
-
-    def attach_operator(self, kind: str, cycles: int, seed: int) -> Any:
-        return self.inner.attach_operator(kind, cycles, seed)
-
-    def detach_operator(self) -> None:
-        self.inner.detach_operator()
-
-    def push(
-        self, force_n: np.ndarray, duration_s: float, sector_deg: tuple[float, float] | None = None
-    ) -> Any:
-        return self.inner.push(force_n, duration_s, sector_deg)
-
-    def set_workpiece(self, surface: Any, ink: Any = None) -> None:
-        self.inner.set_workpiece(surface, ink)
-
-    def sensor_fault(self, which: str, fault: str) -> None:
-        self.inner.sensor_fault(which, fault)
 
 
 class FlakyCell(WrappedCell):

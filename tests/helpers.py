@@ -5,9 +5,10 @@ from __future__ import annotations
 import numpy as np
 
 from app.usecases.headless import Recorder, SimSession, make_session
-from controller.commands import SimPush, StartDemonstration
+from controller.commands import StartDemonstration
 from controller.config import ControllerConfig
 from controller.record import COL
+from sim.commands import SimPush
 from sim.surfaces import SurfaceSpec
 
 UNIFORM = SurfaceSpec(

@@ -29,9 +29,6 @@ from controller.commands import (
     Command,
     Reset,
     SetSpindle,
-    SimAttachOperator,
-    SimDetachOperator,
-    SimSetWorkpiece,
     StartAutonomous,
     StartDemonstration,
     Stop,
@@ -39,6 +36,7 @@ from controller.commands import (
 )
 from controller.errors import ControllerError
 from controller.modes import Mode
+from sim.commands import SimAttachOperator, SimDetachOperator, SimSetWorkpiece
 from sim.surfaces import PRESETS
 
 STOP_WAIT_S = 5.0  # how long a stop waits for the recorder to write the run's end

@@ -9,7 +9,7 @@ from typing import Any
 
 from app.services.cell import CellService, await_ticket
 from app.services.errors import Conflict
-from controller.commands import SimClearFaults, SimFaults, SimInjectFault, SimTickError
+from sim.commands import SimClearFaults, SimFaults, SimInjectFault, SimTickError
 from sim.faults import ActiveFault, ControlError, Fault, describe
 
 
@@ -28,7 +28,7 @@ def injected(svc: CellService) -> list[dict[str, Any]]:
     if not (cell.info.simulated and isinstance(cell, SimFaults)):
         return []
     out = [fields(f) for f in cell.active_faults]
-    pending = svc.loop.injected_tick_error
+    pending = cell.injected_tick_error
     if pending is not None:
         out.append(
             {

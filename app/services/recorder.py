@@ -46,11 +46,12 @@ from app.services.runs import finish_run
 from app.tables import InkWhen, Run, RunInk, RunStatus, SafetyEventRow, SampleChunk
 from app.usecases.headless import operator_done
 from controller.cell import SceneView
-from controller.commands import SetSpindle, SimDetachOperator, Stop
+from controller.commands import SetSpindle, Stop
 from controller.loop import ControlLoop
 from controller.modes import Mode
 from controller.record import COL
 from controller.safety import SafetyEvent
+from sim.commands import SimDetachOperator
 
 Emit = Callable[[dict[str, Any]], None]
 

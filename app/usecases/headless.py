@@ -11,14 +11,7 @@ from typing import Any
 import numpy as np
 
 from controller.admittance import defaults_for_rate
-from controller.commands import (
-    SetSpindle,
-    SimAttachOperator,
-    SimPush,
-    StartAutonomous,
-    StartDemonstration,
-    Stop,
-)
+from controller.commands import SetSpindle, StartAutonomous, StartDemonstration, Stop
 from controller.config import ControllerConfig
 from controller.loop import ControlLoop
 from controller.modes import Mode
@@ -26,6 +19,7 @@ from controller.record import COL
 from controller.snapshot import Snapshot
 from models.geometry import WorkpieceCircle
 from sim.cell import MujocoCell, SimConfig
+from sim.commands import SimAttachOperator, SimPush
 from sim.ink import InkSpec
 from sim.operators import HabitLog, OperatorPhase
 from sim.surfaces import SurfaceSpec, preset

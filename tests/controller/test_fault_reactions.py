@@ -17,10 +17,6 @@ from controller.commands import (
     Reset,
     SetSafetyLimits,
     SetSpindle,
-    SimClearFaults,
-    SimInjectFault,
-    SimPush,
-    SimTickError,
     StartAutonomous,
     StartDemonstration,
 )
@@ -30,6 +26,7 @@ from controller.modes import Mode, Phase
 from controller.record import COL
 from controller.reference import ConstantSource
 from controller.safety import SafetyEvent, SafetyLimits, TripReason
+from sim.commands import SimClearFaults, SimInjectFault, SimPush, SimTickError
 from sim.faults import ActiveFault, InjectableFault
 from tests.helpers import col, press_down, session
 

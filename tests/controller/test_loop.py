@@ -8,16 +8,8 @@ import pytest
 
 from app.usecases.headless import Recorder, make_session, run_demonstration
 from app.usecases.runfile import to_columns
-from controller.cell import Cell
-from controller.commands import (
-    SetSpindle,
-    SimControls,
-    SimPush,
-    StartAutonomous,
-    StartDemonstration,
-    Stop,
-    Tare,
-)
+from controller.cell import Cell, Extensible
+from controller.commands import SetSpindle, StartAutonomous, StartDemonstration, Stop, Tare
 from controller.config import AutonomousPlan
 from controller.errors import CellError, ModeError
 from controller.loop import ControlLoop
@@ -26,6 +18,7 @@ from controller.record import COL, N_COLUMNS, TickBuffer
 from controller.reference import ConstantSource, ReplaySource
 from controller.safety import SafetyLimits
 from models.cycles import unwrapped_angle
+from sim.commands import SimPush
 from tests.fakes import HardwareLikeCell
 from tests.helpers import press_down, session
 
@@ -78,12 +71,13 @@ def test_tare_is_refused_in_contact() -> None:
 def test_a_simulation_command_on_a_cell_without_simulation_is_refused() -> None:
     s = session()
     cell = HardwareLikeCell(s.cell)
-    assert isinstance(cell, Cell) and isinstance(cell, SimControls)
+    assert isinstance(cell, Cell) and not isinstance(cell, Extensible)
     loop = ControlLoop(cell, s.loop.config)
     t = loop.submit(SimPush((0, 0, 1), 1.0))
     loop.tick()
-    with pytest.raises(CellError, match="needs a simulated cell"):
+    with pytest.raises(CellError, match="SimPush is not a command the hardware-like cell knows"):
         t.wait(0)
+    assert loop.snapshot.mode is Mode.IDLE, "a refusal latches nothing"
 
 
 def test_a_cell_without_simulator_truth_records_none_of_it() -> None:

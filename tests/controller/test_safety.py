@@ -5,18 +5,11 @@ import numpy as np
 import pytest
 
 from app.usecases.headless import Recorder
-from controller.commands import (
-    EStop,
-    Reset,
-    SetSafetyLimits,
-    SetSpindle,
-    SimPush,
-    SimSensorFault,
-    StartDemonstration,
-)
+from controller.commands import EStop, Reset, SetSafetyLimits, SetSpindle, StartDemonstration
 from controller.errors import ModeError
 from controller.modes import Mode, Phase
 from controller.safety import SafetyLimits, TripReason
+from sim.commands import SimPush, SimSensorFault
 from tests.helpers import col, press_down, push, session
 
 

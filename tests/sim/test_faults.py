@@ -8,9 +8,9 @@ import pytest
 from pydantic import TypeAdapter, ValidationError
 
 from controller.cell import CellCommand, CellReading
-from controller.commands import SimFaults
 from controller.errors import CellError
 from sim.cell import MujocoCell, SimConfig
+from sim.commands import SimFaults
 from sim.faults import ActiveFault, FaultRequest, InjectableFault
 
 PERIOD_S = 0.002

@@ -3,7 +3,8 @@
 import numpy as np
 
 from app.usecases.headless import Recorder
-from controller.commands import SimPush, StartDemonstration
+from controller.commands import StartDemonstration
+from sim.commands import SimPush
 from tests.helpers import col, session
 
 

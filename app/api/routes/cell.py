@@ -37,7 +37,8 @@ from app.api.schemas import (
 from app.services import await_ticket, faults
 from app.tables import SafetyEventRow
 from controller.admittance import AdmittanceParams
-from controller.commands import EStop, SetAdmittance, SimPush, Tare
+from controller.commands import EStop, SetAdmittance, Tare
+from sim.commands import SimPush
 from sim.ink import InkSpec
 
 router = APIRouter(prefix="/api/v1")

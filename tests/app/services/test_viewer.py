@@ -9,7 +9,8 @@ import numpy as np
 from viser import _messages
 
 from app.services.viewer import PATH_FORCE_MAX_N, PATH_STEP_M, PathRing, Viewer, force_rgb
-from controller.commands import SimPush, StartDemonstration
+from controller.commands import StartDemonstration
+from sim.commands import SimPush
 from tests.app.live import free_port
 from tests.helpers import session
 
