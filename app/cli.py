@@ -47,7 +47,8 @@ def _inject_fault(session: Any, fault: Any) -> None:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from app.usecases.headless import make_session, run_demonstration
+    from app.assembly import assemble
+    from app.usecases.headless import run_demonstration
     from app.usecases.runfile import RunFileError, write_run
     from sim.surfaces import UnknownSurfaceError
 
@@ -57,7 +58,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         return 2
     try:
         surface = _surface_arg(args.surface)
-        session = make_session(surface, seed=args.seed, control_hz=args.control_hz)
+        session = assemble(surface, seed=args.seed, control_hz=args.control_hz)
     except UnknownSurfaceError as exc:
         print(f"error: {exc.args[0]}", file=sys.stderr)
         return 2
@@ -320,11 +321,17 @@ def _cmd_usecases(args: argparse.Namespace) -> int:
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:
+    from app.assembly import BackendUnavailable, check_backend
     from app.main import serve
     from app.settings import Settings
 
     overrides = {k: v for k, v in (("host", args.host), ("port", args.port)) if v is not None}
     settings = Settings(**overrides)
+    try:
+        check_backend(settings.backend)  # before anything starts: the reason, not a traceback
+    except BackendUnavailable as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     if args.dev_admin_key:
         from app.db import make_engine, upgrade
         from app.services.auth import create_key
@@ -398,7 +405,10 @@ def build_parser() -> argparse.ArgumentParser:
     uc.add_argument("--control-hz", type=_control_hz, default=500.0)
     uc.set_defaults(fn=_cmd_usecases)
 
-    srv = sub.add_parser("serve", help="start the server with the simulated cell, live")
+    srv = sub.add_parser(
+        "serve",
+        help="start the server, live, with the cell POLISHCELL_BACKEND names (sim)",
+    )
     srv.add_argument("--host", default=None)
     srv.add_argument("--port", type=int, default=None)
     srv.add_argument(

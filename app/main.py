@@ -27,6 +27,7 @@ from app.api.routes import alarms, cell, control, learning, orders, reports, run
 from app.api.routes import events as event_log
 from app.api.routes import faults as fault_injection
 from app.api.ws import router as ws_router
+from app.assembly import check_backend
 from app.db import bound_threads, make_engine, run_blocking, upgrade
 from app.jobs.reports import ReportManager
 from app.jobs.training import TrainingManager, fail_abandoned
@@ -57,6 +58,7 @@ class _Parts:
 def _open(settings: Settings) -> _Parts:
     """The blocking part of start-up (migrations, the database, building the simulated cell), run
     in a worker thread so that the event loop stays free."""
+    check_backend(settings.backend)  # a backend not built: its reason, before anything changes
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     url = settings.db_url()
     upgrade(url)

@@ -18,6 +18,14 @@ class PacingSetting(enum.StrEnum):
     HEADLESS = "headless"
 
 
+class BackendSetting(enum.StrEnum):
+    """Which cell app/assembly.py builds: the MuJoCo simulation, or (not built yet) a UR over
+    RTDE with ATI Net F/T sensors."""
+
+    SIM = "sim"
+    HARDWARE = "hardware"
+
+
 class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="POLISHCELL_", extra="forbid")
 
@@ -26,6 +34,10 @@ class Settings(BaseSettings):
     data_dir: Path = Path("data")
     database_url: str | None = Field(
         default=None, description="SQLAlchemy URL; default a SQLite file in data_dir"
+    )
+    backend: BackendSetting = Field(
+        default=BackendSetting.SIM,
+        description="the cell: sim (the MuJoCo simulation) or hardware (not built yet)",
     )
     pacing: PacingSetting = PacingSetting.LIVE
     control_hz: float = Field(default=500.0, ge=125.0, le=1000.0)

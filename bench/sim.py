@@ -41,9 +41,9 @@ def run(control_hz: float = 500.0, seconds: float = 20.0, repeats: int = 3) -> d
 
 
 def _run_once(control_hz: float, seconds: float) -> dict[str, Any]:
-    from app.usecases.headless import make_session
+    from app.assembly import assemble
 
-    session = make_session("whiteboard", seed=1, control_hz=control_hz)
+    session = assemble("whiteboard", seed=1, control_hz=control_hz)
     loop = session.loop
     loop.submit(SimAttachOperator("expert", 50, 1))
     loop.submit(StartDemonstration())

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from app.usecases.headless import Recorder, SimSession, make_session
+from app.assembly import SimSession, assemble
+from app.usecases.headless import Recorder
 from controller.commands import StartDemonstration
 from controller.config import ControllerConfig
 from controller.record import COL
@@ -26,7 +27,7 @@ def session(
     controller: ControllerConfig | None = None,
     seed: int = 0,
 ) -> SimSession:
-    return make_session(surface, seed=seed, control_hz=control_hz, controller=controller)
+    return assemble(surface, seed=seed, control_hz=control_hz, controller=controller)
 
 
 def push(s: SimSession, force: tuple[float, float, float], duration_s: float) -> None:

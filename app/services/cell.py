@@ -16,6 +16,7 @@ import numpy as np
 from sqlalchemy import Engine
 from sqlmodel import Session, select
 
+from app.assembly import SimSession, from_settings
 from app.db import run_blocking
 from app.services.control import Control
 from app.services.errors import Conflict
@@ -23,7 +24,6 @@ from app.services.recorder import Recorder
 from app.services.runs import surface_named, surface_spec
 from app.settings import PacingSetting, Settings
 from app.tables import Run, RunKind, RunStatus, Surface
-from app.usecases.headless import SimSession, make_session
 from controller.cell import SceneView
 from controller.commands import (
     Command,
@@ -75,9 +75,8 @@ class CellService:
             spec = surface_spec(row) if row is not None else PRESETS["whiteboard"]
             self.surface_id: int | None = row.id if row is not None else None
             self.surface_name: str | None = row.name if row is not None else None
-        self.session: SimSession = make_session(
-            spec, seed=settings.seed, control_hz=settings.control_hz
-        )
+        # The cell, the controller's config and the loop, as the settings' backend builds them.
+        self.session: SimSession = from_settings(settings, spec)
         self.loop = self.session.loop
         self.listeners: list[Any] = []  # called with event dicts, from any thread
         self.recorder = Recorder(engine, self.loop, settings.chunk_s, self._emit)

@@ -1,5 +1,5 @@
-"""Headless runs of the simulated cell: the same cell, controller and record format the server uses,
-driven from the caller's thread as fast as the CPU allows."""
+"""Headless runs of the simulated cell: the same cell, controller and record format the server uses
+(a session from app/assembly.py), driven from the caller's thread as fast as the CPU allows."""
 
 from __future__ import annotations
 
@@ -10,75 +10,15 @@ from typing import Any
 
 import numpy as np
 
-from controller.admittance import defaults_for_rate
+from app.assembly import SimSession
 from controller.commands import SetSpindle, StartAutonomous, StartDemonstration, Stop
-from controller.config import ControllerConfig
 from controller.loop import ControlLoop
 from controller.modes import Mode
 from controller.record import COL
 from controller.snapshot import Snapshot
 from models.geometry import WorkpieceCircle
-from sim.cell import MujocoCell, SimConfig
 from sim.commands import SimAttachOperator, SimPush
-from sim.ink import InkSpec
-from sim.operators import HabitLog, OperatorPhase
-from sim.surfaces import SurfaceSpec, preset
-
-
-@dataclass
-class SimSession:
-    cell: MujocoCell
-    loop: ControlLoop
-    config: SimConfig
-    habits: HabitLog | None = None  # the last demonstration's operator: its habits, as pressed
-
-    @property
-    def circle_center_wp(self) -> tuple[float, float, float]:
-        c = self.config.ink.center_m
-        return (c[0], c[1], 0.0)
-
-    def to_world(self, p_wp: np.ndarray) -> np.ndarray:
-        return np.asarray(p_wp, dtype=float) + self.cell.info.workpiece_origin_m
-
-    def demonstration_meta(self, operator: str, cycles: int, seed: int) -> dict[str, Any]:
-        """A demonstration's metadata, as run files and the database both store it for training."""
-        loop = self.loop
-        surface, ink = self.cell.surface, self.cell.ink.spec  # the workpiece now in the cell
-        return {
-            "kind": "demonstration",
-            "surface": surface.name,
-            "surface_spec": surface.model_dump(),
-            "operator": operator,
-            "cycles": cycles,
-            "seed": seed,
-            "control_hz": loop.config.control_hz,
-            "sample_rate_hz": loop.config.control_hz,
-            # The virtual operators go round the ink circle counter-clockwise.
-            **WorkpieceCircle((ink.center_m[0], ink.center_m[1], 0.0), ink.radius_m, 1).to_meta(),
-            "workpiece_origin_world_m": self.cell.info.workpiece_origin_m.tolist(),
-            "admittance": loop.config.admittance.model_dump(),
-            "payload_flange_kg": self.cell.info.payload_flange_kg,
-        }
-
-
-def make_session(
-    surface: str | SurfaceSpec = "whiteboard",
-    seed: int = 0,
-    control_hz: float = 500.0,
-    ink: InkSpec | None = None,
-    controller: ControllerConfig | None = None,
-    sim: SimConfig | None = None,
-) -> SimSession:
-    spec = preset(surface) if isinstance(surface, str) else surface
-    base = sim or SimConfig()
-    cfg = base.model_copy(update={"surface": spec, "seed": seed, **({"ink": ink} if ink else {})})
-    cell = MujocoCell(cfg)
-    if controller is None:
-        controller = ControllerConfig(admittance=defaults_for_rate(control_hz))
-    ctrl = controller.model_copy(update={"control_hz": control_hz})
-    loop = ControlLoop(cell, ctrl)
-    loop.run_until(lambda s: not loop.controller.tare_pending, timeout_s=2.0)
-    return SimSession(cell, loop, cfg)
+from sim.operators import OperatorPhase
 
 
 class Recorder:

@@ -24,8 +24,9 @@ from typing import Any
 
 import numpy as np
 
+from app.assembly import SimSession, assemble
 from app.usecases.checks import checks
-from app.usecases.headless import Push, SimSession, make_session, run_autonomous, run_demonstration
+from app.usecases.headless import Push, run_autonomous, run_demonstration
 from app.usecases.measures import (
     DENSE_ARC_DEG,
     auto_measures,
@@ -125,7 +126,7 @@ def _record(session: SimSession, name: str, surface: str, what: str, run: RunOn)
 
 def _demo(cfg: UsecaseConfig, operator: str, surface: str, trial: int) -> Demo:
     seed = cfg.seed + 1 + trial
-    session = make_session(surface, seed=seed, control_hz=cfg.control_hz)
+    session = assemble(surface, seed=seed, control_hz=cfg.control_hz)
     name = f"{operator}-{surface}-{trial + 1}"
     rec = _record(
         session,
@@ -152,9 +153,7 @@ def _auto(
     push: Push | None = None,
 ) -> AutoRun:
     # A freshly marked workpiece, with a friction field none of the demonstrations saw.
-    session: SimSession = make_session(
-        surface, seed=cfg.seed + 100, control_hz=cfg.control_hz, ink=ink
-    )
+    session = assemble(surface, seed=cfg.seed + 100, control_hz=cfg.control_hz, ink=ink)
     # Five cycles at the expert's pace take ~35 s; a stalled run is stopped after three times that.
     timeout_s = 30.0 + 21.0 * cfg.cycles
     rec = _record(

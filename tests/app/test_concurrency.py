@@ -34,7 +34,8 @@ SEEN_TICKS = 1000  # the demonstration's ticks a dashboard sees before SIGTERM (
 
 def _model_blob() -> tuple[bytes, dict[str, Any]]:
     """A real model of the expert (two short headless demonstrations, few epochs)."""
-    from app.usecases.headless import make_session, run_demonstration
+    from app.assembly import assemble
+    from app.usecases.headless import run_demonstration
     from app.usecases.runfile import to_columns
     from models.artifact import save
     from models.features import FeatureSet
@@ -43,7 +44,7 @@ def _model_blob() -> tuple[bytes, dict[str, Any]]:
 
     runs = []
     for seed in (1, 2):
-        rows, meta = run_demonstration(make_session("whiteboard", seed=seed), "expert", 1, seed)
+        rows, meta = run_demonstration(assemble("whiteboard", seed=seed), "expert", 1, seed)
         runs.append((f"demo{seed}", to_columns(rows), meta))
     trials, metas = load_trials(runs)
     art = train_artifact(trials, metas, FeatureSet.NOCOPY, TrainSettings(epochs=10))

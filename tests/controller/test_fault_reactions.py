@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 from pydantic import TypeAdapter
 
-from app.usecases.headless import Recorder, SimSession
+from app.assembly import SimSession
+from app.usecases.headless import Recorder
 from controller.commands import (
     Reset,
     SetSafetyLimits,

@@ -6,7 +6,8 @@ import time
 import numpy as np
 import pytest
 
-from app.usecases.headless import Recorder, make_session, run_demonstration
+from app.assembly import assemble
+from app.usecases.headless import Recorder, run_demonstration
 from app.usecases.runfile import to_columns
 from controller.cell import Cell, Extensible
 from controller.commands import SetSpindle, StartAutonomous, StartDemonstration, Stop, Tare
@@ -108,7 +109,7 @@ def _plan(s, cycles: float = 1.5, ramp_s: float = 0.3) -> AutonomousPlan:
 
 
 def test_autonomous_replay_run_goes_through_every_phase_and_counts_cycles() -> None:
-    demo_session = make_session("whiteboard", seed=2)
+    demo_session = assemble("whiteboard", seed=2)
     rows, _ = run_demonstration(demo_session, "expert", 3, seed=2)
     cols = to_columns(rows)
     contact = cols["in_contact"]
@@ -116,7 +117,7 @@ def test_autonomous_replay_run_goes_through_every_phase_and_counts_cycles() -> N
     f_h = np.stack([cols["fh_x"], cols["fh_y"], cols["fh_z"]], axis=1)[contact]
     source = ReplaySource(phase, f_h)
 
-    s = make_session("whiteboard", seed=3)
+    s = assemble("whiteboard", seed=3)
     rec = Recorder(s.loop)
     s.loop.submit(StartAutonomous(_plan(s, cycles=1.5), source))
     s.loop.submit(SetSpindle(True))
@@ -139,7 +140,7 @@ def test_autonomous_replay_run_goes_through_every_phase_and_counts_cycles() -> N
 
 
 def test_constant_source_presses_with_its_force_and_stop_ends_the_run() -> None:
-    s = make_session("whiteboard", seed=0)
+    s = assemble("whiteboard", seed=0)
     rec = Recorder(s.loop)
     s.loop.submit(StartAutonomous(_plan(s, cycles=100), ConstantSource((0.0, 0.0, -12.0))))
     s.loop.run_until(lambda snap: snap.phase is Phase.POLISH, timeout_s=10.0)
@@ -209,7 +210,7 @@ def test_the_recorded_f_delta_is_what_drove_the_admittance_path_guide_included()
     from controller.admittance import Admittance
     from controller.core import Controller
 
-    s = make_session("whiteboard", seed=0)
+    s = assemble("whiteboard", seed=0)
     plan = _plan(s, cycles=100).model_copy(update={"speed_m_s": 0.1})
     rec = Recorder(s.loop)
     s.loop.submit(StartAutonomous(plan, ConstantSource((0.0, 0.0, -10.0))))

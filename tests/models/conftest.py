@@ -71,14 +71,15 @@ def synthetic_trials() -> list[Trial]:
 @pytest.fixture(scope="session")
 def expert_runs(tmp_path_factory: pytest.TempPathFactory) -> list:
     """Six recorded expert demonstrations (3 whiteboard, 3 chipboard), 3 cycles each."""
-    from app.usecases.headless import make_session, run_demonstration
+    from app.assembly import assemble
+    from app.usecases.headless import run_demonstration
     from app.usecases.runfile import read_run, write_run
 
     out = tmp_path_factory.mktemp("runs")
     runs = []
     for surface in ("whiteboard", "chipboard"):
         for seed in (1, 2, 3):
-            rows, meta = run_demonstration(make_session(surface, seed=seed), "expert", 3, seed)
+            rows, meta = run_demonstration(assemble(surface, seed=seed), "expert", 3, seed)
             path = write_run(out / f"{surface}_{seed}.parquet", rows, meta)
             cols, meta2 = read_run(path)
             runs.append((path.stem, cols, meta2, path))

@@ -5,7 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from app.usecases.headless import make_session, run_demonstration
+from app.assembly import assemble
+from app.usecases.headless import run_demonstration
 from controller.record import COL
 from sim import scene
 from sim.ink import InkMap, InkSpec
@@ -77,7 +78,7 @@ def test_dense_arc_survives_five_passes_at_the_experts_whiteboard_force() -> Non
 
 @pytest.fixture(scope="module")
 def expert_demo() -> tuple[np.ndarray, dict]:
-    s = make_session("whiteboard", seed=1)
+    s = assemble("whiteboard", seed=1)
     return run_demonstration(s, "expert", 5, seed=1)
 
 

@@ -4,7 +4,8 @@ habits (posture, sight, noise) measured on real demonstrations."""
 import numpy as np
 import pytest
 
-from app.usecases.headless import make_session, run_demonstration
+from app.assembly import assemble
+from app.usecases.headless import run_demonstration
 from app.usecases.runfile import to_columns
 from models.cycles import cycle_stats
 
@@ -12,7 +13,7 @@ from models.cycles import cycle_stats
 def _trials(surface: str, operator: str, seeds=(1, 2, 3)):
     stats, rows_all, habits = [], [], []
     for seed in seeds:
-        s = make_session(surface, seed=seed)
+        s = assemble(surface, seed=seed)
         rows, _ = run_demonstration(s, operator, 5, seed)
         assert not s.loop.events, s.loop.events
         stats.append(cycle_stats(to_columns(rows), (0.0, 0.0)))
@@ -71,9 +72,9 @@ def test_naive_pushes_harder_and_less_evenly(expert_wb, naive_wb) -> None:
 
 
 def test_same_seed_same_trial_different_seed_different_trial() -> None:
-    a = run_demonstration(make_session("whiteboard", seed=4), "expert", 1, seed=4)[0]
-    b = run_demonstration(make_session("whiteboard", seed=4), "expert", 1, seed=4)[0]
-    c = run_demonstration(make_session("whiteboard", seed=5), "expert", 1, seed=5)[0]
+    a = run_demonstration(assemble("whiteboard", seed=4), "expert", 1, seed=4)[0]
+    b = run_demonstration(assemble("whiteboard", seed=4), "expert", 1, seed=4)[0]
+    c = run_demonstration(assemble("whiteboard", seed=5), "expert", 1, seed=5)[0]
     np.testing.assert_array_equal(a, b)
     n = min(len(a), len(c))
     assert not np.allclose(a[:n, 10:13], c[:n, 10:13])

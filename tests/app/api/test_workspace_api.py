@@ -511,10 +511,11 @@ def test_a_run_keeps_the_ink_map_it_started_and_ended_on(sqlite_server: Client) 
 @pytest.fixture(scope="module")
 def demos() -> list[tuple[np.ndarray, dict]]:
     """Three one-cycle demonstrations of the virtual expert on whiteboard, headless."""
-    from app.usecases.headless import make_session, run_demonstration
+    from app.assembly import assemble
+    from app.usecases.headless import run_demonstration
 
     return [
-        run_demonstration(make_session("whiteboard", seed=seed), "expert", 1, seed=seed)
+        run_demonstration(assemble("whiteboard", seed=seed), "expert", 1, seed=seed)
         for seed in (1, 2, 3)
     ]
 

@@ -114,9 +114,10 @@ def test_training_takes_completed_runs_only_and_says_which_and_why(server) -> No
 
 
 def test_an_interrupted_run_ends_at_its_last_sample_with_its_statistics(tmp_path: Path) -> None:
-    from app.usecases.headless import make_session, run_demonstration
+    from app.assembly import assemble
+    from app.usecases.headless import run_demonstration
 
-    rows, meta = run_demonstration(make_session("whiteboard", seed=1), "expert", 2, seed=1)
+    rows, meta = run_demonstration(assemble("whiteboard", seed=1), "expert", 2, seed=1)
     settings = Settings(data_dir=tmp_path, pacing="headless", viewer=False)
     upgrade(settings.db_url())
     engine = make_engine(settings.db_url())
