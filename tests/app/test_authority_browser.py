@@ -9,14 +9,13 @@ STOP still at hand, and the STOP on the sign-in view of a station. Screenshots g
 from __future__ import annotations
 
 import re
-import shutil
 import socket
 import subprocess
 import sys
 import threading
-from collections.abc import Collection, Iterator
+from collections.abc import Iterator
 from contextlib import contextmanager, suppress
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -27,20 +26,17 @@ from app.db import make_engine
 from app.services.auth import create_key
 from app.tables import Role
 from tests.app.server_proc import ServerProcess, server_process
+from tests.app.test_frontend import (  # the browser as the console's own tests launch it
+    ARTIFACTS,
+    SHOT_MS,
+    WAIT_MS,
+    Watched,
+    browser,
+)
 from tests.app.waits import wait_mode
 
-CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
-ARTIFACTS = Path(__file__).resolve().parents[2] / "artifacts"
-# As tests/app/test_frontend.py launches it: WebGL through SwiftShader, the page composited in
-# software (a screenshot of a repainting page otherwise waits seconds for its frame).
-ARGS = [
-    "--no-sandbox",
-    "--use-angle=swiftshader",
-    "--enable-unsafe-swiftshader",
-    "--disable-gpu-compositing",
-]
-WAIT_MS = 90_000  # generous: every wait is on a condition, and a busy machine is slow
-SHOT_MS = 180_000
+__all__ = ["browser"]  # a fixture: used by name
+
 pytestmark = pytest.mark.timeout(600)
 
 HERE = "127.0.0.1"  # the cell PC's own kiosk browser: the local station
@@ -48,17 +44,6 @@ ELSEWHERE = "127.0.0.2"  # where the forwarder's connections to the server come 
 OPERATOR, PIN = "A. Operator", "2468"
 REMOTE = "B. Remote"  # a person with a key and no PIN, in a browser elsewhere
 SIZE = {"width": 1280, "height": 800}
-
-
-@pytest.fixture(scope="module")
-def browser() -> Iterator[Any]:
-    playwright = pytest.importorskip("playwright.sync_api")
-    if not Path(CHROMIUM).exists():
-        pytest.skip("Debian's chromium is not installed (.ci/run installs it)")
-    with playwright.sync_playwright() as pw:
-        b = pw.chromium.launch(executable_path=CHROMIUM, args=ARGS)
-        yield b
-        b.close()
 
 
 def _people(srv: ServerProcess) -> str:
@@ -153,21 +138,6 @@ def cell_with(tmp: Path, **env: str) -> Iterator[Cell]:
 def cell(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Cell]:
     with cell_with(Path(tmp_path_factory.mktemp("authority"))) as c:
         yield c
-
-
-@dataclass
-class Watched:
-    """A page and what went wrong on it (console errors, uncaught exceptions, answers >= 400)."""
-
-    page: Any
-    errors: list[str] = field(default_factory=list)
-    failed: list[tuple[int, str]] = field(default_factory=list)
-
-    def check(self, allowed: Collection[tuple[int, str]] = ()) -> None:
-        errors = [e for e in self.errors if "Failed to load resource" not in e]
-        assert errors == [], errors
-        unexpected = [f for f in self.failed if f not in allowed]
-        assert unexpected == [], unexpected
 
 
 def open_page(browser: Any) -> Watched:
