@@ -179,7 +179,7 @@ async def settle(
     return Caller(None, delay)
 
 
-def _principal(
+def principal_for(
     holder: Holder, location: Location, address: str, via: Via, station: str | None
 ) -> Principal:
     return Principal(holder.name, holder.role, location, address, via, holder.key_id, station)
@@ -191,7 +191,7 @@ async def key_principal(conn: HTTPConnection, key: str) -> Principal | None:
     holder = await keys.get(key)
     if holder is None:
         return None
-    return _principal(holder, Location.REMOTE, client_of(conn), Via.KEY, None)
+    return principal_for(holder, Location.REMOTE, client_of(conn), Via.KEY, None)
 
 
 async def identify(conn: HTTPConnection, *, slow: bool = True) -> Caller:
@@ -217,7 +217,7 @@ async def identify(conn: HTTPConnection, *, slow: bool = True) -> Caller:
             return await settle(conn, None, slow=slow)
         station = await station_of(conn)
         location = Location.LOCAL if station is not None else Location.REMOTE
-        principal = _principal(granted.holder, location, client_of(conn), Via.SESSION, station)
+        principal = principal_for(granted.holder, location, client_of(conn), Via.SESSION, station)
         locked = granted.idle_s > conn.app.state.settings.console_lock_s
         return await settle(conn, principal, slow=slow, locked=locked)
     return Caller(None)

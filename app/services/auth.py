@@ -34,6 +34,7 @@ from sqlmodel import Session, select
 from app.tables import ApiKey, Role, Station
 
 V = TypeVar("V")
+R = TypeVar("R", ApiKey, Station)
 
 KEY_PREFIX = "pc_"
 STATION_PREFIX = "st_"
@@ -122,23 +123,16 @@ def revoke_key(engine: Engine, which: str) -> ApiKey:
             raise LookupError(
                 f"no key matches {which!r}" if not rows else f"{len(rows)} keys match {which!r}"
             )
-        row = rows[0]
-        row.revoked, row.revoked_at = True, datetime.now(UTC)
-        s.add(row)
-        s.commit()
-        s.refresh(row)
-        return row
+        return _revoked(s, rows[0])
 
 
-def holder_of_key(engine: Engine, key: str) -> Holder | None:
-    if not key or len(key) > 200:
-        return None
-    return _holder_of_digest(engine, hash_key(key))
-
-
-def role_of_key(engine: Engine, key: str) -> Role | None:
-    holder = holder_of_key(engine, key)
-    return holder.role if holder is not None else None
+def _revoked(s: Session, row: R) -> R:
+    """Mark a key or a station revoked, now, and store it."""
+    row.revoked, row.revoked_at = True, datetime.now(UTC)
+    s.add(row)
+    s.commit()
+    s.refresh(row)
+    return row
 
 
 def _holder(row: ApiKey | None) -> Holder | None:
@@ -182,11 +176,7 @@ def revoke_station(engine: Engine, name: str) -> Station:
         row = s.exec(select(Station).where(Station.name == name)).first()
         if row is None:
             raise LookupError(f"no station named {name!r}")
-        row.revoked, row.revoked_at = True, datetime.now(UTC)
-        s.add(row)
-        s.commit()
-        s.refresh(row)
-        return row
+        return _revoked(s, row)
 
 
 def station_of_digest(engine: Engine, digest: str) -> str | None:
@@ -345,10 +335,6 @@ class KeyCache(CachedLookup[Holder]):
 
     def __init__(self, engine: Engine, ttl_s: float, threads: int = 2) -> None:
         super().__init__(engine, ttl_s, _holder_of_digest, threads)
-
-    async def role(self, key: str) -> Role | None:
-        holder = await self.get(key)
-        return holder.role if holder is not None else None
 
 
 def _holder_of_id(engine: Engine, key_id: str) -> Holder | None:

@@ -89,7 +89,7 @@ class Control:
         # Inside the lock, so that listeners hear changes in the order they happened; the
         # listeners hand over without waiting.
         self._state = state
-        self._emit(to_jsonable_python({"type": "control", **_public(state)}))
+        self._emit(to_jsonable_python({"type": "control", **public(state)}))
         return state
 
     def hand_to(
@@ -148,7 +148,8 @@ class Control:
             raise Conflict(f"{HOLDER[holder]} has control: take control first")
 
 
-def _public(state: ControlState) -> dict[str, Any]:
+def public(state: ControlState) -> dict[str, Any]:
+    """The state as the API and the event stream give it."""
     return {
         "location": state.location.value,
         "changed_at": state.changed_at,
@@ -157,8 +158,3 @@ def _public(state: ControlState) -> dict[str, Any]:
         if state.request is None
         else {"by": state.request.by, "at": state.request.at},
     }
-
-
-def public(state: ControlState) -> dict[str, Any]:
-    """The state as the API and the event stream give it."""
-    return _public(state)

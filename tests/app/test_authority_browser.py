@@ -29,9 +29,9 @@ from tests.app.server_proc import ServerProcess, server_process
 from tests.app.test_frontend import (  # the browser as the console's own tests launch it
     ARTIFACTS,
     SHOT_MS,
-    WAIT_MS,
     Watched,
     browser,
+    open_page,  # a page in a context of its own: its own cookies, as another screen has
 )
 from tests.app.waits import wait_mode
 
@@ -138,24 +138,6 @@ def cell_with(tmp: Path, **env: str) -> Iterator[Cell]:
 def cell(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Cell]:
     with cell_with(Path(tmp_path_factory.mktemp("authority"))) as c:
         yield c
-
-
-def open_page(browser: Any) -> Watched:
-    """A page in a context of its own: its own cookies and storage, as another screen has."""
-    context = browser.new_context(viewport=SIZE)
-    page = context.new_page()
-    page.set_default_timeout(WAIT_MS)
-    page.set_default_navigation_timeout(WAIT_MS)
-    w = Watched(page)
-    page.on("console", lambda m: w.errors.append(m.text) if m.type == "error" else None)
-    page.on("pageerror", lambda e: w.errors.append(f"uncaught: {e}"))
-
-    def response(r: Any) -> None:
-        if r.status >= 400:
-            w.failed.append((r.status, r.url.split("?")[0].split("//", 1)[1].split("/", 1)[1]))
-
-    page.on("response", response)
-    return w
 
 
 def close(w: Watched) -> None:

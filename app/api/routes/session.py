@@ -18,6 +18,7 @@ from app.api.deps import (
     key_principal,
     locked_out,
     not_authenticated,
+    principal_for,
     settle,
     station_of,
 )
@@ -113,47 +114,30 @@ def _set_session(request: Request, response: Response, holder: Holder, by_pin: b
 async def create_session(body: SessionCreate, request: Request, response: Response) -> Message:
     """Sign in by an API key, or at a local station by name and PIN. The session is Local only
     while its requests come from a local station."""
+    station = await station_of(request)
+    location = Location.LOCAL if station is not None else Location.REMOTE
+    address = client_of(request)
     if isinstance(body, SessionByKey):
-        principal = await key_principal(request, body.api_key)
-        caller = await settle(request, principal)
+        caller = await settle(request, await key_principal(request, body.api_key))
         if caller.principal is None:
             raise not_authenticated(caller, "unknown or revoked API key")
-        holder = _holder(caller.principal)
-        by_pin = False
+        holder, by_pin = _holder(caller.principal), False
     else:
-        station = await station_of(request)
         if station is None:
             raise HTTPException(
                 403,
-                f"PIN sign-in is for local stations only ({client_of(request)} is not one): "
+                f"PIN sign-in is for local stations only ({address} is not one): "
                 "sign in with an API key",
             )
         found = await run_blocking(holder_by_pin, request.app.state.engine, body.name, body.pin)
-        who = None
-        if found is not None:
-            who = Principal(
-                found.name,
-                found.role,
-                Location.LOCAL,
-                client_of(request),
-                Via.SESSION,
-                found.key_id,
-                station,
-            )
+        who = (
+            None if found is None else principal_for(found, location, address, Via.SESSION, station)
+        )
         caller = await settle(request, who)
         if found is None:
             raise not_authenticated(caller, "unknown name or wrong PIN")
         holder, by_pin = found, True
-    station = await station_of(request)
-    request.state.principal = Principal(
-        holder.name,
-        holder.role,
-        Location.LOCAL if station is not None else Location.REMOTE,
-        client_of(request),
-        Via.SESSION,
-        holder.key_id,
-        station,
-    )
+    request.state.principal = principal_for(holder, location, address, Via.SESSION, station)
     _set_session(request, response, holder, by_pin)
     return Message(detail=f"signed in as {holder.role.name.lower()}: {holder.name}")
 
