@@ -268,6 +268,23 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         report = bench_inference()
         print(json.dumps(report, indent=2) if args.json else report["text"])
         return 0
+    if args.what == "loop":
+        from bench.loop import run as bench_loop
+
+        if not 0 < args.minutes <= 60:
+            print(
+                f"error: --minutes must be above 0 and at most 60, got {args.minutes:g}",
+                file=sys.stderr,
+            )
+            return 2
+        if args.repo is not None and not (Path(args.repo) / "app" / "cli.py").is_file():
+            print(f"error: {args.repo} is not a polishcell checkout", file=sys.stderr)
+            return 2
+        report = bench_loop(
+            control_hz=args.control_hz, load=args.load, minutes=args.minutes, repo=args.repo
+        )
+        print(json.dumps(report, indent=2) if args.json else report["text"])
+        return 0
     print(f"error: unknown benchmark {args.what!r}", file=sys.stderr)
     return 2
 
@@ -341,6 +358,44 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         print(f"development admin key (shown once): {key}")
     serve(settings)
     return 0
+
+
+def _cmd_cell(args: argparse.Namespace) -> int:
+    from app.assembly import BackendUnavailable, check_backend
+    from app.cellproc.config import HostConfig, host_config
+    from app.cellproc.host import main
+    from app.settings import Settings
+    from sim.surfaces import SurfaceSpec, preset
+
+    if args.owned:  # started by a server, which names everything
+        surface = SurfaceSpec.model_validate_json(args.surface_json)
+        cfg = HostConfig(
+            cell_id=args.cell_id,
+            socket_path=Path(args.socket),
+            surface=surface,
+            pacing=args.pacing,
+            control_hz=args.control_hz,
+            seed=args.seed,
+            backend=args.backend,
+            heartbeat_s=args.heartbeat_s,
+            orphan_s=args.orphan_s,
+            realtime=args.realtime,
+            owned=True,
+        )
+    else:
+        settings = Settings()
+        try:
+            surface = preset(args.surface or settings.surface)
+        except (KeyError, ValueError) as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        cfg = host_config(settings, surface)
+    try:
+        check_backend(cfg.backend)
+    except BackendUnavailable as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return main(cfg)
 
 
 def _settings_engine() -> Any:
@@ -564,6 +619,27 @@ def build_parser() -> argparse.ArgumentParser:
     )
     srv.set_defaults(fn=_cmd_serve)
 
+    cell = sub.add_parser(
+        "cell",
+        help="run the cell (the control loop) in a process of its own; a server attaches to it",
+    )
+    cell.add_argument("--surface", default=None, help="the workpiece it starts with (a preset)")
+    cell.add_argument("--owned", action="store_true", help=argparse.SUPPRESS)
+    cell.add_argument("--cell-id", default="cell-1", help=argparse.SUPPRESS)
+    cell.add_argument("--socket", default="", help=argparse.SUPPRESS)
+    hidden = argparse.SUPPRESS
+    cell.add_argument("--pacing", choices=["live", "headless"], default="live", help=hidden)
+    cell.add_argument("--control-hz", type=_control_hz, default=500.0, help=argparse.SUPPRESS)
+    cell.add_argument("--seed", type=_seed, default=0, help=argparse.SUPPRESS)
+    cell.add_argument("--backend", default="sim", help=argparse.SUPPRESS)
+    cell.add_argument("--surface-json", default="", help=argparse.SUPPRESS)
+    cell.add_argument("--heartbeat-s", type=float, default=0.25, help=argparse.SUPPRESS)
+    cell.add_argument("--orphan-s", type=float, default=60.0, help=argparse.SUPPRESS)
+    cell.add_argument(
+        "--realtime", action=argparse.BooleanOptionalAction, default=True, help=argparse.SUPPRESS
+    )
+    cell.set_defaults(fn=_cmd_cell)
+
     keys = sub.add_parser("keys", help="API keys of named people and systems")
     keys_sub = keys.add_subparsers(dest="keys_command", required=True)
     kc = keys_sub.add_parser("create", help="create a key and print it once")
@@ -608,7 +684,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     bench = sub.add_parser("bench", help="benchmarks that print figures")
     bench.add_argument(
-        "what", choices=["sim", "train", "inference", "server", "viewer", "dashboard", "soak"]
+        "what",
+        choices=["sim", "train", "inference", "server", "viewer", "dashboard", "soak", "loop"],
     )
     bench.add_argument("--control-hz", type=_control_hz, default=500.0)
     bench.add_argument(
@@ -623,6 +700,22 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=10.0,
         help="server: requests/s on routes that read the database (0: none)",
+    )
+    bench.add_argument(
+        "--load",
+        choices=["idle", "clients", "full"],
+        default="idle",
+        help="loop: a demonstration only; + 50 telemetry clients and 50 REST requests/s; "
+        "+ two training jobs and a wrong-key flood",
+    )
+    bench.add_argument(
+        "--minutes", type=float, default=2.0, help="loop: the measured window (wall)"
+    )
+    bench.add_argument(
+        "--repo",
+        default=None,
+        help="loop: another checkout whose server to measure (e.g. a git worktree of the "
+        "commit before a change)",
     )
     bench.add_argument("--json", action="store_true")
     bench.set_defaults(fn=_cmd_bench)

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import asyncio
 import gc
-import sys
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from dataclasses import dataclass
@@ -50,7 +49,6 @@ from app.services.telemetry import TelemetryHub
 from app.settings import Settings
 from controller.errors import ControllerError
 
-GIL_SWITCH_S = 0.0005
 FRONTEND = Path(__file__).resolve().parent.parent / "frontend"
 
 
@@ -114,11 +112,7 @@ async def _log_audit_head(engine: Engine, cell_id: str, every_s: float) -> None:
 @asynccontextmanager
 async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     settings: Settings = app.state.settings
-    # The loop thread gives up the GIL in every MuJoCo step and sleep; with the default 5 ms
-    # switch interval, each time it wants it back a busy request or telemetry thread may keep it
-    # for up to 5 ms. 0.5 ms bounds that wait at a small cost in switching.
-    sys.setswitchinterval(GIL_SWITCH_S)
-    # Few worker threads for blocking work: each one competes with the control thread for the GIL.
+    # Few worker threads for blocking work (anyio's default is 40).
     bound_threads(settings.db_threads)
     parts = await run_blocking(_open, settings)
     engine, service, training = parts.engine, parts.service, parts.training
@@ -141,23 +135,23 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         max_delay_s=settings.auth_delay_max_s,
         capacity=settings.auth_clients_tracked,
     )
-    service.start()
-    hub = TelemetryHub(service.loop)
+    hub = TelemetryHub(service.link)
     app.state.hub = hub
     hub.start()
     service.listeners.append(hub.publish_threadsafe)
     training.listeners.append(hub.publish_threadsafe)
     dispatcher = Dispatcher(service, activation)
     app.state.dispatcher = dispatcher
-    dispatcher.start()
     watcher = asyncio.create_task(_watch_jobs(training))
     head_log = asyncio.create_task(
         _log_audit_head(engine, settings.cell_id, settings.audit_head_log_s)
     )
     # Everything made so far lives as long as the server: keep the collector from walking it on
-    # every full collection (a pause that stops the loop's thread with all the others).
+    # every full collection (a pause that would hold back the heartbeat the cell watches).
     gc.collect()
     gc.freeze()
+    await service.start()  # the cell: after the collection, which would hold back its heartbeat
+    dispatcher.start()
     viewer = None
     upstream = None
     if settings.viewer:
@@ -165,7 +159,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
 
         # Building the view starts viser's thread and waits for its port: not on the event loop.
         viewer = await run_blocking(
-            Viewer, service.loop, settings.viewer_host, settings.viewer_port
+            Viewer, service.link, settings.viewer_host, settings.viewer_port
         )
         await run_blocking(viewer.start)
         upstream = await run_blocking(viewer_proxy.Upstream, viewer.port)
@@ -189,6 +183,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
             await run_blocking(training.close)
             await run_blocking(parts.reports.close)
             await run_blocking(audit_writer.stop)  # what is queued is appended first
+            service.link.detach()  # nothing reads the cell's segments any more
             engine.dispose()
 
 

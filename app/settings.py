@@ -52,6 +52,33 @@ class Settings(BaseSettings):
         pattern=r"^[A-Za-z0-9_.:-]+$",
         description="the cell's name in the audit log: one hash chain per cell",
     )
+    cell_socket: Path | None = Field(
+        default=None,
+        description="the cell process's Unix socket; default <runtime dir>/polishcell-<uid>/"
+        "<cell_id>.sock. A server attaches to a cell already listening there (`polishcell "
+        "cell`), or starts its own",
+    )
+    cell_heartbeat_s: float = Field(
+        default=0.25,
+        ge=0.05,
+        le=10.0,
+        description="the cell stops motion and latches a fault when the server's heartbeat has "
+        "not come for this long (a hung server)",
+    )
+    cell_orphan_s: float = Field(
+        default=60.0,
+        ge=0.5,
+        le=86400.0,
+        description="a cell left without a server waits this long for one, then exits",
+    )
+    cell_realtime: bool = Field(
+        default=True,
+        description="the live cell asks for SCHED_FIFO and a core of its own (it falls back "
+        "with a warning where it may not)",
+    )
+    cell_start_timeout_s: float = Field(
+        default=120.0, gt=0.0, le=600.0, description="how long a new cell may take to start"
+    )
     audit_head_log_s: float = Field(
         default=60.0,
         gt=0.0,

@@ -94,6 +94,7 @@ class Ticket:
         self._result: Any = None
         self._error: BaseException | None = None
         self.row: int | None = None  # the tick buffer row of the tick that took the command
+        self.extra: Any = None  # what a cell in another process says beside the result
 
     def _finish(self, result: Any = None, error: BaseException | None = None) -> None:
         self._result, self._error = result, error

@@ -37,7 +37,7 @@ from controller.config import ControllerConfig
 from controller.core import Controller, TickOutput
 from controller.errors import CellError, ControllerError, ModeError
 from controller.modes import Mode
-from controller.record import COL, N_COLUMNS, TickBuffer, tick_row
+from controller.record import COL, N_COLUMNS, Rows, TickBuffer, tick_row
 from controller.safety import SafetyEvent, TripReason
 from controller.snapshot import LoopHealth, Snapshot
 from controller.timing import SECTIONS, CycleTimer
@@ -56,8 +56,10 @@ class ControlLoop:
         self.period_s = self.config.period_s
         cell.connect(self.period_s)
         self.controller = Controller(self.config, cell.info)
-        self.buffer = TickBuffer(buffer_capacity)
+        self.buffer: Rows = TickBuffer(buffer_capacity)
         self._queue: queue.SimpleQueue[Ticket] = queue.SimpleQueue()
+        # The STOP's own queue: drained before any other command, so none can delay it.
+        self._urgent: queue.SimpleQueue[Ticket] = queue.SimpleQueue()
         self._seq = 0
         self._snapshot: Snapshot | None = None
         # The contact point as last published (a copy), and the array it was copied from: it is
@@ -77,6 +79,7 @@ class ControlLoop:
         self._last_tick_wall: float | None = None  # time.monotonic() of the last measured tick
         self._last_attempt_wall: float | None = None
         self._heartbeat: float | None = None  # time.monotonic() each time the thread comes round
+        self.last_reading: CellReading | None = None  # the last tick's, as the cell gave it
         if auto_tare:
             self.controller.request_tare()
 
@@ -86,6 +89,19 @@ class ControlLoop:
         ticket = Ticket(command)
         self._queue.put(ticket)
         return ticket
+
+    def submit_urgent(self, command: Command) -> Ticket:
+        """Queue a command ahead of every queued one (the STOP's path); never blocks."""
+        ticket = Ticket(command)
+        self._urgent.put(ticket)
+        return ticket
+
+    def fault(self, detail: str, reason: TripReason = TripReason.CELL) -> SafetyEvent:
+        """Latch a fault from outside the controller (the cell's host lost its server): the next
+        tick stops motion and the spindle. Call between ticks, from the thread that ticks."""
+        event = self.controller.cell_fault(detail, reason)
+        self._on_event_safely(event)
+        return event
 
     def on_safety_event(self, fn: Callable[[SafetyEvent], None]) -> None:
         self._listeners.append(fn)
@@ -144,21 +160,25 @@ class ControlLoop:
         return cell.reset_blockers() if isinstance(cell, Extensible) else []
 
     def _drain_commands(self) -> None:
-        while True:
-            try:
-                ticket = self._queue.get_nowait()
-            except queue.Empty:
-                return
-            ticket.row = self.buffer.written  # this tick's row comes next
-            try:
-                ticket._finish(self._apply(ticket.command))
-            except (ControllerError, ValueError, KeyError) as exc:
-                ticket._finish(error=exc)  # refused: the cell's state or the input does not fit
-            except Exception as exc:
-                # Not a refusal but a failure of the cell or our code: the caller hears of it and
-                # the tick's guard latches a fault and stops motion.
-                ticket._finish(error=exc)
-                raise
+        for q in (self._urgent, self._queue):
+            while True:
+                try:
+                    ticket = q.get_nowait()
+                except queue.Empty:
+                    break
+                self._take(ticket)
+
+    def _take(self, ticket: Ticket) -> None:
+        ticket.row = self.buffer.written  # this tick's row comes next
+        try:
+            ticket._finish(self._apply(ticket.command))
+        except (ControllerError, ValueError, KeyError) as exc:
+            ticket._finish(error=exc)  # refused: the cell's state or the input does not fit
+        except Exception as exc:
+            # Not a refusal but a failure of the cell or our code: the caller hears of it and
+            # the tick's guard latches a fault and stops motion.
+            ticket._finish(error=exc)
+            raise
 
     # --- the tick ---
     SECTIONS = SECTIONS
@@ -234,11 +254,12 @@ class ControlLoop:
     def _tick(self) -> Snapshot:
         pc = time.perf_counter
         t0 = pc()
-        if not self._queue.empty():
+        if not (self._urgent.empty() and self._queue.empty()):
             self._drain_commands()
         cell = self.cell
         t1 = pc()
         reading = cell.read()
+        self.last_reading = reading
         t2 = pc()
         out = self.controller.update(reading)
         if out.event is not None:
@@ -353,7 +374,8 @@ class ControlLoop:
         """Run in a thread paced to the wall clock (its tick ring made resident first)."""
         if self._still_running():
             return  # not prefaulted: that would hold the ring's lock while the loop appends
-        self.buffer.prefault()
+        if isinstance(self.buffer, TickBuffer):
+            self.buffer.prefault()
         self._start(pacing.run_live, wake_s)
 
     def start_headless(self, idle_sleep_s: float = 0.002, batch: int = 50) -> None:
@@ -403,6 +425,7 @@ class ControlLoop:
             c.mode is not Mode.IDLE
             or c.tare_pending
             or not self._queue.empty()
+            or not self._urgent.empty()
             or (isinstance(cell, Extensible) and cell.extension_busy)
         )
 

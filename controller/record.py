@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 import threading
-from typing import TYPE_CHECKING, NamedTuple
+from typing import TYPE_CHECKING, NamedTuple, Protocol
 
 import numpy as np
 
@@ -46,6 +46,18 @@ class Drained(NamedTuple):
     rows: np.ndarray  # (n, N_COLUMNS) copy
     cursor: int  # pass back next time
     dropped: int  # rows lost because the reader fell behind
+
+
+class Rows(Protocol):
+    """Where the loop puts its rows: this process's `TickBuffer`, or the cell process's ring in
+    shared memory (app/cellproc/ring.py)."""
+
+    @property
+    def written(self) -> int: ...
+
+    def append(self, row: np.ndarray) -> None: ...
+
+    def drain(self, cursor: int) -> Drained: ...
 
 
 class TickBuffer:

@@ -4,8 +4,11 @@ and changes only what its test is about."""
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 from controller.cell import CellCommand, CellInfo, CellReading
+from controller.commands import Extension
+from controller.modes import Mode
 from sim.cell import MujocoCell
 
 
@@ -87,3 +90,28 @@ class FlakyCell(WrappedCell):
     def stop_motion(self) -> None:
         self.stop_motion_calls += 1
         self.inner.stop_motion()
+
+
+@dataclasses.dataclass(frozen=True)
+class FailReads(Extension):
+    """Make a `SwitchableFlakyCell`'s reads raise `OSError(error)` from now on (None: stop)."""
+
+    error: str | None
+
+
+class SwitchableFlakyCell(FlakyCell):
+    """A `FlakyCell` whose reads are broken and mended by a command (`FailReads`), so that a test
+    can do it to a cell running in a process of its own; the simulation's own commands pass on."""
+
+    def apply_extension(self, command: Extension, mode: Mode) -> Any:
+        if isinstance(command, FailReads):
+            self.fail_read = None if command.error is None else OSError(command.error)
+            return None
+        return self.inner.apply_extension(command, mode)
+
+    @property
+    def extension_busy(self) -> bool:
+        return self.inner.extension_busy
+
+    def reset_blockers(self) -> list[str]:
+        return self.inner.reset_blockers()

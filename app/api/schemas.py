@@ -66,6 +66,11 @@ class LoopState(BaseModel):
     last_tick_age_ms: float | None
     failed_ticks: int
     last_failure: str | None
+    scheduling: str | None = Field(
+        default=None,
+        description="what the cell process got: its scheduling policy and priority, its cores, "
+        "the RLIMIT_RTTIME guard (paced live; none headless)",
+    )
 
 
 class Health(BaseModel):
@@ -250,7 +255,7 @@ class EventPublic(BaseModel):
 class AlarmPublic(BaseModel):
     id: int = Field(description="the safety event's id")
     priority: Literal["high", "medium", "low"] = Field(
-        description="e-stop: medium (a deliberate stop); every other trip: high"
+        description="the protective stop: medium (a deliberate stop); every other trip: high"
     )
     raised_at: datetime
     cell_t_s: float

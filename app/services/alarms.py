@@ -41,8 +41,8 @@ WARNINGS = {TripReason.SPIKE.value, TripReason.DRIFT_WARNING.value}  # events th
 
 
 def priority(reason: str) -> str:
-    # An e-stop is someone's deliberate stop; every other trip is the cell protecting itself; a
-    # warning latches nothing.
+    # A protective stop is someone's deliberate stop; every other trip is the cell protecting
+    # itself; a warning latches nothing.
     if reason in WARNINGS:
         return "low"
     return "medium" if reason == TripReason.ESTOP.value else "high"

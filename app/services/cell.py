@@ -1,7 +1,8 @@
-"""The run lifecycle: the cell, through the loop's queue and snapshots only.
+"""The run lifecycle: the cell, through its link (app/cellproc/link.py) only. The cell runs in a
+process of its own; this one sends it commands and reads its rows and snapshots.
 
 One owner, an `asyncio.Lock`, orders what starts a run or changes the workpiece; a second start
-while one is under way is refused at once (409), never queued. Stop and e-stop never wait for the
+while one is under way is refused at once (409), never queued. Stop and the STOP never wait for the
 owner: they go onto the loop's command queue. No thread lock is held across an `await`; the
 database is reached only from worker threads (`run_blocking`).
 """
@@ -16,13 +17,13 @@ import numpy as np
 from sqlalchemy import Engine
 from sqlmodel import Session, select
 
-from app.assembly import SimSession, from_settings
+from app.cellproc.link import CellLink, CellLost, link_config
 from app.db import run_blocking
 from app.services.control import Control
 from app.services.errors import Conflict
 from app.services.recorder import Recorder
 from app.services.runs import surface_named, surface_spec
-from app.settings import PacingSetting, Settings
+from app.settings import Settings
 from app.tables import Run, RunKind, RunStatus, Surface
 from controller.cell import SceneView
 from controller.commands import (
@@ -75,11 +76,11 @@ class CellService:
             spec = surface_spec(row) if row is not None else PRESETS["whiteboard"]
             self.surface_id: int | None = row.id if row is not None else None
             self.surface_name: str | None = row.name if row is not None else None
-        # The cell, the controller's config and the loop, as the settings' backend builds them.
-        self.session: SimSession = from_settings(settings, spec)
-        self.loop = self.session.loop
+        # The cell, in its own process: started now (or attached to, if one runs alone on its
+        # socket), built there by app/assembly.py as the settings' backend says.
+        self.link = CellLink(link_config(settings, spec))
         self.listeners: list[Any] = []  # called with event dicts, from any thread
-        self.recorder = Recorder(engine, self.loop, settings.chunk_s, self._emit)
+        self.recorder = Recorder(engine, self.link, settings.chunk_s, self._emit)
         # who may move the robot: Local or Remote
         self.control = Control(self._emit, settings.local_absent_s)
         self._owner: asyncio.Lock | None = None
@@ -89,13 +90,24 @@ class CellService:
             fn(msg)
 
     # --- lifecycle -------------------------------------------------------------------------------
-    def start(self) -> None:
-        """Start the loop and the recorder; call from the event loop (the lifespan)."""
+    async def start(self) -> None:
+        """Start the cell (or attach to the one that runs alone on its socket), then the
+        recorder; from the lifespan, once the server's start-up garbage is collected (a long
+        collection would hold back the heartbeat the cell watches)."""
         self._owner = asyncio.Lock()
-        if self.settings.pacing is PacingSetting.LIVE:
-            self.loop.start_live()
-        else:
-            self.loop.start_headless()
+        await run_blocking(self.link.start)
+        welcome = self.link.welcome
+        if welcome.get("resumed") or not self.link.owned:
+            surface = self.link.surface  # the cell's workpiece, whatever this server would choose
+            if surface is not None and surface.name != self.surface_name:
+                self.surface_id = self.surface_name = None
+        run_id, cursor = welcome.get("run") or (None, 0)
+        if run_id is not None:
+            # A server before this one was recording on this cell when it went: its rows still in
+            # the ring are stored, and the run ends as interrupted.
+            n = await run_blocking(self.recorder.recover, int(run_id), int(cursor))
+            print(f"cell: run {run_id} interrupted by the last server's end; {n} rows recovered")
+            self.link.note_run(None, 0)
         self.recorder.start()
 
     async def shutdown(self) -> None:
@@ -111,7 +123,7 @@ class CellService:
             except (ControllerError, TimeoutError):
                 pass  # in fault the robot is held already; a dead loop is stopped below
         await run_blocking(self.recorder.close)
-        await run_blocking(self.loop.stop_live)
+        await run_blocking(self.link.close)
 
     def surface_changed(self, row: Surface) -> None:
         """A surface was renamed: the cell's state names its workpiece anew."""
@@ -119,19 +131,44 @@ class CellService:
             self.surface_name = row.name
 
     def submit(self, cmd: Command) -> Ticket:
-        return self.loop.submit(cmd)
+        return self.link.submit(cmd)
+
+    async def estop(self, by: str, timeout_s: float = 5.0) -> int:
+        """The protective stop, through its own path (no queued command can delay it); waits
+        until the cell has taken it, and returns the ring row of the tick that took it."""
+        version = self.link.estop(by)
+        deadline = time.monotonic() + timeout_s
+        while True:
+            taken, row = self.link.stop_taken()
+            if taken >= version:
+                return row
+            if self.link.lost is not None:
+                raise CellLost(self.link.lost)
+            if time.monotonic() > deadline:
+                raise TimeoutError("the cell did not take the STOP in time")
+            await asyncio.sleep(0.001)
+
+    async def restart_cell(self) -> None:
+        """The cell process ended: start a new one (an operator's reset)."""
+        await run_blocking(self.link.restart)
+        self.surface_id, self.surface_name = await run_blocking(self._surface_of_cell)
+
+    def _surface_of_cell(self) -> tuple[int | None, str | None]:
+        with Session(self.engine) as s:
+            row = s.exec(select(Surface).where(Surface.name == self.settings.surface)).first()
+            return (row.id, row.name) if row is not None else (None, None)
 
     async def scene(self, wait_s: float = SCENE_WAIT_S) -> SceneView:
         """The simulated cell's latest scene (body poses, the ink left) from the loop's snapshot,
         refreshed about 30 times a second; waits briefly for the first. Conflict, with the reason,
         on a cell that has none (hardware)."""
-        info = self.loop.cell.info
+        info = self.link.info
         if not info.simulated:
             raise Conflict(f"the {info.backend} cell has no ink map: only a simulation models ink")
         deadline = time.monotonic() + wait_s
         while True:
-            snap = self.loop.snapshot
-            scene = None if snap is None or snap.truth is None else snap.truth.scene
+            snap = self.link.snapshot
+            scene = self.link.latest_scene()
             if scene is not None:
                 return scene
             if time.monotonic() > deadline:
@@ -140,8 +177,7 @@ class CellService:
             await asyncio.sleep(0.02)
 
     def _latest_scene(self) -> SceneView | None:
-        snap = self.loop.snapshot
-        return None if snap is None or snap.truth is None else snap.truth.scene
+        return self.link.latest_scene()
 
     @property
     def active_run(self) -> int | None:
@@ -162,7 +198,9 @@ class CellService:
         return owner
 
     def _require_idle(self) -> Any:
-        snap = self.loop.snapshot
+        if self.link.lost is not None:
+            raise CellLost(self.link.lost)
+        snap = self.link.snapshot
         if self.active_run is not None:
             raise Conflict(f"the cell is busy (run {self.active_run}); stop the current run first")
         if snap is not None and snap.mode is not Mode.IDLE:
@@ -173,7 +211,7 @@ class CellService:
     async def _workpiece(self, surface: Surface, fresh: bool) -> None:
         """Put the run's workpiece in (in simulation with `fresh`, a newly marked one even of the
         same surface: a new part)."""
-        if surface.id != self.surface_id or (fresh and self.loop.cell.info.simulated):
+        if surface.id != self.surface_id or (fresh and self.link.info.simulated):
             await await_ticket(self.submit(SimSetWorkpiece(surface_spec(surface))))
             self.surface_id, self.surface_name = surface.id, surface.name
 
@@ -187,7 +225,10 @@ class CellService:
 
     async def _undo_start(self) -> None:
         """A start failed half way: leave the cell idle, spindle off, hands off."""
-        for cmd in (Stop(), SetSpindle(False), SimDetachOperator()):
+        cmds: list[Command] = [Stop(), SetSpindle(False)]
+        if self.link.info.simulated:
+            cmds.append(SimDetachOperator())
+        for cmd in cmds:
             try:
                 await await_ticket(self.submit(cmd), timeout_s=1.0)
             except (ControllerError, TimeoutError):
@@ -214,6 +255,7 @@ class CellService:
             raise
         assert cursor is not None and run.id is not None
         mode = Mode.DEMONSTRATION if run.kind == RunKind.DEMONSTRATION.value else Mode.AUTONOMOUS
+        self.link.note_run(run.id, cursor)
         self.recorder.begin(
             run.id,
             mode,
@@ -246,9 +288,11 @@ class CellService:
                 operator_label=operator_label,
                 virtual_operator=virtual_operator,
                 status=RunStatus.RECORDING.value,
-                sample_rate_hz=self.loop.config.control_hz,
-                meta=self.session.demonstration_meta(
-                    virtual_operator or operator_label, cycles, seed
+                sample_rate_hz=self.link.config.control_hz,
+                meta=await asyncio.wrap_future(
+                    self.link.query(
+                        "demonstration_meta", virtual_operator or operator_label, cycles, seed
+                    )
                 ),
             )
             return await self._start(surface, commands, run)
@@ -261,7 +305,7 @@ class CellService:
         async with self._claim("start an autonomous run"):
             self._require_idle()
             await self._workpiece(surface, fresh)
-            origin = self.session.cell.info.workpiece_origin_m
+            origin = self.link.info.workpiece_origin_m
             plan = autonomous_plan(artifact, origin, cycles)
             centre_wp = (np.asarray(plan.circle_center_m) - origin).tolist()
             source = LearnedSource(artifact, surface.name)
@@ -270,7 +314,7 @@ class CellService:
                 surface_id=int(surface.id or 0),
                 operator_label=f"model {model_id}",
                 status=RunStatus.RECORDING.value,
-                sample_rate_hz=self.loop.config.control_hz,
+                sample_rate_hz=self.link.config.control_hz,
                 meta={
                     "kind": "autonomous",
                     "surface": surface.name,
@@ -278,8 +322,8 @@ class CellService:
                     "features": artifact.features.value,
                     "alpha": artifact.alpha,
                     "cycles": cycles,
-                    "control_hz": self.loop.config.control_hz,
-                    "sample_rate_hz": self.loop.config.control_hz,
+                    "control_hz": self.link.config.control_hz,
+                    "sample_rate_hz": self.link.config.control_hz,
                     "circle_center_wp_m": centre_wp,
                     "circle_radius_m": plan.radius_m,
                     "circle_direction": plan.direction,
@@ -290,8 +334,12 @@ class CellService:
     async def reset(self, by: str) -> int | None:
         """Reset a fault (none to reset: the cell refuses, a ControllerError) and clear the alarms
         of the trip it ended. How many were cleared; None if the database did not answer in time
-        (the recorder clears them once it does). Never waits for the owner."""
-        await await_ticket(self.submit(Reset()))
+        (the recorder clears them once it does). Never waits for the owner. A cell process that
+        ended is started anew first."""
+        if self.link.lost is not None:
+            await self.restart_cell()  # a new cell, idle: nothing latched to reset
+        else:
+            await await_ticket(self.submit(Reset()))
         done = self.recorder.clear_alarms(by)
         try:
             return await asyncio.wait_for(asyncio.wrap_future(done), STOP_WAIT_S)
@@ -308,7 +356,7 @@ class CellService:
         except ControllerError:
             pass  # the cell faulted meanwhile: the run ends as faulted, the robot is held
         await await_ticket(self.submit(SetSpindle(False)))
-        if self.loop.cell.info.simulated:
+        if self.link.info.simulated:
             await await_ticket(self.submit(SimDetachOperator()))
         self.recorder.wake()
         return await asyncio.wait_for(asyncio.wrap_future(done), STOP_WAIT_S)

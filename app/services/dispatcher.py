@@ -98,7 +98,7 @@ class Dispatcher:
     async def _look(self) -> str | None:
         """Start the oldest waiting order if the cell may take it; otherwise why not."""
         busy = await run_blocking(self._settle, self.svc.engine)
-        snap = self.svc.loop.snapshot
+        snap = self.svc.link.snapshot
         if busy:
             return "an order is running"
         if self.svc.active_run is not None:

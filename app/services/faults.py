@@ -1,34 +1,36 @@
 """Fault injection in the simulated cell, for engineers: what `/api/v1/sim/faults` and the reset's
 answer use. The faults, what each does to the cell and the controller's reaction to each are
-specified in sim/faults.py (its table). Every command goes through the loop's queue; reading what is
-injected never waits for the loop (the cell replaces its tuple of faults whole)."""
+specified in sim/faults.py (its table). Every command goes through the loop's queue; what is
+injected is asked of the cell process between its ticks."""
 
 from __future__ import annotations
 
+import asyncio
 from typing import Any
 
 from app.services.cell import CellService, await_ticket
 from app.services.errors import Conflict
-from sim.commands import SimClearFaults, SimFaults, SimInjectFault, SimTickError
+from controller.commands import Ticket
+from sim.commands import SimClearFaults, SimInjectFault, SimTickError
 from sim.faults import ActiveFault, ControlError, Fault, describe
 
 
-def _faults(svc: CellService) -> SimFaults:
-    cell = svc.loop.cell
-    if not (cell.info.simulated and isinstance(cell, SimFaults)):
-        raise Conflict(
-            f"fault injection needs the simulated cell; this cell is {cell.info.backend}"
-        )
-    return cell
+def _faults(svc: CellService) -> None:
+    info = svc.link.info
+    if not info.simulated:
+        raise Conflict(f"fault injection needs the simulated cell; this cell is {info.backend}")
 
 
-def injected(svc: CellService) -> list[dict[str, Any]]:
+async def injected(svc: CellService) -> list[dict[str, Any]]:
     """The faults injected now, as answer fields (none on a cell without fault injection)."""
-    cell = svc.loop.cell
-    if not (cell.info.simulated and isinstance(cell, SimFaults)):
+    if not svc.link.info.simulated or svc.link.lost is not None:
         return []
-    out = [fields(f) for f in cell.active_faults]
-    pending = cell.injected_tick_error
+    active, pending = await asyncio.wrap_future(svc.link.query("faults"))
+    return _listed(active, pending)
+
+
+def _listed(active: Any, pending: Any) -> list[dict[str, Any]]:
+    out = [fields(f) for f in active]
     if pending is not None:
         out.append(
             {
@@ -62,27 +64,45 @@ def fields(f: ActiveFault) -> dict[str, Any]:
     }
 
 
-async def inject(svc: CellService, spec: Fault) -> str:
-    """Switch a fault on; what was done, in words. A control error goes to the loop itself."""
+Done = tuple[str, list[dict[str, Any]]]  # what was done, in words; the faults injected after it
+
+
+async def _after(svc: CellService, ticket: Ticket) -> list[dict[str, Any]]:
+    """The faults as the tick that took the command left them."""
+    extra = ticket.extra or {}
+    if "faults" in extra:
+        return _listed(*extra["faults"])
+    return await injected(svc)
+
+
+async def inject(svc: CellService, spec: Fault) -> Done:
+    """Switch a fault on; what was done, in words, and the faults then. A control error goes to
+    the loop itself."""
     _faults(svc)
     when = f" in {spec.after_s:g} s" if spec.after_s > 0 else ""
     if isinstance(spec, ControlError):
-        await await_ticket(svc.submit(SimTickError(after_s=spec.after_s)))
-        return f"injected: a control error: the {'first' if when else 'next'} tick{when} raises"
-    fault: ActiveFault = await await_ticket(svc.submit(SimInjectFault(spec)))
+        ticket = svc.submit(SimTickError(after_s=spec.after_s))
+        await await_ticket(ticket)
+        text = f"injected: a control error: the {'first' if when else 'next'} tick{when} raises"
+        return text, await _after(svc, ticket)
+    ticket = svc.submit(SimInjectFault(spec))
+    fault: ActiveFault = await await_ticket(ticket)
     duration = getattr(spec, "duration_s", None)
     lasting = f" for {duration:g} s" if duration is not None else ""
     start = when or " from now"
-    return f"injected: {describe(fault.spec)}{start}{lasting} (fault {fault.id})"
+    text = f"injected: {describe(fault.spec)}{start}{lasting} (fault {fault.id})"
+    return text, await _after(svc, ticket)
 
 
-async def clear(svc: CellService) -> str:
-    """Switch every injected fault off; what was done, in words."""
+async def clear(svc: CellService) -> Done:
+    """Switch every injected fault off; what was done, in words, and the faults then."""
     _faults(svc)
-    gone: tuple[ActiveFault, ...] = await await_ticket(svc.submit(SimClearFaults()))
+    ticket = svc.submit(SimClearFaults())
+    gone: tuple[ActiveFault, ...] = await await_ticket(ticket)
     if not gone:
-        return "cleared: no fault was injected"
-    return f"cleared {len(gone)} fault(s): " + "; ".join(describe(f.spec) for f in gone)
+        return "cleared: no fault was injected", await _after(svc, ticket)
+    text = f"cleared {len(gone)} fault(s): " + "; ".join(describe(f.spec) for f in gone)
+    return text, await _after(svc, ticket)
 
 
 def check(svc: CellService) -> None:

@@ -143,14 +143,14 @@ def predictions(db: Session, tr_id: int) -> dict[str, Any]:
 def _verdict(
     svc: CellService, alpha: float, beta: float, controller: dict, payload_kg: float
 ) -> Activation:
-    params = svc.loop.controller.admittance.params
+    params = svc.link.admittance
     return check_activation(
         alpha=alpha,
         beta=beta,
         trained_controller=controller,
         trained_payload_kg=payload_kg,
         controller=params.model_dump(mode="json"),
-        payload_kg=svc.loop.cell.info.payload_flange_kg,
+        payload_kg=svc.link.info.payload_flange_kg,
     )
 
 

@@ -38,8 +38,9 @@ from typing import Any
 
 import numpy as np
 from sqlalchemy import Engine
-from sqlmodel import Session
+from sqlmodel import Session, func, select
 
+from app.cellproc.link import CellLink
 from app.services import inkmaps
 from app.services.alarms import alarm_event, clear
 from app.services.runs import finish_run
@@ -47,7 +48,6 @@ from app.tables import InkWhen, Run, RunInk, RunStatus, SafetyEventRow, SampleCh
 from app.usecases.headless import operator_done
 from controller.cell import SceneView
 from controller.commands import SetSpindle, Stop
-from controller.loop import ControlLoop
 from controller.modes import Mode
 from controller.record import COL
 from controller.safety import SafetyEvent
@@ -85,9 +85,9 @@ class _Active:
 
 
 class Recorder:
-    def __init__(self, engine: Engine, loop: ControlLoop, chunk_s: float, emit: Emit) -> None:
+    def __init__(self, engine: Engine, link: CellLink, chunk_s: float, emit: Emit) -> None:
         self.engine = engine
-        self.loop = loop
+        self.link = link
         self.chunk_s = chunk_s
         self.emit = emit
         self._lock = threading.Lock()  # guards `_active` hand-over; never held across I/O
@@ -100,7 +100,7 @@ class Recorder:
         self._wake = threading.Event()
         self._closing = threading.Event()
         self._thread: threading.Thread | None = None
-        loop.on_safety_event(self._on_safety_event)  # one queue for the server's life: none lost
+        link.on_safety_event(self._on_safety_event)  # one queue for the server's life: none lost
 
     # --- from any thread ---------------------------------------------------------------------
     @property
@@ -144,9 +144,53 @@ class Recorder:
     def wake(self) -> None:
         self._wake.set()
 
-    def _on_safety_event(self, event: SafetyEvent) -> None:
-        # In the loop's thread as the event is raised, so the latched trip is the event's own.
-        self._events.put((event, self.loop.controller.safety.tripped))
+    def _on_safety_event(self, event: SafetyEvent, tripped: SafetyEvent | None) -> None:
+        # `tripped`: the trip the cell had latched as it raised the event.
+        self._events.put((event, tripped))
+
+    def recover(self, run_id: int, cursor: int) -> int:
+        """A server that went away left run `run_id` recording, from ring row `cursor` on; this
+        server attached to the same cell: store the rows still in the ring after those already
+        stored, up to the tick that ended the run, and end it as interrupted. Returns the rows
+        stored now. Blocking (the database): from a worker thread, before `start`."""
+        with Session(self.engine) as s:
+            run = s.get(Run, run_id)
+            # Only a run this start found recording (and marked interrupted): one that ended
+            # with its server, or was recovered before, has every row it will have.
+            if (
+                run is None
+                or run.status != RunStatus.INTERRUPTED.value
+                or "recovered_rows" in (run.meta or {})
+            ):
+                return 0
+            stored, chunks = s.exec(
+                select(func.coalesce(func.sum(SampleChunk.n_rows), 0), func.count())
+                .select_from(SampleChunk)
+                .where(SampleChunk.run_id == run_id)
+            ).one()
+            mode = Mode.DEMONSTRATION if run.kind == "demonstration" else Mode.AUTONOMOUS
+        d = self.link.buffer.drain(cursor + int(stored))
+        rows = d.rows
+        if len(rows) and rows[0, COL["mode"]] != float(mode) and not d.dropped:
+            return 0  # its rows end before the first not stored: nothing is missing
+        other = np.flatnonzero(rows[:, COL["mode"]] != float(mode))
+        if len(other):
+            rows = rows[: int(other[0]) + 1]  # the tick that ended it belongs to it
+        a = _Active(run_id, mode, d.cursor, False, concurrent.futures.Future(), seq=int(chunks))
+        a.dropped = d.dropped
+        if len(rows):
+            a.pending.append(rows)
+            self._write_chunk(a)
+        with Session(self.engine) as s:
+            done = finish_run(s, run_id, RunStatus.INTERRUPTED)
+            if done is not None:
+                extra = {"recovered_rows": int(len(rows))}
+                if d.dropped:
+                    extra["dropped_rows"] = int(d.dropped)
+                done.meta = {**done.meta, **extra}
+                s.add(done)
+                s.commit()
+        return int(len(rows))
 
     def clear_alarms(self, by: str) -> concurrent.futures.Future[int]:
         """Call after a reset: clear the alarms of the trips it ended. A future of how many were
@@ -204,7 +248,7 @@ class Recorder:
             self._end(a)
 
     def _read(self, a: _Active, final: bool) -> None:
-        d = self.loop.buffer.drain(a.cursor)
+        d = self.link.buffer.drain(a.cursor)
         a.dropped += d.dropped
         rows = d.rows
         mode = rows[:, COL["mode"]] if len(rows) else rows[:, 0]
@@ -214,10 +258,12 @@ class Recorder:
             rows = rows[: last + 1]
             end_mode = Mode(int(mode[last]))
             a.ended = self._how_it_ended(a, end_mode)
-            if end_mode is Mode.FAULT and a.virtual_operator and self.loop.cell.info.simulated:
-                self.loop.submit(SimDetachOperator())  # a person lets go when the robot stops
+            if end_mode is Mode.FAULT and a.virtual_operator and self.link.info.simulated:
+                self.link.submit(SimDetachOperator())  # a person lets go when the robot stops
         elif final:
             a.ended = a.end_status or RunStatus.INTERRUPTED
+        elif self.link.lost is not None:
+            a.ended = RunStatus.FAULTED  # the cell process ended: its last rows are all there are
         else:
             self._check_operator(a)
         a.cursor = d.cursor - (d.rows.shape[0] - rows.shape[0])
@@ -234,7 +280,7 @@ class Recorder:
 
     def _check_operator(self, a: _Active) -> None:
         """A virtual operator that has finished its cycles ends the demonstration: complete."""
-        snap = self.loop.snapshot
+        snap = self.link.snapshot
         if (
             a.mode is Mode.DEMONSTRATION
             and a.end_status is None
@@ -244,8 +290,8 @@ class Recorder:
             with self._lock:
                 if a.end_status is None:
                     a.end_status = RunStatus.COMPLETED
-            self.loop.submit(Stop())
-            self.loop.submit(SetSpindle(False))
+            self.link.submit(Stop())
+            self.link.submit(SetSpindle(False))
 
     def _write_chunk(self, a: _Active) -> None:
         rows = np.concatenate(a.pending) if len(a.pending) > 1 else a.pending[0]
@@ -272,8 +318,7 @@ class Recorder:
 
     def _scene(self) -> SceneView | None:
         """The latest scene the loop published; None on a cell without one (hardware)."""
-        snap = self.loop.snapshot
-        return None if snap is None or snap.truth is None else snap.truth.scene
+        return self.link.latest_scene()
 
     def _write_ink(self, a: _Active) -> None:
         with Session(self.engine) as s:
@@ -318,6 +363,7 @@ class Recorder:
             }
         with self._lock:
             self._active = None
+        self.link.note_run(None, 0)  # the cell holds no run for a server that comes after
         a.done.set_result(a.ended)
         self.emit(msg)
 
@@ -339,8 +385,8 @@ class Recorder:
         with Session(self.engine) as s:
             for entry in self._unsaved_events:
                 if isinstance(entry, ClearAlarms):
-                    latched = self.loop.controller.safety.tripped
-                    ids = {i for i, trip in uncleared if trip is None or trip is not latched}
+                    latched = self.link.tripped
+                    ids = {i for i, trip in uncleared if trip is None or trip != latched}
                     clear(s, sorted(ids), entry.at, entry.by)
                     uncleared = [(i, trip) for i, trip in uncleared if i not in ids]
                     cleared.append((entry, len(ids)))
@@ -356,7 +402,7 @@ class Recorder:
                 s.add(row)
                 s.flush()  # its id, for the alarm
                 uncleared.append((int(row.id or 0), trip))
-                raised.append(alarm_event(row, first_out=trip is e))
+                raised.append(alarm_event(row, first_out=trip == e))
             s.commit()
         # Only once stored: a failed write keeps everything, in order, for the next try.
         self._uncleared = uncleared

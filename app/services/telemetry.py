@@ -1,8 +1,10 @@
 """Telemetry and event fan-out to websocket clients.
 
-Every ~33 ms the hub drains the loop's tick buffer (its own cursor) and sends each telemetry client
-one binary msgpack frame holding every tick since the last frame, all channels, as a float32 block
-(not decimated). Each client has a small bounded queue; when a client is slow its oldest frames are
+Every ~33 ms the hub drains the cell's ring (its own cursor) and sends each telemetry client one
+binary msgpack frame holding every tick since the last frame, all channels, as a float32 block
+(not decimated), and the ticks' times again as float64 (`t`): in float32, after 40 min of uptime
+ticks 2 ms apart read 1.953 and 2.197 ms apart, and after about 4.5 h they cannot be told apart.
+Each client has a small bounded queue; when a client is slow its oldest frames are
 dropped, so it never slows another client or the loop.
 """
 
@@ -17,7 +19,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from controller.loop import ControlLoop
+from app.cellproc.link import CellLink
 from controller.record import COLUMNS
 from controller.safety import SafetyEvent
 
@@ -50,6 +52,7 @@ def pack_frame(seq: int, rows: np.ndarray, dropped_ticks: int = 0) -> bytes:
     """One frame; `sent_ms` is the server's wall clock (Unix ms) as it leaves the hub, so a client
     on a synchronised clock measures the frame's latency itself."""
     block = np.ascontiguousarray(rows, dtype="<f4")
+    t = np.ascontiguousarray(rows[:, 0], dtype="<f8")
     packed: bytes = msgpack.packb(
         {
             "type": "telemetry",
@@ -60,6 +63,8 @@ def pack_frame(seq: int, rows: np.ndarray, dropped_ticks: int = 0) -> bytes:
             "dropped_ticks": dropped_ticks,
             "sent_ms": time.time() * 1000.0,
             "data": block.tobytes(),
+            "t_dtype": "<f8",
+            "t": t.tobytes(),
         }
     )
     return packed
@@ -74,7 +79,7 @@ def unpack_frame(frame: bytes) -> tuple[dict[str, Any], np.ndarray]:
 
 
 class TelemetryHub:
-    def __init__(self, loop: ControlLoop) -> None:
+    def __init__(self, loop: CellLink) -> None:
         self.loop = loop
         self.telemetry: set[Client] = set()
         self.events: set[Client] = set()
@@ -94,7 +99,7 @@ class TelemetryHub:
     def start(self) -> None:
         self._aio = asyncio.get_running_loop()
         self._task = asyncio.create_task(self._run())
-        # The control thread hands safety events over without ever waiting on asyncio.
+        # The link's reader thread hands safety events over without ever waiting on asyncio.
         self.loop.on_safety_event(self._from_loop_thread)
 
     async def stop(self) -> None:
@@ -103,7 +108,7 @@ class TelemetryHub:
             with contextlib.suppress(asyncio.CancelledError):
                 await self._task
 
-    def _from_loop_thread(self, event: SafetyEvent) -> None:
+    def _from_loop_thread(self, event: SafetyEvent, _tripped: SafetyEvent | None) -> None:
         aio = self._aio
         if aio is not None and not aio.is_closed():
             msg = {
@@ -122,7 +127,10 @@ class TelemetryHub:
     async def _run(self) -> None:
         while True:
             await asyncio.sleep(FRAME_PERIOD_S)
-            self.tick()
+            try:
+                self.tick()
+            except Exception as exc:  # one bad frame must not end telemetry for good
+                print(f"telemetry: {exc!r}", flush=True)
 
     def tick(self) -> None:
         d = self.loop.buffer.drain(self._cursor)

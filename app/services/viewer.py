@@ -13,11 +13,12 @@ from __future__ import annotations
 
 import threading
 import time
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
-from controller.loop import ControlLoop
+from controller.cell import CellInfo, SceneView
+from controller.snapshot import Snapshot
 
 FORCE_SCALE_M_PER_N = 0.005  # arrow length per newton
 ARROW_MIN_N = 0.5  # a force below this shows no arrow (a zero-length arrow is drawn pointing up)
@@ -124,8 +125,20 @@ class PathRing:
         return True
 
 
+class SceneSource(Protocol):
+    """What the view reads of the cell: the link to the cell process (app/cellproc/link.py)."""
+
+    @property
+    def info(self) -> CellInfo: ...
+
+    @property
+    def snapshot(self) -> Snapshot | None: ...
+
+    def latest_scene(self) -> SceneView | None: ...
+
+
 class Viewer:
-    def __init__(self, loop: ControlLoop, host: str, port: int) -> None:
+    def __init__(self, loop: SceneSource, host: str, port: int) -> None:
         import viser
         from viser import _messages
 
@@ -138,7 +151,7 @@ class Viewer:
         self.server._websock_server.unregister_handler(_messages.ShareUrlRequest)
         self.server.gui.configure_theme(show_share_button=False)
         self.server.gui.add_markdown(LEGEND)
-        self._frame_camera(np.asarray(loop.cell.info.workpiece_origin_m, dtype=float))
+        self._frame_camera(np.asarray(loop.info.workpiece_origin_m, dtype=float))
         self._frames: dict[str, tuple[int, Any]] = {}  # body index, frame
         self._arm: Any = None
         self._arm_index: list[int] = []
@@ -274,7 +287,7 @@ class Viewer:
         snap = self.loop.snapshot
         if snap is None:
             return False
-        scene = snap.truth.scene if snap.truth is not None else None
+        scene = self.loop.latest_scene()
         if scene is None:
             return False
         if not self._built:

@@ -143,11 +143,10 @@ function onTelemetry(msg) {
   const fr = frameRows(msg);
   if (!fr || !fr.n) return;
   const w = fr.columns.length;
-  const it = fr.columns.indexOf("t_s");
-  const firstT = fr.rows[it];
+  const firstT = fr.t[0];
   if (ring.size && firstT < ring.last() - 1) ring.clear(); // the cell's clock started again
-  ring.push(fr.rows, fr.n, fr.columns);
-  stats.note(fr, fr.rows[(fr.n - 1) * w + it]);
+  ring.push(fr.rows, fr.n, fr.columns, fr.t);
+  stats.note(fr, fr.t[fr.n - 1]);
   const ix = fr.columns.indexOf("pos_x");
   const iy = fr.columns.indexOf("pos_y");
   const iz = fr.columns.indexOf("fenv_z");

@@ -1,5 +1,6 @@
-// A bounded ring buffer of ticks: one Float32Array per kept channel, the oldest ticks overwritten.
-// Memory is fixed at construction, however long the page streams.
+// A bounded ring buffer of ticks: one Float32Array per kept channel (t_s a Float64Array: in float32
+// ticks 2 ms apart blur after about an hour of uptime), the oldest ticks overwritten. Memory is
+// fixed at construction, however long the page streams.
 
 export class Ring {
   /** @param {string[]} channels  names of the record columns to keep; "t_s" must be first */
@@ -7,7 +8,9 @@ export class Ring {
     this.channels = channels;
     this.capacity = capacity;
     this.data = {};
-    for (const c of channels) this.data[c] = new Float32Array(capacity);
+    for (const c of channels) {
+      this.data[c] = c === "t_s" ? new Float64Array(capacity) : new Float32Array(capacity);
+    }
     this.written = 0; // ticks ever pushed
     this._map = null;
     this._mapKey = "";
@@ -21,8 +24,9 @@ export class Ring {
     this.written = 0;
   }
 
-  /** Append a frame's rows (a Float32Array of n × columns.length values). */
-  push(rows, n, columns) {
+  /** Append a frame's rows (a Float32Array of n × columns.length values); `t`, the ticks' times
+   * in float64, replaces the t_s column where given. */
+  push(rows, n, columns, t) {
     const key = columns.join(",");
     if (key !== this._mapKey) {
       this._mapKey = key;
@@ -35,6 +39,10 @@ export class Ring {
       const j = map[k];
       const dst = this.data[this.channels[k]];
       let at = this.written % cap;
+      if (t && this.channels[k] === "t_s") {
+        for (let i = 0; i < n; i++) { dst[at] = t[i]; at = at + 1 === cap ? 0 : at + 1; }
+        continue;
+      }
       if (j < 0) {
         for (let i = 0; i < n; i++) { dst[at] = NaN; at = at + 1 === cap ? 0 : at + 1; }
         continue;

@@ -85,6 +85,7 @@ export class Socket {
 
 /**
  * A telemetry frame as rows: {seq, n, columns, rows: Float32Array(n × columns.length),
+ * t: Float64Array(n) (each tick's cell time: float32 cannot tell ticks apart after hours),
  * droppedTicks}. Null for anything that is not one.
  */
 export function frameRows(msg) {
@@ -96,11 +97,24 @@ export function frameRows(msg) {
   const src = msg.data; // a Uint8Array view into the message, at any offset
   const copy = new Uint8Array(src.byteLength);
   copy.set(src);
+  const rows = new Float32Array(copy.buffer, 0, msg.n * msg.columns.length);
+  let t;
+  if (msg.t && msg.t_dtype === "<f8") {
+    const tc = new Uint8Array(msg.t.byteLength);
+    tc.set(msg.t);
+    t = new Float64Array(tc.buffer, 0, msg.n);
+  } else {
+    const w = msg.columns.length;
+    const it = msg.columns.indexOf("t_s");
+    t = new Float64Array(msg.n);
+    for (let i = 0; i < msg.n; i++) t[i] = rows[i * w + it];
+  }
   return {
     seq: msg.seq,
     n: msg.n,
     columns: msg.columns,
-    rows: new Float32Array(copy.buffer, 0, msg.n * msg.columns.length),
+    rows,
+    t,
     droppedTicks: msg.dropped_ticks || 0,
     sentMs: Number.isFinite(msg.sent_ms) ? msg.sent_ms : null, // the server's wall clock at send
   };

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
@@ -14,6 +15,12 @@ from app.main import create_app
 from app.services.auth import create_key
 from app.settings import Settings
 from app.tables import Role
+
+# In these tests the test process itself is the server of the cell process (TestClient, or
+# uvicorn in a thread), and pytest's own full collections of its large heap can hold the GIL for
+# longer than a server's heartbeat to the cell may lapse (0.25 s): the cell would take the server
+# for hung and stop. A real server (`polishcell serve`, tests/app/server_proc.py) keeps the default.
+os.environ.setdefault("POLISHCELL_CELL_HEARTBEAT_S", "5")
 
 # Whom each role's test key belongs to.
 NAMES = {r: f"{r.name.title()} Tester" for r in Role}
@@ -59,3 +66,31 @@ def server(
 
             with psycopg.connect(PG_ADMIN_URL, autocommit=True, connect_timeout=3) as conn:
                 conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+
+
+def _attached(tmp_path: Path, wrapper: str) -> Iterator[tuple[TestClient, Any, Settings]]:
+    """The app on SQLite, attached to a cell process whose loop drives a fake cell
+    (tests/app/cellhost.py), as a server attaches to `polishcell cell`."""
+    from tests.app.cellhost import fake_cell
+
+    settings = Settings(data_dir=tmp_path, pacing="headless", viewer=False)
+    upgrade(settings.db_url())
+    engine = make_engine(settings.db_url())
+    keys = {r.name.lower(): {"X-API-Key": create_key(engine, r, NAMES[r])} for r in Role}
+    engine.dispose()
+    with fake_cell(tmp_path, wrapper):
+        with TestClient(create_app(settings), client=LOCAL_CLIENT) as client:
+            assert not client.app.state.service.link.owned  # type: ignore[attr-defined]
+            yield client, keys, settings
+
+
+@pytest.fixture
+def hardware_like(tmp_path: Path) -> Iterator[tuple[TestClient, Any, Settings]]:
+    """The simulated cell presented as a real one (tests.fakes.HardwareLikeCell)."""
+    yield from _attached(tmp_path, "HardwareLikeCell")
+
+
+@pytest.fixture
+def flaky_cell(tmp_path: Path) -> Iterator[tuple[TestClient, Any, Settings]]:
+    """A cell whose reads a `tests.fakes.FailReads` command breaks and mends."""
+    yield from _attached(tmp_path, "SwitchableFlakyCell")

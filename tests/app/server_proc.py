@@ -50,7 +50,8 @@ def server_process(data: Path, pacing: str = "live", **env: str) -> Iterator[Ser
     engine.dispose()
     log = data / "server.log"
     full_env = {
-        **os.environ,
+        # `polishcell serve` is a real server: the cell watches its heartbeat at the default.
+        **{k: v for k, v in os.environ.items() if k != "POLISHCELL_CELL_HEARTBEAT_S"},
         "POLISHCELL_DATA_DIR": str(data),
         "POLISHCELL_PORT": str(port),
         "POLISHCELL_PACING": pacing,

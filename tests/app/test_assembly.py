@@ -92,14 +92,31 @@ def test_a_server_on_the_hardware_backend_refuses_to_start_with_the_reason(
 
 
 @pytest.mark.usefixtures("caught")
-def test_the_server_takes_its_cell_from_the_assembly(tmp_path: Path) -> None:
+def test_the_cell_process_takes_its_cell_from_the_assembly(tmp_path: Path) -> None:
+    from app.cellproc.host import CellHost, HostConfig
+    from sim.surfaces import preset
+
+    cfg = HostConfig(
+        cell_id="t", socket_path=tmp_path / "c.sock", surface=preset("chipboard"), seed=7,
+        control_hz=250.0, pacing="headless",
+    )  # fmt: skip
+    with pytest.raises(Built) as built:
+        CellHost(cfg)
+    plan, config = built.value.plan, built.value.config
+    assert plan.surface.name == "chipboard" and plan.seed == 7 and config.control_hz == 250.0
+
+
+def test_the_server_s_settings_reach_its_cell_process(tmp_path: Path) -> None:
     settings = Settings(
         data_dir=tmp_path, pacing="headless", viewer=False, seed=7, control_hz=250.0
     )
-    with pytest.raises(Built) as built, TestClient(create_app(settings)):
-        pass
-    plan, config = built.value.plan, built.value.config
-    assert plan.surface.name == "whiteboard" and plan.seed == 7 and config.control_hz == 250.0
+    with TestClient(create_app(settings)) as client:
+        link = client.app.state.service.link  # type: ignore[attr-defined]
+        assert link.owned and link.child is not None
+        args = Path(f"/proc/{link.child.pid}/cmdline").read_bytes().split(b"\0")
+        assert args[args.index(b"--seed") + 1] == b"7"
+        assert link.config.control_hz == 250.0 and link.info.backend == "mujoco"
+        assert link.surface.name == "whiteboard"
 
 
 @pytest.mark.usefixtures("caught")

@@ -3,8 +3,9 @@ and restarted on the same database: a real SQLite file, and PostgreSQL on 127.0.
 database per test; skipped with the reason where it is absent).
 
 - A demonstration recorded live keeps every sample the recorder had stored when the kill came (at
-  least those the run reported stored just before it); the restart marks it interrupted; the
-  database is intact.
+  least those the run reported stored just before it); the cell process outlives its server and
+  holds the robot, and the restarted server attaches to it, stores the rows the old one never
+  wrote, and marks the run interrupted; the database is intact.
 - A training run killed with its server fails at the restart, saying why; its process did not
   outlive the server; a new training on the same runs completes.
 
@@ -176,11 +177,21 @@ def test_a_killed_server_keeps_the_demonstration_up_to_its_last_chunk(
             f"{srv2.base}/api/v1/runs/{run_id}", headers=srv2.keys["viewer"], timeout=HANG_S
         ).json()
         assert run["status"] == RunStatus.INTERRUPTED.value, run
-        assert run["n_samples"] == kept == sum(c.n_rows for c in chunks)
+        # The cell outlived its server and kept its ring: the new server attached to it and
+        # stored the rows the old one never wrote, up to the tick where the cell held the robot.
+        recovered = run["meta"]["recovered_rows"]
+        assert recovered > 0 and run["n_samples"] == kept + recovered, (run["meta"], kept)
+        chunks2, rows2 = _check_intact(db_url, run_id)
+        np.testing.assert_array_equal(rows2[:kept], rows)  # what was stored stays as it was
+        assert rows2[-1, COL["mode"]] == float(Mode.FAULT)
         assert run["ended_at"] is not None and run["meta"]["duration_s"] == pytest.approx(
-            t[-1] - t[0]
+            rows2[-1, COL["t_s"]] - t[0]
         )
-        # The restarted cell is free: a new demonstration starts.
+        # The cell latched the lost server; once reset, a new demonstration starts.
+        r = httpx.post(
+            f"{srv2.base}/api/v1/safety/reset", headers=srv2.keys["operator"], timeout=HANG_S
+        )
+        assert r.status_code == 200, r.text
         r = httpx.post(
             f"{srv2.base}/api/v1/demonstrations",
             json={"surface": "whiteboard", "virtual_operator": "expert", "cycles": 1},

@@ -3,6 +3,7 @@ simulation's own controls (a person's push, a new workpiece)."""
 
 from __future__ import annotations
 
+import asyncio
 import math
 from typing import Annotated, Any
 
@@ -14,6 +15,7 @@ from sqlmodel import col, select
 from app.api.deps import (
     ERRORS,
     Db,
+    Engineer,
     EngineerInControl,
     OperatorInControl,
     Service,
@@ -35,10 +37,11 @@ from app.api.schemas import (
     SafetyLimitsPublic,
     Workpiece,
 )
+from app.cellproc.link import CellLost
 from app.services import await_ticket, faults
 from app.tables import SafetyEventRow
 from controller.admittance import AdmittanceParams
-from controller.commands import EStop, SetAdmittance, Tare
+from controller.commands import SetAdmittance, Tare
 from sim.commands import SimPush
 from sim.ink import InkSpec
 
@@ -53,7 +56,7 @@ STALE_AFTER_S = 0.5  # no tick that read the cell for this long: the loop is sta
 )
 async def health(svc: Service) -> Any:
     """No key needed; never waits for the database or a run's start."""
-    h = svc.loop.health
+    h = svc.link.health
     stale = h.stale(STALE_AFTER_S, expect_ticks=svc.settings.pacing.value == "live")
     body = Health(
         status="stale" if stale else "ok",
@@ -63,6 +66,7 @@ async def health(svc: Service) -> Any:
             last_tick_age_ms=None if h.last_tick_age_s is None else h.last_tick_age_s * 1e3,
             failed_ticks=h.failed_ticks,
             last_failure=h.last_failure,
+            scheduling=svc.link.scheduling,
         ),
     )
     if stale:
@@ -72,10 +76,10 @@ async def health(svc: Service) -> Any:
 
 @router.get("/cell", response_model=CellState, responses=ERRORS)
 async def cell(svc: Service, request: Request, _: Viewer) -> CellState:
-    snap = svc.loop.snapshot
+    snap = svc.link.snapshot
     if snap is None:
         raise HTTPException(409, "the control loop has not started")
-    info = svc.loop.cell.info
+    info = svc.link.info
     ink = snap.ink_removed
     return CellState(
         backend=info.backend,
@@ -94,7 +98,7 @@ async def cell(svc: Service, request: Request, _: Viewer) -> CellState:
         mu=snap.mu if math.isfinite(snap.mu) else 0.0,
         in_contact=snap.in_contact,
         ink_removed=ink if math.isfinite(ink) else None,
-        control_hz=svc.loop.config.control_hz,
+        control_hz=svc.link.config.control_hz,
         loop_hz=snap.timing.achieved_hz,
         rtf=snap.timing.rtf,
         lag_ms=snap.timing.lag_ms,
@@ -103,6 +107,23 @@ async def cell(svc: Service, request: Request, _: Viewer) -> CellState:
         viewer_url=_viewer_url(request),
         control=svc.control.location.value,
     )
+
+
+@router.get("/cell/timing", response_model=dict[str, Any], responses=ERRORS)
+async def cell_timing(svc: Service, _: Viewer) -> dict[str, Any]:
+    """The cell process's own timing since its window began: each tick's start error against its
+    deadline (p50, p99, p99.9, max), late and skipped ticks, the age of the sensor data at each
+    tick, the last STOP (the tick that took it, and the ticks to the first zero command), and
+    what real-time scheduling the process got."""
+    stats: dict[str, Any] = await asyncio.wrap_future(svc.link.query("stats", False))
+    return stats
+
+
+@router.post("/cell/timing/window", response_model=dict[str, Any], responses=ERRORS)
+async def cell_timing_window(svc: Service, _: Engineer) -> dict[str, Any]:
+    """The timing as `GET /cell/timing` says it, and a new window from now (for a benchmark)."""
+    stats: dict[str, Any] = await asyncio.wrap_future(svc.link.query("stats", True))
+    return stats
 
 
 @router.get("/cell/ink", response_model=InkMapPublic, responses=ERRORS)
@@ -147,7 +168,7 @@ async def set_workpiece(body: Workpiece, svc: Service, _: OperatorInControl) -> 
 
 @router.get("/controller/params", response_model=ControllerParams, responses=ERRORS)
 async def get_params(svc: Service, _: Viewer) -> ControllerParams:
-    p = svc.loop.controller.admittance.params
+    p = svc.link.admittance
     return ControllerParams(mass_kg=list(p.mass_kg), damping_n_s_per_m=list(p.damping_n_s_per_m))
 
 
@@ -175,7 +196,11 @@ async def tare(svc: Service, _: OperatorInControl) -> Message:
 async def estop(svc: Service, who: Stopper) -> Message:
     """The protective stop: anyone signed in may press it (a locked console too), and anyone at a
     local station, signed in or not. The emergency stop is the hard-wired one."""
-    await command(svc, EStop(by=f"{who.name}, {who.where}"))
+    try:
+        await svc.estop(f"{who.name}, {who.where}")
+    except CellLost as exc:
+        # No cell process: nothing can move (motion is refused until a reset starts a new one).
+        return Message(detail=f"protective stop: {exc}")
     return Message(detail=f"protective stop latched by {who.name}; reset to continue")
 
 
@@ -183,15 +208,15 @@ async def estop(svc: Service, who: Stopper) -> Message:
 async def reset(svc: Service, who: OperatorInControl) -> ResetPublic:
     """Clear the latched trip; says which, how many alarms it cleared, and what a simulation still
     injects. Refused (409) while an injected fault would trip the cell again at once."""
-    latched = svc.loop.controller.safety.tripped
+    latched = svc.link.tripped
     cleared = await svc.reset(who.name)
     alarms = f"{cleared} alarm(s) cleared" if cleared is not None else "alarms cleared once stored"
     what = f"cleared {latched.reason.value} ({latched.detail})" if latched is not None else ""
-    still = faults.injected(svc)
+    still = await faults.injected(svc)
     parts = ["reset: the cell is idle", what, alarms]
     if still:
         parts.append("faults still injected: " + "; ".join(f["description"] for f in still))
-    elif svc.loop.cell.info.simulated:
+    elif svc.link.info.simulated:
         parts.append("no faults injected")
     return ResetPublic(
         detail="; ".join(p for p in parts if p),
@@ -205,7 +230,7 @@ async def reset(svc: Service, who: OperatorInControl) -> ResetPublic:
 @router.get("/safety/limits", response_model=SafetyLimitsPublic, responses=ERRORS)
 async def safety_limits(svc: Service, _: Viewer) -> SafetyLimitsPublic:
     """The limits the controller runs with now (force, speed, workspace, watchdogs)."""
-    return SafetyLimitsPublic.model_validate(svc.loop.controller.safety.limits.model_dump())
+    return SafetyLimitsPublic.model_validate(svc.link.limits.model_dump())
 
 
 @router.get("/safety/events", response_model=list[SafetyEventPublic], responses=ERRORS)

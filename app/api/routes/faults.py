@@ -14,19 +14,20 @@ from sim.faults import FaultRequest, NoFault
 router = APIRouter(prefix="/api/v1")
 
 
-def _answer(svc: Service, detail: str) -> FaultsPublic:
-    snap = svc.loop.snapshot
+async def _answer(svc: Service, done: faults.Done) -> FaultsPublic:
+    detail, injected = done
+    snap = svc.link.snapshot
     return FaultsPublic(
         detail=detail,
         t_s=None if snap is None else snap.t_s,
-        faults=[FaultPublic.model_validate(f) for f in faults.injected(svc)],
+        faults=[FaultPublic.model_validate(f) for f in injected],
     )
 
 
 @router.get("/sim/faults", response_model=FaultsPublic, responses=ERRORS)
 async def list_faults(svc: Service, _: Viewer) -> FaultsPublic:
     faults.check(svc)
-    return _answer(svc, "faults injected now")
+    return await _answer(svc, ("faults injected now", await faults.injected(svc)))
 
 
 @router.post("/sim/faults", response_model=FaultsPublic, responses=ERRORS)
@@ -36,11 +37,11 @@ async def inject_fault(
     """Switch a fault on (`{"fault": "none"}` switches every fault off); the engineer's side
     must hold control, as for motion."""
     if isinstance(body, NoFault):
-        return _answer(svc, await faults.clear(svc))
-    return _answer(svc, await faults.inject(svc, body))
+        return await _answer(svc, await faults.clear(svc))
+    return await _answer(svc, await faults.inject(svc, body))
 
 
 @router.delete("/sim/faults", response_model=FaultsPublic, responses=ERRORS)
 async def clear_faults(svc: Service, _: OperatorInControl) -> FaultsPublic:
     """Switch every injected fault off: the side that holds control may, an operator too."""
-    return _answer(svc, await faults.clear(svc))
+    return await _answer(svc, await faults.clear(svc))

@@ -22,6 +22,8 @@ V, OP, E = Role.VIEWER, Role.OPERATOR, Role.ENGINEER
 REQUIRED: dict[tuple[str, str], Role] = {
     ("GET", "/api/v1/cell"): V,
     ("GET", "/api/v1/cell/ink"): V,
+    ("GET", "/api/v1/cell/timing"): V,
+    ("POST", "/api/v1/cell/timing/window"): E,
     ("GET", "/api/v1/control"): V,
     ("POST", "/api/v1/control"): OP,
     ("POST", "/api/v1/control/request"): OP,

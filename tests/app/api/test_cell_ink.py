@@ -46,11 +46,7 @@ def test_the_ink_map_is_the_marked_ring_and_a_demonstration_removes_ink(server) 
         time.sleep(0.02)
 
 
-def test_a_cell_without_an_ink_map_answers_409_with_the_reason(server) -> None:
-    from tests.fakes import HardwareLikeCell
-
-    client, keys, _ = server
-    loop = client.app.state.service.loop  # type: ignore[attr-defined]
-    loop.cell = HardwareLikeCell(loop.cell)  # the loop reads the cell through this attribute
+def test_a_cell_without_an_ink_map_answers_409_with_the_reason(hardware_like) -> None:
+    client, keys, _ = hardware_like
     r = client.get("/api/v1/cell/ink", headers=keys["viewer"])
     assert r.status_code == 409 and "no ink map" in r.json()["detail"], r.text

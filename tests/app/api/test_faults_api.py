@@ -139,12 +139,8 @@ def test_the_published_schema_refuses_what_the_server_refuses_and_takes_the_edge
         assert _faults(client, keys["viewer"]) == []
 
 
-def test_a_cell_that_is_not_the_simulation_answers_409(server) -> None:
-    from tests.fakes import HardwareLikeCell
-
-    client, keys, _ = server
-    loop = client.app.state.service.loop  # type: ignore[attr-defined]
-    loop.cell = HardwareLikeCell(loop.cell)
+def test_a_cell_that_is_not_the_simulation_answers_409(hardware_like) -> None:
+    client, keys, _ = hardware_like
     for method in ("GET", "POST", "DELETE"):
         r = client.request(method, URL, json={"fault": "nan", "sensor": "handle"},
                            headers=keys["engineer"])  # fmt: skip

@@ -100,8 +100,8 @@ def test_a_trip_that_begins_right_after_a_reset_stays_active(server) -> None:
     assert client.post("/api/v1/safety/estop", headers=viewer).status_code == 200
     wait_mode(client, viewer, "fault", timeout_s=60)
     # A reset, and a new STOP before the reset's clearing reaches the recorder.
-    svc.loop.submit(Reset()).wait(60)
-    svc.loop.submit(EStop()).wait(60)
+    svc.submit(Reset()).wait(60)
+    svc.submit(EStop()).wait(60)
     assert svc.recorder.clear_alarms("operator").result(60) == 1
     old, new = sorted(_alarms(client, viewer, 2), key=lambda a: a["id"])
     assert not old["active"] and old["first_out"]

@@ -162,16 +162,13 @@ def test_an_interrupted_run_ends_at_its_last_sample_with_its_statistics(tmp_path
     assert len(got["cycle_stats"]["max_fh_n"]) == 2
 
 
-def test_health_answers_503_when_the_loop_cannot_read_the_cell(server) -> None:
-    from tests.controller.test_loop_guard import FlakyCell
+def test_health_answers_503_when_the_loop_cannot_read_the_cell(flaky_cell) -> None:
+    from tests.fakes import FailReads
 
-    client, keys, _ = server
+    client, keys, _ = flaky_cell
     svc = client.app.state.service  # type: ignore[attr-defined]
-    loop = svc.loop
-    flaky = FlakyCell(loop.cell)
-    loop.cell = flaky  # the loop reads the cell through this attribute only
     assert client.get("/api/v1/health").status_code == 200
-    flaky.fail_read = OSError("sensor cable pulled")
+    svc.submit(FailReads("sensor cable pulled")).wait(60)
     # Paced headless, an idle loop reads nothing; asking for a tare makes it read the cell.
     client.post("/api/v1/sensors/tare", headers=keys["operator"])
     deadline = time.monotonic() + 60
@@ -189,7 +186,7 @@ def test_health_answers_503_when_the_loop_cannot_read_the_cell(server) -> None:
     assert client.post("/api/v1/safety/estop", headers=keys["viewer"]).status_code == 200
     events = wait_events(client, keys["viewer"], 2, timeout_s=60)
     assert [e["reason"] for e in events][-1] == "control_error"
-    flaky.fail_read = None
+    svc.submit(FailReads(None)).wait(60)
     assert client.post("/api/v1/safety/reset", headers=keys["operator"]).status_code == 200
     deadline = time.monotonic() + 60
     while client.get("/api/v1/health").status_code != 200:

@@ -9,15 +9,35 @@ import numpy as np
 from viser import _messages
 
 from app.services.viewer import PATH_FORCE_MAX_N, PATH_STEP_M, PathRing, Viewer, force_rgb
+from controller.cell import SceneView
 from controller.commands import StartDemonstration
+from controller.loop import ControlLoop
+from controller.snapshot import Snapshot
 from sim.commands import SimPush
 from tests.app.live import free_port
 from tests.helpers import session
 
 
+class LoopSource:
+    """What the view reads (the link's `info`, `snapshot`, `latest_scene`), from a loop driven
+    headless in this process: the view alone is under test here."""
+
+    def __init__(self, loop: ControlLoop) -> None:
+        self.loop = loop
+        self.info = loop.cell.info
+
+    @property
+    def snapshot(self) -> Snapshot | None:
+        return self.loop.snapshot
+
+    def latest_scene(self) -> SceneView | None:
+        snap = self.loop.snapshot
+        return None if snap is None or snap.truth is None else snap.truth.scene
+
+
 def test_view_serves_on_localhost_and_follows_the_tool() -> None:
     s = session()
-    viewer = Viewer(s.loop, "127.0.0.1", free_port())
+    viewer = Viewer(LoopSource(s.loop), "127.0.0.1", free_port())
     try:
         page = urllib.request.urlopen(f"http://127.0.0.1:{viewer.port}/", timeout=60).read()
         assert b"<html" in page.lower()
@@ -41,7 +61,7 @@ def test_view_serves_on_localhost_and_follows_the_tool() -> None:
 
 def test_view_opens_on_the_cell_and_cannot_publish_it() -> None:
     s = session()
-    viewer = Viewer(s.loop, "127.0.0.1", free_port())
+    viewer = Viewer(LoopSource(s.loop), "127.0.0.1", free_port())
     try:
         cam = viewer.server.initial_camera
         origin = s.loop.cell.info.workpiece_origin_m
