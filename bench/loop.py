@@ -16,9 +16,10 @@ The cell's own figures come from the cell process (`POST /api/v1/cell/timing/win
 opens, `GET /api/v1/cell/timing` as it closes): each tick's start error against its deadline, late
 and skipped ticks, the sensor data's age, the real-time set-up it got. The STOP is pressed several
 times over the window while the robot moves (reset and the demonstration restarted in between):
-its latency is measured from the client (the round trip of `POST /api/v1/safety/estop`, which
-answers once the cell has taken it) and inside the cell (ticks from taking it to the first zero
-command). What the host stole from this machine's CPUs comes from /proc/stat.
+its latency is measured from the client (the round trip of
+`POST /api/v1/safety/protective-stop`, which answers once the cell has taken it) and inside the
+cell (ticks from taking it to the first zero command). What the host stole from this machine's
+CPUs comes from /proc/stat.
 
 A server from before the cell process (`repo`, another checkout) has no timing route: its run
 reports what `GET /api/v1/cell` says (achieved rate, late ticks, lag, real-time factor) and null
@@ -39,7 +40,7 @@ from typing import Any
 
 import numpy as np
 
-from bench.serving import served
+from bench.serving import at_rate, served, telemetry
 
 LOADS = ("idle", "clients", "full")
 # The longest demonstration the route takes (cycles <= 100: a quarter of an hour of cell time);
@@ -61,6 +62,9 @@ TARGET_LATE_PCT = 0.1
 TARGET_P99_US = 500.0
 TARGET_STOP_TICKS = 2
 TARGET_FPS = 25.0
+
+STOP_PATH = "/api/v1/safety/protective-stop"
+OLD_STOP_PATH = "/api/v1/safety/estop"  # its path before, which older servers have
 
 
 @dataclass(frozen=True)
@@ -181,8 +185,6 @@ async def _bench(
     import httpx
     import websockets
 
-    from app.services.telemetry import unpack_frame
-
     headers = {"X-API-Key": key}
     clients_on = load in ("clients", "full")
     n_ws = n_ws if clients_on else 0
@@ -276,45 +278,23 @@ async def _bench(
                 pass
 
     async def ws_client(i: int) -> None:
+        def on_frame(rows: np.ndarray) -> None:
+            got.frames[i] += 1
+
         try:
-            ticket = (await ctl.post("/api/v1/ws-ticket")).json()["ticket"]
-            url = base.replace("http", "ws", 1) + f"/ws/telemetry?ticket={ticket}"
-            # No keepalive pings from this side (a browser sends none): a server that falls
-            # seconds behind would otherwise have its sockets closed by the client, and the
-            # frames it still sends would go uncounted.
-            async with websockets.connect(url, max_size=2**24, ping_interval=None) as ws:
-                while not done.is_set():
-                    try:
-                        data = await asyncio.wait_for(ws.recv(), timeout=1.0)
-                    except TimeoutError:
-                        continue
-                    unpack_frame(data)  # type: ignore[arg-type]
-                    got.frames[i] += 1
+            await telemetry(ctl, base, done, on_frame)
         except (OSError, KeyError, httpx.HTTPError, websockets.WebSocketException) as exc:
             if not done.is_set():
                 got.ws_refused[i] = repr(exc)
 
-    async def rest_load() -> None:
-        period = 1.0 / rps
-        next_t = time.perf_counter()
-        pending: set[asyncio.Task[None]] = set()
-
-        async def one() -> None:
-            t0 = time.perf_counter()
-            try:
-                r = await rest.get("/api/v1/cell")
-                got.rest_errors += r.status_code != 200
-            except httpx.HTTPError:  # a timeout counts, at its full wait
-                got.rest_errors += 1
-            got.rest_ms.append((time.perf_counter() - t0) * 1e3)
-
-        while not done.is_set():
-            task = asyncio.create_task(one())
-            pending.add(task)
-            task.add_done_callback(pending.discard)
-            next_t += period
-            await asyncio.sleep(max(0.0, next_t - time.perf_counter()))
-        await asyncio.gather(*pending, return_exceptions=True)
+    async def one_rest() -> None:
+        t0 = time.perf_counter()
+        try:
+            r = await rest.get("/api/v1/cell")
+            got.rest_errors += r.status_code != 200
+        except httpx.HTTPError:  # a timeout counts, at its full wait
+            got.rest_errors += 1
+        got.rest_ms.append((time.perf_counter() - t0) * 1e3)
 
     async def flood_worker() -> None:
         while not done.is_set():
@@ -389,7 +369,10 @@ async def _bench(
                 taken0 = None if before is None else before["stop"]["taken"]
                 t0 = time.perf_counter()
                 out["at_s"] = round(t0 - t_open, 3)
-                r = await ctl.post("/api/v1/safety/estop")
+                r = await ctl.post(STOP_PATH)
+                if r.status_code == 404:  # a server from before the stop had its name
+                    t0 = time.perf_counter()
+                    r = await ctl.post(OLD_STOP_PATH)
                 out["client_ms"] = (time.perf_counter() - t0) * 1e3
                 out["status"] = r.status_code
 
@@ -505,7 +488,7 @@ async def _bench(
         t_open = (t_open0 + t_open1) / 2
         got.frames_at_open = list(got.frames)
         if clients_on:
-            tasks.append(asyncio.create_task(rest_load()))
+            tasks.append(asyncio.create_task(at_rate(rps, done, one_rest)))
         if load == "full":
             tasks.append(asyncio.create_task(start_training()))
             tasks += [asyncio.create_task(flood_worker()) for _ in range(flood)]

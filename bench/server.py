@@ -12,18 +12,18 @@ from __future__ import annotations
 
 import asyncio
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
-from bench.serving import served
+from bench.serving import at_rate, served, telemetry
 
 
 async def _load(
     base: str, key: str, seconds: float, rps: float, n_ws: int, db_rps: float
 ) -> dict[str, Any]:
     import httpx
-    import websockets
 
     headers = {"X-API-Key": key}
     latencies: list[float] = []
@@ -33,53 +33,32 @@ async def _load(
     errors = 0
     frames = [0] * n_ws
     ticks = [0] * n_ws
+    refused: list[str] = []  # telemetry clients the server refused or dropped
     stop = asyncio.Event()
 
     async with httpx.AsyncClient(base_url=base, headers=headers, timeout=10) as client:
 
-        async def ws_client(i: int) -> None:
-            from app.services.telemetry import unpack_frame
+        def counted(i: int) -> Callable[[np.ndarray], None]:
+            def on_frame(rows: np.ndarray) -> None:
+                frames[i] += 1
+                ticks[i] += rows.shape[0]
 
-            ticket = (await client.post("/api/v1/ws-ticket")).json()["ticket"]
-            url = base.replace("http", "ws") + f"/ws/telemetry?ticket={ticket}"
-            async with websockets.connect(url, max_size=2**24) as ws:
-                while not stop.is_set():
-                    try:
-                        data = await asyncio.wait_for(ws.recv(), timeout=1.0)
-                    except TimeoutError:
-                        continue
-                    msg, rows = unpack_frame(data)  # type: ignore[arg-type]
-                    frames[i] += 1
-                    ticks[i] += rows.shape[0]
+            return on_frame
 
-        async def rest() -> None:
+        async def one() -> None:
             nonlocal errors
-            period = 1.0 / rps
-            next_t = time.perf_counter()
-            pending: set[asyncio.Task[None]] = set()
-
-            async def one() -> None:
-                nonlocal errors
-                t0 = time.perf_counter()
-                try:
-                    r = await client.get("/api/v1/cell")
-                except httpx.HTTPError:  # a timeout counts, at its full wait
-                    latencies.append(time.perf_counter() - t0)
-                    errors += 1
-                    return
+            t0 = time.perf_counter()
+            try:
+                r = await client.get("/api/v1/cell")
+            except httpx.HTTPError:  # a timeout counts, at its full wait
                 latencies.append(time.perf_counter() - t0)
-                if r.status_code != 200:
-                    errors += 1
-                else:
-                    lags.append(float(r.json()["lag_ms"]))
-
-            while not stop.is_set():
-                task = asyncio.create_task(one())
-                pending.add(task)
-                task.add_done_callback(pending.discard)
-                next_t += period
-                await asyncio.sleep(max(0.0, next_t - time.perf_counter()))
-            await asyncio.gather(*pending, return_exceptions=True)
+                errors += 1
+                return
+            latencies.append(time.perf_counter() - t0)
+            if r.status_code != 200:
+                errors += 1
+            else:
+                lags.append(float(r.json()["lag_ms"]))
 
         async def database(run_id: int) -> None:
             # An engineer's screens: the run list, the running demonstration's samples (decimated),
@@ -115,8 +94,15 @@ async def _load(
         )
         before = (await client.get("/api/v1/cell")).json()
         wall0 = time.perf_counter()
+
+        async def ws_client(i: int) -> None:
+            try:
+                await telemetry(client, base, stop, counted(i))
+            except Exception as exc:  # refused or dropped: its frames stop counting, and it is said
+                refused.append(repr(exc))
+
         tasks = [asyncio.create_task(ws_client(i)) for i in range(n_ws)]
-        tasks.append(asyncio.create_task(rest()))
+        tasks.append(asyncio.create_task(at_rate(rps, stop, one)))
         if db_rps > 0:
             tasks.append(asyncio.create_task(database(int(demo.json()["id"]))))
         await asyncio.sleep(seconds)
@@ -145,6 +131,7 @@ async def _load(
         "health_max_ms": float(h_lat.max()) if h_lat.size else float("nan"),
         "ws_fps": [f / wall for f in frames],
         "ws_ticks_per_s": [t / wall for t in ticks],
+        "ws_refused": refused,
         "sim_over_wall": sim / wall,
         "control_hz": after["control_hz"],
         "loop_hz": after["loop_hz"],
@@ -168,7 +155,9 @@ def run(
     db_rps: float = 10.0,
     control_hz: float = 500.0,
 ) -> dict[str, Any]:
-    with served(control_hz=f"{control_hz:g}") as srv:
+    # Every telemetry client holds a socket on the one admin key: the bounds must let all in.
+    ws = str(max(n_ws + 8, 32))
+    with served(control_hz=f"{control_hz:g}", ws_clients_max=ws, ws_clients_per_key=ws) as srv:
         res = asyncio.run(_load(srv.base, srv.key, seconds, rps, n_ws, db_rps))
     hz = res["control_hz"]  # the rate the server reports it was configured with
     fps = res["ws_fps"]
@@ -185,7 +174,8 @@ def run(
             f"({res['db_requests']} requests); GET /api/v1/health p99 "
             f"{res['health_p99_ms']:.1f} ms, max {res['health_max_ms']:.1f} ms",
             f"telemetry: {min(fps):.1f}-{max(fps):.1f} frames/s per client, "
-            f"{np.mean(res['ws_ticks_per_s']):.0f} ticks/s delivered per client",
+            f"{np.mean(res['ws_ticks_per_s']):.0f} ticks/s delivered per client, "
+            f"{len(res['ws_refused'])} clients refused or dropped",
             f"loop: {res['loop_hz']:.0f} Hz achieved (target {hz:g}), "
             f"sim/wall {res['sim_over_wall']:.3f} (target within 1 %), "
             f"lag p99 {res['lag_p99_ms']:.1f} ms over the last 10 s (target <= 20 ms), "

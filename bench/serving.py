@@ -1,5 +1,6 @@
 """The server the benchmarks measure: `polishcell serve --dev-admin-key` in a process of its own,
-on a free port, with a fresh data directory, healthy before it is used and stopped after.
+on a free port, with a fresh data directory, healthy before it is used and stopped after; and the
+clients the benchmarks load it with (a telemetry socket, requests at a fixed rate).
 
 It may be another checkout's server (`cwd`): the same interpreter, started in that directory and
 with it on PYTHONPATH, imports that checkout's code, so a bench can measure a commit before a
@@ -7,6 +8,7 @@ change against the working tree after it."""
 
 from __future__ import annotations
 
+import asyncio
 import os
 import socket
 import subprocess
@@ -14,11 +16,16 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Awaitable, Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import IO, NamedTuple
+from typing import IO, Any, NamedTuple
 
+import numpy as np
+
+# Imported here, not in the client: its import takes seconds on a busy machine, which must not
+# fall inside a bench's window.
+from app.services.telemetry import unpack_frame
 from app.subprocs import popen_owned, stop_group
 
 # A server's start includes its cell process's (`cell_start_timeout_s`, 120 s by default): on a
@@ -94,3 +101,40 @@ def served(cwd: str | Path | None = None, **settings: str) -> Iterator[Served]:
             yield Served(base, key, proc.pid)
         finally:
             stop_group(proc)
+
+
+async def telemetry(
+    http: Any, base: str, done: asyncio.Event, on_frame: Callable[[np.ndarray], None]
+) -> None:
+    """One telemetry client until `done`: a ticket from `http` (an httpx.AsyncClient with the
+    bench's key), then `on_frame(rows)` for every frame. What refuses it is raised."""
+    import websockets
+
+    ticket = (await http.post("/api/v1/ws-ticket")).json()["ticket"]
+    url = base.replace("http", "ws", 1) + f"/ws/telemetry?ticket={ticket}"
+    # No keepalive pings from this side (a browser sends none): a server that falls seconds
+    # behind would otherwise have its sockets closed by the client, and the frames it still
+    # sends would go uncounted.
+    async with websockets.connect(url, max_size=2**24, ping_interval=None) as ws:
+        while not done.is_set():
+            try:
+                data = await asyncio.wait_for(ws.recv(), timeout=1.0)
+            except TimeoutError:
+                continue
+            _, rows = unpack_frame(data)  # type: ignore[arg-type]
+            on_frame(rows)
+
+
+async def at_rate(rps: float, done: asyncio.Event, one: Callable[[], Awaitable[None]]) -> None:
+    """Start `one()` `rps` times a second until `done`, on a fixed schedule that never waits for
+    an answer (an open-loop load), then wait for those still out."""
+    period = 1.0 / rps
+    next_t = time.perf_counter()
+    pending: set[asyncio.Task[None]] = set()
+    while not done.is_set():
+        task = asyncio.ensure_future(one())
+        pending.add(task)
+        task.add_done_callback(pending.discard)
+        next_t += period
+        await asyncio.sleep(max(0.0, next_t - time.perf_counter()))
+    await asyncio.gather(*pending, return_exceptions=True)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import threading
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 from controller.admittance import AdmittanceParams
 from controller.config import AutonomousPlan
@@ -34,7 +34,7 @@ class Stop:
 
 
 @dataclass(frozen=True)
-class EStop:
+class ProtectiveStop:
     by: str = ""  # who pressed it, for the trip's detail (the event log and the alarm)
 
 
@@ -68,14 +68,19 @@ class Extension:
     """A command of one backend's own, beyond what every cell understands (the simulation's
     pushes, faults and workpieces: sim/commands.py). Each kind is a subclass. The loop takes it
     between ticks like any other and hands it, unchanged, to the cell (`Extensible`), which
-    carries it out or refuses it; a cell with no commands of its own refuses every one."""
+    carries it out or refuses it; a cell with no commands of its own refuses every one.
+
+    `changes_faults`: the command switches the cell's injected faults (its answer then carries
+    them as the tick that took it left them)."""
+
+    changes_faults: ClassVar[bool] = False
 
 
 Command = (
     StartDemonstration
     | StartAutonomous
     | Stop
-    | EStop
+    | ProtectiveStop
     | Reset
     | Tare
     | SetAdmittance

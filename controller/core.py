@@ -145,10 +145,10 @@ class Controller:
             raise ModeError("the cell is in fault; reset it first")
         self._to_idle()
 
-    def estop(self, by: str = "") -> SafetyEvent:
+    def protective_stop(self, by: str = "") -> SafetyEvent:
         """The software protective stop (the emergency stop is the hard-wired one)."""
         detail = f"protective stop pressed by {by}" if by else "protective stop pressed"
-        event = self.safety.trip(self._t, TripReason.ESTOP, detail)
+        event = self.safety.trip(self._t, TripReason.PROTECTIVE_STOP, detail)
         self._brake_pending = True
         self.modes.fault()
         self.phase = Phase.NONE

@@ -21,8 +21,8 @@ from controller import pacing
 from controller.cell import Cell, CellCommand, CellReading, Extensible
 from controller.commands import (
     Command,
-    EStop,
     Extension,
+    ProtectiveStop,
     Reset,
     SetAdmittance,
     SetSafetyLimits,
@@ -118,8 +118,8 @@ class ControlLoop:
             case Stop():
                 c.stop()
                 return c.mode
-            case EStop(by=by):
-                event = c.estop(by)
+            case ProtectiveStop(by=by):
+                event = c.protective_stop(by)
                 self._on_event(event)
                 return event
             case Reset():

@@ -77,7 +77,7 @@ class TripReason(enum.Enum):
     TRAVEL_BELOW_CONTACT = "travel_below_contact"
     WATCHDOG = "sensor_watchdog"
     NAN = "nan"
-    ESTOP = "estop"
+    PROTECTIVE_STOP = "protective_stop"
     CELL = "cell_error"
     CONTROL = "control_error"  # an unexpected error inside a control tick
     FROZEN = "sensor_frozen"  # new sequence numbers, the same values

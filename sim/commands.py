@@ -54,6 +54,8 @@ class SimSetWorkpiece(Extension):
 class SimSensorFault(Extension):
     """A sensor fault by name (the older, shorter form of `SimInjectFault`)."""
 
+    changes_faults = True
+
     which: str  # "handle" | "flange"
     fault: str  # "none" | "freeze" | "nan"
 
@@ -61,6 +63,8 @@ class SimSensorFault(Extension):
 @dataclass(frozen=True)
 class SimInjectFault(Extension):
     """Switch a fault on in the simulated cell (sim/faults.py), now or after its `after_s`."""
+
+    changes_faults = True
 
     fault: Fault
 
@@ -70,11 +74,15 @@ class SimClearFaults(Extension):
     """Switch every fault injected into the simulated cell off, a control error still to come
     too."""
 
+    changes_faults = True
+
 
 @dataclass(frozen=True)
 class SimTickError(Extension):
     """A control error: the tick that reads the cell next (or the first one `after_s` of cell
     time from now) raises, and the tick's guard latches a fault."""
+
+    changes_faults = True
 
     detail: str = "injected control error"
     after_s: float = 0.0

@@ -145,7 +145,7 @@ def test_a_short_window_under_clients_reports_a_consistent_whole() -> None:
     assert res["demonstrations_started"] >= 1 + stops
     # Each STOP is in the safety log; the cell process was never lost.
     events = res["safety_events"]
-    assert 1 <= events["reasons"].get("estop", 0) <= stops and events["cell_ended"] == []
+    assert 1 <= events["reasons"].get("protective_stop", 0) <= stops and events["cell_ended"] == []
     assert res["faults_reset"] == []  # no trip but its own STOPs
 
     tel = res["telemetry"]

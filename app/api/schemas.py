@@ -684,7 +684,7 @@ class AuditEntryPublic(BaseModel):
     location: str = Field(description="local, remote, open (authentication off) or unknown")
     address: str
     via: str | None = Field(description="the credential: key, session, ticket, station, open")
-    action: str = Field(description='e.g. "POST /api/v1/safety/estop: estop"')
+    action: str = Field(description='e.g. "POST /api/v1/safety/protective-stop: protective stop"')
     target: str = Field(description='the path parameters, e.g. "run 12"')
     outcome: str = Field(description='"ok 200", "refused 409: <why>", "failed 500: <why>"')
     detail: Any = Field(description="the request body, secret fields shown as ***")

@@ -40,7 +40,7 @@ from app.cellproc import layout, realtime
 from app.cellproc.config import HostConfig
 from app.cellproc.ring import Slot, TickRing, Vector
 from app.cellproc.wire import Framer, WireError, check_peer, pack
-from controller.commands import EStop, Extension, Ticket
+from controller.commands import Extension, ProtectiveStop, Ticket
 from controller.deadline import DeadlinePacer, PeriodStats
 from controller.errors import CellError
 from controller.record import N_COLUMNS
@@ -347,7 +347,7 @@ class CellHost:
             v, data = got
             with contextlib.suppress(Exception):
                 by = str(pickle.loads(data))
-        self.loop.submit_urgent(EStop(by=by))
+        self.loop.submit_urgent(ProtectiveStop(by=by))
         self._stop_taken = v
         self._stop_row = self.ring.written
         self._stop_ticks = None
@@ -386,7 +386,7 @@ class CellHost:
                 err = t._error
                 error = None if err is None else _safe(err)
                 extra = None
-                if isinstance(t.command, Extension) and self.session.cell.info.simulated:
+                if isinstance(t.command, Extension) and t.command.changes_faults:
                     # The simulation's faults as the tick that took the command left them (a
                     # query would come ticks later, after a fault due soon had fired).
                     extra = {"faults": _safe(self._query("faults"))}
@@ -407,8 +407,8 @@ class CellHost:
             return
         extra = {
             "state_version": float(self.state_version),
-            "estop_taken": float(self._stop_taken),
-            "estop_row": float(self._stop_row),
+            "stop_taken": float(self._stop_taken),
+            "stop_row": float(self._stop_row),
             "written": float(self.ring.written),
             "failed_ticks": float(self.loop._failed_ticks),
             "failing": 1.0 if self.loop.health.failing else 0.0,
@@ -532,4 +532,3 @@ def main(cfg: HostConfig) -> int:
         raise
     print(f"cell {cfg.cell_id}: ended ({why})", file=sys.stderr, flush=True)
     return 0
-

@@ -30,8 +30,8 @@ HEAD = (
     "spindle",
     *LoopTiming._fields,
     "state_version",  # bumped with each `state` message the cell sends
-    "estop_taken",  # the STOP slot's version that the cell has taken
-    "estop_row",  # the ring row of the tick that took it
+    "stop_taken",  # the STOP slot's version that the cell has taken
+    "stop_row",  # the ring row of the tick that took it
     "written",  # rows in the ring
     "operator_phase",  # the virtual operator's phase (NaN: none, or hardware)
     "operator_cycles",

@@ -471,7 +471,7 @@ class CellLink:
         if self.lost is None:
             self._out.put(pack(("run", run_id, cursor - self.buffer.offset)))
 
-    def estop(self, by: str) -> int:
+    def protective_stop(self, by: str) -> int:
         """Press the STOP through its own slot; the slot's new version (see `stop_taken`)."""
         if self._stop is None:
             raise CellLost(self.lost or "the cell has not started")
@@ -482,7 +482,7 @@ class CellLink:
         snap_v = self._read_vector()
         if snap_v is None:
             return (0, -1)
-        return int(snap_v[layout.H["estop_taken"]]), int(snap_v[layout.H["estop_row"]])
+        return int(snap_v[layout.H["stop_taken"]]), int(snap_v[layout.H["stop_row"]])
 
     def _read_vector(self) -> np.ndarray | None:
         vec = self._vec

@@ -55,13 +55,16 @@ from __future__ import annotations
 import re
 import struct
 import sys
+from collections.abc import Callable
 from multiprocessing import resource_tracker
 from multiprocessing.shared_memory import SharedMemory
-from typing import ClassVar
+from typing import ClassVar, Self, TypeVar
 
 import numpy as np
 
 from controller.record import Drained
+
+_T = TypeVar("_T")
 
 SEGMENT_PREFIX = "polishcell"
 _NAME_PART = re.compile(r"[A-Za-z0-9_.-]{1,40}")
@@ -167,6 +170,20 @@ class _Segment:
         self._hdr[_LAYOUT] = _LAYOUT_VERSION
         self._hdr[_MAGIC] = self._MAGIC_VALUE
 
+    @classmethod
+    def _made(cls, name: str, nbytes: int, build: Callable[[SharedMemory], Self]) -> Self:
+        """Create the segment and `build` the object on it (which writes its header words), then
+        publish it; a failure leaves no segment behind."""
+        shm = _create_shm(name, nbytes)  # FileExistsError passes through
+        try:
+            seg = build(shm)
+            seg._publish()
+        except BaseException:
+            _created.discard(_tracker_name(shm))
+            shm.unlink()  # not closed: the half-made object's arrays still refer to it
+            raise
+        return seg
+
     def _live(self) -> None:
         if self._closed:
             raise ValueError(f"{self._KIND} {self.name!r} is closed")
@@ -234,17 +251,16 @@ class TickRing(_Segment):
         them, as TickBuffer.prefault does for a live loop."""
         if capacity < 1 or n_columns < 1:
             raise ValueError(f"capacity and n_columns must be at least 1: {capacity}, {n_columns}")
-        shm = _create_shm(name, cls._bytes(capacity, n_columns))
-        try:
-            ring = cls(shm, True, capacity, n_columns)
-            ring._hdr[cls._CAPACITY] = capacity
-            ring._hdr[cls._N_COLUMNS] = n_columns
-            ring._ticks[:] = -1
-            ring._publish()
-        except BaseException:
-            _created.discard(_tracker_name(shm))
-            shm.unlink()  # not closed: the half-made object's arrays still refer to it
-            raise
+        return cls._made(
+            name, cls._bytes(capacity, n_columns), lambda shm: cls._built(shm, capacity, n_columns)
+        )
+
+    @classmethod
+    def _built(cls, shm: SharedMemory, capacity: int, n_columns: int) -> TickRing:
+        ring = cls(shm, True, capacity, n_columns)
+        ring._hdr[cls._CAPACITY] = capacity
+        ring._hdr[cls._N_COLUMNS] = n_columns
+        ring._ticks[:] = -1
         return ring
 
     @classmethod
@@ -324,9 +340,43 @@ class TickRing(_Segment):
 
 
 class _Seqlocked(_Segment):
-    """The counter of a seqlock in header word 3: odd while a write is under way."""
+    """A seqlock's segment: the counter in header word 3 (odd while a write is under way), the
+    data's size in word 2 (in the kind's units: bytes, values), the data after the header."""
 
-    _SEQ = 3
+    _SIZE, _SEQ = 2, 3  # header words
+    _UNIT: ClassVar[str]  # what the size counts
+
+    def __init__(self, shm: SharedMemory, creator: bool, size: int) -> None:
+        super().__init__(shm, creator)
+        self._view(shm, size)
+
+    def _view(self, shm: SharedMemory, size: int) -> None:
+        raise NotImplementedError
+
+    @classmethod
+    def _bytes(cls, size: int) -> int:
+        raise NotImplementedError
+
+    @classmethod
+    def create(cls, name: str, size: int) -> Self:
+        """The writer: a new segment for `size` of the kind's units."""
+        if size < 1:
+            raise ValueError(f"a {cls._KIND} holds at least 1 {cls._UNIT}, not {size}")
+        return cls._made(name, cls._bytes(size), lambda shm: cls._built(shm, size))
+
+    @classmethod
+    def _built(cls, shm: SharedMemory, size: int) -> Self:
+        seg = cls(shm, True, size)
+        seg._hdr[cls._SIZE] = size
+        return seg
+
+    @classmethod
+    def attach(cls, name: str) -> Self:
+        """Readers; FileNotFoundError when there is no such segment (or it is not ready)."""
+        shm, words = cls._open_checked(name)
+        size = words[cls._SIZE]
+        cls._check_size(shm, cls._bytes(size), f"{cls._KIND} {name!r}")
+        return cls(shm, False, size)
 
     def _begin_write(self) -> int:
         s = int(self._hdr[self._SEQ])
@@ -338,6 +388,21 @@ class _Seqlocked(_Segment):
     def _end_write(self, odd: int) -> int:
         self._hdr[self._SEQ] = odd + 1
         return odd + 1
+
+    def _read(self, copy: Callable[[], _T]) -> tuple[int, _T] | None:
+        """(version, what `copy` copied) of a whole write; None if never written, or if every
+        try found a write under way."""
+        self._live()
+        for _ in range(_ATTEMPTS):
+            s = int(self._hdr[self._SEQ])
+            if s == 0:
+                return None
+            if s % 2:
+                continue
+            got = copy()
+            if int(self._hdr[self._SEQ]) == s:
+                return s, got
+        return None
 
     @property
     def version(self) -> int:
@@ -352,35 +417,17 @@ class Slot(_Seqlocked):
     One writer per slot (whoever the protocol names), any readers."""
 
     _KIND = "Slot"
+    _UNIT = "byte"
     _MAGIC_VALUE = _magic(b"pcl-slot")
-    _SIZE, _LENGTH = 2, 4  # header words
+    _LENGTH = 4  # header word
 
-    def __init__(self, shm: SharedMemory, creator: bool, size: int) -> None:
-        super().__init__(shm, creator)
+    def _view(self, shm: SharedMemory, size: int) -> None:
         self.size = size
         self._data = np.ndarray((size,), dtype=np.uint8, buffer=shm.buf, offset=_HEADER_BYTES)
 
     @classmethod
-    def create(cls, name: str, size: int) -> Slot:
-        if size < 1:
-            raise ValueError(f"size must be at least 1, not {size}")
-        shm = _create_shm(name, _HEADER_BYTES + size)
-        try:
-            slot = cls(shm, True, size)
-            slot._hdr[cls._SIZE] = size
-            slot._publish()
-        except BaseException:
-            _created.discard(_tracker_name(shm))
-            shm.unlink()  # not closed: the half-made object's arrays still refer to it
-            raise
-        return slot
-
-    @classmethod
-    def attach(cls, name: str) -> Slot:
-        shm, words = cls._open_checked(name)
-        size = words[cls._SIZE]
-        cls._check_size(shm, _HEADER_BYTES + size, f"{cls._KIND} {name!r}")
-        return cls(shm, False, size)
+    def _bytes(cls, size: int) -> int:
+        return _HEADER_BYTES + size
 
     def write(self, data: bytes) -> int:
         """Replace the record; the new version (even, increasing). The slot's one writer only."""
@@ -396,19 +443,13 @@ class Slot(_Seqlocked):
     def read(self) -> tuple[int, bytes] | None:
         """(version, data) of a whole write; None if never written, or if every try found a
         write under way."""
-        self._live()
-        for _ in range(_ATTEMPTS):
-            s = int(self._hdr[self._SEQ])
-            if s == 0:
-                return None
-            if s % 2:
-                continue
+
+        def copy() -> bytes:
             # Read under the lock like the data: clamped, as a torn length is thrown away anyway.
             n = min(max(int(self._hdr[self._LENGTH]), 0), self.size)
-            data = self._data[:n].tobytes()
-            if int(self._hdr[self._SEQ]) == s:
-                return s, data
-        return None
+            return self._data[:n].tobytes()
+
+        return self._read(copy)
 
     def _drop_views(self) -> None:
         del self._data
@@ -420,35 +461,16 @@ class Vector(_Seqlocked):
     tick."""
 
     _KIND = "Vector"
+    _UNIT = "value"
     _MAGIC_VALUE = _magic(b"pcl-vect")
-    _N = 2  # header word
 
-    def __init__(self, shm: SharedMemory, creator: bool, n: int) -> None:
-        super().__init__(shm, creator)
-        self.n = n
-        self._values = np.ndarray((n,), dtype=np.float64, buffer=shm.buf, offset=_HEADER_BYTES)
+    def _view(self, shm: SharedMemory, size: int) -> None:
+        self.n = size
+        self._values = np.ndarray((size,), dtype=np.float64, buffer=shm.buf, offset=_HEADER_BYTES)
 
     @classmethod
-    def create(cls, name: str, n: int) -> Vector:
-        if n < 1:
-            raise ValueError(f"n must be at least 1, not {n}")
-        shm = _create_shm(name, _HEADER_BYTES + 8 * n)
-        try:
-            vec = cls(shm, True, n)
-            vec._hdr[cls._N] = n
-            vec._publish()
-        except BaseException:
-            _created.discard(_tracker_name(shm))
-            shm.unlink()  # not closed: the half-made object's arrays still refer to it
-            raise
-        return vec
-
-    @classmethod
-    def attach(cls, name: str) -> Vector:
-        shm, words = cls._open_checked(name)
-        n = words[cls._N]
-        cls._check_size(shm, _HEADER_BYTES + 8 * n, f"{cls._KIND} {name!r}")
-        return cls(shm, False, n)
+    def _bytes(cls, size: int) -> int:
+        return _HEADER_BYTES + 8 * size
 
     def write(self, values: np.ndarray) -> int:
         """Replace the vector (shape (n,)); the new version (even, increasing)."""
@@ -463,17 +485,7 @@ class Vector(_Seqlocked):
     def read(self) -> tuple[int, np.ndarray] | None:
         """(version, a copy of the values) of a whole write; None if never written, or if every
         try found a write under way."""
-        self._live()
-        for _ in range(_ATTEMPTS):
-            s = int(self._hdr[self._SEQ])
-            if s == 0:
-                return None
-            if s % 2:
-                continue
-            values = self._values.copy()
-            if int(self._hdr[self._SEQ]) == s:
-                return s, values
-        return None
+        return self._read(self._values.copy)
 
     def _drop_views(self) -> None:
         del self._values

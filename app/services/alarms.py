@@ -28,7 +28,7 @@ TITLES = {
     TripReason.TRAVEL_BELOW_CONTACT.value: "Travel below contact",
     TripReason.WATCHDOG.value: "Sensor watchdog",
     TripReason.NAN.value: "Reading not finite",
-    TripReason.ESTOP.value: "Protective stop",
+    TripReason.PROTECTIVE_STOP.value: "Protective stop",
     TripReason.CELL.value: "Cell error",
     TripReason.CONTROL.value: "Control error",
     TripReason.FROZEN.value: "Sensor frozen",
@@ -45,7 +45,7 @@ def priority(reason: str) -> str:
     # itself; a warning latches nothing.
     if reason in WARNINGS:
         return "low"
-    return "medium" if reason == TripReason.ESTOP.value else "high"
+    return "medium" if reason == TripReason.PROTECTIVE_STOP.value else "high"
 
 
 def alarm_fields(row: SafetyEventRow, first_out: bool) -> dict[str, Any]:

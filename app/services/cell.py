@@ -133,10 +133,10 @@ class CellService:
     def submit(self, cmd: Command) -> Ticket:
         return self.link.submit(cmd)
 
-    async def estop(self, by: str, timeout_s: float = 5.0) -> int:
+    async def protective_stop(self, by: str, timeout_s: float = 5.0) -> int:
         """The protective stop, through its own path (no queued command can delay it); waits
         until the cell has taken it, and returns the ring row of the tick that took it."""
-        version = self.link.estop(by)
+        version = self.link.protective_stop(by)
         deadline = time.monotonic() + timeout_s
         while True:
             taken, row = self.link.stop_taken()

@@ -19,7 +19,8 @@ EventKind = Literal["safety", "run", "command"]
 
 # The audit log's commands that the event log shows, by the start of their action, in words.
 COMMANDS = {
-    "POST /api/v1/safety/estop": "protective stop pressed",
+    "POST /api/v1/safety/protective-stop": "protective stop pressed",
+    "POST /api/v1/safety/estop": "protective stop pressed",  # the old path, in older entries
     "POST /api/v1/safety/reset": "reset",
     "POST /api/v1/control/request/answer": "control request answered",
     "POST /api/v1/control/request": "control requested",

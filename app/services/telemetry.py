@@ -125,8 +125,17 @@ class TelemetryHub:
             c.offer(data)
 
     async def _run(self) -> None:
+        # Frames on a fixed schedule, not a fixed sleep after each: the time a frame takes to
+        # make and hand out, and the event loop's delays under load, do not add up into a lower
+        # rate. One that falls more than a frame behind starts the schedule again from now, so
+        # no burst of frames follows a stall.
+        next_t = time.monotonic()
         while True:
-            await asyncio.sleep(FRAME_PERIOD_S)
+            next_t += FRAME_PERIOD_S
+            delay = next_t - time.monotonic()
+            if delay < -FRAME_PERIOD_S:
+                next_t, delay = time.monotonic(), 0.0
+            await asyncio.sleep(max(0.0, delay))
             try:
                 self.tick()
             except Exception as exc:  # one bad frame must not end telemetry for good

@@ -454,7 +454,7 @@ $("station-form").addEventListener("submit", async (ev) => {
 });
 
 // The STOP on the sign-in view: straight to the API, no confirmation, as the status bar's.
-const stopSignedOut = () => act($("signin-stop"), $("signin-stop-msg"), () => post("/api/v1/safety/estop"));
+const stopSignedOut = () => act($("signin-stop"), $("signin-stop-msg"), () => post("/api/v1/safety/protective-stop"));
 $("signin-stop").addEventListener("click", stopSignedOut);
 document.addEventListener("keydown", (ev) => {
   if (ev.key === "Escape" && !ev.repeat && $("app").hidden && !$("signin-stop-box").hidden) {

@@ -254,7 +254,7 @@ export function wireStatus(showView, session) {
   const stop = () => {
     const out = $("status-msg");
     // Straight to the API, no confirmation: a stop is always allowed.
-    act($("stop"), out, () => post("/api/v1/safety/estop"));
+    act($("stop"), out, () => post("/api/v1/safety/protective-stop"));
   };
   $("stop").addEventListener("click", stop);
   document.addEventListener("keydown", (ev) => {

@@ -56,7 +56,7 @@ def _by_key(e: dict, role: Role) -> None:
 def test_commands_appear_with_who_where_and_the_outcome(server) -> None:
     client, keys, settings = server
     op, eng = keys["operator"], keys["engineer"]
-    assert client.post("/api/v1/safety/estop", headers=keys["viewer"]).status_code == 200
+    assert client.post("/api/v1/safety/protective-stop", headers=keys["viewer"]).status_code == 200
     wait_mode(client, op, "fault", timeout_s=DEADLINE_S)
     assert client.post("/api/v1/safety/reset", headers=op).status_code == 200
     wait_mode(client, op, "idle", timeout_s=DEADLINE_S)
@@ -74,9 +74,9 @@ def test_commands_appear_with_who_where_and_the_outcome(server) -> None:
 
     entries = _entries(client, keys, 8)
     assert [e["seq"] for e in entries] == list(range(8, 0, -1))  # newest first, no gap
-    estop = _one(entries, "POST /api/v1/safety/estop: estop")
-    _by_key(estop, Role.VIEWER)
-    assert estop["outcome"] == "ok 200" and estop["cell_id"] == settings.cell_id
+    stop = _one(entries, "POST /api/v1/safety/protective-stop: protective stop")
+    _by_key(stop, Role.VIEWER)
+    assert stop["outcome"] == "ok 200" and stop["cell_id"] == settings.cell_id
     _by_key(_one(entries, "POST /api/v1/safety/reset: reset"), Role.OPERATOR)
     start = _one(entries, "POST /api/v1/demonstrations: start demonstration", "ok 201")
     _by_key(start, Role.OPERATOR)
@@ -150,7 +150,7 @@ def test_engineers_read_it_and_no_route_changes_it(server) -> None:
 def test_the_log_is_filtered_paged_and_exported_as_csv(server) -> None:
     client, keys, _ = server
     for role in ("viewer", "viewer", "admin"):
-        assert client.post("/api/v1/safety/estop", headers=keys[role]).status_code == 200
+        assert client.post("/api/v1/safety/protective-stop", headers=keys[role]).status_code == 200
     assert client.post("/api/v1/safety/reset", headers=keys["viewer"]).status_code == 403
     everything = _entries(client, keys, 4)
     assert len(everything) == 4
@@ -162,7 +162,7 @@ def test_the_log_is_filtered_paged_and_exported_as_csv(server) -> None:
         return [e["seq"] for e in r.json()], int(r.headers["x-total-count"])
 
     assert listed(who=NAMES[Role.VIEWER]) == ([4, 2, 1], 3)
-    assert listed(action="estop") == ([3, 2, 1], 3)
+    assert listed(action="protective") == ([3, 2, 1], 3)
     assert listed(action="%") == ([], 0)  # a substring, not a pattern
     assert listed(outcome="refused") == ([4], 1)
     assert listed(location="remote")[1] == 4 and listed(location="local") == ([], 0)
@@ -204,7 +204,9 @@ def test_the_answer_goes_out_before_the_append_and_a_failed_append_is_only_said(
     try:
         # Had the request waited for its entry, it would be answered only once the gate gave
         # way, and its entry would then be listed below.
-        assert client.post("/api/v1/safety/estop", headers=keys["viewer"]).status_code == 200
+        assert (
+            client.post("/api/v1/safety/protective-stop", headers=keys["viewer"]).status_code == 200
+        )
         r = client.get("/api/v1/audit", headers=keys["engineer"])
         assert r.json() == [] and r.headers["x-total-count"] == "0"
     finally:
@@ -215,13 +217,15 @@ def test_the_answer_goes_out_before_the_append_and_a_failed_append_is_only_said(
         raise RuntimeError("the audit table is gone")
 
     writer.appender = broken
-    assert client.post("/api/v1/safety/estop", headers=keys["admin"]).status_code == 200
+    assert client.post("/api/v1/safety/protective-stop", headers=keys["admin"]).status_code == 200
     out = poll(
         lambda: capfd.readouterr().out, lambda o: "could not append" in o, "the failure in the log"
     )
     assert "the audit table is gone" in out and NAMES[Role.ADMIN] in out
     writer.appender = real  # the thread lives on: the next entry is appended
-    assert client.post("/api/v1/safety/estop", headers=keys["operator"]).status_code == 200
+    assert (
+        client.post("/api/v1/safety/protective-stop", headers=keys["operator"]).status_code == 200
+    )
     newest = _entries(client, keys, 2)[0]
     _by_key(newest, Role.OPERATOR)
     assert newest["seq"] == 2
@@ -249,7 +253,10 @@ def test_the_chain_head_goes_to_the_log_at_start_up_and_then_every_period(
     try:
         with TestClient(create_app(settings), client=LOCAL_CLIENT) as client:
             poll(log, lambda o: f"audit head line-2 #0 {audit.GENESIS}" in o, "the start-up line")
-            assert client.post("/api/v1/safety/estop", headers=keys["viewer"]).status_code == 200
+            assert (
+                client.post("/api/v1/safety/protective-stop", headers=keys["viewer"]).status_code
+                == 200
+            )
             (entry,) = _entries(client, keys, 1)
             assert entry["cell_id"] == "line-2"
             poll(log, lambda o: f"audit head line-2 #1 {entry['hash']}" in o, "the next line")

@@ -102,7 +102,7 @@ def test_remote_never_takes_control_from_local_and_asks_instead(cell: ServerProc
         # Now the screen's commands are refused, its STOP is not, and the STOP names the person.
         r = screen.post("/api/v1/sensors/tare")
         assert r.status_code == 409, r.text
-        r = screen.post("/api/v1/safety/estop")
+        r = screen.post("/api/v1/safety/protective-stop")
         assert r.status_code == 200 and "A. Operator" in r.json()["detail"], r.text
         # Local takes control back at once: the cell's screen decides.
         r = screen.post("/api/v1/control", json={"location": "local"})
@@ -180,9 +180,9 @@ def test_faults_and_resets_need_control(cell: ServerProcess) -> None:
 
 def test_stop_at_a_station_needs_no_sign_in_elsewhere_it_does(cell: ServerProcess) -> None:
     with _client(cell, HERE) as screen, _client(cell, ELSEWHERE) as far:
-        r = far.post("/api/v1/safety/estop")
+        r = far.post("/api/v1/safety/protective-stop")
         assert r.status_code == 401, r.text
-        r = screen.post("/api/v1/safety/estop")
+        r = screen.post("/api/v1/safety/protective-stop")
         assert r.status_code == 200 and "nobody signed in" in r.json()["detail"], r.text
         station = screen.get("/api/v1/station").json()
         assert station["listed"] and station["station"] == f"station {HERE}", station
@@ -210,7 +210,7 @@ def test_a_console_locks_when_idle_and_the_pin_unlocks_it(tmp_path: Path) -> Non
         r = screen.post("/api/v1/control", json={"location": "local"})
         assert r.status_code == 401 and r.headers.get("x-console-locked") == "1", r.text
         assert screen.get("/api/v1/cell").status_code == 200  # it still reads
-        r = screen.post("/api/v1/safety/estop")
+        r = screen.post("/api/v1/safety/protective-stop")
         assert r.status_code == 200 and "A. Operator" in r.json()["detail"], r.text
         assert screen.post("/api/v1/session/unlock", json={"pin": "1111"}).status_code == 401
         r = screen.post("/api/v1/session/unlock", json={"pin": "2468"})
@@ -323,7 +323,7 @@ def test_events_say_who_stopped_reset_and_handed_over(cell: ServerProcess) -> No
     with _client(cell, HERE) as screen, _client(cell, ELSEWHERE) as far:
         assert _pin_sign_in(screen, "A. Operator", "2468").status_code == 200
         assert screen.post("/api/v1/control", json={"location": "local"}).status_code == 200
-        assert screen.post("/api/v1/safety/estop").status_code == 200
+        assert screen.post("/api/v1/safety/protective-stop").status_code == 200
         poll(
             lambda: screen.get("/api/v1/cell").json()["mode"],
             lambda m: m == "fault",

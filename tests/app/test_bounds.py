@@ -225,7 +225,9 @@ def test_sockets_are_bounded_per_credential_and_in_all(server) -> None:
         with client.websocket_connect("/ws/events", headers=fifth) as ws:
             assert _closed_with(ws) == (1013, IN_ALL.format(n=32))
         # Every one of the 32 is served: the STOP's events reach each.
-        assert client.post("/api/v1/safety/estop", headers=keys["viewer"]).status_code == 200
+        assert (
+            client.post("/api/v1/safety/protective-stop", headers=keys["viewer"]).status_code == 200
+        )
         for ws in opened:
             assert ws.receive_bytes()
         # One closed, its slot is given back once the server has seen it go.
@@ -297,7 +299,7 @@ def test_a_valid_stop_between_wrong_keys_resets_nothing_and_is_never_held(fast_t
         assert r.status_code == 401
         delays.append(int(r.headers.get("x-auth-delay-ms", "0")))
         if i % 5 == 4:  # a valid STOP after every fifth wrong key, from the same address
-            stops.append(client.post("/api/v1/safety/estop", headers=valid))
+            stops.append(client.post("/api/v1/safety/protective-stop", headers=valid))
     # The five free failures, then each held twice as long as the one before, up to 80 ms: the
     # valid STOPs in between forgot none of them (before, each gave five more free ones).
     assert delays == [0] * 5 + [10, 20, 40, 80, 80] + [80] * 10

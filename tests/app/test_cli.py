@@ -121,3 +121,6 @@ def test_bench_server_runs_the_server_at_the_rate_asked_and_prints_it() -> None:
     assert report["control_hz"] == 250.0
     assert report["text"].startswith("server live at 250 Hz")
     assert "(target 250)" in report["text"]
+    # Every one of its telemetry clients (10, on one key) was let in and got frames.
+    assert report["ws_refused"] == [] and len(report["ws_fps"]) == 10, report
+    assert all(f > 0 for f in report["ws_fps"]), report

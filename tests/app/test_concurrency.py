@@ -321,7 +321,7 @@ def test_twenty_simultaneous_starts_one_wins_and_the_server_stays_responsive(cel
     )
 
 
-def test_stops_and_estops_racing_the_natural_end_of_runs(cell: Cell) -> None:
+def test_stops_and_protective_stops_racing_the_natural_end_of_runs(cell: Cell) -> None:
     srv, keys = cell.srv, cell.srv.keys
 
     async def one(client: httpx.AsyncClient, i: int) -> dict[str, Any]:
@@ -360,7 +360,9 @@ def test_stops_and_estops_racing_the_natural_end_of_runs(cell: Cell) -> None:
                 _timed(client, "POST", f"/api/v1/runs/{run_id}/stop", headers=keys["operator"])
             )
         if i % 3 != 0:
-            actions.append(_timed(client, "POST", "/api/v1/safety/estop", headers=keys["viewer"]))
+            actions.append(
+                _timed(client, "POST", "/api/v1/safety/protective-stop", headers=keys["viewer"])
+            )
         actions.append(_timed(client, "GET", "/api/v1/health"))
         answers = await asyncio.gather(*actions)
         await _wait_idle(client, keys)
@@ -394,14 +396,14 @@ def test_stops_and_estops_racing_the_natural_end_of_runs(cell: Cell) -> None:
     want = sum(1 for i in range(6) if i % 3 != 0)
     deadline = time.monotonic() + HANG_S
     while True:
-        estops = _events_after(srv, cell.last_event, "estop")
-        if len(estops) >= want or time.monotonic() > deadline:
+        protective_stops = _events_after(srv, cell.last_event, "protective_stop")
+        if len(protective_stops) >= want or time.monotonic() > deadline:
             break
         time.sleep(0.1)
-    assert len(estops) == want, estops
+    assert len(protective_stops) == want, protective_stops
 
 
-def test_estop_is_answered_while_a_start_is_in_flight(cell: Cell) -> None:
+def test_protective_stop_is_answered_while_a_start_is_in_flight(cell: Cell) -> None:
     srv, keys = cell.srv, cell.srv.keys
 
     async def main() -> list[tuple[float, int, int]]:
@@ -419,7 +421,7 @@ def test_estop_is_answered_while_a_start_is_in_flight(cell: Cell) -> None:
                 )
                 await asyncio.sleep(delay_ms / 1000)  # pacing: either outcome is checked
                 code, _, dt = await _timed(
-                    client, "POST", "/api/v1/safety/estop", headers=keys["viewer"]
+                    client, "POST", "/api/v1/safety/protective-stop", headers=keys["viewer"]
                 )
                 start_code, run, _ = await start
                 assert code == 200

@@ -159,7 +159,7 @@ def test_demonstration_records_samples_and_stats_and_exports(server) -> None:
     assert client.get(f"/api/v1/runs/{run['id']}", headers=op).status_code == 404
 
 
-def test_stop_estop_reset_and_safety_events(server) -> None:
+def test_stop_protective_stop_reset_and_safety_events(server) -> None:
     client, keys, _ = server
     op = keys["operator"]
     body = {"surface": "chipboard", "virtual_operator": "expert", "cycles": 5}
@@ -173,7 +173,7 @@ def test_stop_estop_reset_and_safety_events(server) -> None:
     stopped = client.post(f"/api/v1/runs/{run['id']}/stop", headers=op).json()
     assert stopped["status"] == "stopped"
     assert client.post(f"/api/v1/runs/{run['id']}/stop", headers=op).status_code == 409
-    assert client.post("/api/v1/safety/estop", headers=keys["viewer"]).status_code == 200
+    assert client.post("/api/v1/safety/protective-stop", headers=keys["viewer"]).status_code == 200
     wait_mode(client, op, "fault", timeout_s=DEADLINE_S)
     r = client.post("/api/v1/demonstrations", json=body, headers=op)
     assert r.status_code == 409
@@ -181,7 +181,15 @@ def test_stop_estop_reset_and_safety_events(server) -> None:
     wait_mode(client, op, "idle", timeout_s=DEADLINE_S)
     # Events reach the database with the recorder's next chunk (every 250 ms).
     events = wait_events(client, op, 1, timeout_s=DEADLINE_S)
-    assert events and events[0]["reason"] == "estop"
+    assert events and events[0]["reason"] == "protective_stop"
+    # The stop's old path still stops (for clients written against it), and says it is old.
+    assert client.post("/api/v1/safety/estop", headers=keys["viewer"]).status_code == 200
+    wait_mode(client, op, "fault", timeout_s=DEADLINE_S)
+    paths = client.get("/openapi.json").json()["paths"]
+    assert paths["/api/v1/safety/estop"]["post"]["deprecated"] is True
+    assert not paths["/api/v1/safety/protective-stop"]["post"].get("deprecated", False)
+    events = wait_events(client, op, 2, timeout_s=DEADLINE_S)
+    assert [e["reason"] for e in events[:2]] == ["protective_stop", "protective_stop"]
 
 
 def test_the_safety_limits_are_the_controller_s(server) -> None:

@@ -270,8 +270,7 @@ def test_a_model_is_activated_from_the_page_and_a_refused_one_says_why(browser, 
     # Wait for the whiteboard's history itself: the other surface's "no model was ever
     # activated" also holds the word "activate", and under load it was still the table's text.
     page.wait_for_function(
-        "document.querySelector('#activations-table tbody').textContent"
-        f".includes('model {model}')"
+        f"document.querySelector('#activations-table tbody').textContent.includes('model {model}')"
     )
     who = page.inner_text("#activations-table tbody")
     assert f"model {model}" in who and "engineer" in who, who

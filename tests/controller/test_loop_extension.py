@@ -22,7 +22,7 @@ from controller.cell import (
     Extensible,
     SensorSample,
 )
-from controller.commands import EStop, Extension, Reset, StartDemonstration
+from controller.commands import Extension, ProtectiveStop, Reset, StartDemonstration
 from controller.errors import CellError, ModeError
 from controller.loop import ControlLoop
 from controller.modes import Mode
@@ -180,7 +180,7 @@ def test_what_the_backend_started_keeps_the_loop_busy_and_can_block_a_reset() ->
     cell.busy = True
     assert loop.busy(), "a headless loop ticks while the backend's command still acts"
     cell.busy = False
-    loop.submit(EStop())
+    loop.submit(ProtectiveStop())
     loop.tick()
     cell.blockers = ["a stuck sensor"]
     t = loop.submit(Reset())

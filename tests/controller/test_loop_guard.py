@@ -10,7 +10,7 @@ from collections.abc import Callable
 import numpy as np
 
 from controller.cell import Cell, CellReading
-from controller.commands import EStop, Reset, SetSpindle, StartAutonomous, Stop
+from controller.commands import ProtectiveStop, Reset, SetSpindle, StartAutonomous, Stop
 from controller.config import AutonomousPlan
 from controller.loop import ControlLoop
 from controller.modes import Mode
@@ -71,20 +71,20 @@ def test_a_cell_that_raises_in_send_latches_a_fault_and_the_loop_keeps_ticking()
     assert loop.health.failed_ticks == 20
 
 
-def test_the_estop_and_reset_still_work_after_a_tick_failed() -> None:
+def test_the_protective_stop_and_reset_still_work_after_a_tick_failed() -> None:
     loop, cell, events = _flaky_loop()
     cell.fail_send = ValueError("bad frame")
     loop.tick()
-    t = loop.submit(EStop())
+    t = loop.submit(ProtectiveStop())
     loop.tick()
-    assert t.wait(0).reason is TripReason.ESTOP
+    assert t.wait(0).reason is TripReason.PROTECTIVE_STOP
     cell.fail_send = None
     t = loop.submit(Reset())
     loop.tick()
     assert t.wait(0) is Mode.IDLE
     loop.run_for(0.1)
     assert loop.snapshot.mode is Mode.IDLE and loop.snapshot.tripped is None
-    assert [e.reason for e in events] == [TripReason.CONTROL, TripReason.ESTOP]
+    assert [e.reason for e in events] == [TripReason.CONTROL, TripReason.PROTECTIVE_STOP]
 
 
 def test_a_force_reference_source_that_raises_faults_the_run_and_stops_motion() -> None:
@@ -156,8 +156,8 @@ def test_a_live_loop_survives_a_raising_cell_and_health_shows_it_stale() -> None
         assert h.stale(after_s=0.3, expect_ticks=True)
         assert h.last_failure is not None and "sensor cable pulled" in h.last_failure
         assert loop.snapshot.t_s == t_read
-        t = loop.submit(EStop())
-        assert t.wait(60.0).reason is TripReason.ESTOP
+        t = loop.submit(ProtectiveStop())
+        assert t.wait(60.0).reason is TripReason.PROTECTIVE_STOP
         cell.fail_read = None
         # Reading again: a new reading's time, and the failures no longer the latest news.
         _until(lambda: loop.snapshot.t_s > t_read and not loop.health.failing, "no new reading")

@@ -5,7 +5,13 @@ import numpy as np
 import pytest
 
 from app.usecases.headless import Recorder
-from controller.commands import EStop, Reset, SetSafetyLimits, SetSpindle, StartDemonstration
+from controller.commands import (
+    ProtectiveStop,
+    Reset,
+    SetSafetyLimits,
+    SetSpindle,
+    StartDemonstration,
+)
 from controller.errors import ModeError
 from controller.modes import Mode, Phase
 from controller.safety import SafetyLimits, TripReason
@@ -138,17 +144,17 @@ def test_nan_reading_trips() -> None:
     _assert_latched_until_reset(s)
 
 
-def test_estop_latches_stops_the_spindle_and_needs_a_reset() -> None:
+def test_protective_stop_latches_stops_the_spindle_and_needs_a_reset() -> None:
     s = session()
     s.loop.submit(StartDemonstration())
     s.loop.submit(SetSpindle(True))
     push(s, (5.0, 0.0, 0.0), 2.0)
     s.loop.run_for(0.3)
     assert s.loop.snapshot.spindle_on
-    s.loop.submit(EStop())
+    s.loop.submit(ProtectiveStop())
     s.loop.run_for(0.2)
     snap = s.loop.snapshot
-    assert snap.mode is Mode.FAULT and snap.tripped.reason is TripReason.ESTOP
+    assert snap.mode is Mode.FAULT and snap.tripped.reason is TripReason.PROTECTIVE_STOP
     assert not snap.spindle_on
     assert float(np.linalg.norm(snap.vel_m_s)) < 0.005  # the robot stopped although pushed
     t = s.loop.submit(SetSpindle(True))

@@ -52,7 +52,7 @@ def audit_filters(
     ] = None,
     who: Annotated[str | None, Query(max_length=200, description="the name, exactly")] = None,
     action: Annotated[
-        str | None, Query(max_length=300, description='part of the action, e.g. "estop"')
+        str | None, Query(max_length=300, description='part of the action, e.g. "protective stop"')
     ] = None,
     location: Literal["local", "remote", "open", "unknown"] | None = None,
     since: Annotated[DateTime | None, Query(description="at or after (ISO; naive is UTC)")] = None,

@@ -192,16 +192,30 @@ async def tare(svc: Service, _: OperatorInControl) -> Message:
     return Message(detail="taring: hands off for a moment")
 
 
-@router.post("/safety/estop", response_model=Message, responses=ERRORS)
-async def estop(svc: Service, who: Stopper) -> Message:
-    """The protective stop: anyone signed in may press it (a locked console too), and anyone at a
-    local station, signed in or not. The emergency stop is the hard-wired one."""
+@router.post("/safety/protective-stop", response_model=Message, responses=ERRORS)
+async def protective_stop(svc: Service, who: Stopper) -> Message:
+    """The software protective stop (motion and spindle stopped, latched until a
+    reset): anyone signed in may press it (a locked console too), and anyone at a local station,
+    signed in or not. The emergency stop is the hard-wired one, outside this software."""
     try:
-        await svc.estop(f"{who.name}, {who.where}")
+        await svc.protective_stop(f"{who.name}, {who.where}")
     except CellLost as exc:
         # No cell process: nothing can move (motion is refused until a reset starts a new one).
         return Message(detail=f"protective stop: {exc}")
     return Message(detail=f"protective stop latched by {who.name}; reset to continue")
+
+
+# The path this stop had before it was named for what it is; kept for the clients that use it.
+router.add_api_route(
+    "/safety/estop",
+    protective_stop,
+    methods=["POST"],
+    response_model=Message,
+    responses=ERRORS,
+    deprecated=True,
+    name="protective_stop",
+    summary="Protective Stop (old path: use POST /safety/protective-stop)",
+)
 
 
 @router.post("/safety/reset", response_model=ResetPublic, responses=ERRORS)

@@ -31,9 +31,7 @@ async def list_faults(svc: Service, _: Viewer) -> FaultsPublic:
 
 
 @router.post("/sim/faults", response_model=FaultsPublic, responses=ERRORS)
-async def inject_fault(
-    body: FaultRequest, svc: Service, _: EngineerInControl
-) -> FaultsPublic:
+async def inject_fault(body: FaultRequest, svc: Service, _: EngineerInControl) -> FaultsPublic:
     """Switch a fault on (`{"fault": "none"}` switches every fault off); the engineer's side
     must hold control, as for motion."""
     if isinstance(body, NoFault):

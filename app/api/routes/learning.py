@@ -155,18 +155,14 @@ SurfaceName = Annotated[str, FastPath(min_length=1, max_length=64, pattern=SURFA
 
 
 @router.post("/surfaces/{name}/deactivate", response_model=DeactivationPublic, responses=ERRORS)
-def deactivate_surface(
-    name: SurfaceName, db: Db, who: Engineer
-) -> DeactivationPublic:
+def deactivate_surface(name: SurfaceName, db: Db, who: Engineer) -> DeactivationPublic:
     """The surface has no active model any more (409 if it had none)."""
     surface, previous = learning.deactivate(db, name, _by(who))
     return DeactivationPublic(surface=surface, previous_model_id=previous)
 
 
 @router.post("/surfaces/{name}/rollback", response_model=ActivationPublic, responses=ERRORS)
-def rollback_surface(
-    name: SurfaceName, db: Db, svc: Service, who: Engineer
-) -> ActivationPublic:
+def rollback_surface(name: SurfaceName, db: Db, svc: Service, who: Engineer) -> ActivationPublic:
     """Re-activate the model active on the surface before the current one, through the same
     loop-gain check; 409 when there is none, or when it may not drive the robot now."""
     return _activation(learning.rollback(db, svc, name, _by(who)))

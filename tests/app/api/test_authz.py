@@ -55,7 +55,8 @@ REQUIRED: dict[tuple[str, str], Role] = {
     ("PATCH", "/api/v1/controller/params"): E,
     ("POST", "/api/v1/sensors/tare"): OP,
     # Anyone who can see the cell may stop it; at a local station, anyone (see the test).
-    ("POST", "/api/v1/safety/estop"): V,
+    ("POST", "/api/v1/safety/protective-stop"): V,
+    ("POST", "/api/v1/safety/estop"): V,  # the old path of the protective stop
     ("POST", "/api/v1/safety/reset"): OP,
     ("GET", "/api/v1/safety/events"): V,
     ("GET", "/api/v1/safety/limits"): V,
@@ -103,7 +104,7 @@ def test_every_route_for_every_role(server, who: str) -> None:
     for (method, path), need in REQUIRED.items():
         url = re.sub(r"\{[^}]+\}", "999999", path)
         r = client.request(method, url, headers=headers, json={})
-        if have is None and path == "/api/v1/safety/estop":
+        if have is None and path in ("/api/v1/safety/protective-stop", "/api/v1/safety/estop"):
             # The test client is the cell PC's own browser, a local station: its STOP needs no
             # sign-in (from elsewhere it does: tests/app/test_authority.py).
             assert r.status_code == 200 and "nobody signed in" in r.text, r.text

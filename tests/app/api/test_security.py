@@ -518,7 +518,8 @@ def test_without_authentication_nothing_is_refused_before_the_route() -> None:
     assert ("/api/v1/cell", ("GET",)) in paths and ("/api/v1/sensors/tare", ("POST",)) in paths
     # The STOP is not: at a local station it needs no sign-in.
     assert not any(
-        p in ("/api/v1/health", "/api/v1/session", "/api/v1/safety/estop") for p, _ in paths
+        p in ("/api/v1/health", "/api/v1/session", "/api/v1/safety/protective-stop")
+        for p, _ in paths
     )
 
 

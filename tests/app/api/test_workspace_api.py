@@ -796,7 +796,9 @@ def test_events_merge_safety_events_with_run_starts_and_ends(server) -> None:
             detail="|F_h| = 90 N over 80 N",
             run_id=r2,
         )
-        stop = SafetyEventRow(at=at[300], cell_t_s=2.0, reason="estop", detail="STOP pressed")
+        stop = SafetyEventRow(
+            at=at[300], cell_t_s=2.0, reason="protective_stop", detail="STOP pressed"
+        )
         s.add_all([trip, stop])
         s.commit()
         e1, e2 = int(trip.id or 0), int(stop.id or 0)

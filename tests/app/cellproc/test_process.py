@@ -41,6 +41,8 @@ from controller.commands import Tare, Ticket
 from controller.modes import Mode
 from controller.record import COL
 from controller.safety import TripReason
+from sim.commands import SimClearFaults, SimInjectFault, SimPush
+from sim.faults import Frozen
 from sim.surfaces import preset
 from tests.app.server_proc import server_process
 from tests.app.waits import poll, wait_status
@@ -214,8 +216,14 @@ def link_child(cell: Cell) -> Iterator[subprocess.Popen[bytes]]:
     cfg = cell.link_config()
     with log.open("w") as out:
         proc: subprocess.Popen[bytes] = popen_owned(
-            [sys.executable, "-c", LINK_CHILD, cfg.cell.cell_id, str(cfg.socket_path),
-             cfg.cell.surface.model_dump_json()],
+            [
+                sys.executable,
+                "-c",
+                LINK_CHILD,
+                cfg.cell.cell_id,
+                str(cfg.socket_path),
+                cfg.cell.surface.model_dump_json(),
+            ],
             env={**os.environ},
             cwd=ROOT,
             stdout=out,
@@ -435,7 +443,7 @@ def test_a_killed_cell_is_refused_alarmed_and_restarted_by_the_reset(
     alarm = next(x for x in alarms if "the cell process ended" in x["text"])
     assert alarm["reason"] == TripReason.CELL.value and alarm["priority"] == "high", alarm
     # The STOP is answered: nothing can move anyway.
-    r = client.post("/api/v1/safety/estop", headers=viewer)
+    r = client.post("/api/v1/safety/protective-stop", headers=viewer)
     assert r.status_code == 200 and "the cell process ended" in r.json()["detail"], r.text
 
     r = client.post("/api/v1/safety/reset", headers=op)
@@ -520,11 +528,11 @@ def test_the_stop_is_taken_no_later_than_the_commands_queued_before_it(server: A
 
     def press() -> None:
         try:
-            answer.append(client.post("/api/v1/safety/estop", headers=keys["viewer"]))
+            answer.append(client.post("/api/v1/safety/protective-stop", headers=keys["viewer"]))
         except BaseException as exc:  # handed to the test's thread
             answer.append(exc)
 
-    presser = threading.Thread(target=press, name="estop")
+    presser = threading.Thread(target=press, name="stopper")
     try:
         # The cell held still while the burst is queued and the STOP pressed: on its next round
         # both are there at once, so the order it takes them in is the one under test, not the
@@ -551,7 +559,26 @@ def test_the_stop_is_taken_no_later_than_the_commands_queued_before_it(server: A
     assert stop_row <= min(r for r in rows if r is not None), (stop_row, rows)
     snap = link.snapshot
     assert snap is not None and snap.mode is Mode.FAULT
-    assert snap.tripped is not None and snap.tripped.reason is TripReason.ESTOP
+    assert snap.tripped is not None and snap.tripped.reason is TripReason.PROTECTIVE_STOP
+
+
+def test_only_the_commands_that_switch_faults_are_answered_with_the_faults(server: Any) -> None:
+    """A fault command's answer carries the faults as the tick that took it left them; the
+    simulation's other commands (a push) are answered without asking the cell for them."""
+    client, _, _ = server
+    svc = client.app.state.service
+    frozen = Frozen(fault="frozen", sensor="handle", after_s=30.0)  # due later: nothing trips
+    push = svc.submit(SimPush(force_n=(0.0, 0.0, -1.0), duration_s=0.01))
+    inject = svc.submit(SimInjectFault(frozen))
+    for t in (push, inject):
+        t.wait(DEADLINE_S)
+    clear = svc.submit(SimClearFaults())  # after: one tick may take several commands
+    clear.wait(DEADLINE_S)
+    assert push.extra is None
+    assert inject.extra is not None and clear.extra is not None
+    active, _ = inject.extra["faults"]
+    assert [f.spec for f in active] == [frozen], active
+    assert list(clear.extra["faults"][0]) == []
 
 
 # --- 6: a server attaches to a cell that runs alone ---------------------------------------------

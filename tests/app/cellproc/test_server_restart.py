@@ -160,8 +160,9 @@ def test_a_server_that_stalls_past_its_heartbeat_attaches_again_to_the_held_cell
         assert run["status"] == "faulted", run
         r = httpx.post(f"{srv.base}/api/v1/safety/reset", headers=op, timeout=60)
         assert r.status_code == 200, r.text
-        assert httpx.get(f"{srv.base}/api/v1/cell", headers=viewer, timeout=60).json()[
-            "mode"
-        ] == "idle"
+        assert (
+            httpx.get(f"{srv.base}/api/v1/cell", headers=viewer, timeout=60).json()["mode"]
+            == "idle"
+        )
         r = httpx.post(f"{srv.base}/api/v1/demonstrations", json=body, headers=op, timeout=60)
         assert r.status_code == 201, r.text

@@ -15,10 +15,11 @@ from sqlalchemy import text
 
 from app.db import alembic_config, make_engine, upgrade
 from app.main import create_app
+from app.services.alarms import priority
 from app.services.auth import create_key
 from app.settings import Settings
 from app.tables import Role
-from controller.commands import EStop, Reset
+from controller.commands import ProtectiveStop, Reset
 from tests.app.databases import BOTH_DATABASES
 from tests.app.waits import wait_mode
 
@@ -35,17 +36,19 @@ def _alarms(client: TestClient, headers: dict[str, str], n: int, **params) -> li
 
 
 @BOTH_DATABASES
-def test_three_estops_three_alarms_acknowledged_once_and_cleared_by_the_reset(server) -> None:
+def test_three_protective_stops_three_alarms_acknowledged_once_and_cleared_by_the_reset(
+    server,
+) -> None:
     client, keys, _ = server
     op, viewer = keys["operator"], keys["viewer"]
     assert client.get("/api/v1/alarms", headers=viewer).json() == []
     for _ in range(3):  # three STOPs in a row, one trip
-        assert client.post("/api/v1/safety/estop", headers=viewer).status_code == 200
+        assert client.post("/api/v1/safety/protective-stop", headers=viewer).status_code == 200
         wait_mode(client, viewer, "fault", timeout_s=60)
     alarms = _alarms(client, viewer, 3)
     assert len(alarms) == 3 and [a["id"] for a in alarms] == sorted(a["id"] for a in alarms)[::-1]
     for a in alarms:
-        assert a["priority"] == "medium" and a["reason"] == "estop" and a["active"], a
+        assert a["priority"] == "medium" and a["reason"] == "protective_stop" and a["active"], a
         # The software STOP is a protective stop, and names who pressed it, from where.
         assert a["text"].startswith("Protective stop: protective stop pressed by Viewer Tester, ")
         assert a["run_id"] is None
@@ -97,11 +100,11 @@ def test_a_trip_that_begins_right_after_a_reset_stays_active(server) -> None:
     client, keys, _ = server
     viewer = keys["viewer"]
     svc = client.app.state.service  # type: ignore[attr-defined]
-    assert client.post("/api/v1/safety/estop", headers=viewer).status_code == 200
+    assert client.post("/api/v1/safety/protective-stop", headers=viewer).status_code == 200
     wait_mode(client, viewer, "fault", timeout_s=60)
     # A reset, and a new STOP before the reset's clearing reaches the recorder.
     svc.submit(Reset()).wait(60)
-    svc.submit(EStop()).wait(60)
+    svc.submit(ProtectiveStop()).wait(60)
     assert svc.recorder.clear_alarms("operator").result(60) == 1
     old, new = sorted(_alarms(client, viewer, 2), key=lambda a: a["id"])
     assert not old["active"] and old["first_out"]
@@ -115,7 +118,7 @@ def test_an_alarm_is_announced_on_the_events_socket(server) -> None:
     viewer = keys["viewer"]
     ticket = client.post("/api/v1/ws-ticket", headers=viewer).json()["ticket"]
     with client.websocket_connect(f"/ws/events?ticket={ticket}") as events:
-        assert client.post("/api/v1/safety/estop", headers=viewer).status_code == 200
+        assert client.post("/api/v1/safety/protective-stop", headers=viewer).status_code == 200
         for _ in range(20):  # mode and safety events come too
             msg = msgpack.unpackb(events.receive_bytes())
             if msg.get("type") == "alarm":
@@ -150,3 +153,31 @@ def test_an_older_database_migrates_and_alarms_left_active_are_cleared_at_start(
     assert alarm["first_out"] and not alarm["active"] and not alarm["acknowledged"]
     assert alarm["raised_at"].startswith("2026-12-01T10:00:00")
     assert alarm["cell_t_s"] == pytest.approx(12.5)
+
+
+def test_stored_stops_of_the_old_name_migrate_to_protective_stop_and_back(tmp_path: Path) -> None:
+    """The software STOP is a protective stop: events stored as `estop` say `protective_stop`
+    after the migration, and say `estop` again after its downgrade; other reasons stay."""
+    url = Settings(data_dir=tmp_path, pacing="headless", viewer=False).db_url()
+    command.upgrade(alembic_config(url), "0008")
+    engine = make_engine(url)
+    with engine.begin() as conn:
+        for reason in ("estop", "force_limit", "estop"):
+            conn.execute(
+                text(
+                    "INSERT INTO safety_event (at, cell_t_s, reason, detail, backoff) VALUES "
+                    f"('2026-12-01 10:00:00.000000', 1.0, '{reason}', 'stored', 0)"
+                )
+            )
+
+    def reasons() -> list[str]:
+        with engine.connect() as conn:
+            rows = conn.execute(text("SELECT reason FROM safety_event ORDER BY id"))
+            return [r[0] for r in rows]
+
+    upgrade(url)
+    assert reasons() == ["protective_stop", "force_limit", "protective_stop"]
+    assert priority("protective_stop") == "medium"
+    command.downgrade(alembic_config(url), "0008")
+    assert reasons() == ["estop", "force_limit", "estop"]
+    engine.dispose()

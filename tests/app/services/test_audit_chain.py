@@ -60,7 +60,7 @@ def _append(engine: Engine, n: int = 1, cell: str = CELL, **over: Any) -> list[A
         "location": "remote",
         "address": "10.0.0.7",
         "via": "key",
-        "action": "POST /api/v1/safety/estop: estop",
+        "action": "POST /api/v1/safety/protective-stop: protective stop",
         "target": "",
         "outcome": "ok 200",
         "detail": {"note": "x"},

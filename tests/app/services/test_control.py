@@ -80,7 +80,7 @@ def test_control_is_taken_and_given_and_the_other_side_is_refused(server) -> Non
     assert run.status_code == 201, run.text
     stopped = client.post(f"/api/v1/runs/{run.json()['id']}/stop", headers=keys["operator"])
     assert stopped.status_code == 200 and stopped.json()["status"] == "stopped"
-    assert client.post("/api/v1/safety/estop", headers=viewer).status_code == 200
+    assert client.post("/api/v1/safety/protective-stop", headers=viewer).status_code == 200
     wait_mode(client, viewer, "fault", timeout_s=60)
     r = client.post("/api/v1/safety/reset", headers=admin)
     assert r.status_code == 409 and r.json()["detail"] == LOCAL_HAS_IT
@@ -95,7 +95,7 @@ def test_control_is_taken_and_given_and_the_other_side_is_refused(server) -> Non
     assert r.status_code == 409 and r.json()["detail"] == REMOTE_HAS_IT
     stopped = client.post(f"/api/v1/runs/{run.json()['id']}/stop", headers=NOBODY)
     assert stopped.status_code == 200 and stopped.json()["status"] == "stopped"
-    assert client.post("/api/v1/safety/estop", headers=NOBODY).status_code == 200
+    assert client.post("/api/v1/safety/protective-stop", headers=NOBODY).status_code == 200
     wait_mode(client, viewer, "fault", timeout_s=60)
     assert client.post("/api/v1/safety/reset", headers=admin).status_code == 200
 

@@ -25,11 +25,11 @@ from tests.app.waits import wait_events, wait_mode
 
 
 @BOTH_DATABASES
-def test_every_safety_event_is_stored_three_estops_and_a_force_limit(server) -> None:
+def test_every_safety_event_is_stored_three_protective_stops_and_a_force_limit(server) -> None:
     client, keys, _ = server
     op, viewer = keys["operator"], keys["viewer"]
     for i in range(3):
-        assert client.post("/api/v1/safety/estop", headers=viewer).status_code == 200
+        assert client.post("/api/v1/safety/protective-stop", headers=viewer).status_code == 200
         wait_mode(client, op, "fault", timeout_s=60)
         assert client.post("/api/v1/safety/reset", headers=op).status_code == 200
         wait_mode(client, op, "idle", timeout_s=60)
@@ -44,8 +44,10 @@ def test_every_safety_event_is_stored_three_estops_and_a_force_limit(server) -> 
     assert r.status_code == 200
     wait_mode(client, op, "fault", timeout_s=60)
     events = wait_events(client, op, 4, timeout_s=60)
-    reasons = sorted(e["reason"] for e in events)
-    assert reasons == ["estop", "estop", "estop", "force_limit"], events
+    reasons = [e["reason"] for e in reversed(events)]  # oldest first
+    assert reasons == ["protective_stop", "protective_stop", "protective_stop", "force_limit"], (
+        events
+    )
     limit = next(e for e in events if e["reason"] == "force_limit")
     assert limit["run_id"] == run["id"] and "over 80 N" in limit["detail"]
     deadline = time.monotonic() + 60
@@ -183,7 +185,7 @@ def test_health_answers_503_when_the_loop_cannot_read_the_cell(flaky_cell) -> No
     # The cell's state and the e-stop still answer.
     cell = client.get("/api/v1/cell", headers=keys["viewer"]).json()
     assert cell["mode"] == "fault" and "sensor cable pulled" in cell["tripped"]
-    assert client.post("/api/v1/safety/estop", headers=keys["viewer"]).status_code == 200
+    assert client.post("/api/v1/safety/protective-stop", headers=keys["viewer"]).status_code == 200
     events = wait_events(client, keys["viewer"], 2, timeout_s=60)
     assert [e["reason"] for e in events][-1] == "control_error"
     svc.submit(FailReads(None)).wait(60)
