@@ -281,6 +281,10 @@ class CellService:
             commands: list[Command] = []
             if virtual_operator is not None:
                 commands.append(SimAttachOperator(virtual_operator, cycles, seed))
+            elif self.link.info.simulated:
+                # A person demonstrates: no virtual operator is left holding the handle from
+                # a demonstration before (one that finished its cycles stays attached, done).
+                commands.append(SimDetachOperator())
             commands.append(StartDemonstration())
             run = Run(
                 kind=RunKind.DEMONSTRATION.value,

@@ -31,6 +31,9 @@ from models.features import FeatureSet
 from models.loop_gain import ALPHA_WARN, Activation, check_activation, feeds_back
 
 MIN_DEMONSTRATIONS = 2
+# A demonstration shorter than this (cell time) holds too little of the skill to learn from: a
+# fraction of one cycle, or a run ended at its start.
+MIN_DEMONSTRATION_S = 2.0
 
 # A named run that ended like this cannot teach the skill: why, for the refusal.
 _NOT_TRAINABLE = {
@@ -38,6 +41,10 @@ _NOT_TRAINABLE = {
     RunStatus.INTERRUPTED.value: "interrupted (the server stopped while it recorded)",
     RunStatus.FAULTED.value: "faulted (a safety stop ended it)",
 }
+
+
+def too_short(r: Run) -> bool:
+    return r.n_samples < MIN_DEMONSTRATION_S * r.sample_rate_hz
 
 
 def untrainable(runs: list[Run]) -> str:
@@ -49,14 +56,17 @@ def untrainable(runs: list[Run]) -> str:
             why.setdefault(f"{r.kind}, not a demonstration", []).append(int(r.id or 0))
         elif r.status in _NOT_TRAINABLE:
             why.setdefault(_NOT_TRAINABLE[r.status], []).append(int(r.id or 0))
+        elif too_short(r):
+            why.setdefault(f"shorter than {MIN_DEMONSTRATION_S:g} s", []).append(int(r.id or 0))
     return "; ".join(
         f"run{'s' if len(ids) > 1 else ''} {ids} {reason}" for reason, ids in why.items()
     )
 
 
 def training_runs(db: Session, run_ids: list[int] | None, surfaces: list[str] | None) -> list[Run]:
-    """The selection: the runs named (each a demonstration that completed, or was stopped), plus
-    every completed demonstration on the surfaces named."""
+    """The selection: the runs named (each a demonstration that completed, or was stopped, and
+    lasted `MIN_DEMONSTRATION_S` at least), plus every completed demonstration that long on the
+    surfaces named."""
     runs: list[Run] = []
     if run_ids:
         got = [db.get(Run, i) for i in run_ids]
@@ -79,7 +89,7 @@ def training_runs(db: Session, run_ids: list[int] | None, surfaces: list[str] | 
                 .where(Run.status == RunStatus.COMPLETED.value)
                 .order_by(col(Run.id))
             ).all()
-            if r.id not in known
+            if r.id not in known and not too_short(r)
         ]
     if len(runs) < MIN_DEMONSTRATIONS:
         raise Conflict(

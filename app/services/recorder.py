@@ -279,10 +279,12 @@ class Recorder:
         return RunStatus.COMPLETED  # the plan ran out (autonomous)
 
     def _check_operator(self, a: _Active) -> None:
-        """A virtual operator that has finished its cycles ends the demonstration: complete."""
+        """A virtual operator that has finished its cycles ends the demonstration: complete. Only
+        a run that a virtual operator demonstrates: a person's ends when they stop it."""
         snap = self.link.snapshot
         if (
             a.mode is Mode.DEMONSTRATION
+            and a.virtual_operator
             and a.end_status is None
             and snap is not None
             and operator_done(snap)

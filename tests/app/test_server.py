@@ -192,6 +192,42 @@ def test_stop_protective_stop_reset_and_safety_events(server) -> None:
     assert [e["reason"] for e in events[:2]] == ["protective_stop", "protective_stop"]
 
 
+def test_a_hand_demonstration_after_a_virtual_one_records_until_it_is_stopped(server) -> None:
+    """A virtual operator that finished its cycles stays attached to the simulated cell, done:
+    a person's demonstration after it must not be ended as that operator's, after a few ticks."""
+    client, keys, _ = server
+    op = keys["operator"]
+    body = {"surface": "whiteboard", "virtual_operator": "expert", "cycles": 1}
+    first = client.post("/api/v1/demonstrations", json=body, headers=op)
+    assert first.status_code == 201, first.text
+    ended = poll(
+        lambda: client.get(f"/api/v1/runs/{first.json()['id']}", headers=op).json(),
+        lambda r: r["status"] != "recording",
+        "the expert's demonstration to end",
+        timeout_s=DEADLINE_S,
+    )
+    assert ended["status"] == "completed", ended
+    wait_mode(client, op, "idle", timeout_s=DEADLINE_S)
+    hand = client.post(
+        "/api/v1/demonstrations",
+        json={"surface": "whiteboard", "operator_label": "A. Person"},
+        headers=op,
+    )
+    assert hand.status_code == 201, hand.text
+    run_id, rate = hand.json()["id"], hand.json()["sample_rate_hz"]
+    # Two seconds of cell time recorded, and still recording: it ends when the person stops it.
+    going = poll(
+        lambda: client.get(f"/api/v1/runs/{run_id}", headers=op).json(),
+        lambda r: r["status"] != "recording" or r["n_samples"] >= 2 * rate,
+        "two seconds of the hand demonstration",
+        timeout_s=DEADLINE_S,
+    )
+    assert going["status"] == "recording", going
+    stopped = client.post(f"/api/v1/runs/{run_id}/stop", headers=op)
+    assert stopped.status_code == 200 and stopped.json()["status"] == "stopped", stopped.text
+    assert stopped.json()["n_samples"] >= 2 * rate
+
+
 def test_the_safety_limits_are_the_controller_s(server) -> None:
     client, keys, _ = server
     assert client.get("/api/v1/safety/limits").status_code == 401
