@@ -119,8 +119,11 @@ class ControlLoop:
                 c.stop()
                 return c.mode
             case ProtectiveStop(by=by):
+                raised = len(c.safety.events)
                 event = c.protective_stop(by)
-                self._on_event(event)
+                # A STOP while one is latched is the same condition: no second event, or alarm.
+                if len(c.safety.events) > raised:
+                    self._on_event(event)
                 return event
             case Reset():
                 c.reset(blocked_by=self._reset_blockers())

@@ -120,6 +120,9 @@ class SafetyMonitor:
         self._seq_f = -1
         self._stale_after = -math.inf
         self.tripped: SafetyEvent | None = None
+        # The trips since the latch, by condition: the same condition again (a second STOP while
+        # latched) is the same alarm, not a new one (ISA-18.2: one alarm per condition).
+        self._since_latch: dict[TripReason, SafetyEvent] = {}
         self.events: list[SafetyEvent] = []
         self._watch = {"handle": _SampleWatch(), "flange": _SampleWatch()}
         self._follow = [0.0, 0.0, 0.0]  # m: where the commands put the tool minus where it is
@@ -149,10 +152,16 @@ class SafetyMonitor:
     def trip(
         self, t_s: float, reason: TripReason, detail: str, backoff: bool = False
     ) -> SafetyEvent:
+        """Latch (if not latched already) and raise an event; a condition that tripped already
+        since the latch raises none, and its first event is returned."""
+        same = self._since_latch.get(reason)
+        if same is not None:
+            return same
         event = SafetyEvent(t_s, reason, detail, backoff)
         self.events.append(event)
         if self.tripped is None:
             self.tripped = event
+        self._since_latch[reason] = event
         return event
 
     def warn(self, t_s: float, reason: TripReason, detail: str) -> SafetyEvent:
@@ -162,6 +171,7 @@ class SafetyMonitor:
 
     def reset(self) -> None:
         self.tripped = None
+        self._since_latch = {}
         # Sensors are judged afresh after a reset.
         self._last_new_t = {"handle": math.nan, "flange": math.nan}
         self._seq_h = self._seq_f = -1

@@ -162,3 +162,39 @@ def test_protective_stop_latches_stops_the_spindle_and_needs_a_reset() -> None:
     with pytest.raises(ModeError):
         t.wait(0)
     _assert_latched_until_reset(s)
+
+
+def test_one_event_per_condition_while_latched() -> None:
+    """A second STOP while the first is latched raises no second event (one alarm per
+    condition); after a reset the STOP is a new one."""
+    s = session()
+    s.loop.submit(StartDemonstration())
+    s.loop.run_for(0.05)
+    s.loop.submit(ProtectiveStop(by="A"))
+    s.loop.run_for(0.02)
+    s.loop.submit(ProtectiveStop(by="B"))
+    s.loop.run_for(0.02)
+    stops = [e for e in s.loop.events if e.reason is TripReason.PROTECTIVE_STOP]
+    assert len(stops) == 1 and stops[0].detail == "protective stop pressed by A", stops
+    assert [e.reason for e in s.loop.events] == [TripReason.PROTECTIVE_STOP]
+    s.loop.submit(Reset())
+    s.loop.run_for(0.02)
+    s.loop.submit(ProtectiveStop(by="C"))
+    s.loop.run_for(0.02)
+    assert [e.detail for e in s.loop.events if e.reason is TripReason.PROTECTIVE_STOP] == [
+        "protective stop pressed by A",
+        "protective stop pressed by C",
+    ]
+
+
+def test_the_monitor_latches_the_first_trip_and_each_condition_once() -> None:
+    from controller.safety import SafetyMonitor
+
+    m = SafetyMonitor(SafetyLimits(), 500.0, 500.0)
+    first = m.trip(1.0, TripReason.PROTECTIVE_STOP, "pressed by A")
+    assert m.trip(1.1, TripReason.PROTECTIVE_STOP, "pressed by B") is first
+    force = m.trip(1.2, TripReason.FORCE, "over 80 N")
+    assert m.tripped is first and m.events == [first, force]
+    m.reset()
+    again = m.trip(2.0, TripReason.PROTECTIVE_STOP, "pressed by C")
+    assert again is not first and m.tripped is again and m.events == [first, force, again]

@@ -36,63 +36,64 @@ def _alarms(client: TestClient, headers: dict[str, str], n: int, **params) -> li
 
 
 @BOTH_DATABASES
-def test_three_protective_stops_three_alarms_acknowledged_once_and_cleared_by_the_reset(
+def test_three_protective_stops_one_alarm_acknowledged_once_and_cleared_by_the_reset(
     server,
 ) -> None:
     client, keys, _ = server
     op, viewer = keys["operator"], keys["viewer"]
     assert client.get("/api/v1/alarms", headers=viewer).json() == []
-    for _ in range(3):  # three STOPs in a row, one trip
+    for _ in range(3):  # three STOPs in a row: one trip, one condition, one alarm (ISA-18.2)
         assert client.post("/api/v1/safety/protective-stop", headers=viewer).status_code == 200
         wait_mode(client, viewer, "fault", timeout_s=60)
-    alarms = _alarms(client, viewer, 3)
-    assert len(alarms) == 3 and [a["id"] for a in alarms] == sorted(a["id"] for a in alarms)[::-1]
-    for a in alarms:
-        assert a["priority"] == "medium" and a["reason"] == "protective_stop" and a["active"], a
-        # The software STOP is a protective stop, and names who pressed it, from where.
-        assert a["text"].startswith("Protective stop: protective stop pressed by Viewer Tester, ")
-        assert a["run_id"] is None
-        assert not a["acknowledged"] and a["acknowledged_at"] is None
-    assert [a["first_out"] for a in alarms] == [False, False, True]  # the oldest
+    alarms = _alarms(client, viewer, 1)
+    assert len(alarms) == 1, alarms
+    (a,) = alarms
+    assert a["priority"] == "medium" and a["reason"] == "protective_stop" and a["active"], a
+    # The software STOP is a protective stop, and names who pressed it, from where.
+    assert a["text"].startswith("Protective stop: protective stop pressed by Viewer Tester, ")
+    assert a["run_id"] is None and a["first_out"]
+    assert not a["acknowledged"] and a["acknowledged_at"] is None
     assert client.get("/api/v1/alarms", params={"active": True}, headers=viewer).json() == alarms
     # Acknowledged once; again changes nothing.
-    newest = alarms[0]["id"]
-    acked = client.post(f"/api/v1/alarms/{newest}/ack", headers=op).json()
+    acked = client.post(f"/api/v1/alarms/{a['id']}/ack", headers=op).json()
     assert acked["acknowledged"] and acked["active"]
     assert acked["acknowledged_by"] == "Operator Tester"  # the person the key belongs to
     # The clock past the first acknowledgement: a second one that wrote would say a later time.
     acked_at = datetime.fromisoformat(acked["acknowledged_at"]).replace(tzinfo=UTC)
     while datetime.now(UTC) <= acked_at:
         time.sleep(0.001)
-    again = client.post(f"/api/v1/alarms/{newest}/ack", headers=keys["admin"]).json()
+    again = client.post(f"/api/v1/alarms/{a['id']}/ack", headers=keys["admin"]).json()
     assert again == acked
     r = client.post("/api/v1/alarms/999999/ack", headers=op)
     assert r.status_code == 404 and "no alarm 999999" in r.json()["detail"]
-    # The reset clears the trip's alarms before it answers.
+    # The reset clears the trip's alarms before it answers: every event of the trip is stored
+    # by then, so the two later presses made none.
     r = client.post("/api/v1/safety/reset", headers=op)
-    assert r.status_code == 200 and "3 alarm(s) cleared" in r.json()["detail"], r.text
-    cleared = client.get("/api/v1/alarms", headers=viewer).json()
-    assert [a["id"] for a in cleared] == [a["id"] for a in alarms]
-    assert not any(a["active"] for a in cleared)
-    assert [a["first_out"] for a in cleared] == [False, False, True]
-    assert cleared[0]["acknowledged_at"] == acked["acknowledged_at"]
+    assert r.status_code == 200 and "1 alarm(s) cleared" in r.json()["detail"], r.text
+    (cleared,) = client.get("/api/v1/alarms", headers=viewer).json()
+    assert cleared["id"] == a["id"] and not cleared["active"] and cleared["first_out"]
+    assert cleared["acknowledged_at"] == acked["acknowledged_at"]
     assert client.get("/api/v1/alarms", params={"active": True}, headers=viewer).json() == []
-    assert len(client.get("/api/v1/alarms", params={"active": False}, headers=viewer).json()) == 3
     r = client.post("/api/v1/safety/reset", headers=op)
     assert r.status_code == 409 and "nothing to reset" in r.json()["detail"]
-    # A person yanks the handle during a demonstration: a new trip, high priority, first out.
+    # A person yanks the handle during a demonstration: a new trip, high priority, first out;
+    # a STOP pressed while it is latched is another condition, another alarm, not first out.
     body = {"surface": "whiteboard", "operator_label": "tester"}
     run = client.post("/api/v1/demonstrations", json=body, headers=op).json()
     push = {"force": [0, 0, -150], "duration_s": 1.0}
     assert client.post("/api/v1/sim/human-force", json=push, headers=op).status_code == 200
     wait_mode(client, viewer, "fault", timeout_s=60)
-    alarms = _alarms(client, viewer, 4)
-    limit = alarms[0]
+    assert client.post("/api/v1/safety/protective-stop", headers=viewer).status_code == 200
+    alarms = _alarms(client, viewer, 3)
+    stop, limit, old = alarms
     assert limit["reason"] == "force_limit" and limit["priority"] == "high", limit
     assert limit["first_out"] and limit["active"] and limit["run_id"] == run["id"]
     assert limit["text"].startswith("Force limit: |") and "over 80 N" in limit["text"]
-    assert [a["active"] for a in alarms[1:]] == [False, False, False]
-    assert client.get("/api/v1/alarms", params={"limit": 1}, headers=viewer).json() == [limit]
+    assert stop["reason"] == "protective_stop" and stop["active"] and not stop["first_out"]
+    assert old["id"] == a["id"] and not old["active"]
+    assert client.get("/api/v1/alarms", params={"limit": 1}, headers=viewer).json() == [stop]
+    r = client.post("/api/v1/safety/reset", headers=op)
+    assert r.status_code == 200 and "2 alarm(s) cleared" in r.json()["detail"], r.text
 
 
 def test_a_trip_that_begins_right_after_a_reset_stays_active(server) -> None:
