@@ -97,6 +97,10 @@ class SafetyEventRow(SQLModel, table=True):
     acknowledged_by: str | None = Field(default=None, max_length=100)
     cleared_at: datetime | None = Field(default=None, index=True)  # one value per reset
     cleared_by: str | None = Field(default=None, max_length=100)
+    # Shelved: not announced until `shelved_until` (a time limit is required), with the reason.
+    shelved_until: datetime | None = None
+    shelved_by: str | None = Field(default=None, max_length=100)
+    shelved_reason: str | None = Field(default=None, max_length=300)
 
 
 class InkWhen(enum.StrEnum):

@@ -267,6 +267,17 @@ class AlarmPublic(BaseModel):
     acknowledged: bool
     acknowledged_at: datetime | None
     acknowledged_by: str | None
+    shelved: bool = Field(description="shelved now: listed, not announced, until shelved_until")
+    shelved_until: datetime | None
+    shelved_by: str | None
+    shelved_reason: str | None
+
+
+class AlarmShelve(JsonInput):
+    model_config = ConfigDict(extra="forbid")
+
+    reason: str = Field(min_length=1, max_length=300, description="why it is shelved, kept")
+    minutes: float = Field(gt=0, le=480, description="how long: at most a shift (8 h)")
 
 
 class CellState(BaseModel):

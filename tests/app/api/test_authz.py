@@ -62,6 +62,9 @@ REQUIRED: dict[tuple[str, str], Role] = {
     ("GET", "/api/v1/safety/limits"): V,
     ("GET", "/api/v1/alarms"): V,
     ("POST", "/api/v1/alarms/{alarm_id}/ack"): OP,
+    ("POST", "/api/v1/alarms/ack-all"): OP,
+    ("POST", "/api/v1/alarms/{alarm_id}/shelve"): OP,
+    ("POST", "/api/v1/alarms/{alarm_id}/unshelve"): OP,
     ("POST", "/api/v1/ws-ticket"): V,
     ("GET", "/api/v1/session"): V,  # any role: who the caller is
     ("GET", "/api/v1/training-runs"): V,

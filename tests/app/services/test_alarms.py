@@ -4,7 +4,7 @@
 from __future__ import annotations
 
 import time
-from datetime import UTC, datetime
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
 import msgpack
@@ -15,10 +15,10 @@ from sqlalchemy import text
 
 from app.db import alembic_config, make_engine, upgrade
 from app.main import create_app
-from app.services.alarms import priority
+from app.services.alarms import priority, shelved
 from app.services.auth import create_key
 from app.settings import Settings
-from app.tables import Role
+from app.tables import Role, SafetyEventRow
 from controller.commands import ProtectiveStop, Reset
 from tests.app.databases import BOTH_DATABASES
 from tests.app.waits import wait_mode
@@ -182,3 +182,66 @@ def test_stored_stops_of_the_old_name_migrate_to_protective_stop_and_back(tmp_pa
     command.downgrade(alembic_config(url), "0008")
     assert reasons() == ["estop", "force_limit", "estop"]
     engine.dispose()
+
+
+def test_alarms_are_acknowledged_all_at_once_and_shelved_with_a_reason_for_a_time(
+    server,
+) -> None:
+    client, keys, _ = server
+    op, viewer = keys["operator"], keys["viewer"]
+    # Two conditions in one trip: a person's yank (force limit), then a STOP while latched.
+    run = client.post("/api/v1/demonstrations", json={"surface": "whiteboard"}, headers=op).json()
+    push = {"force": [0, 0, -150], "duration_s": 1.0}
+    assert client.post("/api/v1/sim/human-force", json=push, headers=op).status_code == 200
+    wait_mode(client, viewer, "fault", timeout_s=60)
+    assert client.post("/api/v1/safety/protective-stop", headers=viewer).status_code == 200
+    stop, limit = _alarms(client, viewer, 2)
+    assert limit["run_id"] == run["id"] and not limit["shelved"] and not stop["shelved"]
+    # Shelving: a reason and a time limit are required, and only an operator may.
+    bad_bodies = [
+        {"minutes": 10},
+        {"reason": "", "minutes": 10},
+        {"reason": "x", "minutes": 0},
+        {"reason": "x", "minutes": 481},
+        {"reason": "x", "minutes": 10, "more": 1},
+    ]
+    for bad in bad_bodies:
+        r = client.post(f"/api/v1/alarms/{stop['id']}/shelve", json=bad, headers=op)
+        assert r.status_code == 422, (bad, r.text)
+    body = {"reason": "stop button under test", "minutes": 30}
+    r = client.post(f"/api/v1/alarms/{stop['id']}/shelve", json=body, headers=viewer)
+    assert r.status_code == 403
+    r = client.post(f"/api/v1/alarms/{stop['id']}/shelve", json=body, headers=op)
+    assert r.status_code == 200, r.text
+    shelved = r.json()
+    assert shelved["shelved"] and shelved["shelved_reason"] == "stop button under test"
+    assert shelved["shelved_by"] == "Operator Tester" and shelved["active"]
+    until = datetime.fromisoformat(shelved["shelved_until"])
+    assert 29 * 60 < (until - datetime.now(UTC)).total_seconds() <= 30 * 60
+    listed = {a["id"]: a for a in client.get("/api/v1/alarms", headers=viewer).json()}
+    assert listed[stop["id"]]["shelved"] and not listed[limit["id"]]["shelved"]
+    r = client.post(f"/api/v1/alarms/{stop['id']}/unshelve", headers=op)
+    assert r.status_code == 200 and not r.json()["shelved"] and r.json()["shelved_until"] is None
+    assert client.post("/api/v1/alarms/999999/shelve", json=body, headers=op).status_code == 404
+    # Acknowledge all: both at once, by one person; again acknowledges nothing.
+    r = client.post("/api/v1/alarms/ack-all", headers=viewer)
+    assert r.status_code == 403
+    acked = client.post("/api/v1/alarms/ack-all", headers=op).json()
+    assert [a["id"] for a in acked] == [stop["id"], limit["id"]]
+    assert all(a["acknowledged"] and a["acknowledged_by"] == "Operator Tester" for a in acked)
+    assert client.post("/api/v1/alarms/ack-all", headers=op).json() == []
+    # A cleared alarm has nothing to shelve.
+    assert client.post("/api/v1/safety/reset", headers=op).status_code == 200
+    r = client.post(f"/api/v1/alarms/{stop['id']}/shelve", json=body, headers=op)
+    assert r.status_code == 409 and "cleared" in r.json()["detail"], r.text
+
+
+def test_a_shelved_alarm_comes_back_when_its_time_runs_out() -> None:
+    row = SafetyEventRow(id=1, cell_t_s=0.0, reason="force_limit", detail="")
+    now = datetime.now(UTC)
+    row.shelved_until = now + timedelta(minutes=1)
+    assert shelved(row, now) and not shelved(row, now + timedelta(minutes=1))
+    row.shelved_until = (now + timedelta(minutes=1)).replace(tzinfo=None)  # as SQLite answers
+    assert shelved(row, now)
+    row.cleared_at = now  # the reset ended its trip: nothing to announce
+    assert not shelved(row, now)
