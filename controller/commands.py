@@ -64,6 +64,30 @@ class SetSpindle:
 
 
 @dataclass(frozen=True)
+class Retract:
+    """Idle only: lift the tool straight up off the part, slowly, `RETRACT_M` above where it
+    starts (or until the workspace's top stops it). A reset comes first after a trip."""
+
+
+@dataclass(frozen=True)
+class Jog:
+    """Idle only: move at reduced speed along `direction` (a unit axis vector in the world frame)
+    while the hold lasts: each Jog, or JogHold, holds it `JOG_HOLD_S` longer; when the holds
+    lapse the tool stops. Never presses: toward the part it stops at contact."""
+
+    direction: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class JogHold:
+    """Keep the jog under way moving (a hold-to-run button still held); refused if none is."""
+
+
+@dataclass(frozen=True)
+class JogStop:
+    """End a jog or a retract at once (the button let go)."""
+
+
 class Extension:
     """A command of one backend's own, beyond what every cell understands (the simulation's
     pushes, faults and workpieces: sim/commands.py). Each kind is a subclass. The loop takes it
@@ -86,6 +110,10 @@ Command = (
     | SetAdmittance
     | SetSafetyLimits
     | SetSpindle
+    | Retract
+    | Jog
+    | JogHold
+    | JogStop
     | Extension
 )
 

@@ -31,6 +31,13 @@ APPROACH_ARRIVED_M = 0.001  # distance to that point that counts as arrived
 APPROACH_AT_REST_M_S = 0.003  # tool speed below which it counts as at rest
 APPROACH_GAIN_PER_S = 3.0  # the servo's velocity per metre of position error
 
+# An operator's own motion while idle, after a stop: slow, and through the same safety checks
+# and clamps as every other command.
+RETRACT_M = 0.02  # a retract lifts the tool this far above where it starts
+RETRACT_SPEED_M_S = 0.01
+JOG_SPEED_M_S = 0.005  # reduced speed: a fortieth of the speed limit
+JOG_HOLD_S = 0.2  # a jog stops when no hold came for this long (cell time)
+
 
 class TickOutput(NamedTuple):
     v_cmd: np.ndarray  # (3,) velocity sent to the cell
@@ -94,6 +101,10 @@ class Controller:
         self._t = 0.0
         self._v_sent: np.ndarray | None = None  # (3,) what the cell applied last tick
         self._surface_z = float(info.workpiece_origin_m[2])
+        self._z: float | None = None  # the tool's height at the last tick
+        self._lift_to_z: float | None = None  # a retract under way: the height it ends at
+        self._jog_v: tuple[float, float, float] | None = None  # a jog under way: its velocity
+        self._jog_until = 0.0  # cell time its last hold lasts to
 
     # --- commands (called by the loop between ticks) ---------------------------------------------
     @property
@@ -150,6 +161,8 @@ class Controller:
         detail = f"protective stop pressed by {by}" if by else "protective stop pressed"
         event = self.safety.trip(self._t, TripReason.PROTECTIVE_STOP, detail)
         self._brake_pending = True
+        self._lift_to_z = None
+        self._jog_v = None
         self.modes.fault()
         self.phase = Phase.NONE
         self._backoff_from_z = None
@@ -180,6 +193,50 @@ class Controller:
         self.modes.reset()
         self._to_idle()
 
+    def retract(self) -> None:
+        """Lift the tool straight up, slowly, `RETRACT_M` above where it is (idle only)."""
+        self._require_idle_motion("retract")
+        z = self._z
+        if z is None:
+            raise ModeError("no reading yet: the cell's position is not known")
+        self._jog_v = None
+        self._lift_to_z = z + RETRACT_M
+        self.phase = Phase.LIFT
+
+    def jog(self, direction: tuple[float, float, float]) -> None:
+        """Start a jog along a unit axis, or hold the one under way (idle only)."""
+        self._require_idle_motion("jog")
+        d = tuple(float(c) for c in direction)
+        if len(d) != 3 or sorted(abs(c) for c in d) != [0.0, 0.0, 1.0]:
+            raise ConfigError(f"a jog's direction is one axis, +1 or -1 on it: not {direction}")
+        self._lift_to_z = None
+        self._jog_v = (d[0] * JOG_SPEED_M_S, d[1] * JOG_SPEED_M_S, d[2] * JOG_SPEED_M_S)
+        self._jog_until = self._t + JOG_HOLD_S
+        self.phase = Phase.JOG
+
+    def jog_hold(self) -> None:
+        if self.phase is not Phase.JOG or self.mode is not Mode.IDLE:
+            raise ModeError("no jog under way to hold: it stopped (start it again)")
+        self._jog_until = self._t + JOG_HOLD_S
+
+    def jog_stop(self) -> None:
+        """End a jog or a retract: the tool holds where it is."""
+        if self.mode is Mode.IDLE and self.phase in (Phase.JOG, Phase.LIFT):
+            self._end_idle_motion()
+
+    def _require_idle_motion(self, what: str) -> None:
+        if self.mode is Mode.FAULT:
+            raise ModeError(f"cannot {what}: a stop is latched, reset it first")
+        if self.mode is not Mode.IDLE:
+            raise ModeError(f"cannot {what} during {self.mode.name.lower()}; stop the run first")
+        if self._tare_pending:
+            raise ModeError(f"cannot {what} while taring")
+
+    def _end_idle_motion(self) -> None:
+        self._lift_to_z = None
+        self._jog_v = None
+        self.phase = Phase.NONE
+
     def request_tare(self) -> None:
         if self._last_wrench is not None and self._last_wrench.in_contact:
             raise ModeError("cannot tare in contact: lift the tool off the workpiece first")
@@ -198,6 +255,8 @@ class Controller:
 
     def _to_idle(self) -> None:
         self.phase = Phase.NONE
+        self._lift_to_z = None
+        self._jog_v = None
         self.plan = None
         self.source = None
         self._backoff_from_z = None
@@ -217,6 +276,7 @@ class Controller:
         # The reading as lists, once: the safety checks and the wrench read the same lists.
         h, f = r.handle.wrench.tolist(), r.flange.wrench.tolist()
         pos, vel = r.tcp_pos_m.tolist(), r.tcp_vel_m_s.tolist()
+        self._z = pos[2]
         if not safety.latched:
             event, warning = safety.check_tick(r, h, f, pos, vel, self._v_sent, self.period_s)
             if warning is not None:
@@ -238,6 +298,8 @@ class Controller:
                     warnings = (*warnings, warning)
         if event is not None and self.modes.mode is not Mode.FAULT:
             self._brake_pending = True
+            self._lift_to_z = None
+            self._jog_v = None
             self.modes.fault()
             self.phase = Phase.BACKOFF if event.backoff else Phase.NONE
             self._backoff_from_z = float(r.tcp_pos_m[2]) if event.backoff else None
@@ -265,7 +327,7 @@ class Controller:
                     safety.restart_following()  # the brake resets the servo's set-point
                 f_delta = _ZERO3
             elif mode is Mode.IDLE:
-                v = _ZERO3
+                v = self._idle_motion(r.t_s, pos[2], w.in_contact)
                 f_delta = _ZERO3
             else:
                 v, f_ref, f_delta, finished = self._autonomous(r, w)
@@ -284,6 +346,25 @@ class Controller:
             finished,
             warnings,
         )
+
+    def _idle_motion(self, t: float, z: float, in_contact: bool) -> np.ndarray:
+        """The operator's retract or jog, or nothing: the robot holds still."""
+        if self.phase is Phase.LIFT:
+            assert self._lift_to_z is not None
+            if z < self._lift_to_z:
+                return np.array([0.0, 0.0, RETRACT_SPEED_M_S])
+            self._end_idle_motion()
+        elif self.phase is Phase.JOG:
+            assert self._jog_v is not None
+            if t <= self._jog_until:
+                vx, vy, vz = self._jog_v
+                if in_contact and vz < 0.0:
+                    # A jog never presses: toward the part it ends at contact.
+                    self._end_idle_motion()
+                    return _ZERO3
+                return np.array([vx, vy, vz])
+            self._end_idle_motion()  # the holds lapsed: the button was let go, or the link lost
+        return _ZERO3
 
     def _collect_tare(self, r: CellReading) -> None:
         # Only fresh samples count: a register read twice, or before the first sample, is not data.

@@ -22,8 +22,12 @@ from controller.cell import Cell, CellCommand, CellReading, Extensible
 from controller.commands import (
     Command,
     Extension,
+    Jog,
+    JogHold,
+    JogStop,
     ProtectiveStop,
     Reset,
+    Retract,
     SetAdmittance,
     SetSafetyLimits,
     SetSpindle,
@@ -36,7 +40,7 @@ from controller.commands import (
 from controller.config import ControllerConfig
 from controller.core import Controller, TickOutput
 from controller.errors import CellError, ControllerError, ModeError
-from controller.modes import Mode
+from controller.modes import Mode, Phase
 from controller.record import COL, N_COLUMNS, Rows, TickBuffer, tick_row
 from controller.safety import SafetyEvent, TripReason
 from controller.snapshot import LoopHealth, Snapshot
@@ -129,6 +133,18 @@ class ControlLoop:
                 c.reset(blocked_by=self._reset_blockers())
                 self._last_failure = None
                 return c.mode
+            case Retract():
+                c.retract()
+                return c.phase
+            case Jog(direction=direction):
+                c.jog(direction)
+                return c.phase
+            case JogHold():
+                c.jog_hold()
+                return c.phase
+            case JogStop():
+                c.jog_stop()
+                return c.phase
             case Tare():
                 c.request_tare()
                 return None
@@ -419,13 +435,14 @@ class ControlLoop:
         return True
 
     def busy(self) -> bool:
-        """Anything to do: a run, a fault's motion, a pending tare, a queued command, or what a
-        backend's own command started (a person's push on a simulated cell, a fault injected into
-        it or still to come); otherwise the cell is at rest."""
+        """Anything to do: a run, a fault's motion, an operator's retract or jog, a pending tare,
+        a queued command, or what a backend's own command started (a person's push on a simulated
+        cell, a fault injected into it or still to come); otherwise the cell is at rest."""
         c = self.controller
         cell = self.cell
         return (
             c.mode is not Mode.IDLE
+            or c.phase is not Phase.NONE
             or c.tare_pending
             or not self._queue.empty()
             or not self._urgent.empty()

@@ -21,6 +21,8 @@ class Phase(enum.IntEnum):
     POLISH = 3
     RETRACT = 4
     BACKOFF = 5  # after a force trip: leaving the surface
+    LIFT = 6  # idle: an operator's retract, the pad lifted off the part
+    JOG = 7  # idle: an operator's hold-to-run jog at reduced speed
 
 
 _ALLOWED: dict[Mode, frozenset[Mode]] = {

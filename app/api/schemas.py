@@ -348,6 +348,29 @@ class Message(BaseModel):
     detail: str
 
 
+JOG_AXES = {
+    "x+": (1.0, 0.0, 0.0), "x-": (-1.0, 0.0, 0.0),
+    "y+": (0.0, 1.0, 0.0), "y-": (0.0, -1.0, 0.0),
+    "z+": (0.0, 0.0, 1.0), "z-": (0.0, 0.0, -1.0),
+}  # fmt: skip
+
+
+class JogStart(JsonInput):
+    model_config = ConfigDict(extra="forbid")
+
+    direction: Literal["x+", "x-", "y+", "y-", "z+", "z-"] = Field(
+        description="the world axis and its sense (z up, away from the part)"
+    )
+
+
+class MotionPublic(BaseModel):
+    detail: str
+    phase: str = Field(description="the cell's phase after the command: lift, jog or none")
+    hold_ms: float | None = Field(
+        default=None, description="a jog: it stops unless held again within this long"
+    )
+
+
 class Ticket(BaseModel):
     ticket: str
     expires_in_s: float

@@ -524,3 +524,60 @@ def test_events_report_run_start_and_end(server) -> None:
     assert runs[-1]["n_samples"] > 1000
     modes = [m["mode"] for m in seen if m.get("type") == "mode"]
     assert "demonstration" in modes and modes[-1] == "idle"
+
+
+def test_after_a_stop_the_operator_retracts_and_jogs_the_tool_through_the_api(server) -> None:
+    client, keys, _ = server
+    op = keys["operator"]
+
+    def cell() -> dict:
+        return client.get("/api/v1/cell", headers=op).json()
+
+    run = client.post(
+        "/api/v1/demonstrations", json={"surface": "whiteboard", "operator_label": "p"}, headers=op
+    ).json()
+    push = {"force": [0, 0, -15], "duration_s": 2.0}
+    assert client.post("/api/v1/sim/human-force", json=push, headers=op).status_code == 200
+    poll(cell, lambda c: c["in_contact"], "the pad pressed on the part", DEADLINE_S)
+    assert client.post("/api/v1/safety/protective-stop", headers=op).status_code == 200
+    wait_mode(client, op, "fault", timeout_s=DEADLINE_S)
+    r = client.post("/api/v1/motion/retract", headers=op)
+    assert r.status_code == 409 and "reset it first" in r.json()["detail"], r.text
+    assert client.post("/api/v1/safety/reset", headers=op).status_code == 200
+    wait_mode(client, op, "idle", timeout_s=DEADLINE_S)
+    assert client.post("/api/v1/motion/retract", headers=keys["viewer"]).status_code == 403
+    r = client.post("/api/v1/motion/retract", headers=op)
+    assert r.status_code == 200 and r.json()["phase"] == "lift", r.text
+    lifted = poll(
+        cell,
+        lambda c: c["phase"] == "none" and not c["in_contact"],
+        "the retract to lift the pad off the part",
+        DEADLINE_S,
+    )
+    assert lifted["mode"] == "idle"
+    # Hold-to-run: the jog moves while held and stops when let go; a hold after it is a 409.
+    for bad in ({"direction": "w+"}, {"direction": "z+", "speed": 1}, {}):
+        assert client.post("/api/v1/motion/jog", json=bad, headers=op).status_code == 422
+    r = client.post("/api/v1/motion/jog", json={"direction": "z+"}, headers=op)
+    assert r.status_code == 200 and r.json()["phase"] == "jog" and r.json()["hold_ms"] == 200
+    assert client.post("/api/v1/motion/jog/hold", headers=op).status_code in (200, 409)
+    r = client.post("/api/v1/motion/jog/stop", headers=op)
+    assert r.status_code == 200 and r.json()["phase"] == "none", r.text
+    r = client.post("/api/v1/motion/jog/hold", headers=op)
+    assert r.status_code == 409 and "no jog under way" in r.json()["detail"], r.text
+    # A jog left alone stops by itself: its holds lapse.
+    r = client.post("/api/v1/motion/jog", json={"direction": "x+"}, headers=op)
+    assert r.status_code == 200, r.text
+    poll(cell, lambda c: c["phase"] == "none", "the jog to stop when its holds lapse", DEADLINE_S)
+    assert run["id"] > 0
+    # The jog's start and stop are in the audit log; its hold messages are not.
+    eng = keys["engineer"]
+    entries = poll(
+        lambda: client.get("/api/v1/audit", params={"action": "motion"}, headers=eng).json(),
+        lambda e: sum("/motion/jog:" in x["action"] for x in e) >= 3,
+        "the jogs in the audit log",
+        DEADLINE_S,
+    )
+    actions = [x["action"] for x in entries]
+    assert not any("jog/hold" in a for a in actions), actions
+    assert any("/motion/jog/stop" in a for a in actions) and any("retract" in a for a in actions)

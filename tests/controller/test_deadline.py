@@ -273,7 +273,11 @@ def test_on_the_real_clock_every_tick_is_counted_on_the_grid_and_never_early() -
     pacer = DeadlinePacer(1e-3)
     pacer.start()
     deadlines = []
+    skipped_before = 0
     for _ in range(200):
+        # A late tick counts the grid points after its own deadline that it skips: those the
+        # last wait counted lie beyond the last deadline seen here.
+        skipped_before = pacer.skipped
         deadline = pacer.wait()
         assert time.monotonic_ns() >= deadline
         deadlines.append(deadline)
@@ -282,5 +286,5 @@ def test_on_the_real_clock_every_tick_is_counted_on_the_grid_and_never_early() -
     assert all((d - deadlines[0]) % pacer.period_ns == 0 for d in deadlines)
     assert all(s >= 1 for s in steps), "never the same deadline twice, never backwards"
     # Every grid point from the first deadline to the last was either run or skipped.
-    assert (deadlines[-1] - deadlines[0]) // pacer.period_ns == 199 + pacer.skipped
+    assert (deadlines[-1] - deadlines[0]) // pacer.period_ns == 199 + skipped_before
     assert pacer.skipped == 0 or pacer.stats.late > 0, "only a late tick skips"

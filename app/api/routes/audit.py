@@ -156,7 +156,9 @@ WRITE_METHODS = frozenset({"POST", "PUT", "PATCH", "DELETE"})
 AUDITED_PREFIX = "/api/v1/"
 # Taking a websocket ticket changes nothing (the socket only reads), and the console takes one for
 # every socket it opens.
-NOT_COMMANDS = frozenset({("POST", "/api/v1/ws-ticket")})
+# A jog's hold messages come every 100 ms while a button is held: the jog's start and stop are
+# the commands.
+NOT_COMMANDS = frozenset({("POST", "/api/v1/ws-ticket"), ("POST", "/api/v1/motion/jog/hold")})
 ANSWER_MAX_BYTES = 4096  # of an error's answer, for its detail
 WHY_MAX = 300  # characters of an error's detail in the outcome
 _PARAM = re.compile(r"\{(\w+)(?::\w+)?\}")

@@ -24,14 +24,17 @@ from app.api.deps import (
     command,
 )
 from app.api.schemas import (
+    JOG_AXES,
     CellState,
     ControllerParams,
     FaultPublic,
     Health,
     HumanForce,
     InkMapPublic,
+    JogStart,
     LoopState,
     Message,
+    MotionPublic,
     ResetPublic,
     SafetyEventPublic,
     SafetyLimitsPublic,
@@ -41,7 +44,9 @@ from app.cellproc.link import CellLost
 from app.services import await_ticket, faults
 from app.tables import SafetyEventRow
 from controller.admittance import AdmittanceParams
-from controller.commands import SetAdmittance, Tare
+from controller.commands import Jog, JogHold, JogStop, Retract, SetAdmittance, Tare
+from controller.core import JOG_HOLD_S, JOG_SPEED_M_S, RETRACT_M, RETRACT_SPEED_M_S
+from controller.modes import Phase
 from sim.commands import SimPush
 from sim.ink import InkSpec
 
@@ -216,6 +221,48 @@ router.add_api_route(
     name="protective_stop",
     summary="Protective Stop (old path: use POST /safety/protective-stop)",
 )
+
+
+def _phase_name(phase: Any) -> str:
+    return Phase(int(phase)).name.lower()
+
+
+@router.post("/motion/retract", response_model=MotionPublic, responses=ERRORS)
+async def retract(svc: Service, _: OperatorInControl) -> MotionPublic:
+    """Lift the tool straight up off the part, slowly, after a stop: idle only (a latched stop
+    is reset first), for whoever holds control, through the same safety checks as any motion."""
+    phase = await command(svc, Retract())
+    return MotionPublic(
+        detail=f"retracting: {RETRACT_M * 1e3:g} mm up at {RETRACT_SPEED_M_S * 1e3:g} mm/s",
+        phase=_phase_name(phase),
+    )
+
+
+@router.post("/motion/jog", response_model=MotionPublic, responses=ERRORS)
+async def jog(body: JogStart, svc: Service, _: OperatorInControl) -> MotionPublic:
+    """Hold-to-run: move along one axis at reduced speed while held. The jog stops unless
+    `POST /motion/jog/hold` comes within `hold_ms` of the last (the button let go, or the
+    network lost); `POST /motion/jog/stop` ends it at once. Idle only; it never presses."""
+    phase = await command(svc, Jog(JOG_AXES[body.direction]))
+    return MotionPublic(
+        detail=f"jogging {body.direction} at {JOG_SPEED_M_S * 1e3:g} mm/s while held",
+        phase=_phase_name(phase),
+        hold_ms=JOG_HOLD_S * 1e3,
+    )
+
+
+@router.post("/motion/jog/hold", response_model=MotionPublic, responses=ERRORS)
+async def jog_hold(svc: Service, _: OperatorInControl) -> MotionPublic:
+    """The button is still held: the jog goes on another `hold_ms`. 409 once it has stopped."""
+    phase = await command(svc, JogHold())
+    return MotionPublic(detail="held", phase=_phase_name(phase), hold_ms=JOG_HOLD_S * 1e3)
+
+
+@router.post("/motion/jog/stop", response_model=MotionPublic, responses=ERRORS)
+async def jog_stop(svc: Service, _: OperatorInControl) -> MotionPublic:
+    """End a jog or a retract at once; the tool holds where it is."""
+    phase = await command(svc, JogStop())
+    return MotionPublic(detail="stopped: the tool holds", phase=_phase_name(phase))
 
 
 @router.post("/safety/reset", response_model=ResetPublic, responses=ERRORS)

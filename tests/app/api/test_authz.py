@@ -54,6 +54,10 @@ REQUIRED: dict[tuple[str, str], Role] = {
     ("GET", "/api/v1/controller/params"): V,
     ("PATCH", "/api/v1/controller/params"): E,
     ("POST", "/api/v1/sensors/tare"): OP,
+    ("POST", "/api/v1/motion/retract"): OP,
+    ("POST", "/api/v1/motion/jog"): OP,
+    ("POST", "/api/v1/motion/jog/hold"): OP,
+    ("POST", "/api/v1/motion/jog/stop"): OP,
     # Anyone who can see the cell may stop it; at a local station, anyone (see the test).
     ("POST", "/api/v1/safety/protective-stop"): V,
     ("POST", "/api/v1/safety/estop"): V,  # the old path of the protective stop
