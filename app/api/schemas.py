@@ -459,6 +459,11 @@ class TrainingPublic(BaseModel):
     model_id: int | None
     created_at: datetime
     ended_at: datetime | None
+    warnings: list[str] = Field(
+        default=[],
+        description="what to know about the runs it took (those on a nearly clean board); in "
+        "the answer to its start and to GET /training-runs/{id}, not in the listing",
+    )
 
 
 class PredictedTrial(BaseModel):
@@ -626,10 +631,13 @@ def run_public(db: Session, run: Run) -> RunPublic:
     )
 
 
-def training_public(tr: TrainingRun) -> TrainingPublic:
+def training_public(tr: TrainingRun, warnings: list[str] | None = None) -> TrainingPublic:
     # Field by field: the row's predictions (large, often left unloaded) are not part of it.
-    fields = {k: getattr(tr, k) for k in TrainingPublic.model_fields if k != "progress"}
-    return TrainingPublic.model_validate({**fields, "progress": progress_of(tr)})
+    skip = ("progress", "warnings")
+    fields = {k: getattr(tr, k) for k in TrainingPublic.model_fields if k not in skip}
+    return TrainingPublic.model_validate(
+        {**fields, "progress": progress_of(tr), "warnings": warnings or []}
+    )
 
 
 def model_public(db: Session, m: ModelRow, facts: ModelFacts) -> ModelPublic:

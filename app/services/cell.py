@@ -10,6 +10,7 @@ database is reached only from worker threads (`run_blocking`).
 from __future__ import annotations
 
 import asyncio
+import math
 import time
 from typing import Any
 
@@ -22,7 +23,7 @@ from app.db import run_blocking
 from app.services.control import Control
 from app.services.errors import Conflict
 from app.services.recorder import Recorder
-from app.services.runs import surface_named, surface_spec
+from app.services.runs import clean_board_warning, surface_named, surface_spec
 from app.settings import Settings
 from app.tables import Run, RunKind, RunStatus, Surface
 from controller.cell import SceneView
@@ -286,6 +287,18 @@ class CellService:
                 # a demonstration before (one that finished its cycles stays attached, done).
                 commands.append(SimDetachOperator())
             commands.append(StartDemonstration())
+            meta = await asyncio.wrap_future(
+                self.link.query(
+                    "demonstration_meta", virtual_operator or operator_label, cycles, seed
+                )
+            )
+            snap = self.link.snapshot
+            if snap is not None and math.isfinite(snap.ink_removed):
+                # The ink left as the run starts; on a nearly clean board, said at once.
+                meta["ink_left_start"] = 1.0 - snap.ink_removed
+                warning = clean_board_warning(meta["ink_left_start"])
+                if warning:
+                    meta["warning"] = warning
             run = Run(
                 kind=RunKind.DEMONSTRATION.value,
                 surface_id=int(surface.id or 0),
@@ -293,11 +306,7 @@ class CellService:
                 virtual_operator=virtual_operator,
                 status=RunStatus.RECORDING.value,
                 sample_rate_hz=self.link.config.control_hz,
-                meta=await asyncio.wrap_future(
-                    self.link.query(
-                        "demonstration_meta", virtual_operator or operator_label, cycles, seed
-                    )
-                ),
+                meta=meta,
             )
             return await self._start(surface, commands, run)
 

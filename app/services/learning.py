@@ -15,7 +15,12 @@ from sqlmodel import Session, col, select
 from app.jobs.training import CV_MIN_TRIALS, artifact_from_blob, initial_progress
 from app.services.cell import CellService
 from app.services.errors import Conflict, NotFound
-from app.services.runs import surface_named
+from app.services.runs import (
+    CLEAN_BOARD_SHARE,
+    clean_board_warning,
+    ink_left_at_start,
+    surface_named,
+)
 from app.tables import (
     ActivationAction,
     ModelActivation,
@@ -45,6 +50,20 @@ _NOT_TRAINABLE = {
 
 def too_short(r: Run) -> bool:
     return r.n_samples < MIN_DEMONSTRATION_S * r.sample_rate_hz
+
+
+def training_warnings(db: Session, run_ids: list[int]) -> list[str]:
+    """What to know about the runs a training took: those on a nearly clean board."""
+    if not run_ids:
+        return []
+    runs = db.exec(select(Run).where(col(Run.id).in_(run_ids)).order_by(col(Run.id))).all()
+    clean = [int(r.id or 0) for r in runs if clean_board_warning(ink_left_at_start(r))]
+    if not clean:
+        return []
+    return [
+        f"run{'s' if len(clean) > 1 else ''} {clean} started with less than "
+        f"{CLEAN_BOARD_SHARE:.0%} of the ink left (a nearly clean board)"
+    ]
 
 
 def untrainable(runs: list[Run]) -> str:

@@ -26,9 +26,28 @@ from app.tables import (
 )
 from app.usecases.runfile import to_columns
 from controller.record import COL, N_COLUMNS
-from models.cycles import cycle_stats
+from models.cycles import cycle_stats, unwrapped_angle
 from models.geometry import CENTER_KEY, WorkpieceCircle
 from sim.surfaces import PRESETS, SurfaceSpec
+
+# A demonstration that started with less than this share of the ink left polished a clean board:
+# its forces are not the ones the marked board needs. Trained on, but flagged.
+CLEAN_BOARD_SHARE = 0.2
+
+
+def ink_left_at_start(r: Run) -> float | None:
+    v = (r.meta or {}).get("ink_left_start")
+    return float(v) if isinstance(v, int | float) else None
+
+
+def clean_board_warning(ink_left: float | None) -> str | None:
+    """What to tell whoever starts, or trains on, a run on a board with this much ink left."""
+    if ink_left is None or ink_left >= CLEAN_BOARD_SHARE:
+        return None
+    return (
+        f"{ink_left:.0%} of the ink is left, less than {CLEAN_BOARD_SHARE:.0%}: the board is "
+        "nearly clean; start on a fresh workpiece to demonstrate what the marked board needs"
+    )
 
 
 def surface_spec(row: Surface) -> SurfaceSpec:
@@ -213,28 +232,39 @@ def finish_run(
     run.ended_at = ended_at or datetime.now(UTC)
     run.n_samples = int(rows.shape[0])
     run.cycle_stats = _stats(rows, run.meta)
-    run.meta = {**dict(run.meta or {}), **outcome(rows)}
+    run.meta = {**dict(run.meta or {}), **outcome(rows, run.meta)}
     s.add(run)
     s.commit()
     s.refresh(run)
     return run
 
 
-def outcome(rows: np.ndarray) -> dict[str, Any]:
-    """What a run did, from its rows: first contact, ink removed and left, duration, forces."""
+def outcome(rows: np.ndarray, meta: dict[str, Any] | None = None) -> dict[str, Any]:
+    """What a run did, from its rows: first contact, the ink left at its start and end and what
+    it removed, duration, cycles, forces. `meta`: the run's, whose circle counts the cycles of a
+    demonstration (the controller counts an autonomous run's only)."""
     out: dict[str, Any] = {}
     if not len(rows):
         return out
     contact = rows[rows[:, COL["in_contact"]] > 0]
     if len(contact):
         out["first_contact_wp_m"] = contact[0, 1:4].tolist()
-    # What this run removed, as a fraction of the ink marked; and what is left.
+    # What this run removed, as a fraction of the ink marked; and what was left, before and after.
     ink = rows[:, COL["ink_removed"]]
     if np.isfinite(ink[0]) and np.isfinite(ink[-1]):
         out["ink_removed"] = float(ink[-1] - ink[0])
+        out["ink_left_start"] = float(1.0 - ink[0])
         out["ink_left"] = float(1.0 - ink[-1])
     out["duration_s"] = float(rows[-1, 0] - rows[0, 0])
     out["cycles_done"] = float(rows[-1, COL["cycles"]])
+    if out["cycles_done"] == 0.0 and len(contact) and meta and CENTER_KEY in meta:
+        # Turns about the circle's centre while in contact, in the run's direction.
+        circle = WorkpieceCircle.from_meta(meta, "the run's metadata")
+        phase = unwrapped_angle(
+            contact[:, COL["pos_x"]], contact[:, COL["pos_y"]], circle.center_xy
+        )
+        turns = float(np.max(circle.direction * phase)) / (2 * math.pi)
+        out["cycles_done"] = max(turns, 0.0)
     if len(contact):
         fn = -contact[:, COL["fenv_z"]]
         out["mean_fenv_n"] = float(fn.mean())

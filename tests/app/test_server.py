@@ -19,6 +19,9 @@ from app.services.auth import create_key
 from app.settings import Settings
 from app.tables import Role, Run, RunStatus
 from controller.safety import SafetyLimits
+from sim.commands import SimSetWorkpiece
+from sim.ink import InkSpec
+from sim.surfaces import preset
 from tests.app.databases import BOTH_DATABASES
 from tests.app.waits import poll, wait_events, wait_mode, wait_status
 
@@ -139,6 +142,12 @@ def test_demonstration_records_samples_and_stats_and_exports(server) -> None:
     assert done["n_samples"] > 1000
     assert len(done["cycle_stats"]["max_fh_n"]) == 1
     assert 0.2 <= done["meta"]["ink_removed"] <= 0.6
+    # The ink left as it started (a fresh board) and as it ended; the one cycle demonstrated
+    # (a demonstration's cycles come from its path about the circle, not the controller).
+    meta = done["meta"]
+    assert meta["ink_left_start"] == pytest.approx(1.0, abs=0.01)
+    assert meta["ink_left"] == pytest.approx(meta["ink_left_start"] - meta["ink_removed"])
+    assert 0.9 <= meta["cycles_done"] <= 1.3, meta
     js = client.get(f"/api/v1/runs/{run['id']}/samples", params={"every": 10}, headers=op).json()
     assert js["columns"][:4] == ["t_s", "pos_x", "pos_y", "pos_z"]
     assert abs(len(js["rows"]) - done["n_samples"] / 10) <= 1
@@ -581,3 +590,34 @@ def test_after_a_stop_the_operator_retracts_and_jogs_the_tool_through_the_api(se
     actions = [x["action"] for x in entries]
     assert not any("jog/hold" in a for a in actions), actions
     assert any("/motion/jog/stop" in a for a in actions) and any("retract" in a for a in actions)
+
+
+def test_a_demonstration_on_a_nearly_clean_board_is_said_at_its_start_and_flagged_in_training(
+    server,
+) -> None:
+    client, keys, _ = server
+    op, eng = keys["operator"], keys["engineer"]
+    svc = client.app.state.service
+    # A thin line of ink: one expert cycle takes nearly all of it.
+    thin = InkSpec(thickness_um=0.02)
+    svc.submit(SimSetWorkpiece(preset("whiteboard"), thin)).wait(DEADLINE_S)
+    body = {"surface": "whiteboard", "virtual_operator": "expert", "cycles": 1}
+    first = client.post("/api/v1/demonstrations", json=body, headers=op).json()
+    assert "warning" not in first["meta"] and first["meta"]["ink_left_start"] > 0.99
+    done = wait_status(client, first["id"], op, timeout_s=DEADLINE_S)
+    assert done["meta"]["ink_left"] < 0.2, done["meta"]
+    wait_mode(client, op, "idle", timeout_s=DEADLINE_S)
+    second = client.post("/api/v1/demonstrations", json={**body, "seed": 1}, headers=op).json()
+    assert second["meta"]["ink_left_start"] < 0.2
+    assert "nearly clean" in second["meta"]["warning"], second["meta"]
+    wait_status(client, second["id"], op, timeout_s=DEADLINE_S)
+    r = client.post(
+        "/api/v1/training-runs",
+        json={"run_ids": [first["id"], second["id"]], "epochs": 1},
+        headers=eng,
+    )
+    assert r.status_code == 202, r.text
+    (warning,) = r.json()["warnings"]
+    assert f"[{second['id']}]" in warning and "nearly clean board" in warning
+    again = client.get(f"/api/v1/training-runs/{r.json()['id']}", headers=eng).json()
+    assert again["warnings"] == [warning]

@@ -70,7 +70,8 @@ def start_training(
     except QueueFull as exc:
         raise queue_full(exc) from None
     db.expire_all()  # the row as the manager left it: "running" if it started at once
-    return training_public(learning.training_run(db, tr_id))
+    tr = learning.training_run(db, tr_id)
+    return training_public(tr, learning.training_warnings(db, tr.run_ids))
 
 
 @router.get("/training-runs", response_model=list[TrainingPublic], responses=ERRORS)
@@ -80,7 +81,8 @@ def list_training(db: Db, _: Viewer) -> list[TrainingPublic]:
 
 @router.get("/training-runs/{tr_id}", response_model=TrainingPublic, responses=ERRORS)
 def get_training(tr_id: Id, db: Db, _: Viewer) -> TrainingPublic:
-    return training_public(learning.training_run(db, tr_id))
+    tr = learning.training_run(db, tr_id)
+    return training_public(tr, learning.training_warnings(db, tr.run_ids))
 
 
 @router.get(
