@@ -441,6 +441,16 @@ class TrainingCreate(JsonInput):
     seed: int = Field(default=0, ge=0, le=2**31 - 1)
 
 
+class FeatureSetPublic(BaseModel):
+    name: Literal["thesis", "nocopy"]
+    default: bool = Field(description="what training takes unless told otherwise")
+    fed_back: bool = Field(
+        description="its inputs take something the closed loop feeds back (F_env, μ, velocity, "
+        "depth): its models face the loop-gain check (α, β) at activation"
+    )
+    activation: str = Field(description="what to expect when its model is activated, and why")
+
+
 class TrainingPublic(BaseModel):
     id: int
     status: str

@@ -32,8 +32,8 @@ from app.tables import (
     TrainingRun,
     TrainingStatus,
 )
-from models.features import FeatureSet
-from models.loop_gain import ALPHA_WARN, Activation, check_activation, feeds_back
+from models.features import DEFAULT_FEATURES, FeatureSet
+from models.loop_gain import ALPHA_REFUSE, ALPHA_WARN, Activation, check_activation, feeds_back
 
 MIN_DEMONSTRATIONS = 2
 # A demonstration shorter than this (cell time) holds too little of the skill to learn from: a
@@ -383,3 +383,34 @@ def driving_model(
     if not verdict.allowed:
         raise Conflict(f"the model may not drive the robot: {verdict.reason}")
     return surface, model_id, artifact
+
+
+# What to expect at activation, per feature set, said before anyone trains one. The thesis set's
+# figure is the use-case report's (README: `polishcell usecases` without --quick).
+_ACTIVATION_NOTES = {
+    FeatureSet.NOCOPY: (
+        "its inputs hold nothing the closed loop feeds back (the position in the plane, the phase "
+        "and the passes round the circle, the surface): the loop-gain check has nothing to "
+        "amplify, and its model may drive the robot"
+    ),
+    FeatureSet.THESIS: (
+        "its inputs take F_env and μ, which the closed loop feeds back: a model that copies the "
+        f"reaction (α ≥ {ALPHA_REFUSE:g}) is refused at activation, and the thesis set's models "
+        "measured here copy it (α 1.02 in the use-case report): expect a refusal; train it to "
+        "compare, not to polish"
+    ),
+}
+
+
+def feature_sets() -> list[dict[str, Any]]:
+    """Every feature set, the default first, with what its model meets at activation."""
+    order = sorted(FeatureSet, key=lambda fs: fs is not DEFAULT_FEATURES)
+    return [
+        {
+            "name": fs.value,
+            "default": fs is DEFAULT_FEATURES,
+            "fed_back": feeds_back(fs),
+            "activation": _ACTIVATION_NOTES[fs],
+        }
+        for fs in order
+    ]

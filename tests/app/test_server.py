@@ -621,3 +621,17 @@ def test_a_demonstration_on_a_nearly_clean_board_is_said_at_its_start_and_flagge
     assert f"[{second['id']}]" in warning and "nearly clean board" in warning
     again = client.get(f"/api/v1/training-runs/{r.json()['id']}", headers=eng).json()
     assert again["warnings"] == [warning]
+
+
+def test_the_feature_sets_say_before_training_what_their_models_meet_at_activation(server) -> None:
+    client, keys, _ = server
+    assert client.get("/api/v1/feature-sets").status_code == 401
+    sets = client.get("/api/v1/feature-sets", headers=keys["viewer"]).json()
+    assert [f["name"] for f in sets] == ["nocopy", "thesis"]  # the default first
+    nocopy, thesis = sets
+    assert nocopy["default"] and not thesis["default"]
+    assert not nocopy["fed_back"] and thesis["fed_back"]
+    assert "refused at activation" in thesis["activation"] and "α" in thesis["activation"]
+    # The default training takes is the one listed as default.
+    schema = client.get("/openapi.json").json()["components"]["schemas"]["TrainingCreate"]
+    assert schema["properties"]["features"]["default"] == nocopy["name"]

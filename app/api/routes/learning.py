@@ -29,6 +29,7 @@ from app.api.schemas import (
     ActivationRecord,
     AutonomousCreate,
     DeactivationPublic,
+    FeatureSetPublic,
     ModelPublic,
     RunPublic,
     TrainingCreate,
@@ -72,6 +73,13 @@ def start_training(
     db.expire_all()  # the row as the manager left it: "running" if it started at once
     tr = learning.training_run(db, tr_id)
     return training_public(tr, learning.training_warnings(db, tr.run_ids))
+
+
+@router.get("/feature-sets", response_model=list[FeatureSetPublic], responses=ERRORS)
+def list_feature_sets(_: Viewer) -> list[FeatureSetPublic]:
+    """The feature sets a model can learn from, the default first, and what each one's model
+    meets at activation (said before anyone spends a training on it)."""
+    return [FeatureSetPublic.model_validate(f) for f in learning.feature_sets()]
 
 
 @router.get("/training-runs", response_model=list[TrainingPublic], responses=ERRORS)

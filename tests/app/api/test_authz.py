@@ -71,6 +71,7 @@ REQUIRED: dict[tuple[str, str], Role] = {
     ("POST", "/api/v1/alarms/{alarm_id}/unshelve"): OP,
     ("POST", "/api/v1/ws-ticket"): V,
     ("GET", "/api/v1/session"): V,  # any role: who the caller is
+    ("GET", "/api/v1/feature-sets"): V,
     ("GET", "/api/v1/training-runs"): V,
     ("POST", "/api/v1/training-runs"): E,
     ("GET", "/api/v1/training-runs/{tr_id}"): V,
