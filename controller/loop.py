@@ -77,6 +77,9 @@ class ControlLoop:
         self.clock = CycleTimer()
         self._listeners: list[Callable[[SafetyEvent], None]] = []
         self.events: list[SafetyEvent] = []
+        # The latching events raised since the last reset: a condition that trips again while
+        # latched hands back its first event (SafetyMonitor.trip), which is not raised twice.
+        self._raised: set[SafetyEvent] = set()
         self._failed_ticks = 0
         self._failed_actions = 0
         self._last_failure: str | None = None
@@ -123,14 +126,12 @@ class ControlLoop:
                 c.stop()
                 return c.mode
             case ProtectiveStop(by=by):
-                raised = len(c.safety.events)
                 event = c.protective_stop(by)
-                # A STOP while one is latched is the same condition: no second event, or alarm.
-                if len(c.safety.events) > raised:
-                    self._on_event(event)
+                self._on_event(event)
                 return event
             case Reset():
                 c.reset(blocked_by=self._reset_blockers())
+                self._raised.clear()
                 self._last_failure = None
                 return c.mode
             case Retract():
@@ -313,6 +314,10 @@ class ControlLoop:
         return self.clock.breakdown_us(self._seq)
 
     def _on_event(self, event: SafetyEvent) -> None:
+        if not event.warning:
+            if event in self._raised:
+                return  # the same condition again while latched: one alarm (ISA-18.2)
+            self._raised.add(event)
         self.events.append(event)
         for fn in self._listeners:
             fn(event)

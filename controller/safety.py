@@ -1,7 +1,8 @@
 """Safety checked every tick: force, velocity, workspace, travel below contact, sensor watchdogs
-(stale, frozen, NaN, one-sample outliers, bias drift), the robot following its commands, and an
-e-stop latch. A trip latches until an explicit reset; every trip is an event, and so is a warning,
-which latches nothing. The faults these answer, and how fast, are tabled in sim/faults.py."""
+(stale, frozen, NaN, one-sample outliers, bias drift), the robot following its commands, and the
+latch of the protective stop. A trip latches until an explicit reset; every trip is an event, once
+per condition while latched, and so is a warning, which latches nothing. The faults these answer,
+and how fast, are tabled in sim/faults.py."""
 
 from __future__ import annotations
 

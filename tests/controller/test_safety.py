@@ -198,3 +198,16 @@ def test_the_monitor_latches_the_first_trip_and_each_condition_once() -> None:
     m.reset()
     again = m.trip(2.0, TripReason.PROTECTIVE_STOP, "pressed by C")
     assert again is not first and m.tripped is again and m.events == [first, force, again]
+
+
+def test_a_cell_fault_repeated_while_latched_is_one_event() -> None:
+    """The cell's own faults (a lost server, a refused command) while latched by the same
+    condition raise no second event either."""
+    s = session()
+    s.loop.run_for(0.02)
+    s.loop.fault("the server was lost (no heartbeat for 251 ms)")
+    s.loop.run_for(0.02)
+    s.loop.fault("the server was lost (no heartbeat for 260 ms)")
+    s.loop.run_for(0.02)
+    cells = [e for e in s.loop.events if e.reason is TripReason.CELL]
+    assert [e.detail for e in cells] == ["the server was lost (no heartbeat for 251 ms)"]
