@@ -126,16 +126,17 @@ class TelemetryHub:
 
     async def _run(self) -> None:
         # Frames on a fixed schedule, not a fixed sleep after each: the time a frame takes to
-        # make and hand out, and the event loop's delays under load, do not add up into a lower
-        # rate. One that falls more than a frame behind starts the schedule again from now, so
-        # no burst of frames follows a stall.
+        # make and hand out, and the event loop's small delays, do not add up into a lower rate.
+        # A frame that is due already (the server is overloaded) waits a whole period from now,
+        # as it did before: frames never come back to back, so the requests still get their
+        # turn, and no burst follows a stall.
         next_t = time.monotonic()
         while True:
             next_t += FRAME_PERIOD_S
             delay = next_t - time.monotonic()
-            if delay < -FRAME_PERIOD_S:
-                next_t, delay = time.monotonic(), 0.0
-            await asyncio.sleep(max(0.0, delay))
+            if delay <= 0.0:
+                next_t, delay = time.monotonic() + FRAME_PERIOD_S, FRAME_PERIOD_S
+            await asyncio.sleep(delay)
             try:
                 self.tick()
             except Exception as exc:  # one bad frame must not end telemetry for good
