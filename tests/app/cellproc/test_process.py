@@ -503,7 +503,7 @@ def test_a_restart_never_shows_its_readers_a_closed_ring(
 
     with monkeypatch.context() as m:
         for cls in (TickRing, Vector):
-            real = vars(cls)["attach"].__func__  # the classmethod's own function
+            real = cls.attach.__func__  # the classmethod's own function (maybe a base's)
             m.setattr(cls, "attach", classmethod(functools.partial(probing, attach=real)))
         r = client.post("/api/v1/safety/reset", headers=keys["operator"])
     assert r.status_code == 200, r.text
