@@ -82,6 +82,7 @@ def test_the_database_refuses_a_second_chunk_with_the_same_number(server) -> Non
 
 def _run_row(settings: Settings, status: RunStatus, **kw) -> int:
     engine = make_engine(settings.db_url())
+    kw.setdefault("n_samples", 5000)  # 10 s at 500 Hz
     with Session(engine) as s:
         run = Run(kind="demonstration", surface_id=1, status=status.value, sample_rate_hz=500, **kw)
         s.add(run)
@@ -110,6 +111,10 @@ def test_training_takes_completed_runs_only_and_says_which_and_why(server) -> No
     r = client.post("/api/v1/training-runs", json={"run_ids": [done[0], stopped]}, headers=eng)
     assert r.status_code == 202, r.text
     assert r.json()["run_ids"] == [done[0], stopped]
+    # A demonstration ended at its start (8 samples): refused by name, left out by surface.
+    short = _run_row(settings, RunStatus.COMPLETED, n_samples=8)
+    r = client.post("/api/v1/training-runs", json={"run_ids": [*done, short]}, headers=eng)
+    assert r.status_code == 409 and f"run [{short}] shorter than 2 s" in r.json()["detail"]
     r = client.post("/api/v1/training-runs", json={"surfaces": ["whiteboard"]}, headers=eng)
     assert r.status_code == 202 and r.json()["run_ids"] == done
     client.post(f"/api/v1/training-runs/{r.json()['id']}/cancel", headers=eng)
