@@ -104,6 +104,40 @@ export async function act(button, out, fn, okText) {
   }
 }
 
+/**
+ * A text for a place of fixed size, by one stated rule: the whole text when it has at most `max`
+ * characters; else its head up to the last clause boundary (": ", "; ", " (", ", ") within `max`
+ * characters, or else up to the last space. Never an ellipsis: the whole text is in the Alarms
+ * view (and in the element's title). Safety details and alarm texts name their figure first.
+ */
+export function abridge(text, max) {
+  const t = String(text || "");
+  if (t.length <= max) return t;
+  const head = t.slice(0, max);
+  let cut = -1;
+  for (const b of [": ", "; ", " (", ", "]) cut = Math.max(cut, head.lastIndexOf(b));
+  if (cut < max / 3) cut = head.lastIndexOf(" ");
+  return (cut > 0 ? head.slice(0, cut) : head).replace(/[\s:;,(]+$/, "");
+}
+
+/**
+ * Write `full` into `el`, a box of a few lines (its max-height, overflow hidden), abridged by
+ * `abridge`'s rule as far as it must be to fit: the last clause that fits. `build` wraps the text
+ * (a prefix, a suffix). The whole text goes into the title. Nothing is cut off at the box's edge.
+ */
+export function fitText(el, full, build = (t) => t) {
+  const key = `${full}|${build("")}|${el.clientWidth}`;
+  if (el.dataset.fit === key) return;
+  el.dataset.fit = key;
+  el.title = full;
+  let max = full.length;
+  el.textContent = build(full);
+  while (el.scrollHeight > el.clientHeight + 1 && max > 12) {
+    max = Math.floor(max * 0.85);
+    el.textContent = build(abridge(full, max));
+  }
+}
+
 export const esc = (t) => String(t).replace(/[&<>"']/g, (c) => `&#${c.charCodeAt(0)};`);
 
 /** Server datetimes are UTC, sometimes without a zone. */
@@ -116,6 +150,11 @@ export function parseTime(s) {
 
 export function clock(d) {
   return d ? d.toLocaleTimeString([], { hour12: false }) : "—";
+}
+
+/** HH:MM, 24 h. */
+export function hhmm(d) {
+  return d ? d.toLocaleTimeString([], { hour: "2-digit", minute: "2-digit", hour12: false }) : "—";
 }
 
 // The routes this server has, from its OpenAPI document (public): a control whose route is

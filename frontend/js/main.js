@@ -15,10 +15,10 @@ import { loadOrders, wireOrders } from "./workspace/orders.js";
 import { loadEvents, wireEvents } from "./workspace/events.js";
 import { loadReports, wireReports } from "./reports.js";
 import { forget, registerStation, signIn, signInWithPin, signOut, storedRole, whereAmI, whoAmI } from "./session.js";
-import { pollCell, pollControl, pollSession, renderStatus, setControl, setDiagnostics, wireStatus } from "./status.js";
+import { feed, pollCell, pollControl, pollSession, renderStatus, setControl, setDiagnostics, wireStatus } from "./status.js";
 import { store, subscribe, update } from "./state.js";
 import { FrameStats, Socket, frameRows } from "./telemetry.js";
-import { showViewer } from "./viewer3d.js";
+import { hideViewer, showViewer } from "./viewer3d.js";
 
 const $ = (id) => document.getElementById(id);
 
@@ -73,16 +73,16 @@ const bandCtx = {
     },
   },
   notes: {
-    forces: () => `limits ±${LIMITS.force_n} N (when on scale) · ` + (demos().length
-      ? `band: ±125 % of the largest per-cycle human force (normal or tangential) in the ${demos().length} completed demonstration(s) here`
-      : "band: after a first completed demonstration on this surface"),
+    forces: () => `limits ±${LIMITS.force_n} N (drawn when on scale) · ` + (demos().length
+      ? `band: ±125 % of the largest human force of a cycle (normal or tangential), ${demos().length} completed demonstration(s) here`
+      : "band: after a first completed demonstration here"),
     fenvN: () => {
       const n = demos().length;
       return `limit ${LIMITS.force_n} N (safety limit, ${LIMITS.source}) · ` +
-        (n ? `band: mean pressing force of the ${n} completed demonstration(s) here, −25 %/+25 %` : "band: after a first completed demonstration on this surface");
+        (n ? `band: mean F_env,n of ${n} completed demonstration(s) here ±25 %` : "band: after a first completed demonstration here");
     },
-    speed: () => `limit ${LIMITS.speed_m_s} m/s (commanded speed, ${LIMITS.source}) · ` +
-      (demos().length ? "band: the demonstrations' mean speed along the circle, ±30 %" : "band: after a first demonstration"),
+    speed: () => `limit ${LIMITS.speed_m_s} m/s (commanded, ${LIMITS.source}) · ` +
+      (demos().length ? "band: the demonstrations' mean speed along the circle ±30 %" : "band: after a first demonstration"),
     mu: () => "band: the surface's friction, mean ± max(3σ, 10 %)",
   },
 };
@@ -120,6 +120,8 @@ window.__console = { ring, stats, trends, liveMap, diag, store, perf, telemetry:
 // --- views -------------------------------------------------------------------------------------
 let current = "operate";
 function showView(name) {
+  // The 3D view is unloaded when left: its software-rendered WebGL would take the trends' frames.
+  if (current === "viewer3d" && name !== "viewer3d") hideViewer();
   current = name;
   for (const tab of document.querySelectorAll(".tab")) tab.setAttribute("aria-selected", String(tab.dataset.view === name));
   for (const v of document.querySelectorAll(".view")) v.hidden = v.id !== `view-${name}`;
@@ -147,6 +149,10 @@ function onTelemetry(msg) {
   if (ring.size && firstT < ring.last() - 1) ring.clear(); // the cell's clock started again
   ring.push(fr.rows, fr.n, fr.columns, fr.t);
   stats.note(fr, fr.t[fr.n - 1]);
+  feed.frameAt = performance.now();
+  feed.lastTickT = fr.t[fr.n - 1];
+  const transit = fr.sentMs === null ? null : Date.now() - fr.sentMs;
+  feed.transitMs = transit !== null && transit > -50 && transit < 60000 ? Math.max(0, transit) : null;
   const ix = fr.columns.indexOf("pos_x");
   const iy = fr.columns.indexOf("pos_y");
   const iz = fr.columns.indexOf("fenv_z");
@@ -159,6 +165,7 @@ function onTelemetry(msg) {
 }
 
 function onTelemetryState(s) {
+  if (s.state === "live") feed.openAt = performance.now();
   update({ telemetry: { ...store.telemetry, ...s } });
   if (s.state === "signed-out") socketRefused(window.__console.telemetry);
 }
@@ -239,7 +246,7 @@ async function loadInk() {
     }
     liveMap.setInk(m);
     const left = m.left.length ? m.left.reduce((a, b) => a + b, 0) / m.left.length : NaN;
-    $("live-map-note").textContent = `The path coloured by F_env,n over the workpiece's ink (darker: more ink left; ${Number.isFinite(left) ? `${(100 * left).toFixed(0)} % of the marked ink left` : "no ink"}).`;
+    $("live-map-note").textContent = `The path coloured by F_env,n over the ink (darker: more ink left): ${Number.isFinite(left) ? `${(100 * left).toFixed(0)} % of the marked ink left` : "no ink"}.`;
   } finally {
     inkBusy = false;
   }
@@ -355,7 +362,7 @@ function wireOnce() {
   wired = true;
   wireStatus(showView, { signedOut, unlocked });
   wireControls(() => { pollCell(); loadInk(); });
-  wireAlarms();
+  wireAlarms(showView);
   wireRunsTable();
   wireTraining();
   wireModels(loadSurfacesAndModels);

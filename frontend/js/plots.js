@@ -43,26 +43,45 @@ const theme = () => (document.documentElement.dataset.theme === "dark" ? "dark" 
 const speed = (d, p) => Math.hypot(d.vel_x[p], d.vel_y[p], d.vel_z[p]);
 const fenvN = (d, p) => -d.fenv_z[p];
 
+// The time axis's labels are drawn under the last chart only (the charts share one window and one
+// cursor): the other charts keep its grid lines and give their height to the plot.
+const X_AXIS_PX = 30;
+
 /** One trend chart: signals, unit, limits, a normal band. */
 class Trend {
-  constructor(parent, spec, ring) {
+  /** `xAxis`: draw the time axis's labels under this chart. */
+  constructor(parent, spec, ring, xAxis = true) {
     this.spec = spec;
     this.ring = ring;
+    this.xAxis = xAxis;
     this.env = null;
     this.t0 = 0;
     this.t1 = 1;
+    this.h = spec.height || 150; // the plot's height in CSS px, set by Trends.resize
     this.el = document.createElement("div");
     this.el.className = "plot-wrap";
     this.el.id = `plot-${spec.id}`;
-    this.title = document.createElement("div");
+    // One line for the title, the OVER LIMIT flag and the legend; the note (limits, band) under it.
+    this.top = document.createElement("div");
+    this.top.className = "plot-top";
+    this.title = document.createElement("span");
     this.title.className = "plot-title";
-    this.legend = document.createElement("div");
+    this.legend = document.createElement("span");
     this.legend.className = "plot-legend";
+    this.top.append(this.title, this.legend);
+    this.noteEl = document.createElement("div");
+    this.noteEl.className = "plot-note small";
     this.box = document.createElement("div");
-    this.el.append(this.title, this.box, this.legend);
+    this.el.append(this.top, this.noteEl, this.box);
     parent.append(this.el);
     this.cursorIdx = null;
     this._build();
+  }
+
+  /** Height of everything but the plot (title, legend, note, padding, margin), in CSS px. */
+  chrome() {
+    const cs = getComputedStyle(this.el);
+    return this.el.offsetHeight - this.box.offsetHeight + parseFloat(cs.marginTop) + parseFloat(cs.marginBottom);
   }
 
   destroy() {
@@ -90,9 +109,14 @@ class Trend {
     });
     const self = this;
     const width = Math.max(200, this.el.clientWidth - 14);
+    const xAxis = this.xAxis
+      ? { stroke: axisColor, grid: { stroke: grid, width: 1 }, ticks: { stroke: grid }, size: X_AXIS_PX,
+        values: (u, vals) => vals.map((v) => v.toFixed(v % 1 ? 1 : 0)) }
+      : { stroke: axisColor, grid: { stroke: grid, width: 1 }, ticks: { show: false }, size: 4,
+        values: (u, vals) => vals.map(() => "") };
     const opts = {
       width,
-      height: s.height || 150,
+      height: this.h,
       legend: { show: false },
       cursor: { sync: { key: "trends" }, drag: { x: false, y: false }, points: { show: false } },
       scales: {
@@ -100,8 +124,7 @@ class Trend {
         y: { auto: true, range: s.yRange },
       },
       axes: [
-        { stroke: axisColor, grid: { stroke: grid, width: 1 }, ticks: { stroke: grid }, size: 34,
-          values: (u, vals) => vals.map((v) => v.toFixed(v % 1 ? 1 : 0)) },
+        xAxis,
         { stroke: axisColor, grid: { stroke: grid, width: 1 }, ticks: { stroke: grid }, size: 56,
           label: s.unit, labelSize: 18 },
       ],
@@ -132,8 +155,9 @@ class Trend {
     over.addEventListener("touchmove", move, { passive: false });
   }
 
-  resize(width) {
-    this.u.setSize({ width: Math.max(200, width), height: this.spec.height || 150 });
+  resize(width, height = this.h) {
+    this.h = height;
+    this.u.setSize({ width: Math.max(200, width), height });
   }
 
   get bins() {
@@ -182,8 +206,10 @@ class Trend {
     const legend = parts.join("") + when;
     if (legend !== this._legendHtml) { this.legend.innerHTML = legend; this._legendHtml = legend; }
     const flag = over ? ` <span class="abn-high over-limit">OVER LIMIT</span>` : "";
-    const title = `<b>${s.title}</b>${flag}<span class="small">${s.note || ""}</span>`;
+    const title = `<b>${s.title}</b>${flag}`;
     if (title !== this._titleHtml) { this.title.innerHTML = title; this._titleHtml = title; }
+    const note = s.note || "";
+    if (note !== this.noteEl.textContent) this.noteEl.textContent = note;
   }
 
   _drawBand(u) {
@@ -275,8 +301,17 @@ export class Trends {
     this.dirty = true;
     this.lastRender = 0;
     this.renderMs = [];
+    // A chart's title, legend or note that wraps onto another line changes what is left for the
+    // plots: they are fitted again (the root's own size is the layout's, not its content's).
+    this.heads = new ResizeObserver(() => this._fitSoon());
     this.build();
     new ResizeObserver(() => this.resize()).observe(root);
+  }
+
+  _fitSoon() {
+    if (this._fitting) return;
+    this._fitting = true;
+    requestAnimationFrame(() => { this._fitting = false; this.resize(); });
   }
 
   specs() {
@@ -307,15 +342,31 @@ export class Trends {
   }
 
   build() {
-    for (const c of this.charts) c.destroy();
-    this.charts = this.specs().map((s) => new Trend(this.root, s, this.ring));
+    for (const c of this.charts) { this.heads.unobserve(c.top); this.heads.unobserve(c.noteEl); c.destroy(); }
+    const specs = this.specs();
+    this.charts = specs.map((s, i) => new Trend(this.root, s, this.ring, i === specs.length - 1));
+    for (const c of this.charts) { this.heads.observe(c.top); this.heads.observe(c.noteEl); }
     this.pending = [];
-    this.dirty = true;
+    this.resize();
   }
 
+  /** Every chart as wide as the root, and the root's height shared among them in proportion to
+   * their specs' heights (the time axis's labels go to the last one): the trends fill their box
+   * at every screen size, and the page does not scroll. While the view is hidden nothing is
+   * measured; the root's observer fits them when it shows again. */
   resize() {
     const w = this.root.clientWidth - 14;
-    for (const c of this.charts) c.resize(w);
+    const H = this.root.clientHeight;
+    if (this.root.clientWidth > 0 && H > 0 && this.charts.length) {
+      const chrome = this.charts.reduce((a, c) => a + c.chrome(), 0);
+      const axis = this.charts[this.charts.length - 1].xAxis ? X_AXIS_PX : 0;
+      const room = Math.max(0, H - chrome - axis - 2);
+      const weight = this.charts.reduce((a, c) => a + (c.spec.height || 150), 0);
+      for (const c of this.charts) {
+        const h = Math.max(36, Math.floor((room * (c.spec.height || 150)) / weight)) + (c.xAxis ? axis : 0);
+        c.resize(w, h);
+      }
+    }
     this.dirty = true;
   }
 
@@ -396,6 +447,7 @@ export class Trends {
     for (const c of this.charts) {
       const s = specs.find((x) => x.id === c.spec.id);
       if (s) c.spec.note = s.note;
+      c._legend(); // the note shows at once (its height is observed: the plots are fitted again)
     }
     this.dirty = true;
   }

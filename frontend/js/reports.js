@@ -1,5 +1,6 @@
 // Use-case reports: start one (quick or full, a seed), follow its steps live, open report.html and
-// its figures; the checks of the report shown are tabled here.
+// its figures (in a new tab: the console and its STOP stay); the checks of the report shown are
+// tabled here.
 
 import { act, esc, get, post, say } from "./api.js";
 import { roleRank, store } from "./state.js";
@@ -26,8 +27,8 @@ export async function loadReports() {
     const bar = j.steps_total ? ` <progress max="${j.steps_total}" value="${j.steps_done}"></progress>` : "";
     if (j.status === "completed") {
       const base = `/api/v1/usecase-reports/${j.id}/files`;
-      return `<li><a href="${base}/report.html">${what}</a>, ${j.checks_passed} of ` +
-        `${j.checks_total} checks hold (<a href="${base}/report.json">report.json</a>) ` +
+      return `<li><a href="${base}/report.html" target="_blank" rel="noopener">${what}</a>, ${j.checks_passed} of ` +
+        `${j.checks_total} checks hold (<a href="${base}/report.json" target="_blank" rel="noopener">report.json</a>) ` +
         `<button type="button" data-checks="${j.id}">Show checks</button></li>`;
     }
     return `<li>${what}${bar}${j.step ? ` — ${esc(j.step)} (${j.steps_done}/${j.steps_total})` : ""}` +

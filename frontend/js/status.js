@@ -1,9 +1,10 @@
-// The status bar: mode and phase, the latched safety reason, the connection, surface and active
-// model, the run and its elapsed time, who has control and the hand-over between Local and Remote,
-// the console's lock, one flag for diagnostics, STOP and reset. Who is signed in shows at the tabs'
-// end.
+// The status bar: mode and phase, the latched safety reason, the connection (and whether its frames
+// are fresh), whether the tool is in contact, surface and active model, the run and its elapsed
+// time, who has control and the hand-over between Local and Remote, the console's lock, one flag
+// for diagnostics, STOP and reset (confirmed inline, never in a modal). Who is signed in shows in
+// the alarm row under it.
 
-import { act, clock, esc, get, hasRoute, onLocked, parseTime, post, say } from "./api.js";
+import { act, clock, fitText, get, hasRoute, onLocked, parseTime, post, say } from "./api.js";
 import { noteActivity, signedInBy, unlock } from "./session.js";
 import { activeModel, store, update } from "./state.js";
 
@@ -11,6 +12,23 @@ const $ = (id) => document.getElementById(id);
 
 let runStarted = null; // {id, at: Date, kind}
 let diag = null;
+
+// The telemetry as it arrives (main.js writes it per frame: a plain write, no store update):
+// when the newest frame came (performance.now()), how long it had been under way (ms from the
+// server's send, where the clocks agree: as FrameStats measures it, else null), its last tick's
+// cell time, and when the socket last opened.
+export const feed = { frameAt: 0, transitMs: null, lastTickT: NaN, openAt: 0 };
+// The newest frame older than this while the cell's clock runs: the connection is stale, even
+// with its socket open.
+export const STALE_S = 0.5;
+// When the cell's clock (GET /api/v1/cell t_s) was last seen to move: a headless cell that is
+// idle does not tick, and then no frame is due.
+let cellMovedAt = -Infinity;
+
+/** The cell's clock moved within the last 1.5 s (as the 250 ms polls saw it). */
+export function cellTicking(now = performance.now()) {
+  return now - cellMovedAt < 1500;
+}
 
 export function setDiagnostics(d) {
   diag = d;
@@ -33,6 +51,8 @@ export async function pollCell() {
     });
   }
   if (!r.data.active_run) runStarted = null;
+  // (Moved between two answers: the first answer alone says nothing of a clock that runs.)
+  if (store.cell && store.cell.t_s !== r.data.t_s) cellMovedAt = performance.now();
   update({ cell: r.data, cellError: "" });
   return "ok";
 }
@@ -152,51 +172,71 @@ function elapsed() {
   return `${m}:${String(Math.floor(s % 60)).padStart(2, "0")}`;
 }
 
+/** Text and class of an element, written only where they change. */
+function show(el, text, cls, title) {
+  if (el.textContent !== text) el.textContent = text;
+  if (cls !== undefined && el.className !== cls) el.className = cls;
+  if (title !== undefined && el.title !== title) el.title = title;
+}
+
+/** The Connection item: the REST API's answer, the telemetry socket, and its frames' age. */
+function connection(t, c, now = performance.now()) {
+  if (store.cellError && store.cellError.startsWith("no answer")) return ["LOST · no answer", "v abn-high", store.cellError];
+  if (t.state === "lost") return [`LOST · retry ${t.attempt}`, "v abn-high", t.reason || ""];
+  if (t.state !== "live") return [t.state === "signed-out" ? "signed out" : "connecting", "v", ""];
+  // The socket is open: stale when the cell ticks on and its newest frame here is too old (a
+  // headless cell that is idle does not tick: then no frame is due). A frame's age: the time
+  // since it came, plus the time it was under way (a page that falls behind reads frames that
+  // came long after they were sent).
+  const behind = !Number.isFinite(feed.lastTickT) || (c && c.t_s > feed.lastTickT);
+  const since = Math.max(feed.frameAt, feed.openAt);
+  const transit = feed.frameAt >= feed.openAt && feed.transitMs !== null ? feed.transitMs : 0;
+  const age = (now - since + transit) / 1000;
+  if (c && behind && cellTicking(now) && since > 0 && age > STALE_S) {
+    const what = feed.frameAt >= feed.openAt ? `newest frame ${age.toFixed(1)} s old` : `no frame in ${age.toFixed(1)} s`;
+    return [`stale: ${what}`, "v abn-med", `the socket is open, but the cell's clock runs on and no telemetry frame came for over ${STALE_S} s`];
+  }
+  return ["live", "v normal", ""];
+}
+
 export function renderStatus() {
   const c = store.cell;
   const t = store.telemetry;
   if (c) {
-    const mode = $("mode");
-    mode.textContent = MODE_WORDS[c.mode] || c.mode.toUpperCase();
-    $("phase").textContent = c.phase && c.phase !== "none" ? `phase: ${c.phase}` : "";
-    mode.className = `v ${c.mode === "fault" ? "abn-high" : ""}`;
+    show($("mode"), MODE_WORDS[c.mode] || c.mode.toUpperCase(), `v ${c.mode === "fault" ? "abn-high" : ""}`);
+    show($("phase"), c.phase && c.phase !== "none" ? `phase: ${c.phase}` : "");
+    // The latched stop's reason fills the Safety item (two rows high, five lines): where it is
+    // longer it is abridged by api.js's rule, up to its last clause that fits; the whole text is
+    // in the title and in the Alarms view.
     const trip = $("tripped");
-    trip.textContent = c.tripped ? `latched: ${c.tripped}` : "no stop latched";
-    trip.className = `v ${c.tripped ? "abn-high" : "normal"}`;
-    trip.title = c.tripped || "";
+    show(trip, trip.textContent, `v ${c.tripped ? "abn-high" : "normal"}`);
+    if (c.tripped) fitText(trip, c.tripped, (t) => `latched: ${t}`);
+    else fitText(trip, "no stop latched");
+    // Contact: a pad still pressed after a stop is what an operator must see before a reset.
+    const touching = Boolean(c.in_contact);
+    show($("contact"), touching ? "in contact" : "clear",
+      `v ${touching && c.mode === "fault" ? "abn-med" : "normal"}`,
+      touching ? "the tool's pad is on the workpiece (the cell's in_contact)" : "the tool's pad is off the workpiece");
     const model = activeModel(c.surface);
-    $("surface").textContent = c.surface || "no workpiece";
-    $("surface").title = c.surface || "";
-    $("model").textContent = model ? `model ${model.id} (${model.features})` : "none";
-    const run = $("run");
+    show($("surface"), c.surface || "no workpiece", undefined, c.surface || "");
+    // "#12 · nocopy": the key says it is the active model.
+    show($("model"), model ? `#${model.id} · ${model.features}` : "none", undefined, model ? `model ${model.id} (${model.features})` : "");
     if (c.active_run) {
-      run.textContent = `${c.active_run} · ${elapsed() || "…"}`;
-      $("run-kind").textContent = runStarted && runStarted.kind ? runStarted.kind : "";
+      const e = elapsed();
+      show($("run"), e ? `${c.active_run} · ${e}` : `${c.active_run}`);
+      show($("run-kind"), runStarted && runStarted.kind ? runStarted.kind : "");
     } else {
-      run.textContent = "none";
-      $("run-kind").textContent = "";
+      show($("run"), "none");
+      show($("run-kind"), "");
     }
   } else if (store.cellError) {
-    $("mode").textContent = "unknown";
-    $("tripped").textContent = store.cellError;
-    $("tripped").className = "v abn-high";
+    show($("mode"), "unknown");
+    show($("tripped"), $("tripped").textContent, "v abn-high");
+    fitText($("tripped"), store.cellError);
   }
-  // Connection: the telemetry socket, and whether the REST API answers.
-  const conn = $("connection");
-  if (store.cellError && store.cellError.startsWith("no answer")) {
-    conn.textContent = "LOST · no answer";
-    conn.className = "v abn-high";
-  } else if (t.state === "live") {
-    conn.textContent = "live";
-    conn.className = "v normal";
-  } else if (t.state === "lost") {
-    conn.textContent = `LOST · retry ${t.attempt}`;
-    conn.title = t.reason || "";
-    conn.className = "v abn-high";
-  } else {
-    conn.textContent = t.state === "signed-out" ? "signed out" : "connecting…";
-    conn.className = "v";
-  }
+  const [ct, cc, ctitle] = connection(t, c);
+  show($("connection"), ct, cc, ctitle);
+  renderResetConfirm(c);
   // Control location, who handed it over, and the hand-over's one button.
   const ctl = store.control;
   const me = store.me;
@@ -221,18 +261,52 @@ export function renderStatus() {
   }
   renderHandover(ctl, me);
   renderLock(me);
-  // One abnormal flag for diagnostics.
+  // One abnormal flag for diagnostics: the first condition raised (each with hysteresis, see
+  // diagnostics.js), naming its figure and limit.
   const flag = $("diag-flag");
   const issues = diag ? diag.issues() : [];
   if (issues.length) {
-    flag.textContent = `${issues[0]}${issues.length > 1 ? ` (+${issues.length - 1})` : ""}`;
-    flag.className = "abn-med";
+    const more = issues.length > 1 ? ` (+${issues.length - 1})` : "";
+    show(flag, flag.textContent, "abn-med");
+    fitText(flag, issues[0], (t) => `${t}${more}`); // at most four lines: the bar keeps its height
+    flag.title = issues.join("\n");
   } else {
-    flag.textContent = "normal";
-    flag.className = "";
+    show(flag, flag.textContent, "");
+    fitText(flag, "normal");
   }
   const who = me ? whoText(me) : store.role ? `signed in as ${store.role}` : "role unknown: sign in again to see it";
   if ($("role").textContent !== who) $("role").textContent = who;
+}
+
+// --- Reset, confirmed inline --------------------------------------------------------------------
+// Reset opens a confirmation beside it, over the status items (never over the STOP, never modal):
+// what the reset clears, Confirm and Cancel. Esc presses the STOP first, as everywhere, then
+// cancels it; it closes by itself when no stop is latched any more.
+
+let confirming = false;
+
+function renderResetConfirm(c) {
+  if (!confirming) return;
+  if (!c || c.mode !== "fault") {
+    closeResetConfirm();
+    return;
+  }
+  show($("reset-reason"), c.tripped ? `latched: ${c.tripped}` : "the latched fault");
+}
+
+function openResetConfirm() {
+  confirming = true;
+  $("reset-confirm-box").hidden = false;
+  $("reset").setAttribute("aria-expanded", "true");
+  renderResetConfirm(store.cell);
+  if (confirming) $("reset-cancel").focus();
+}
+
+export function closeResetConfirm() {
+  if (!confirming) return;
+  confirming = false;
+  $("reset-confirm-box").hidden = true;
+  $("reset").setAttribute("aria-expanded", "false");
 }
 
 // A confirmation in the status bar fades after a while; a refusal stays until the next action.
@@ -260,18 +334,17 @@ export function wireStatus(showView, session) {
   document.addEventListener("keydown", (ev) => {
     if (ev.key === "Escape" && !ev.repeat && !$("app").hidden) {
       ev.preventDefault();
-      stop();
+      stop(); // the STOP first: its request leaves before anything else is done
+      closeResetConfirm();
     }
   });
-  const dlg = $("reset-dialog");
   $("reset").addEventListener("click", () => {
-    const c = store.cell;
-    $("reset-reason").innerHTML = c && c.tripped ? `Latched: <b>${esc(c.tripped)}</b>` : "";
-    dlg.showModal();
+    if (confirming) closeResetConfirm();
+    else openResetConfirm();
   });
-  $("reset-cancel").addEventListener("click", () => dlg.close());
+  $("reset-cancel").addEventListener("click", () => closeResetConfirm());
   $("reset-confirm").addEventListener("click", async () => {
-    dlg.close();
+    closeResetConfirm();
     await act($("reset"), $("status-msg"), () => post("/api/v1/safety/reset"));
     pollCell();
   });

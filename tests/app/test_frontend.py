@@ -193,6 +193,9 @@ def test_the_page_asks_for_a_key_then_shows_the_cell(browser, server) -> None:
     assert page.is_disabled("#demo-start")
     assert "needs the operator role; you are viewer" in page.inner_text("#why-f-demo")
     assert page.get_attribute("a[href='/docs']", "href") == "/docs"
+    # A document opens in a new tab: the console, with its STOP, stays where it is.
+    assert page.get_attribute("a[href='/docs']", "target") == "_blank"
+    assert page.get_attribute("a[href='/docs']", "rel") == "noopener"
     # The session cookie is HttpOnly: the page's scripts cannot read it.
     assert page.evaluate("document.cookie") == ""
     assert any(c["httpOnly"] for c in page.context.cookies())
@@ -217,6 +220,36 @@ def take_control(page: Any) -> None:
 
 def console(page: Any, expr: str) -> Any:
     return page.evaluate(f"(() => {{ const c = window.__console; return {expr}; }})()")
+
+
+def box(page: Any, selector: str) -> dict[str, float]:
+    b = page.locator(selector).bounding_box()
+    assert b is not None, f"{selector} is not shown"
+    return b
+
+
+def overlaps(a: dict[str, float], b: dict[str, float]) -> bool:
+    return not (
+        a["x"] + a["width"] <= b["x"]
+        or b["x"] + b["width"] <= a["x"]
+        or a["y"] + a["height"] <= b["y"]
+        or b["y"] + b["height"] <= a["y"]
+    )
+
+
+# The STOP is what a finger meets at its centre: nothing covers it.
+STOP_ON_TOP = """(id => {
+  const r = document.getElementById(id).getBoundingClientRect();
+  const at = document.elementFromPoint(r.x + r.width / 2, r.y + r.height / 2);
+  return Boolean(at && at.closest('#' + id));
+})"""
+
+# The 3D view's frame holds no viser document: it was unloaded (about:blank).
+VIEWER_UNLOADED = """(() => {
+  const f = document.getElementById('viewer-frame');
+  const d = f.contentDocument;
+  return f.getAttribute('src') === 'about:blank' && (!d || d.location.href === 'about:blank');
+})()"""
 
 
 # Every trend chart drawn at its present size (a column per pixel of its plot), with ticks in it.
@@ -275,7 +308,12 @@ def test_a_lost_telemetry_socket_shows_and_reconnects_with_a_fresh_ticket(browse
     assert len(tickets) > before, tickets
     frames = console(page, "c.stats.frames")
     page.wait_for_function(f"window.__console.stats.frames > {frames}")
-    seen = [t for t, _ in page.evaluate("window.__seen")]
+    # Read at the moment the status bar says live again (on a busy machine a frame may come late
+    # enough to show "stale" for a moment on the way).
+    seen = page.wait_for_function(
+        "(s => s.length && s[s.length - 1][0] === 'live' ? s : null)(window.__seen)"
+    ).json_value()
+    seen = [t for t, _ in seen]
     assert any(t.startswith("LOST · retry") for t in seen) and seen[-1] == "live", seen
     assert op.post(f"/api/v1/runs/{run_id}/stop").status_code == 200
     assert wait_status(op, run_id, {})["status"] == "stopped"
@@ -426,17 +464,41 @@ def test_stop_latches_reset_needs_a_confirmation_and_control_is_local(browser, s
         else:  # a server without the alarms route: the view says so, and calls nothing
             page.wait_for_selector("#alarms-msg.missing")
             assert "no alarms route" in page.inner_text("#alarms-msg")
-        # Reset asks first; cancelling keeps the stop latched.
+        # The pad's contact as the cell says it, in the status bar (a pad still pressed after a
+        # stop is what the operator must see before a reset).
+        contact = "in contact" if viewer.get("/api/v1/cell").json()["in_contact"] else "clear"
+        page.wait_for_function(
+            "want => document.getElementById('contact').textContent === want", arg=contact
+        )
+        # Reset asks first, inline beside it: nothing covers the STOP, nothing is modal.
+        page.click(".tab[data-view=operate]")
         page.click("#reset")
-        assert page.is_visible("#reset-dialog")
-        page.click("#reset-cancel")
+        page.wait_for_selector("#reset-confirm-box", state="visible")
+        assert f"Reset clears: latched: {cell['tripped']}" in page.inner_text("#reset-confirm-box")
+        assert page.evaluate("document.querySelector('dialog') === null")
+        assert page.evaluate(STOP_ON_TOP, "stop")
+        assert not overlaps(box(page, "#reset-confirm-box"), box(page, "#stop"))
+        # Esc presses the STOP first (as everywhere: a STOP while one is latched raises no second
+        # alarm), then cancels the confirmation; the stop stays latched.
+        with page.expect_request(
+            lambda r: r.method == "POST" and r.url.endswith("/api/v1/safety/protective-stop")
+        ):
+            page.keyboard.press("Escape")
+        page.wait_for_selector("#reset-confirm-box", state="hidden")
         assert viewer.get("/api/v1/cell").json()["mode"] == "fault"
+        # Cancel keeps it latched too.
+        page.click("#reset")
+        page.wait_for_selector("#reset-confirm-box", state="visible")
+        page.click("#reset-cancel")
+        page.wait_for_selector("#reset-confirm-box", state="hidden")
+        assert viewer.get("/api/v1/cell").json()["mode"] == "fault"
+        # Confirm resets.
         page.click("#reset")
         page.click("#reset-confirm")
         wait_mode(viewer, {}, "idle", timeout_s=120)
+        page.wait_for_selector("#reset-confirm-box", state="hidden")
     page.wait_for_function("document.getElementById('mode').textContent === 'IDLE'")
     # The validator's refusal of unstable parameters, word for word, next to Apply.
-    page.click(".tab[data-view=operate]")
     page.fill("#m-x", "0.05")
     page.click("#params-apply")
     page.wait_for_selector("#params-msg.err")
@@ -469,6 +531,230 @@ def test_the_3d_view_comes_from_the_app_s_origin_behind_the_session(browser, ser
     frame.wait_for_selector("canvas")  # viser's scene, drawn in the page
     assert "through this app" in page.inner_text("#viewer-note")
     assert httpx.get(f"{base}/viewer/").status_code == 401
+    # The frame fills the view's free space: to the bottom of the window, less main's padding.
+    fb = box(page, "#viewer-frame")
+    assert fb["height"] >= 300 and fb["y"] + fb["height"] <= 800
+    assert fb["y"] + fb["height"] >= 800 - 40, fb
+    # Leaving the view unloads viser (its WebGL would render on, hidden, and take the trends'
+    # frames); coming back loads it again.
+    page.click(".tab[data-view=operate]")
+    page.wait_for_function(VIEWER_UNLOADED)
+    assert page.is_hidden("#viewer-frame")
+    page.click(".tab[data-view=viewer3d]")
+    page.wait_for_function(
+        "(() => { const d = document.getElementById('viewer-frame').contentDocument;"
+        " return d && d.location.pathname === '/viewer/' && d.readyState === 'complete'; })()"
+    )
+    page.frame_locator("#viewer-frame").locator("canvas").first.wait_for()
+    page.click(".tab[data-view=alarms]")
+    page.wait_for_function(VIEWER_UNLOADED)
+    w.check()
+    page.close()
+
+
+def reset_from_page(page: Any) -> None:
+    """A latched stop reset from the page (this screen holds control), confirmed inline."""
+    if page.inner_text("#mode") == "STOPPED":
+        page.click("#reset")
+        page.click("#reset-confirm")
+    page.wait_for_function("document.getElementById('mode').textContent === 'IDLE'")
+
+
+BANNER_EMPTY = "document.getElementById('banner-text').textContent === 'no unacknowledged alarms'"
+
+
+def new_alarm(client: httpx.Client, after: int = 0) -> dict:
+    """The newest active alarm once it is stored (the recorder writes it just after the trip)."""
+    return poll(
+        lambda: {"items": client.get("/api/v1/alarms?active=true").json()},
+        lambda r: bool(r["items"]) and r["items"][0]["id"] > after,
+        60,
+        "the STOP's alarm is not listed",
+    )["items"][0]
+
+
+def banner_shows(page: Any, alarm_id: int) -> None:
+    page.wait_for_function(
+        "id => document.getElementById('banner-ack').dataset.alarm === String(id)", arg=alarm_id
+    )
+
+
+def test_the_alarm_banner_on_every_view_acknowledge_shelve_and_acknowledge_all(
+    browser, server
+) -> None:
+    base, keys = server
+    w = open_page(browser)
+    page = w.page
+    sign_in(page, base, keys["operator"])
+    take_control(page)
+    reset_from_page(page)
+    with api(base, keys["operator"]) as op:
+        assert op.post("/api/v1/alarms/ack-all").status_code == 200  # earlier tests' alarms
+        page.wait_for_function(BANNER_EMPTY)
+        assert page.inner_text("#alarm-count") == ""
+        before = box(page, ".tab[data-view=diagnostics]")  # the last tab: after the count too
+        # A STOP: its alarm in the banner, under the status bar, with its priority in a word and
+        # a shape, its text and time, on this view and on another.
+        page.click("#stop")
+        wait_mode(op, {}, "fault", timeout_s=120)
+        alarm = new_alarm(op)
+        assert alarm["reason"] == "protective_stop" and not alarm["acknowledged"], alarm
+        banner_shows(page, alarm["id"])
+        assert page.inner_text("#banner-priority").strip() == "Medium"
+        # Its whole text, or the part of it that fits the banner (up to a clause; the whole text
+        # in the title), never cut off with an ellipsis.
+        shown = page.inner_text("#banner-text")
+        assert page.get_attribute("#banner-text", "title") == alarm["text"]
+        assert alarm["text"].startswith(shown) and shown.startswith("Protective stop"), shown
+        assert not shown.endswith("…")
+        assert page.inner_text("#banner-time") != ""
+        assert page.inner_text("#alarm-count") == "1"
+        assert box(page, ".tab[data-view=diagnostics]") == before, "the alarm moved the tabs"
+        page.click(".tab[data-view=runs]")
+        page.wait_for_selector("#view-runs", state="visible")
+        assert page.is_visible("#alarm-banner") and page.is_enabled("#banner-ack")
+        banner_shows(page, alarm["id"])
+        assert page.evaluate(STOP_ON_TOP, "stop")
+        # Acknowledged from the banner: the banner is empty, the alarm acknowledged by this screen.
+        page.click("#banner-ack")
+        page.wait_for_function(BANNER_EMPTY)
+        assert page.is_hidden("#banner-ack")
+        got = op.get("/api/v1/alarms?active=true").json()[0]
+        assert got["id"] == alarm["id"] and got["acknowledged_by"] == "operator", got
+        page.wait_for_function("document.getElementById('alarm-count').textContent === ''")
+        # A second STOP after a reset: a new alarm; shelved from the Alarms view (the banner's
+        # link opens it), it leaves the banner and the count and is listed as shelved.
+        page.click(".tab[data-view=operate]")
+        reset_from_page(page)
+        page.click("#stop")
+        wait_mode(op, {}, "fault", timeout_s=120)
+        second = new_alarm(op, after=alarm["id"])
+        banner_shows(page, second["id"])
+        page.click("#banner-alarms")
+        page.wait_for_selector("#view-alarms", state="visible")
+        assert page.get_attribute(".tab[data-view=alarms]", "aria-selected") == "true"
+        page.click(f"button[data-shelve='{second['id']}']")
+        form = page.locator(f"form[data-shelve-form='{second['id']}']")
+        form.wait_for()
+        # A reason is required and the time is 1-480 minutes: refused here, before any request.
+        form.locator("[name=minutes]").fill("481")
+        form.locator("[name=reason]").fill("checking the pad")
+        form.locator("button[type=submit]").click()
+        page.wait_for_selector("#alarms-msg.err")
+        assert "1 to 480 minutes" in page.inner_text("#alarms-msg")
+        form.locator("[name=minutes]").fill("30")
+        form.locator("[name=reason]").fill("   ")
+        form.locator("button[type=submit]").click()
+        page.wait_for_function(
+            "document.getElementById('alarms-msg').textContent.includes('needs a reason')"
+        )
+        form.locator("[name=reason]").fill("checking the pad")
+        form.locator("button[type=submit]").click()
+        page.wait_for_selector("#alarms-msg.ok")
+        page.wait_for_function(BANNER_EMPTY)
+        page.wait_for_function("document.getElementById('alarm-count').textContent === ''")
+        got = next(a for a in op.get("/api/v1/alarms").json() if a["id"] == second["id"])
+        assert got["shelved"] and got["shelved_by"] == "operator", got
+        assert got["shelved_reason"] == "checking the pad" and not got["acknowledged"], got
+        row = page.locator(f"#alarms-table tr[data-alarm='{second['id']}']")
+        row.wait_for()
+        assert re.search(r"shelved by operator until \d\d:\d\d: checking the pad", row.inner_text())
+        # Unshelved: announced again, in the banner and the count.
+        row.locator(f"button[data-unshelve='{second['id']}']").click()
+        banner_shows(page, second["id"])
+        page.wait_for_function("document.getElementById('alarm-count').textContent === '1'")
+        # Acknowledge all: nothing left to announce.
+        page.click("#ack-all")
+        page.wait_for_selector("#alarms-msg.ok")
+        assert "acknowledged" in page.inner_text("#alarms-msg")
+        page.wait_for_function(BANNER_EMPTY)
+        page.wait_for_function("document.getElementById('alarm-count').textContent === ''")
+        assert all(a["acknowledged"] for a in op.get("/api/v1/alarms").json())
+        shot(page, ARTIFACTS / "console-alarms-acknowledged-1280x800.png")
+        page.click(".tab[data-view=operate]")
+        reset_from_page(page)
+    w.check()
+    page.close()
+
+
+def test_a_connection_whose_frames_stop_turns_stale_with_its_socket_open(browser, server) -> None:
+    base, keys = server
+    w = open_page(browser)
+    page = w.page
+    sign_in(page, base, keys["viewer"])
+    live = "document.getElementById('connection').textContent === 'live'"
+    page.wait_for_function(live)
+    # Frames stream while the cell moves: the MES starts a demonstration.
+    with api(base, keys["operator"]) as op:
+        hand_to_remote(base, keys["operator"])
+        if op.get("/api/v1/cell").json()["mode"] == "fault":  # left latched by a failed test
+            assert op.post("/api/v1/safety/reset").status_code == 200
+        wait_mode(op, {}, "idle", timeout_s=60)
+        body = {"surface": "whiteboard", "virtual_operator": "expert", "cycles": 100}
+        r = op.post("/api/v1/demonstrations", json=body)
+        assert r.status_code == 201, r.text
+        run_id = r.json()["id"]
+        page.wait_for_function("window.__console.stats.frames > 0")
+        page.wait_for_function(live)
+        # The page stops taking frames in (the socket stays open): the cell's clock runs on, and
+        # past 0.5 s without a newer frame the connection is abnormal, saying how old.
+        page.evaluate(
+            "(() => { const t = window.__console.telemetry;"
+            " window.__take = t.onMessage; t.onMessage = () => {}; })()"
+        )
+        page.wait_for_function(
+            "/^stale: newest frame \\d+\\.\\d s old$/"
+            ".test(document.getElementById('connection').textContent)"
+        )
+        assert "abn-med" in page.get_attribute("#connection", "class")
+        assert console(page, "c.telemetry.ws.readyState") == 1  # open all along
+        assert console(page, "c.store.telemetry.state") == "live"
+        # Frames taken in again: live.
+        page.evaluate("window.__console.telemetry.onMessage = window.__take")
+        page.wait_for_function(live)
+        assert op.post(f"/api/v1/runs/{run_id}/stop").status_code == 200
+        assert wait_status(op, run_id, {})["status"] == "stopped"
+    w.check()
+    page.close()
+
+
+def test_diagnostics_flags_rise_and_clear_with_hysteresis_and_long_texts_are_abridged(
+    browser, server
+) -> None:
+    """The console's own rules, run in the page with given instants (no clock is read): a flag
+    rises after its figure has been past its limit for 2 s and clears after 2 s back inside the
+    tighter limit; a text longer than its place is cut at a clause, never with an ellipsis."""
+    base, _ = server
+    w = open_page(browser)
+    page = w.page
+    page.goto(f"{base}/")
+    page.wait_for_selector("#signin", state="visible")
+    seen = page.evaluate(
+        """async () => {
+        const { Hysteresis, HOLD_MS } = await import('/js/diagnostics.js');
+        const h = new Hysteresis();
+        const out = [HOLD_MS];
+        // [instant ms, past the raising limit, inside the clearing limit]
+        for (const [t, raise, clear] of [[0, true, false], [1999, true, false], [2000, true, false],
+            [2500, false, false], [3000, false, true], [4999, false, true], [5000, false, true],
+            [6000, true, false], [7000, false, false], [8500, true, false], [10000, true, false],
+            [10500, true, false]]) out.push(h.update(raise, clear, t));
+        return out;
+      }"""
+    )
+    assert seen == [2000, False, False, True, True, True, True, False] + [False] * 4 + [True]
+    cut = page.evaluate(
+        """async () => {
+        const { abridge } = await import('/js/api.js');
+        const long = 'the tool is 12.3 mm from where its commands put it (limit 10 mm): '
+          + 'the robot is not following its commands';
+        return [abridge('protective stop pressed by operator', 90), abridge(long, 90)];
+      }"""
+    )
+    assert cut == [
+        "protective stop pressed by operator",
+        "the tool is 12.3 mm from where its commands put it (limit 10 mm)",
+    ]
     w.check()
     page.close()
 
@@ -507,6 +793,53 @@ RUN_OPENED = f"""{_D}('run-map-note').textContent.includes('points')
   && {_D}('ink-after-note').textContent !== ''"""
 
 
+def stop_run(base: str, key: str, run_id: int) -> None:
+    """A run stopped through the API (an operator may stop any run), once it no longer records
+    (409: it had ended by itself)."""
+    with api(base, key) as op:
+        r = op.post(f"/api/v1/runs/{run_id}/stop")
+        assert r.status_code in (200, 409), r.text
+        assert wait_status(op, run_id, {})["status"] != "recording"
+
+
+# The Operate view at the window's size: the document's height against the window's, the
+# canvases of the four trends and of the live map that are not wholly inside the window, and the
+# status values (status bar, alarm row) cut off (wider than their box, or ending in an ellipsis).
+OPERATE_FITS = """(() => {
+  const inside = (e) => { const r = e.getBoundingClientRect();
+    return r.width > 0 && r.height > 0 && r.left >= 0 && r.top >= 0
+      && r.right <= innerWidth && r.bottom <= innerHeight; };
+  const canvases = [...document.querySelectorAll('#plots .uplot canvas'),
+    document.querySelector('#live-map .map-box canvas')];
+  const values = [...document.querySelectorAll(
+    '#statusbar .v, #statusbar .sub, #banner-text, #banner-priority, #handover-text, #who')]
+    .filter((e) => e.offsetParent);
+  return {
+    scroll: document.documentElement.scrollHeight,
+    inner: innerHeight,
+    canvases: canvases.length,
+    outside: canvases.filter((e) => !inside(e)).map((e) => e.closest('[id]').id),
+    cut: values.filter((e) => e.scrollWidth > e.clientWidth || e.textContent.trim().endsWith('…'))
+      .map((e) => [e.id || e.className, e.textContent.trim(), e.scrollWidth, e.clientWidth]),
+  };
+})()"""
+# The header in view: the document itself does not scroll (views scroll inside main), the STOP
+# and the alarm banner lie inside the window, and the tabs share one row.
+HEADER_IN_VIEW = """(() => {
+  const r = (id) => document.getElementById(id).getBoundingClientRect();
+  const within = (b) => b.top >= 0 && b.left >= 0
+    && b.bottom <= innerHeight && b.right <= innerWidth;
+  const tabs = [...document.querySelectorAll('#tabs .tab, #tabs .tabs-end button')]
+    .map((e) => e.getBoundingClientRect());
+  return {
+    noPageScroll: document.documentElement.scrollHeight <= innerHeight,
+    stop: within(r('stop')),
+    banner: within(r('alarm-banner')),
+    tabsOneRow: Math.max(...tabs.map((b) => b.top)) < Math.min(...tabs.map((b) => b.bottom)),
+  };
+})()"""
+
+
 @pytest.mark.parametrize("size", [(1280, 800), (1920, 1080)])
 def test_every_view_fits_the_screen_and_is_photographed(browser, server, size) -> None:
     base, keys = server
@@ -515,18 +848,46 @@ def test_every_view_fits_the_screen_and_is_photographed(browser, server, size) -
     page = w.page
     sign_in(page, base, keys["operator"])
     take_control(page)
+    reset_from_page(page)
     with api(base, keys["operator"]) as op:
         runs = op.get("/api/v1/runs").json()
+    # The views as an operator sees them with the cell at work: a demonstration runs meanwhile.
+    page.fill("#demo-cycles", "100")
+    page.check("input[name=vop][value=expert]")
+    page.click("#demo-start")
+    page.wait_for_selector("#demo-msg.ok")
+    run_id = int(re.search(r"demonstration (\d+) recording", page.inner_text("#demo-msg"))[1])
+    page.wait_for_function("document.getElementById('mode').textContent === 'DEMONSTRATION'")
+    page.wait_for_function("window.__console.liveMap.points > 0")
     for view, ready in VIEWS.items():
+        if view == "viewer3d":
+            # The demonstration ends before the 3D view: viser redrawing a moving cell in software
+            # WebGL takes the page's frames (seconds each here) until the view is left.
+            stop_run(base, keys["operator"], run_id)
         page.click(f".tab[data-view={view}]")
         page.wait_for_function(ready)
+        if view == "operate":
+            # The state, the four trends and the live map on one screen: no page scroll, every
+            # canvas inside the window, no status value cut off.
+            page.wait_for_function(TRENDS_DRAWN)
+            fits = page.evaluate(OPERATE_FITS)
+            assert fits["scroll"] <= fits["inner"], fits
+            assert fits["canvases"] == 5 and fits["outside"] == [], fits
+            assert fits["cut"] == [], fits
         if view == "runs" and runs:
             page.check(f"input[data-pick='{runs[0]['id']}']")
             page.click(f"button[data-open='{runs[0]['id']}']")
             page.wait_for_function(RUN_OPENED)
         if view == "viewer3d":  # viser's page up, its scene's canvas in it
             page.frame_locator("#viewer-frame").locator("canvas").first.wait_for()
+        if view == "diagnostics":  # the 3D view, left just before, is unloaded
+            assert page.evaluate(VIEWER_UNLOADED)
         assert page.evaluate("document.documentElement.scrollWidth") <= width, view
+        # Whatever the view, the header (status bar, alarm banner, tabs in one row) and the STOP
+        # stay in view, and nothing covers the STOP.
+        header = page.evaluate(HEADER_IN_VIEW)
+        assert all(header.values()), (view, header)
+        assert page.evaluate(STOP_ON_TOP, "stop"), view
         shot(page, ARTIFACTS / f"console-{view}-{width}x{height}.png")
     page.click("#theme")
     page.click(".tab[data-view=operate]")
@@ -545,6 +906,7 @@ def test_every_view_fits_the_screen_and_is_photographed(browser, server, size) -
         " e.offsetWidth, e.offsetHeight]).filter(([, w, h]) => w < 57 || h < 57)",
     )
     assert small == [], small
+    page.wait_for_function("document.getElementById('mode').textContent === 'IDLE'")
     w.check()
     page.close()
 
@@ -592,11 +954,18 @@ def test_a_quick_report_started_from_the_page_opens_with_its_checks_and_figures(
     assert page.locator("#checks-figures a").count() >= 1
     shot(page, ARTIFACTS / "reports-checks.png", full_page=True)
     w.check()
-    link.click()
-    page.wait_for_url(f"**/usecase-reports/{job_id}/files/report.html")  # and its load
-    assert page.title() == "polishcell use-case report"
-    widths = page.eval_on_selector_all("img", "els => els.map(e => e.naturalWidth)")
+    # The report opens in a new tab: the console, with its STOP, stays open where it was.
+    assert link.get_attribute("target") == "_blank" and link.get_attribute("rel") == "noopener"
+    with page.context.expect_page() as opened:
+        link.click()
+    report = opened.value
+    report.wait_for_load_state()
+    assert report.url.endswith(f"/usecase-reports/{job_id}/files/report.html"), report.url
+    assert page.is_visible("#stop") and page.url.startswith(base)
+    assert report.title() == "polishcell use-case report"
+    widths = report.eval_on_selector_all("img", "els => els.map(e => e.naturalWidth)")
     assert len(widths) == len(st["files"]) - 3 and all(w > 0 for w in widths), widths
     # Every check that does not hold is shown as such, and only those.
-    assert page.locator("td.FAIL").count() == st["checks_total"] - st["checks_passed"]
+    assert report.locator("td.FAIL").count() == st["checks_total"] - st["checks_passed"]
+    report.close()
     page.close()

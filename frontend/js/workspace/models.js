@@ -63,7 +63,7 @@ export function renderModels() {
       <td><div class="row">
         <select data-surface-for="${m.id}" aria-label="surface for model ${m.id}">${opts}</select>
         <button type="button" data-activate="${m.id}" ${why ? `disabled title="${why}"` : ""}>Activate</button>
-        <a class="button" href="/api/v1/models/${m.id}/download" download>Download</a></div>
+        <a class="button" href="/api/v1/models/${m.id}/download" download target="_blank" rel="noopener">Download</a></div>
         ${why ? `<small>${why}</small>` : ""}</td></tr>`).join("")
     : `<tr><td colspan="9">no models yet: train one in the Training view</td></tr>`;
   renderSurfaceActions();

@@ -138,6 +138,7 @@ function renderSummary() {
     ["Mean F_env,n", `${num(m.mean_fenv_n)} N`],
   ].map(([k, v]) => `<div><span class="k">${k}</span> <b>${v}</b></div>`).join("");
   $("run-label").value = run.operator_label || "";
+  if (String(run.id) !== $("run-delete-confirm").dataset.run) $("run-delete-confirm").hidden = true;
   $("run-csv").href = `/api/v1/runs/${run.id}/samples?format=csv`;
   $("run-parquet").href = `/api/v1/runs/${run.id}/samples?format=parquet`;
   const mayLabel = store.role && roleRank(store.role) >= roleRank("operator");
@@ -264,9 +265,27 @@ export function wireRunsTable() {
       () => call("PATCH", `/api/v1/runs/${run.id}`, { operator_label: $("run-label").value }), "label saved");
     if (res.ok) { state.open = res.data; renderSummary(); loadRunsTable(); loadFacets(); }
   });
-  $("run-delete").addEventListener("click", async (ev) => {
+  // Deleting asks first, inline beside the button (a browser's confirm() would block the page
+  // and its STOP until answered).
+  const confirmBox = $("run-delete-confirm");
+  const closeConfirm = () => {
+    confirmBox.hidden = true;
+    $("run-delete").setAttribute("aria-expanded", "false");
+  };
+  $("run-delete").addEventListener("click", () => {
     const run = state.open;
-    if (!window.confirm(`Delete run ${run.id} and its ${run.n_samples} samples? This cannot be undone.`)) return;
+    if (!run || !confirmBox.hidden) { closeConfirm(); return; }
+    $("run-delete-what").textContent = `Delete run ${run.id} and its ${run.n_samples} samples? This cannot be undone.`;
+    confirmBox.dataset.run = String(run.id);
+    confirmBox.hidden = false;
+    $("run-delete").setAttribute("aria-expanded", "true");
+    $("run-delete-no").focus();
+  });
+  $("run-delete-no").addEventListener("click", closeConfirm);
+  $("run-delete-yes").addEventListener("click", async (ev) => {
+    const run = state.open;
+    closeConfirm();
+    if (!run || String(run.id) !== confirmBox.dataset.run) return; // another run opened meanwhile
     const res = await act(ev.currentTarget, $("run-msg"), () => call("DELETE", `/api/v1/runs/${run.id}`), `run ${run.id} deleted`);
     if (res.ok) {
       selection.delete(run.id);
