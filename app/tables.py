@@ -211,6 +211,8 @@ class ModelActivation(SQLModel, table=True):
     action: str = Field(max_length=16)
     by: str = Field(max_length=200)
     at: datetime = Field(default_factory=utcnow, index=True)
+    # Why an engineer activated a model that beats neither baseline (None: nothing overridden).
+    override_reason: str | None = Field(default=None, max_length=300)
 
 
 class OrderState(enum.StrEnum):

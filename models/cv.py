@@ -251,3 +251,22 @@ def fit_final(
         "train_rmse": list(rmse_xyz(tr.model.predict(job.x_train), job.y_train)),
     }
     return tr.model, metrics
+
+
+def force_summary(folds: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Per surface, each predictor's RMSE of the force vector F_h (N), mean ± std over the folds
+    whose test trial is on that surface, from folds as `FoldResult.as_dict` stores them.
+
+    A fold's force RMSE is √(RMSE_x² + RMSE_y² + RMSE_z²): the root of the mean squared length of
+    the error vector, so one figure judges all three axes at once."""
+    by_surface: dict[str, list[dict[str, Any]]] = {}
+    for f in folds:
+        by_surface.setdefault(str(f["surface"]), []).append(f)
+    out: dict[str, dict[str, Any]] = {}
+    for surface, rows in sorted(by_surface.items()):
+        entry: dict[str, Any] = {"folds": len(rows)}
+        for name in PREDICTORS:
+            per_fold = [math.sqrt(sum(float(v) ** 2 for v in r["rmse"][name])) for r in rows]
+            entry[name] = list(_mean_std(per_fold))
+        out[surface] = entry
+    return out

@@ -4,16 +4,17 @@ a `JsonInput` (its numbers and booleans are JSON's, as the schema says)."""
 
 from __future__ import annotations
 
+import math
 import re
 from datetime import datetime
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, cast
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, WithJsonSchema
 from sqlmodel import Session, select
 
 from app.api.deps import DbId
 from app.jobs.training import progress_of
-from app.services.learning import ModelFacts
+from app.services.learning import BaselineVerdict, ModelFacts
 from app.services.names import LABEL_PATTERN, NAME_MAX, NAME_PATTERN, SURFACE_PATTERN, check_name
 from app.tables import ModelRow, OrderState, Run, Surface, TrainingRun, WorkOrder
 from controller.json_input import JsonInput
@@ -313,6 +314,14 @@ class InkMapPublic(BaseModel):
     x_m: list[float] = Field(description="the marked cells' centres, workpiece frame")
     y_m: list[float]
     left: list[float] = Field(description="fraction of each cell's ink still there (0..1)")
+    ink_left: float | None = Field(
+        default=None,
+        description="the share of the marked ink left (0..1), as a run records it at its start",
+    )
+    warning: str | None = Field(
+        default=None,
+        description="a nearly clean board: a demonstration started now is flagged in training",
+    )
 
 
 class ControlRequestPublic(BaseModel):
@@ -524,12 +533,37 @@ class ModelPublic(BaseModel):
     )
     fed_back: bool = Field(description="whether its inputs include what the closed loop feeds back")
     loop_gain: LoopGainPublic
+    baselines: list[BaselinesPublic] = Field(
+        description="per surface it was trained on: its force RMSE against both baselines'"
+    )
 
 
 class Activate(JsonInput):
     model_config = ConfigDict(extra="forbid")
 
     surface: str = Field(min_length=1, max_length=64)
+    override_reason: str | None = Field(
+        default=None,
+        min_length=1,
+        max_length=300,
+        pattern=r"^\s*\S[\s\S]*$",
+        description="an engineer's written reason to activate a model that beats neither "
+        "baseline on the surface (refused without it); kept in the activation history",
+    )
+
+
+class BaselinesPublic(BaseModel):
+    """A model's cross-validated force RMSE against both baselines' on one surface."""
+
+    surface: str
+    folds: int = Field(description="folds held out on this surface; 0: not cross-validated")
+    rmse: dict[str, list[float | None]] = Field(
+        description="model, constant, replay: [mean, std] of the force vector's RMSE over the "
+        "folds (N); std null where not kept"
+    )
+    beats: list[Literal["constant", "replay"]]
+    beats_neither: bool = Field(description="refused at activation without an override reason")
+    text: str
 
 
 class ActivationPublic(BaseModel):
@@ -539,6 +573,7 @@ class ActivationPublic(BaseModel):
     decision: Literal["accepted", "warned"] = Field(description="a refusal is a 409")
     reason: str
     previous_model_id: int | None = Field(description="the surface's active model before")
+    baselines: BaselinesPublic
 
 
 class DeactivationPublic(BaseModel):
@@ -552,6 +587,9 @@ class ActivationRecord(BaseModel):
     action: Literal["activate", "deactivate", "rollback"]
     by: str = Field(description="the API key's name and role, or session (role)")
     at: datetime
+    override_reason: str | None = Field(
+        default=None, description="why a model that beats neither baseline was activated"
+    )
 
 
 class AutonomousCreate(JsonInput):
@@ -668,6 +706,21 @@ def model_public(db: Session, m: ModelRow, facts: ModelFacts) -> ModelPublic:
         admittance=None if facts.admittance is None else AdmittancePublic(**facts.admittance),
         fed_back=facts.fed_back,
         loop_gain=LoopGainPublic(decision=facts.loop_gain.decision, reason=facts.loop_gain.reason),
+        baselines=[baselines_public(v) for v in facts.baselines],
+    )
+
+
+def baselines_public(v: BaselineVerdict) -> BaselinesPublic:
+    def clean(pair: list[float]) -> list[float | None]:
+        return [None if math.isnan(float(x)) else float(x) for x in pair]
+
+    return BaselinesPublic(
+        surface=v.surface,
+        folds=v.folds,
+        rmse={k: clean(pair) for k, pair in v.rmse.items()},
+        beats=cast(list[Literal["constant", "replay"]], list(v.beats)),
+        beats_neither=v.beats_neither,
+        text=v.text,
     )
 
 

@@ -168,7 +168,7 @@ def child_main(db_url: str, tr_id: int) -> None:
     from app.services import load_rows
     from app.usecases.runfile import to_columns
     from models.artifact import save
-    from models.cv import cross_validate
+    from models.cv import cross_validate, force_summary
     from models.features import FeatureSet
     from models.learn import load_trials, train_artifact
     from models.train import TrainSettings
@@ -231,6 +231,7 @@ def child_main(db_url: str, tr_id: int) -> None:
             _set_progress(engine, tr_id, fold_rmse=[f["rmse"] for f in cv["folds"]])
         art = train_artifact(trials, metas, fs, settings, progress("final fit"))
         art.metrics["cv"] = cv.get("per_surface", {})
+        art.metrics["cv_force"] = force_summary(cv.get("folds", []))
         with tempfile.TemporaryDirectory() as tmp:
             path = save(art, Path(tmp) / "model.npz")
             blob = path.read_bytes()

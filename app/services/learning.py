@@ -6,6 +6,7 @@ Blocking (database, model files): call from a worker thread. Errors are the serv
 
 from __future__ import annotations
 
+import math
 import re
 from typing import Any, Literal, NamedTuple, cast
 
@@ -61,7 +62,7 @@ def training_warnings(db: Session, run_ids: list[int]) -> list[str]:
     if not clean:
         return []
     return [
-        f"run{'s' if len(clean) > 1 else ''} {clean} started with less than "
+        f"run{'s' if len(clean) > 1 else ''} {', '.join(map(str, clean))} started with less than "
         f"{CLEAN_BOARD_SHARE:.0%} of the ink left (a nearly clean board)"
     ]
 
@@ -213,12 +214,84 @@ def loop_gain(verdict: Activation, fed_back: bool, alpha: float, beta: float) ->
     )
 
 
+# The baselines a model must beat on a surface, in the page's words.
+BASELINES = {"constant": "the constant", "replay": "record-and-play"}
+
+
+class BaselineVerdict(NamedTuple):
+    """How a model's cross-validated force RMSE compares with both baselines' on one surface."""
+
+    surface: str
+    folds: int  # the folds tested on this surface; 0: not cross-validated on it
+    rmse: dict[str, list[float]]  # model, constant, replay: [mean, std] (N); std NaN if unknown
+    beats: list[str]  # the baselines whose mean it is below
+    text: str
+
+    @property
+    def beats_neither(self) -> bool:
+        return self.folds > 0 and not self.beats
+
+
+def _ms(v: list[float]) -> str:
+    mean, std = (float(x) for x in v)
+    return f"{mean:.2f} N" if math.isnan(std) else f"{mean:.2f} ± {std:.2f} N"
+
+
+def baseline_verdict(metrics: dict[str, Any], surface: str) -> BaselineVerdict:
+    """The model against the constant and record-and-play baselines on `surface`: the RMSE of
+    the force vector F_h (√ of the axes' squared RMSEs), mean ± std over the folds whose held-out
+    run is on that surface (`models.cv.force_summary`, stored at training). A model stored before
+    those figures were kept is judged on its per-axis means, with no spread."""
+    force = (metrics.get("cv_force") or {}).get(surface)
+    if force is None:
+        axes = (metrics.get("cv") or {}).get(surface)
+        if axes:
+            force = {"folds": -1}
+            for name in ("mlp", *BASELINES):
+                mean = math.sqrt(sum(float(v[0]) ** 2 for v in axes[name].values()))
+                force[name] = [mean, math.nan]
+    if not force:
+        return BaselineVerdict(
+            surface,
+            0,
+            {},
+            [],
+            f"not cross-validated on {surface}: cross-validation needs {CV_MIN_TRIALS} or more "
+            "runs, and one of them on this surface",
+        )
+    rmse = {"model": list(force["mlp"]), **{b: list(force[b]) for b in BASELINES}}
+    beats = [b for b in BASELINES if rmse["model"][0] < rmse[b][0]]
+    folds = int(force["folds"])
+    verdict = (
+        "beats both baselines"
+        if len(beats) == len(BASELINES)
+        else f"beats {BASELINES[beats[0]]} only"
+        if beats
+        else "beats neither baseline"
+    )
+    over = f"over {folds} fold(s)" if folds > 0 else "(per-axis means, no spread kept)"
+    text = (
+        f"on {surface}, force RMSE {over}: model {_ms(rmse['model'])}, "
+        + ", ".join(f"{BASELINES[b]} {_ms(rmse[b])}" for b in BASELINES)
+        + f": {verdict}"
+    )
+    return BaselineVerdict(surface, max(folds, 1), rmse, beats, text)
+
+
+def baselines_by_surface(m: ModelRow) -> list[BaselineVerdict]:
+    """The verdict on every surface the model was trained on."""
+    meta = m.meta or {}
+    surfaces = list(meta.get("surfaces") or (meta.get("metrics") or {}).get("cv", {}).keys())
+    return [baseline_verdict(meta.get("metrics") or {}, s) for s in surfaces]
+
+
 class ModelFacts(NamedTuple):
     training_run_id: int | None
     run_ids: list[int]
     fed_back: bool
     admittance: dict[str, list[float]] | None  # mass_kg, damping_n_s_per_m it was trained under
     loop_gain: LoopGain  # under the current admittance and tool
+    baselines: list[BaselineVerdict]  # per surface it was trained on
 
 
 def model_sources(db: Session) -> dict[int, tuple[int, list[int]]]:
@@ -250,7 +323,8 @@ def model_facts(svc: CellService, m: ModelRow, source: tuple[int, list[int]] | N
     )
     alpha, beta = float(meta.get("alpha", 0.0)), float(meta.get("beta", 0.0))
     verdict = _verdict(svc, alpha, beta, ctrl, float(meta.get("payload_flange_kg", 0.0)))
-    return ModelFacts(tr_id, run_ids, fed, admittance, loop_gain(verdict, fed, alpha, beta))
+    gain = loop_gain(verdict, fed, alpha, beta)
+    return ModelFacts(tr_id, run_ids, fed, admittance, gain, baselines_by_surface(m))
 
 
 def model_row(db: Session, model_id: int) -> ModelRow:
@@ -267,6 +341,7 @@ class ActivationResult(NamedTuple):
     decision: Decision  # accepted or warned (a refusal is a Conflict)
     reason: str
     previous_model_id: int | None  # active on the surface before
+    baselines: BaselineVerdict  # the model against both baselines on this surface
 
 
 def _record(
@@ -276,6 +351,7 @@ def _record(
     model_id: int | None,
     previous: int | None,
     by: str,
+    override_reason: str | None = None,
 ) -> None:
     surface.active_model_id = model_id
     db.add(surface)
@@ -286,6 +362,7 @@ def _record(
             previous_model_id=previous,
             action=action.value,
             by=by,
+            override_reason=override_reason,
         )
     )
     db.commit()
@@ -298,6 +375,7 @@ def _activate(
     surface: Surface,
     by: str,
     action: ActivationAction,
+    override_reason: str | None = None,
 ) -> ActivationResult:
     artifact = artifact_from_blob(m.artifact)
     if artifact.features is FeatureSet.NOCOPY and surface.name not in artifact.surfaces:
@@ -305,21 +383,41 @@ def _activate(
     verdict = activation(svc, artifact)
     if not verdict.allowed:
         raise Conflict(f"activation refused: {verdict.reason}")
+    quality = baseline_verdict(((m.meta or {}).get("metrics")) or {}, surface.name)
+    warnings = list(verdict.warnings)
+    if quality.beats_neither:
+        if override_reason is None:
+            raise Conflict(
+                f"activation refused: model {m.id} {quality.text}; an engineer may activate it "
+                "anyway with a written reason (override_reason)"
+            )
+        warnings.append(f"{quality.text}; activated anyway by {by}: {override_reason}")
+    elif override_reason is not None:
+        override_reason = None  # nothing was overridden: no reason is kept
     previous = surface.active_model_id
-    _record(db, surface, action, int(m.id or 0), previous, by)
+    _record(db, surface, action, int(m.id or 0), previous, by, override_reason)
     gain = loop_gain(verdict, feeds_back(artifact.features), artifact.alpha, artifact.beta)
+    decision: Decision = "warned" if warnings else gain.decision
+    reason = "; ".join(warnings) if warnings else gain.reason
     return ActivationResult(
-        int(m.id or 0), surface.name, list(verdict.warnings), gain.decision, gain.reason, previous
+        int(m.id or 0), surface.name, warnings, decision, reason, previous, quality
     )
 
 
 def activate(
-    db: Session, svc: CellService, model_id: int, surface_name: str, by: str
+    db: Session,
+    svc: CellService,
+    model_id: int,
+    surface_name: str,
+    by: str,
+    override_reason: str | None = None,
 ) -> ActivationResult:
-    """Make the model the surface's active one, if it may drive the robot there."""
+    """Make the model the surface's active one, if it may drive the robot there and beats at
+    least one baseline there (or an engineer overrides that with a written reason, kept in the
+    activation history)."""
     m = model_row(db, model_id)
     surface = surface_named(db, surface_name)
-    return _activate(db, svc, m, surface, by, ActivationAction.ACTIVATE)
+    return _activate(db, svc, m, surface, by, ActivationAction.ACTIVATE, override_reason)
 
 
 def deactivate(db: Session, surface_name: str, by: str) -> tuple[str, int]:
@@ -353,7 +451,16 @@ def rollback(db: Session, svc: CellService, surface_name: str, by: str) -> Activ
             f"surface {surface.name!r} has {now} active and no other model was active before"
         )
     m = model_row(db, int(earlier))
-    return _activate(db, svc, m, surface, by, ActivationAction.ROLLBACK)
+    # A model that beats neither baseline comes back with the reason it was overridden for
+    # (the newest one on this surface), or not at all.
+    kept = db.exec(
+        select(ModelActivation.override_reason)
+        .where(ModelActivation.surface_id == surface.id)
+        .where(ModelActivation.model_id == m.id)
+        .where(col(ModelActivation.override_reason).is_not(None))
+        .order_by(col(ModelActivation.id).desc())
+    ).first()
+    return _activate(db, svc, m, surface, by, ActivationAction.ROLLBACK, kept)
 
 
 def activations(db: Session, surface_name: str) -> list[ModelActivation]:

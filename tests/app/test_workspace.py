@@ -7,6 +7,7 @@ console errors; screenshots of each view go to artifacts/."""
 
 from __future__ import annotations
 
+import copy
 import csv
 import io
 from collections.abc import Iterator
@@ -16,7 +17,11 @@ from typing import Any
 
 import httpx
 import pytest
+from sqlmodel import Session
 
+from app.db import make_engine
+from app.settings import Settings
+from app.tables import ModelRow
 from tests.app.live import live_server
 from tests.app.test_frontend import ARTIFACTS, Watched, ended, open_page, poll, sign_in
 from tests.app.test_frontend import browser as browser  # the same Chromium fixture
@@ -30,7 +35,8 @@ pytestmark = pytest.mark.timeout(900)
 def cell(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
     """A server with three demonstrations on the whiteboard (two by the virtual expert, one by
     the naive operator, two cycles each) and one on another surface, recorded by the MES."""
-    with live_server(Path(tmp_path_factory.mktemp("workspace"))) as (base, keys):
+    data = Path(tmp_path_factory.mktemp("workspace"))
+    with live_server(data) as (base, keys):
         runs: dict[str, list[int]] = {"expert": [], "naive": [], "other": []}
         with httpx.Client(base_url=base, headers={"X-API-Key": keys["engineer"]}, timeout=60) as c:
             assert c.post("/api/v1/control", json={"location": "remote"}).status_code == 200
@@ -54,7 +60,7 @@ def cell(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
                 assert r.status_code == 201, r.text
                 assert wait_status(c, r.json()["id"], {}, timeout_s=300)["status"] == "completed"
                 runs[who].append(int(r.json()["id"]))
-        yield {"base": base, "keys": keys, "runs": runs, "other": other}
+        yield {"base": base, "keys": keys, "runs": runs, "other": other, "data": data}
 
 
 def shot(page: Any, name: str) -> None:
@@ -178,6 +184,19 @@ def test_training_from_the_page_progresses_to_its_end_and_shows_folds_and_fig_4_
     tick(page, ids)
     page.click(".tab[data-view=training]")
     assert str(len(ids)) in page.inner_text("#tr-picked")
+    # The feature set: the server's default chosen, and what its model meets at activation said
+    # before training; the thesis set's refusal, before anyone spends the training on it.
+    eng = {"X-API-Key": cell["keys"]["engineer"]}
+    sets = httpx.get(f"{cell['base']}/api/v1/feature-sets", headers=eng).json()
+    default = next(f for f in sets if f["default"])
+    page.wait_for_function(
+        "n => document.getElementById('tr-features').options.length === n", arg=len(sets)
+    )
+    assert page.input_value("#tr-features") == default["name"]
+    assert page.inner_text("#tr-features-note") == f"At activation: {default['activation']}."
+    page.select_option("#tr-features", "thesis")
+    assert "expect a refusal" in page.inner_text("#tr-features-note")
+    page.select_option("#tr-features", default["name"])
     page.fill("#tr-epochs", "300")
     page.click("#tr-start")
     page.wait_for_function("document.getElementById('tr-msg').textContent.includes('started')")
@@ -216,6 +235,25 @@ def test_training_from_the_page_progresses_to_its_end_and_shows_folds_and_fig_4_
     page.close()
 
 
+def twin(cell: dict[str, Any], model_id: int, model_rmse_n: float) -> int:
+    """A stored copy of the model (its artifact and metadata) whose cross-validated force RMSE on
+    the whiteboard is `model_rmse_n`: a model that beats both baselines, or neither."""
+    engine = make_engine(Settings(data_dir=cell["data"]).db_url())
+    try:
+        with Session(engine) as s:
+            m = s.get(ModelRow, model_id)
+            assert m is not None
+            meta = copy.deepcopy(m.meta)
+            meta["metrics"]["cv_force"]["whiteboard"]["mlp"] = [model_rmse_n, 0.1]
+            t = ModelRow(features=m.features, meta=meta, artifact=m.artifact)
+            s.add(t)
+            s.commit()
+            s.refresh(t)
+            return int(t.id or 0)
+    finally:
+        engine.dispose()
+
+
 def test_a_model_is_activated_from_the_page_and_a_refused_one_says_why(browser, cell) -> None:
     base, keys = cell["base"], cell["keys"]
     eng = {"X-API-Key": keys["engineer"]}
@@ -236,6 +274,14 @@ def test_a_model_is_activated_from_the_page_and_a_refused_one_says_why(browser, 
     )
     assert tr["status"] == "completed", tr
     model = tr["model_id"]
+    stored = httpx.get(f"{base}/api/v1/models/{model}", headers=eng).json()
+    (wb,) = stored["baselines"]
+    rmse = wb["rmse"]
+    # Two copies of it, one below both baselines' force RMSE and one above both: the page's two
+    # paths, whichever side of the baselines the trained model itself lies.
+    low = min(rmse["constant"][0], rmse["replay"][0])
+    high = max(rmse["constant"][0], rmse["replay"][0])
+    good, bad = twin(cell, model, 0.5 * low), twin(cell, model, high + 1.0)
     w = engineer_page(browser, cell)
     page = w.page
     page.click(".tab[data-view=models]")
@@ -243,37 +289,62 @@ def test_a_model_is_activated_from_the_page_and_a_refused_one_says_why(browser, 
     row = page.locator(f"#models-table tr[data-model='{model}']")
     row.wait_for()
     assert "n/a, no fed-back inputs" in row.inner_text()
-    # Its inputs, and its cross-validated RMSE beside the baselines', as the API stores them.
-    stored = httpx.get(f"{base}/api/v1/models/{model}", headers=eng).json()
+    # Its inputs, and its cross-validated force RMSE beside the baselines', as the API has them.
     assert ", ".join(stored["inputs"]) in row.inner_text()
+    text = row.inner_text()
+    assert f"whiteboard: model {rmse['model'][0]:.2f} ± {rmse['model'][1]:.2f} N" in text, text
+    for name in ("constant", "replay"):
+        assert f"{name} {rmse[name][0]:.2f} ± {rmse[name][1]:.2f}" in text, text
+    verdict = {0: "beats neither baseline", 2: "beats both baselines"}.get(len(wb["beats"]), "only")
+    assert verdict in text and f"{wb['folds']} fold(s)" in text, text
     cv = stored["metrics"]["cv"]["whiteboard"]
     shown = " / ".join(f"{cv['mlp'][a][0]:.2f}" for a in "xyz")
-    assert f"whiteboard: {shown} N" in row.inner_text(), row.inner_text()
-    assert f"constant z {cv['constant']['z'][0]:.2f}" in row.inner_text()
+    assert f"model x / y / z {shown} N" in text, text
     # Refused: the model was trained on the whiteboard, not on the other surface.
     page.select_option(f"select[data-surface-for='{model}']", cell["other"])
     page.click(f"button[data-activate='{model}']")
     page.wait_for_function("document.getElementById('md-msg').classList.contains('err')")
     refusal = page.inner_text("#md-msg")
     assert "409" in refusal and "not trained on" in refusal, refusal
-    # Accepted on the whiteboard, with the active model before and after.
-    page.select_option(f"select[data-surface-for='{model}']", "whiteboard")
-    page.click(f"button[data-activate='{model}']")
+    # The copy that beats both: accepted on the whiteboard, with the active model before, after.
+    page.select_option(f"select[data-surface-for='{good}']", "whiteboard")
+    page.click(f"button[data-activate='{good}']")
     page.wait_for_function("document.getElementById('md-msg').classList.contains('ok')")
     msg = page.inner_text("#md-msg")
-    assert "loop gain: accepted" in msg and f"after model {model}" in msg, msg
+    assert "Activation accepted" in msg and f"after model {good}" in msg, msg
     page.wait_for_function(
-        f"document.querySelector(\"#models-table tr[data-model='{model}']\").textContent"
+        f"document.querySelector(\"#models-table tr[data-model='{good}']\").textContent"
         ".includes('active: whiteboard')"
     )
+    # The copy that beats neither: Activate asks for a reason inline, and nothing is sent
+    # without one; with one it is activated, warned, and the reason is kept in the history.
+    page.select_option(f"select[data-surface-for='{bad}']", "whiteboard")
+    page.click(f"button[data-activate='{bad}']")
+    form = page.locator(f"form[data-override-form='{bad}']")
+    form.wait_for()
+    assert "beats neither baseline" in form.inner_text()
+    form.locator("button[type=submit]").click()
+    page.wait_for_function(
+        "document.getElementById('md-msg').textContent.includes('needs a written reason')"
+    )
+    form.locator("[name=reason]").fill("pad trial: compare with model 1")
+    form.locator("button[type=submit]").click()
+    page.wait_for_function("document.getElementById('md-msg').classList.contains('ok')")
+    msg = page.inner_text("#md-msg")
+    assert "Activation warned" in msg and f"before model {good}, after model {bad}" in msg, msg
+    assert msg.count("pad trial: compare with model 1") == 1, msg
     page.select_option("#md-surface", "whiteboard")
     # Wait for the whiteboard's history itself: the other surface's "no model was ever
     # activated" also holds the word "activate", and under load it was still the table's text.
     page.wait_for_function(
-        f"document.querySelector('#activations-table tbody').textContent.includes('model {model}')"
+        f"document.querySelector('#activations-table tbody').textContent.includes('model {bad}')"
     )
     who = page.inner_text("#activations-table tbody")
-    assert f"model {model}" in who and "engineer" in who, who
+    assert f"model {good}" in who and "engineer" in who, who
+    assert "overridden: pad trial: compare with model 1" in who, who
+    history = httpx.get(f"{base}/api/v1/surfaces/whiteboard/activations", headers=eng).json()
+    assert history[0]["model_id"] == bad
+    assert history[0]["override_reason"] == "pad trial: compare with model 1"
     shot(page, "models")
     w.check(allowed=[(409, f"api/v1/models/{model}/activate")])
     page.close()

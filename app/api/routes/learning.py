@@ -35,6 +35,7 @@ from app.api.schemas import (
     TrainingCreate,
     TrainingPredictions,
     TrainingPublic,
+    baselines_public,
     model_public,
     run_public,
     training_public,
@@ -147,7 +148,9 @@ def _by(who: Principal) -> str:
 
 
 def _activation(r: learning.ActivationResult) -> ActivationPublic:
-    return ActivationPublic.model_validate(r._asdict())
+    return ActivationPublic.model_validate(
+        {**r._asdict(), "baselines": baselines_public(r.baselines)}
+    )
 
 
 @router.post("/models/{model_id}/activate", response_model=ActivationPublic, responses=ERRORS)
@@ -157,7 +160,8 @@ def activate_model(
     """Make the model the surface's active one if its loop gains allow it now (409 with the
     reason if not); recorded in the surface's activation history."""
     by = _by(who)
-    return _activation(learning.activate(db, svc, model_id, body.surface, by))
+    reason = None if body.override_reason is None else body.override_reason.strip()
+    return _activation(learning.activate(db, svc, model_id, body.surface, by, reason))
 
 
 # A surface's name in a path: the alphabet surfaces are named by ("." and ".." are none).

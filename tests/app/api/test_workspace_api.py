@@ -28,7 +28,15 @@ from app.db import alembic_config, make_engine, upgrade
 from app.main import create_app
 from app.services.auth import create_key
 from app.settings import Settings
-from app.tables import ModelActivation, Role, Run, RunInk, SafetyEventRow, SampleChunk
+from app.tables import (
+    ModelActivation,
+    ModelRow,
+    Role,
+    Run,
+    RunInk,
+    SafetyEventRow,
+    SampleChunk,
+)
 from controller.modes import Mode, Phase
 from controller.record import COL, COLUMNS, N_COLUMNS
 from tests.app.conftest import _postgres_url
@@ -753,6 +761,89 @@ def test_activation_history_deactivate_and_rollback(
     r = client.post("/api/v1/surfaces/glass/rollback", headers=eng)
     assert r.status_code == 404 and "glass" in r.json()["detail"]
     assert client.get("/api/v1/surfaces/glass/activations", headers=viewer).status_code == 404
+
+
+def _force_rmse(folds: list[dict], name: str) -> tuple[float, float]:
+    """Mean and std over the folds of the force vector's RMSE, from the folds' per-axis RMSEs."""
+    per_fold = [float(np.sqrt(np.sum(np.square(f["rmse"][name])))) for f in folds]
+    return float(np.mean(per_fold)), float(np.std(per_fold))
+
+
+def test_a_model_that_beats_neither_baseline_is_refused_unless_an_engineer_writes_why(
+    sqlite_server: Client, demos: list[tuple[np.ndarray, dict]]
+) -> None:
+    client, keys, settings = sqlite_server
+    eng, viewer = keys["engineer"], keys["viewer"]
+    run_ids = _store_demos(settings, demos)
+    tr_id, m = _trained_model(client, eng, {"run_ids": run_ids, "epochs": 3})
+    folds = client.get(f"/api/v1/training-runs/{tr_id}", headers=viewer).json()["cv"]["folds"]
+    # Its verdict on the surface it was trained on: the force RMSE, mean ± std over the folds,
+    # of the model and of both baselines, as the training run's folds give them.
+    (wb,) = client.get(f"/api/v1/models/{m}", headers=viewer).json()["baselines"]
+    assert wb["surface"] == "whiteboard" and wb["folds"] == 3, wb
+    for name, key in (("mlp", "model"), ("constant", "constant"), ("replay", "replay")):
+        assert wb["rmse"][key] == pytest.approx(_force_rmse(folds, name), abs=1e-9), key
+    means = {k: v[0] for k, v in wb["rmse"].items()}
+    assert wb["beats"] == [b for b in ("constant", "replay") if means["model"] < means[b]]
+    assert wb["beats_neither"] == (wb["beats"] == [])
+    assert f"model {means['model']:.2f} ± {wb['rmse']['model'][1]:.2f} N" in wb["text"], wb
+    # The same model as one that beats neither (its stored figures above both baselines').
+    engine = make_engine(settings.db_url())
+    with Session(engine) as s:
+        row = s.get(ModelRow, m)
+        assert row is not None
+        meta = json.loads(json.dumps(row.meta))
+        worst = max(means["constant"], means["replay"])
+        meta["metrics"]["cv_force"]["whiteboard"]["mlp"] = [worst + 1.0, 0.25]
+        row.meta = meta
+        s.add(row)
+        s.commit()
+    engine.dispose()
+    (wb,) = client.get(f"/api/v1/models/{m}", headers=viewer).json()["baselines"]
+    assert wb["beats"] == [] and wb["beats_neither"], wb
+    assert wb["text"].endswith("beats neither baseline"), wb
+    assert f"model {worst + 1.0:.2f} ± 0.25 N" in wb["text"], wb
+    url = f"/api/v1/models/{m}/activate"
+    r = client.post(url, json={"surface": "whiteboard"}, headers=eng)
+    assert r.status_code == 409, r.text
+    detail = r.json()["detail"]
+    assert "beats neither baseline" in detail and "override_reason" in detail, detail
+    # A reason must say something; an operator may not override at all.
+    for blank in ("", "   ", "x" * 301):
+        body = {"surface": "whiteboard", "override_reason": blank}
+        assert client.post(url, json=body, headers=eng).status_code == 422, blank
+    body = {"surface": "whiteboard", "override_reason": "  trial on a worn pad, compare it  "}
+    assert client.post(url, json=body, headers=keys["operator"]).status_code == 403
+    assert client.get(f"/api/v1/models/{m}", headers=viewer).json()["active_for"] == []
+    r = client.post(url, json=body, headers=eng)
+    assert r.status_code == 200, r.text
+    got = r.json()
+    assert got["decision"] == "warned" and got["baselines"]["beats_neither"], got
+    (warning,) = got["warnings"]
+    assert "beats neither baseline" in warning and "trial on a worn pad, compare it" in warning
+    history = client.get("/api/v1/surfaces/whiteboard/activations", headers=viewer).json()
+    assert history[0]["override_reason"] == "trial on a worn pad, compare it", history[0]
+    # A model that was not cross-validated (two runs) is judged on nothing and not refused.
+    _, two = _trained_model(client, eng, {"run_ids": run_ids[:2], "epochs": 3})
+    (nothing,) = client.get(f"/api/v1/models/{two}", headers=viewer).json()["baselines"]
+    assert nothing["folds"] == 0 and not nothing["beats_neither"], nothing
+    assert nothing["text"].startswith("not cross-validated on whiteboard"), nothing
+    r = client.post(
+        f"/api/v1/models/{two}/activate",
+        json={"surface": "whiteboard", "override_reason": "nothing to override"},
+        headers=eng,
+    )
+    assert r.status_code == 200 and r.json()["warnings"] == [], r.text
+    history = client.get("/api/v1/surfaces/whiteboard/activations", headers=viewer).json()
+    assert history[0]["override_reason"] is None  # nothing was overridden: nothing kept
+    # Rolled back, the overridden model comes back with the reason it was overridden for.
+    r = client.post("/api/v1/surfaces/whiteboard/rollback", headers=eng)
+    assert r.status_code == 200 and r.json()["model_id"] == m, r.text
+    history = client.get("/api/v1/surfaces/whiteboard/activations", headers=viewer).json()
+    assert (history[0]["action"], history[0]["override_reason"]) == (
+        "rollback",
+        "trial on a worn pad, compare it",
+    )
 
 
 # --- 9. events -----------------------------------------------------------------------------------
