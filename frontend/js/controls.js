@@ -136,7 +136,94 @@ async function push(force, button) {
   await act(button, $("push-msg"), () => post("/api/v1/sim/human-force", body));
 }
 
+// --- Moving the tool when idle: retract, and a jog held to run -------------------------------
+// A jog starts on a press, is kept going by a hold message every HOLD_EVERY_MS while the button
+// stays down, and stops on release; should the messages stop coming (the page gone or stalled,
+// the network lost), the cell stops it by itself once its hold time (MotionPublic.hold_ms,
+// 200 ms) lapses. The holds come from this page's main thread on purpose: a page too busy to see
+// the button let go is too busy to hold the jog. A quarter of the hold time apart, a hold is
+// still in time after a main-thread stall of 150 ms (software-drawn charts stall it for 50 ms).
+const HOLD_EVERY_MS = 50;
+let jogging = null; // { button, timer } of the jog under way here
+
+function endJog(send) {
+  const j = jogging;
+  if (!j) return;
+  jogging = null;
+  clearInterval(j.timer);
+  j.button.removeAttribute("aria-pressed");
+  if (send) post("/api/v1/motion/jog/stop").then((r) => say($("motion-msg"), r, r.ok ? "jog stopped: the tool holds where it is" : undefined));
+}
+
+async function startJog(button) {
+  if (button.disabled || jogging) return;
+  const mine = { button, timer: null };
+  jogging = mine;
+  button.setAttribute("aria-pressed", "true");
+  const dir = button.dataset.jog;
+  const r = await post("/api/v1/motion/jog", { direction: dir });
+  say($("motion-msg"), r);
+  if (!r.ok) { if (jogging === mine) endJog(false); return; }
+  if (jogging !== mine) { post("/api/v1/motion/jog/stop"); return; } // let go meanwhile
+  mine.timer = setInterval(async () => {
+    const h = await post("/api/v1/motion/jog/hold");
+    if (!h.ok && jogging === mine) { // it stopped: contact, a stop, or the hold lapsed
+      endJog(false);
+      say($("motion-msg"), h);
+    }
+  }, HOLD_EVERY_MS);
+}
+
+function wireMotion(refresh) {
+  $("retract").addEventListener("click", async (ev) => {
+    await act(ev.currentTarget, $("motion-msg"), () => post("/api/v1/motion/retract"));
+    refresh();
+  });
+  $("jog-stop").addEventListener("click", async (ev) => {
+    if (jogging) { clearInterval(jogging.timer); jogging.button.removeAttribute("aria-pressed"); jogging = null; }
+    await act(ev.currentTarget, $("motion-msg"), () => post("/api/v1/motion/jog/stop"));
+  });
+  for (const b of document.querySelectorAll("[data-jog]")) {
+    b.addEventListener("pointerdown", (ev) => {
+      if (ev.button !== 0) return;
+      ev.preventDefault();
+      b.setPointerCapture(ev.pointerId);
+      startJog(b);
+    });
+    for (const type of ["pointerup", "pointercancel", "lostpointercapture"]) {
+      b.addEventListener(type, () => { if (jogging && jogging.button === b) endJog(true); });
+    }
+    b.addEventListener("contextmenu", (ev) => ev.preventDefault()); // a long touch is a hold
+    // From the keyboard: held while Enter or Space is down.
+    b.addEventListener("keydown", (ev) => {
+      if ((ev.key === "Enter" || ev.key === " ") && !ev.repeat) { ev.preventDefault(); startJog(b); }
+    });
+    b.addEventListener("keyup", (ev) => {
+      if ((ev.key === "Enter" || ev.key === " ") && jogging && jogging.button === b) endJog(true);
+    });
+  }
+  window.addEventListener("blur", () => endJog(true));
+  document.addEventListener("visibilitychange", () => { if (document.hidden) endJog(true); });
+}
+
+/** The ink left on the workpiece, from GET /api/v1/cell/ink: on a nearly clean board, said
+ * beside the demonstration's start with a fresh workpiece at hand (the server's rule). */
+export function showInkLeft(m) {
+  const warn = m && m.warning;
+  const box = $("demo-ink-warn");
+  if (box.hidden === !warn && $("demo-ink-text").textContent === (warn || "")) return;
+  $("demo-ink-text").textContent = warn ? warn : "";
+  box.hidden = !warn;
+}
+
 export function wireControls(refresh) {
+  wireMotion(refresh);
+  $("demo-fresh").addEventListener("click", async (ev) => {
+    const body = { surface: store.chosenSurface };
+    if ($("dense-arc").checked) body.dense_arc_deg = [num("arc-from"), num("arc-to")];
+    await act(ev.currentTarget, $("demo-msg"), () => post("/api/v1/sim/workpiece", body), "a fresh workpiece is on the cell");
+    refresh();
+  });
   $("surface-select").addEventListener("change", (ev) => {
     update({ chosenSurface: ev.target.value });
   });

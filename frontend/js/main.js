@@ -3,7 +3,7 @@
 import { act, get, hasRoute, loadRoutes, post } from "./api.js";
 import { wireAlarms, loadAlarms, renderAlarms } from "./alarms.js";
 import { ForceMap } from "./colormap.js";
-import { gate, loadSurfacesAndModels, renderSurfaces, wireControls } from "./controls.js";
+import { gate, loadSurfacesAndModels, renderSurfaces, showInkLeft, wireControls } from "./controls.js";
 import { Diagnostics } from "./diagnostics.js";
 import { LIMITS, Trends, setLimits } from "./plots.js";
 import { Ring } from "./ring.js";
@@ -245,7 +245,9 @@ async function loadInk() {
       liveMap.frameOn((x0 + x1) / 2, (y0 + y1) / 2, Math.max(x1 - x0, y1 - y0) / 2 + 0.035);
     }
     liveMap.setInk(m);
-    const left = m.left.length ? m.left.reduce((a, b) => a + b, 0) / m.left.length : NaN;
+    showInkLeft(m);
+    // The share left as a run records it (null on a cell without it: the cells' mean).
+    const left = Number.isFinite(m.ink_left) ? m.ink_left : m.left.length ? m.left.reduce((a, b) => a + b, 0) / m.left.length : NaN;
     $("live-map-note").textContent = `The path coloured by F_env,n over the ink (darker: more ink left): ${Number.isFinite(left) ? `${(100 * left).toFixed(0)} % of the marked ink left` : "no ink"}.`;
   } finally {
     inkBusy = false;

@@ -514,6 +514,183 @@ def test_stop_latches_reset_needs_a_confirmation_and_control_is_local(browser, s
     page.close()
 
 
+@pytest.fixture(scope="module")
+def live_cell(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, dict[str, str]]]:
+    """A server whose cell runs on the wall clock (as `make run` does): a jog's hold time is
+    cell time, which a headless cell runs through many times faster than the page holds."""
+    with live_server(Path(tmp_path_factory.mktemp("live")), pacing="live") as s:
+        yield s
+
+
+JOG_PATH = "/api/v1/motion/jog"
+
+
+def test_after_a_stop_the_pad_is_retracted_and_jogged_held_to_run_from_the_page(
+    browser, live_cell
+) -> None:
+    base, keys = live_cell
+    w = open_page(browser)
+    page = w.page
+    sign_in(page, base, keys["operator"])
+    take_control(page)
+    reset_from_page(page)
+    with api(base, keys["viewer"]) as viewer:
+        # A demonstration presses the pad on the part; the STOP latches with it still pressed.
+        page.fill("#demo-cycles", "100")
+        page.check("input[name=vop][value=expert]")
+        page.click("#demo-start")
+        page.wait_for_selector("#demo-msg.ok")
+        poll(lambda: viewer.get("/api/v1/cell").json(), lambda c: c["in_contact"], 120, "contact")
+        page.click("#stop")
+        wait_mode(viewer, {}, "fault", timeout_s=120)
+        assert viewer.get("/api/v1/cell").json()["in_contact"]
+        page.wait_for_function("document.getElementById('contact').textContent === 'in contact'")
+        assert "abn-med" in page.get_attribute("#contact", "class")
+        # Nothing moves before the reset: the motion controls say why.
+        page.wait_for_function("document.getElementById('mode').textContent === 'STOPPED'")
+        page.wait_for_function("document.getElementById('f-motion').disabled")
+        assert page.inner_text("#why-f-motion") == "reset the stop first"
+        reset_from_page(page)
+        page.wait_for_function("!document.getElementById('f-motion').disabled")
+        assert viewer.get("/api/v1/cell").json()["in_contact"]  # still pressed after the reset
+        z0 = viewer.get("/api/v1/cell").json()["pos_wp_m"][2]
+        # Retract: the pad leaves the part, straight up.
+        page.click("#retract")
+        page.wait_for_selector("#motion-msg.ok")
+        assert page.inner_text("#motion-msg").startswith("retracting: 20 mm up")
+        page.wait_for_function("document.getElementById('contact').textContent === 'clear'")
+        lifted = poll(
+            lambda: viewer.get("/api/v1/cell").json(),
+            lambda c: c["phase"] == "none" and not c["in_contact"],
+            120,
+            "the retract has not ended",
+        )
+        assert lifted["pos_wp_m"][2] > z0 + 0.015, (z0, lifted["pos_wp_m"])
+        # Jog +x held to run: pressed, the page starts the jog and sends a hold every 50 ms
+        # while the button is down; let go, it sends the stop. (On a machine so loaded that the
+        # page stalled past the cell's 200 ms hold time, the cell stopped the jog by itself, as
+        # it must, and the page says so and sends nothing more: still a jog that moved.)
+        sent: list[str] = []
+        page.on(
+            "request",
+            lambda r: (
+                sent.append(r.url.split("/api/v1")[1])
+                if r.method == "POST" and "/api/v1/motion/" in r.url
+                else None
+            ),
+        )
+        x0 = lifted["pos_wp_m"][0]
+        page.hover("button[data-jog='x+']")
+        page.mouse.down()
+        page.wait_for_function(
+            "document.getElementById('motion-msg').textContent.startsWith('jogging x+')"
+            " || document.getElementById('motion-msg').textContent.includes('no jog under way')"
+        )
+        lapsed_msg = (
+            "document.getElementById('motion-msg').textContent.includes('no jog under way')"
+        )
+
+        def held_or_lapsed() -> dict:
+            c = viewer.get("/api/v1/cell").json()
+            page.wait_for_timeout(1)  # lets the page's request events in (sync Playwright)
+            holds = sent.count("/motion/jog/hold")
+            return {"cell": c, "holds": holds, "lapsed": page.evaluate(lapsed_msg)}
+
+        got = poll(
+            held_or_lapsed,
+            lambda g: g["lapsed"] or (g["holds"] >= 3 and g["cell"]["pos_wp_m"][0] > x0 + 0.002),
+            120,
+            "the jog held for three holds and 2 mm",
+        )
+        if not got["lapsed"]:
+            assert got["cell"]["phase"] == "jog" and not got["cell"]["in_contact"], got
+            assert page.get_attribute("button[data-jog='x+']", "aria-pressed") == "true"
+        page.mouse.up()
+        if not got["lapsed"]:
+            page.wait_for_function(
+                "document.getElementById('motion-msg').textContent.startsWith('jog stopped')"
+                f" || {lapsed_msg}"
+            )
+        after = poll(
+            lambda: viewer.get("/api/v1/cell").json(),
+            lambda c: c["phase"] == "none",
+            60,
+            "the jog has not stopped",
+        )
+        assert after["mode"] == "idle" and not after["in_contact"]
+        assert after["pos_wp_m"][0] > x0 + 0.0005, (x0, after["pos_wp_m"])  # it moved +x
+        page.wait_for_function(
+            "document.querySelector(\"button[data-jog='x+']\").getAttribute('aria-pressed')"
+            " === null"
+        )
+        # What the page sent: the jog's start, holds, and (unless it had lapsed) one stop, last.
+        assert sent[0] == "/motion/jog", sent
+        holds = sent[1:]
+        assert holds and set(holds) <= {"/motion/jog/hold", "/motion/jog/stop"}, sent
+        if "/motion/jog/stop" in holds:
+            assert holds.index("/motion/jog/stop") == len(holds) - 1, sent
+    w.check(allowed=[(409, "api/v1/motion/jog/hold")])  # a hold after the cell had stopped it
+    page.close()
+
+
+def test_a_nearly_clean_board_is_said_before_a_start_and_its_runs_are_flagged(
+    browser, server
+) -> None:
+    base, keys = server
+    w = open_page(browser)
+    page = w.page
+    sign_in(page, base, keys["operator"])
+    take_control(page)
+    reset_from_page(page)
+    warn = "#demo-ink-warn"
+    with api(base, keys["viewer"]) as viewer:
+        # A fresh workpiece: nothing to say.
+        page.click("#workpiece")
+        page.wait_for_selector("#workpiece-msg.ok")
+        page.wait_for_selector(warn, state="hidden")
+        # An expert demonstration polishes most of the ink away.
+        page.fill("#demo-cycles", "5")
+        page.check("input[name=vop][value=expert]")
+        page.click("#demo-start")
+        page.wait_for_selector("#demo-msg.ok")
+        first = int(re.search(r"demonstration (\d+) recording", page.inner_text("#demo-msg"))[1])
+        done = wait_status(viewer, first, {}, timeout_s=300)
+        assert done["status"] == "completed" and done["meta"]["ink_left"] < 0.2, done["meta"]
+        # Before the next start, the page says so, in the server's words, beside the start.
+        ink = viewer.get("/api/v1/cell/ink").json()
+        assert ink["ink_left"] < 0.2 and "nearly clean" in ink["warning"], ink
+        page.wait_for_selector(warn, state="visible")
+        assert page.inner_text("#demo-ink-text") == ink["warning"]
+        # Started anyway: the run is flagged in the runs table, with its ink at start and end.
+        page.wait_for_function("document.getElementById('mode').textContent === 'IDLE'")
+        page.fill("#demo-cycles", "1")
+        page.click("#demo-start")
+        page.wait_for_function(
+            "f => !document.getElementById('demo-msg').textContent.includes(`demonstration ${f} `)",
+            arg=first,
+        )
+        second = int(re.search(r"demonstration (\d+) recording", page.inner_text("#demo-msg"))[1])
+        meta = wait_status(viewer, second, {}, timeout_s=300)["meta"]
+        page.click(".tab[data-view=runs]")
+        row = page.locator(f"#runs-table tr[data-run='{second}']")
+        row.wait_for()
+        pct = f"{round(100 * meta['ink_left_start'])} % → {round(100 * meta['ink_left'])} %"
+        assert pct in row.inner_text() and "clean board" in row.inner_text(), row.inner_text()
+        earlier = page.locator(f"#runs-table tr[data-run='{first}']").inner_text()
+        assert f"{round(100 * done['meta']['ink_left_start'])} % →" in earlier, earlier
+        assert "clean board" not in earlier
+        # The fresh workpiece offered beside the warning: the warning goes.
+        page.click(".tab[data-view=operate]")
+        page.click("#demo-fresh")
+        page.wait_for_function(
+            "document.getElementById('demo-msg').textContent.includes('a fresh workpiece')"
+        )
+        page.wait_for_selector(warn, state="hidden")
+        assert viewer.get("/api/v1/cell/ink").json()["warning"] is None
+    w.check()
+    page.close()
+
+
 def test_the_3d_view_comes_from_the_app_s_origin_behind_the_session(browser, server) -> None:
     base, keys = server
     w = open_page(browser)

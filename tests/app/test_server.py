@@ -618,7 +618,7 @@ def test_a_demonstration_on_a_nearly_clean_board_is_said_at_its_start_and_flagge
     )
     assert r.status_code == 202, r.text
     (warning,) = r.json()["warnings"]
-    assert f"[{second['id']}]" in warning and "nearly clean board" in warning
+    assert f"run {second['id']} started" in warning and "nearly clean board" in warning
     again = client.get(f"/api/v1/training-runs/{r.json()['id']}", headers=eng).json()
     assert again["warnings"] == [warning]
 

@@ -42,6 +42,7 @@ from app.api.schemas import (
 )
 from app.cellproc.link import CellLost
 from app.services import await_ticket, faults
+from app.services.runs import clean_board_warning
 from app.tables import SafetyEventRow
 from controller.admittance import AdmittanceParams
 from controller.commands import Jog, JogHold, JogStop, Retract, SetAdmittance, Tare
@@ -137,12 +138,18 @@ async def ink_map(svc: Service, _: Viewer) -> InkMapPublic:
     latest snapshot (about 30 times a second of cell time); 409 on a cell without an ink map."""
     scene = await svc.scene()
     xy = np.round(scene.ink_xy, 6)
+    snap = svc.link.snapshot
+    left = None
+    if snap is not None and math.isfinite(snap.ink_removed):
+        left = float(np.clip(1.0 - snap.ink_removed, 0.0, 1.0))
     return InkMapPublic(
         t_s=scene.t_s,
         resolution_m=scene.ink_cell_m,
         x_m=xy[:, 0].tolist(),
         y_m=xy[:, 1].tolist(),
         left=np.round(np.clip(scene.ink_left, 0.0, 1.0), 3).tolist(),
+        ink_left=left,
+        warning=clean_board_warning(left),
     )
 
 

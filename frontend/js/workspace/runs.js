@@ -91,10 +91,11 @@ function renderTable() {
       <td>${bad ? `<span class="abn-med">${esc(run.status)}</span>` : esc(run.status)}</td>
       <td class="num">${started(run)}</td>
       <td class="num">${num(run.meta && run.meta.duration_s, 1)} s</td>
+      <td class="num">${inkLeft(run)}</td>
       <td class="num">${num(run.meta && run.meta.mean_fenv_n)} N</td>
       <td class="num">${num(maxOf(st.max_fh_n))} N</td>
       <td><button type="button" data-open="${run.id}">Open</button></td></tr>`;
-  }).join("") : `<tr><td colspan="11">no runs match</td></tr>`;
+  }).join("") : `<tr><td colspan="12">no runs match</td></tr>`;
   const last = Math.min(state.total, state.offset + rows.length);
   $("runs-page").textContent = state.total ? `${state.offset + 1}–${last} of ${state.total}` : "0 runs";
   $("runs-prev").disabled = state.offset === 0;
@@ -239,6 +240,17 @@ async function drawInk() {
 }
 
 // --- wiring -------------------------------------------------------------------------------------------
+
+const pct = (v) => (Number.isFinite(v) ? `${Math.round(100 * v)} %` : "—");
+
+/** The ink left at the run's start and at its end; a run started on a nearly clean board (the
+ * server's warning, kept with the run) is flagged: its forces are not what a marked board needs. */
+function inkLeft(run) {
+  const m = run.meta || {};
+  if (!Number.isFinite(m.ink_left_start) && !Number.isFinite(m.ink_left)) return "—";
+  const text = `${pct(m.ink_left_start)} → ${pct(m.ink_left)}`;
+  return m.warning ? `${text}<br><span class="abn-med" title="${esc(m.warning)}">clean board</span>` : text;
+}
 
 export function wireRunsTable() {
   for (const id of ["rf-surface", "rf-operator", "rf-kind", "rf-status", "rf-since", "rf-until"]) {

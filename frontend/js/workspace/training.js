@@ -21,7 +21,31 @@ function secs(s) {
   return `about ${Math.round(s / 60)} min left`;
 }
 
+// The feature sets as the server has them (GET /api/v1/feature-sets): its default chosen, and
+// what each set's model meets at activation said before anyone trains one.
+let featureSets = null;
+
+async function loadFeatureSets() {
+  if (featureSets) return;
+  const r = await get("/api/v1/feature-sets");
+  if (!r.ok) { $("tr-features-note").textContent = `feature sets: ${r.error}`; return; }
+  featureSets = r.data;
+  const sel = $("tr-features");
+  sel.innerHTML = featureSets.map((f) => `<option value="${esc(f.name)}">${esc(f.name)}${f.default ? " (default)" : ""}${f.fed_back ? ", fed-back inputs" : ", no fed-back inputs"}</option>`).join("");
+  const d = featureSets.find((f) => f.default);
+  if (d) sel.value = d.name;
+  renderFeatureNote();
+}
+
+function renderFeatureNote() {
+  const f = featureSets && featureSets.find((x) => x.name === $("tr-features").value);
+  const note = $("tr-features-note");
+  note.textContent = f ? `At activation: ${f.activation}.` : "";
+  note.className = f && f.fed_back ? "small abn-med" : "small";
+}
+
 export function renderTrainingForm() {
+  loadFeatureSets();
   const sel = $("tr-surface");
   const names = store.surfaces.map((s) => s.name);
   if (sel.dataset.names !== names.join("|")) {
@@ -105,6 +129,9 @@ function renderProgress(p, status) {
   if (ACTIVE.includes(status)) parts.push(secs(p.eta_s));
   $("tr-progress-text").textContent = parts.join(" · ");
   if (current && current.error) $("tr-progress-text").textContent += ` — ${current.error}`;
+  const warned = (current && current.warnings) || [];
+  $("tr-warnings").textContent = warned.length ? warned.join("; ") : "";
+  $("tr-warnings").hidden = !warned.length;
 }
 
 /** A "training" message from /ws/events. */
@@ -162,11 +189,14 @@ async function drawFig(t) {
 
 export function wireTraining() {
   for (const id of ["tr-src-picked", "tr-src-surface"]) $(id).addEventListener("change", renderTrainingForm);
+  $("tr-features").addEventListener("change", renderFeatureNote);
   $("tr-start").addEventListener("click", async (ev) => {
     const body = { features: $("tr-features").value, epochs: Number($("tr-epochs").value), seed: Number($("tr-seed").value) };
     if ($("tr-src-picked").checked) body.run_ids = [...selection].sort((a, b) => a - b);
     else body.surfaces = [$("tr-surface").value];
-    const res = await act(ev.currentTarget, $("tr-msg"), () => post("/api/v1/training-runs", body), (r) => `training run ${r.data.id} started`);
+    // Runs on a nearly clean board, and the like, are trained on but named (the answer's warnings).
+    const res = await act(ev.currentTarget, $("tr-msg"), () => post("/api/v1/training-runs", body),
+      (r) => `training run ${r.data.id} started${(r.data.warnings || []).length ? `; warning: ${r.data.warnings.join("; ")}` : ""}`);
     if (res.ok) { setCurrent(res.data); loadTrainingRuns(); }
   });
   $("tr-cancel").addEventListener("click", async (ev) => {
