@@ -204,6 +204,23 @@ class ControllerParams(JsonInput):
     damping_n_s_per_m: list[Positive] = Field(min_length=3, max_length=3)
 
 
+class BandsPublic(BaseModel):
+    """Where each trend normally lies on a surface: not limits, the runs' own range."""
+
+    surface: str
+    model_id: int | None = Field(
+        description="the active model whose training runs the bands come from; null: none is "
+        "active, and they come from the surface's completed demonstrations"
+    )
+    run_ids: list[int] = Field(description="the runs they come from")
+    source: str = Field(description="where they come from, in words")
+    forces: list[float] | None = Field(description="[low, high] N, per axis; null: no run says")
+    fenv_n: list[float] | None = Field(description="[low, high] N of the pressing force")
+    speed: list[float] | None = Field(description="[low, high] m/s along the circle")
+    mu: list[float] | None = Field(description="[low, high] of μ, from the surface's friction")
+    rules: dict[str, str] = Field(description="each band's rule, in words")
+
+
 class SafetyLimitsPublic(BaseModel):
     """The limits the controller's safety monitor trips on (controller/safety.py SafetyLimits)."""
 

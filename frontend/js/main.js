@@ -1,6 +1,6 @@
 // The console: sign-in, then the status bar, the views, the sockets and one animation loop.
 
-import { act, get, hasRoute, loadRoutes, post } from "./api.js";
+import { act, get, hasRoute, latest, loadRoutes, post } from "./api.js";
 import { wireAlarms, loadAlarms, renderAlarms } from "./alarms.js";
 import { ForceMap } from "./colormap.js";
 import { gate, loadSurfacesAndModels, renderSurfaces, showInkLeft, wireControls } from "./controls.js";
@@ -16,7 +16,7 @@ import { loadEvents, wireEvents } from "./workspace/events.js";
 import { loadReports, wireReports } from "./reports.js";
 import { forget, registerStation, signIn, signInWithPin, signOut, storedRole, whereAmI, whoAmI } from "./session.js";
 import { feed, pollCell, pollControl, pollSession, renderStatus, setControl, setDiagnostics, wireStatus } from "./status.js";
-import { store, subscribe, update } from "./state.js";
+import { activeModel, store, subscribe, update } from "./state.js";
 import { FrameStats, Socket, frameRows } from "./telemetry.js";
 import { hideViewer, showViewer } from "./viewer3d.js";
 
@@ -36,54 +36,24 @@ const CHANNELS = ["t_s", "pos_x", "pos_y", "vel_x", "vel_y", "vel_z", "fh_x", "f
 const ring = new Ring(CHANNELS, 1 << 16);
 const stats = new FrameStats();
 
-// --- the trends' normal bands, and where each comes from ----------------------------------------
-function demos() {
-  const s = store.cell && store.cell.surface;
-  return (store.runs || []).filter((r) => r.kind === "demonstration" && r.status === "completed" &&
-    r.surface === s && r.meta && Number.isFinite(r.meta.mean_fenv_n));
-}
+// --- the trends' normal bands: the server's (GET /api/v1/safety/bands), from the runs that
+// trained the surface's active model, or its completed demonstrations before one is active ------
+const bandOf = (k) => () => {
+  const b = store.bands;
+  return b && Array.isArray(b[k]) ? b[k] : null;
+};
+const bandNote = (k, none) => {
+  const b = store.bands;
+  if (!b) return `band: ${none}`;
+  return b[k] ? `band: ${b.rules[k]}, from ${b.source}` : `band: none yet (${b.source})`;
+};
 const bandCtx = {
-  band: {
-    // Per axis: the largest human force, normal or tangential, of any cycle the completed
-    // demonstrations here recorded, +25 %: the region the expert's own hand kept to.
-    forces: () => {
-      const m = demos().flatMap((r) => [...((r.cycle_stats || {}).max_fh_n || []), ...((r.cycle_stats || {}).max_fh_t || [])])
-        .filter(Number.isFinite);
-      if (!m.length) return null;
-      const hi = 1.25 * Math.max(...m);
-      return [-hi, hi];
-    },
-    fenvN: () => {
-      const d = demos();
-      if (!d.length) return null;
-      const f = d.map((r) => r.meta.mean_fenv_n);
-      return [0.75 * Math.min(...f), 1.25 * Math.max(...f)];
-    },
-    speed: () => {
-      const v = demos().filter((r) => r.meta.circle_radius_m && r.meta.duration_s > 0)
-        .map((r) => (2 * Math.PI * r.meta.circle_radius_m * r.meta.cycles_done) / r.meta.duration_s);
-      if (!v.length) return null;
-      return [0.7 * Math.min(...v), 1.3 * Math.max(...v)];
-    },
-    mu: () => {
-      const s = store.surfaces.find((x) => store.cell && x.name === store.cell.surface);
-      if (!s) return null;
-      const w = Math.max(3 * s.friction_std, 0.1 * s.friction_mean);
-      return [Math.max(0, s.friction_mean - w), s.friction_mean + w];
-    },
-  },
+  band: { forces: bandOf("forces"), fenvN: bandOf("fenv_n"), speed: bandOf("speed"), mu: bandOf("mu") },
   notes: {
-    forces: () => `limits ±${LIMITS.force_n} N (drawn when on scale) · ` + (demos().length
-      ? `band: ±125 % of the largest human force of a cycle (normal or tangential), ${demos().length} completed demonstration(s) here`
-      : "band: after a first completed demonstration here"),
-    fenvN: () => {
-      const n = demos().length;
-      return `limit ${LIMITS.force_n} N (safety limit, ${LIMITS.source}) · ` +
-        (n ? `band: mean F_env,n of ${n} completed demonstration(s) here ±25 %` : "band: after a first completed demonstration here");
-    },
-    speed: () => `limit ${LIMITS.speed_m_s} m/s (commanded, ${LIMITS.source}) · ` +
-      (demos().length ? "band: the demonstrations' mean speed along the circle ±30 %" : "band: after a first demonstration"),
-    mu: () => "band: the surface's friction, mean ± max(3σ, 10 %)",
+    forces: () => `limits ±${LIMITS.force_n} N (drawn when on scale) · ${bandNote("forces", "loading")}`,
+    fenvN: () => `limit ${LIMITS.force_n} N (safety limit, ${LIMITS.source}) · ${bandNote("fenv_n", "loading")}`,
+    speed: () => `limit ${LIMITS.speed_m_s} m/s (commanded, ${LIMITS.source}) · ${bandNote("speed", "loading")}`,
+    mu: () => bandNote("mu", "loading"),
   },
 };
 
@@ -202,13 +172,14 @@ function onEvent(msg) {
   }
 }
 
-// --- the runs the trends' bands come from: the current surface's completed demonstrations -------
+// --- the trends' bands for the cell's surface, again when its runs or its active model change ---
+const bandsTurn = latest();
 async function loadRuns() {
   const surface = store.cell && store.cell.surface;
-  if (!surface) return;
-  const q = new URLSearchParams({ surface, kind: "demonstration", status: "completed", order: "desc", limit: "50" });
-  const r = await get(`/api/v1/runs?${q}`);
-  if (r.ok) update({ runs: r.data });
+  if (!surface || !hasRoute("GET", "/api/v1/safety/bands")) return;
+  const current = bandsTurn();
+  const r = await get(`/api/v1/safety/bands?${new URLSearchParams({ surface })}`);
+  if (current() && r.ok) update({ bands: r.data });
 }
 
 // --- the ink map under the live path ------------------------------------------------------------
@@ -266,11 +237,19 @@ async function loadLimits() {
 // --- state → screen ------------------------------------------------------------------------------
 let lastRun = undefined;
 let lastSurface = undefined;
-let lastRuns = null;
+let lastBands = null;
+let lastActive;
 subscribe(() => {
-  if (store.runs !== lastRuns) {
-    lastRuns = store.runs;
+  if (store.bands !== lastBands) {
+    lastBands = store.bands;
     trends.refreshNotes();
+  }
+  // The surface's active model changed (activated here or elsewhere): its runs give the bands.
+  const active = store.cell && activeModel(store.cell.surface);
+  const activeId = active ? active.id : null;
+  if (activeId !== lastActive) {
+    lastActive = activeId;
+    loadRuns();
   }
   const c = store.cell;
   if (c) {

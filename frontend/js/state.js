@@ -7,7 +7,7 @@ export const store = {
   control: null, // GET /api/v1/control, or {missing: "…"} where the route is absent
   surfaces: [],
   models: [],
-  runs: [],
+  bands: null, // GET /api/v1/safety/bands for the cell's surface
   chosenSurface: null, // the surface the controls act on
   alarms: null, // list, or {missing: "…"}
   telemetry: { state: "connecting", attempt: 0, frames: 0, lost: 0, droppedTicks: 0 },

@@ -413,6 +413,17 @@ def test_the_active_model_polishes_from_the_page_and_a_push_gets_in(browser, ser
     take_control(page)
     page.wait_for_function(f"document.getElementById('model').textContent.includes('{model}')")
     assert page.is_enabled("#auto-start")
+    # The trends' normal bands are the server's, from the runs that trained the active model.
+    with api(base, keys["viewer"]) as viewer:
+        bands = viewer.get("/api/v1/safety/bands", params={"surface": "whiteboard"}).json()
+    assert bands["model_id"] == model and len(bands["run_ids"]) == 3, bands
+    page.wait_for_function("m => (window.__console.store.bands || {}).model_id === m", arg=model)
+    drawn = page.evaluate(
+        "Object.fromEntries(window.__console.trends.charts.map((c) => [c.spec.id, c.spec.band()]))"
+    )
+    assert list(drawn.values()) == [bands[k] for k in ("forces", "fenv_n", "speed", "mu")], drawn
+    note = page.inner_text("#plots")
+    assert f"from the 3 run(s) that trained model {model}, active here" in note, note
     page.fill("#auto-cycles", "20")
     page.click("#auto-start")
     page.wait_for_selector("#auto-msg.ok")

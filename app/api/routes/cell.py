@@ -25,6 +25,7 @@ from app.api.deps import (
 )
 from app.api.schemas import (
     JOG_AXES,
+    BandsPublic,
     CellState,
     ControllerParams,
     FaultPublic,
@@ -41,7 +42,7 @@ from app.api.schemas import (
     Workpiece,
 )
 from app.cellproc.link import CellLost
-from app.services import await_ticket, faults
+from app.services import await_ticket, bands, faults
 from app.services.runs import clean_board_warning
 from app.tables import SafetyEventRow
 from controller.admittance import AdmittanceParams
@@ -299,6 +300,38 @@ async def reset(svc: Service, who: OperatorInControl) -> ResetPublic:
 async def safety_limits(svc: Service, _: Viewer) -> SafetyLimitsPublic:
     """The limits the controller runs with now (force, speed, workspace, watchdogs)."""
     return SafetyLimitsPublic.model_validate(svc.link.limits.model_dump())
+
+
+BAND_RULES = {
+    "forces": f"±{bands.FORCE_MARGIN:.0%} of the largest human force of a cycle (normal or "
+    "tangential)",
+    "fenv_n": f"{bands.FENV_LOW:.0%} of the lowest to {bands.FENV_HIGH:.0%} of the highest run's "
+    "mean F_env,n",
+    "speed": f"{bands.SPEED_LOW:.0%} of the slowest to {bands.SPEED_HIGH:.0%} of the fastest run's "
+    "mean speed along the circle",
+    "mu": f"the surface's friction, mean ± max({bands.MU_SIGMAS:g}σ, {bands.MU_SHARE:.0%})",
+}
+
+
+@router.get("/safety/bands", response_model=BandsPublic, responses=ERRORS)
+def normal_bands(
+    db: Db, _: Viewer, surface: Annotated[str, Query(min_length=1, max_length=64)]
+) -> BandsPublic:
+    """The trends' normal bands on a surface: from the runs that trained its active model (not
+    every demonstration: a naive operator's runs are not the skill), or before a model is active
+    there, from its completed demonstrations. Beside the limits; they are not limits."""
+    b = bands.bands(db, surface)
+    return BandsPublic(
+        surface=b.surface,
+        model_id=b.model_id,
+        run_ids=b.run_ids,
+        source=b.source,
+        forces=None if b.forces is None else list(b.forces),
+        fenv_n=None if b.fenv_n is None else list(b.fenv_n),
+        speed=None if b.speed is None else list(b.speed),
+        mu=None if b.mu is None else list(b.mu),
+        rules=BAND_RULES,
+    )
 
 
 @router.get("/safety/events", response_model=list[SafetyEventPublic], responses=ERRORS)

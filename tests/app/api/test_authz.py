@@ -64,6 +64,7 @@ REQUIRED: dict[tuple[str, str], Role] = {
     ("POST", "/api/v1/safety/reset"): OP,
     ("GET", "/api/v1/safety/events"): V,
     ("GET", "/api/v1/safety/limits"): V,
+    ("GET", "/api/v1/safety/bands"): V,
     ("GET", "/api/v1/alarms"): V,
     ("POST", "/api/v1/alarms/{alarm_id}/ack"): OP,
     ("POST", "/api/v1/alarms/ack-all"): OP,

@@ -846,6 +846,76 @@ def test_a_model_that_beats_neither_baseline_is_refused_unless_an_engineer_write
     )
 
 
+def test_normal_bands_come_from_the_runs_that_trained_the_active_model(
+    sqlite_server: Client, demos: list[tuple[np.ndarray, dict]]
+) -> None:
+    from app.services.runs import finish_run
+    from app.tables import RunStatus
+
+    client, keys, settings = sqlite_server
+    eng, viewer = keys["engineer"], keys["viewer"]
+    # Three expert demonstrations, ended through the server's own path (cycle statistics and
+    # the outcome written as the recorder writes them).
+    ids = [
+        _store_run(settings, rows, status="recording", meta=dict(meta), virtual_operator="expert")
+        for rows, meta in demos
+    ]
+    for s in _session(settings):
+        for i in ids:
+            finish_run(s, i, RunStatus.COMPLETED)
+    runs = {i: client.get(f"/api/v1/runs/{i}", headers=viewer).json() for i in ids}
+
+    def expected(chosen: list[int]) -> dict[str, list[float]]:
+        rs = [runs[i] for i in chosen]
+        peaks = [v for r in rs for k in ("max_fh_n", "max_fh_t") for v in r["cycle_stats"][k]]
+        fenv = [r["meta"]["mean_fenv_n"] for r in rs]
+        speed = [
+            2
+            * np.pi
+            * r["meta"]["circle_radius_m"]
+            * r["meta"]["cycles_done"]
+            / r["meta"]["duration_s"]
+            for r in rs
+        ]
+        assert all(v > 0 for v in speed), speed  # demonstrations count their cycles
+        return {
+            "forces": [-1.25 * max(peaks), 1.25 * max(peaks)],
+            "fenv_n": [0.75 * min(fenv), 1.25 * max(fenv)],
+            "speed": [0.7 * min(speed), 1.3 * max(speed)],
+        }
+
+    def got() -> dict:
+        r = client.get("/api/v1/safety/bands", params={"surface": "whiteboard"}, headers=viewer)
+        assert r.status_code == 200, r.text
+        return r.json()
+
+    # No model active: every completed demonstration here.
+    b = got()
+    assert b["model_id"] is None and b["run_ids"] == ids, b
+    assert "completed demonstration(s) here" in b["source"], b
+    for k, v in expected(ids).items():
+        assert b[k] == pytest.approx(v), k
+    listed = client.get("/api/v1/surfaces", headers=viewer).json()
+    surface = next(x for x in listed if x["name"] == "whiteboard")
+    w = max(3 * surface["friction_std"], 0.1 * surface["friction_mean"])
+    assert b["mu"] == pytest.approx([surface["friction_mean"] - w, surface["friction_mean"] + w])
+    assert set(b["rules"]) == {"forces", "fenv_n", "speed", "mu"}
+    # A model trained on two of them, active: the bands are those two runs' only.
+    _, m = _trained_model(client, eng, {"run_ids": ids[:2], "epochs": 3})
+    r = client.post(f"/api/v1/models/{m}/activate", json={"surface": "whiteboard"}, headers=eng)
+    assert r.status_code == 200, r.text
+    b = got()
+    assert b["model_id"] == m and b["run_ids"] == ids[:2], b
+    assert f"trained model {m}" in b["source"], b
+    for k, v in expected(ids[:2]).items():
+        assert b[k] == pytest.approx(v), k
+    assert expected(ids[:2]) != expected(ids)  # the third run changes them: the choice shows
+    # Unknown surface: 404; none named: 422.
+    r = client.get("/api/v1/safety/bands", params={"surface": "glass"}, headers=viewer)
+    assert r.status_code == 404 and "glass" in r.json()["detail"]
+    assert client.get("/api/v1/safety/bands", headers=viewer).status_code == 422
+
+
 # --- 9. events -----------------------------------------------------------------------------------
 @BOTH_DATABASES
 def test_events_merge_safety_events_with_run_starts_and_ends(server) -> None:
