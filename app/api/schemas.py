@@ -156,15 +156,19 @@ class EnvelopePublic(BaseModel):
     greatest sample (never every n-th sample), or the samples themselves at full rate."""
 
     run_id: int
+    x: Literal["t", "cycle"] = Field(description="the axis: cell time (s) or cycles")
+    t_start: float = Field(description="the run's first sample's cell time (s)")
     columns: list[str]
-    t0: float = Field(description="cell time (s) the buckets start at")
-    t1: float = Field(description="cell time (s) the buckets end at")
+    t0: float = Field(description="where the buckets start on the axis (s, or cycles)")
+    t1: float = Field(description="where the buckets end on the axis")
     buckets: int = Field(description="buckets asked for")
     rows_in_range: int = Field(description="samples with t0 ≤ t_s ≤ t1")
     full_rate: bool = Field(
         description="no more samples than buckets: t, min and max are the samples (min == max)"
     )
-    t: list[float] = Field(description="each bucket's start, or each sample's time at full rate")
+    t: list[float] = Field(
+        description="each bucket's start on the axis, or each sample's place at full rate"
+    )
     min: dict[str, list[float | None]] = Field(description="per column; null for an empty bucket")
     max: dict[str, list[float | None]]
 

@@ -26,6 +26,8 @@ DERIVED: dict[str, Callable[[np.ndarray], np.ndarray]] = {
     "speed": lambda r: np.sqrt(
         r[:, COL["vel_x"]] ** 2 + r[:, COL["vel_y"]] ** 2 + r[:, COL["vel_z"]] ** 2
     ),
+    "fint_n": lambda r: -r[:, COL["fint_z"]],  # the flange's normal force
+    "fenv_t": lambda r: np.hypot(r[:, COL["fenv_x"]], r[:, COL["fenv_y"]]),
 }
 VALUES: dict[str, Callable[[np.ndarray], np.ndarray]] = {
     **{name: _col(name) for name in COLUMNS},
@@ -96,6 +98,54 @@ def envelope(rows: np.ndarray, columns: list[str], t0: float, t1: float, buckets
             hi[c][present] = np.fmax.reduceat(v, starts)
     edges = t0 + width * np.arange(buckets)
     return Envelope(t0, t1, buckets, n, False, edges, lo, hi)
+
+
+def cycle_axis(rows: np.ndarray, center_xy: tuple[float, float], direction: int) -> np.ndarray:
+    """Each sample's place along the circle in cycles: the turns about the circle's centre, in
+    the run's direction, from its first sample in contact (0 there); NaN before it. Runs put on
+    this axis are aligned by cycle, whatever their speed and start."""
+    x = np.full(len(rows), math.nan)
+    touching = np.flatnonzero(rows[:, COL["in_contact"]] > 0.5)
+    if not touching.size:
+        return x
+    k = int(touching[0])
+    ang = np.unwrap(
+        np.arctan2(rows[k:, COL["pos_y"]] - center_xy[1], rows[k:, COL["pos_x"]] - center_xy[0])
+    )
+    x[k:] = direction * (ang - ang[0]) / (2 * math.pi)
+    return x
+
+
+def envelope_over(
+    x: np.ndarray, rows: np.ndarray, columns: list[str], x0: float, x1: float, buckets: int
+) -> Envelope:
+    """`envelope` on another axis than time: `x` per sample (NaN: off the axis), which need not
+    grow monotonically (a tool that jitters back along the circle). Buckets are equal in x; at
+    full rate the samples come sorted by x."""
+    keep = np.flatnonzero(np.isfinite(x) & (x >= x0) & (x <= x1))
+    n = len(keep)
+    order = keep[np.argsort(x[keep], kind="stable")]
+    inr = rows[order]
+    xs = x[order]
+    if n <= buckets:
+        values = {c: VALUES[c](inr) for c in columns}
+        return Envelope(x0, x1, buckets, n, True, xs, values, values)
+    width = (x1 - x0) / buckets
+    if not width > 0.0:
+        width = 1.0
+    b = np.minimum(((xs - x0) / width).astype(np.int64), buckets - 1)
+    starts = np.flatnonzero(np.r_[True, b[1:] != b[:-1]])
+    present = b[starts]
+    lo: dict[str, np.ndarray] = {}
+    hi: dict[str, np.ndarray] = {}
+    for c in columns:
+        v = VALUES[c](inr)
+        lo[c] = np.full(buckets, math.nan)
+        hi[c] = np.full(buckets, math.nan)
+        with np.errstate(invalid="ignore"):
+            lo[c][present] = np.fmin.reduceat(v, starts)
+            hi[c][present] = np.fmax.reduceat(v, starts)
+    return Envelope(x0, x1, buckets, n, False, x0 + width * np.arange(buckets), lo, hi)
 
 
 class ContactPath(NamedTuple):

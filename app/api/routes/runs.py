@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from typing import Annotated, Any, Literal
 
+import numpy as np
 from fastapi import APIRouter, HTTPException, Query, Response
 from sqlmodel import Session
 
@@ -39,6 +40,8 @@ from app.services import runs as records
 from app.services.runs import delete_run as delete_run_record
 from app.tables import InkWhen, Run, RunKind, RunStatus
 from controller.record import COL, COLUMNS
+from models.errors import DataError
+from models.geometry import WorkpieceCircle
 
 router = APIRouter(prefix="/api/v1")
 
@@ -228,19 +231,45 @@ def run_envelope(
     t1: CellTime = None,
     buckets: Annotated[int, Query(ge=1, le=5000)] = 600,
     columns: AnyColumns = None,
+    x: Annotated[
+        Literal["t", "cycle"],
+        Query(description="the axis: cell time (s), or cycles along the circle from first contact"),
+    ] = "t",
+    x0: Annotated[float | None, Query(ge=-1e7, le=1e7, description="the x range's start")] = None,
+    x1: Annotated[float | None, Query(ge=-1e7, le=1e7, description="the x range's end")] = None,
 ) -> EnvelopePublic:
-    """Min and max per equal time bucket of [t0, t1] (default: the run's whole span) for each
+    """Min and max per equal bucket of [t0, t1] (default: the run's whole span) for each
     column: stored ones (controller/record.py) and the derived fenv_n (−fenv_z), fh_n (−fh_z),
-    fh_t (|(fh_x, fh_y)|) and speed (|v|). A window that ends before it starts holds nothing."""
+    fint_n (−fint_z), fh_t (|(fh_x, fh_y)|), fenv_t (|(fenv_x, fenv_y)|) and speed (|v|). With
+    x=cycle the buckets are equal in cycles along the run's circle (0 at its first contact), over
+    [x0, x1] (default: every cycle): runs on this axis are aligned by cycle. A window that ends
+    before it starts holds nothing."""
     names = _columns(columns, derived=True)
-    _get_run(db, run_id)
+    run = _get_run(db, run_id)
     span = records.sample_span(db, run_id) or (0.0, 0.0)
-    lo = span[0] if t0 is None else t0
-    hi = max(span[1], lo) if t1 is None else t1
-    rows = records.load_rows_between(db, run_id, lo, hi)
-    env = samples.envelope(rows, names, lo, hi, buckets)
+    if x == "cycle":
+        if t0 is not None or t1 is not None:
+            raise HTTPException(422, "on the cycle axis give its range as x0 and x1, not t0, t1")
+        try:
+            circle = WorkpieceCircle.from_meta(run.meta or {}, f"run {run_id}'s metadata")
+        except DataError as exc:
+            raise HTTPException(409, f"no cycle axis: {exc}") from None
+        rows = load_rows(db, run_id)
+        along = samples.cycle_axis(rows, circle.center_wp_m[:2], circle.direction)
+        finite = along[np.isfinite(along)]
+        lo = (float(finite.min()) if finite.size else 0.0) if x0 is None else x0
+        hi = (max(float(finite.max()), lo) if finite.size else lo) if x1 is None else x1
+        env = samples.envelope_over(along, rows, names, lo, hi, buckets)
+    else:
+        start, end = (t0 if x0 is None else x0), (t1 if x1 is None else x1)
+        lo = span[0] if start is None else start
+        hi = max(span[1], lo) if end is None else end
+        rows = records.load_rows_between(db, run_id, lo, hi)
+        env = samples.envelope(rows, names, lo, hi, buckets)
     return EnvelopePublic(
         run_id=run_id,
+        x=x,
+        t_start=span[0],
         columns=names,
         t0=env.t0,
         t1=env.t1,

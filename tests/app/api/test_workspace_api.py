@@ -916,6 +916,67 @@ def test_normal_bands_come_from_the_runs_that_trained_the_active_model(
     assert client.get("/api/v1/safety/bands", headers=viewer).status_code == 422
 
 
+def test_runs_on_the_cycle_axis_are_aligned_by_cycle_with_their_envelope_at_every_zoom(
+    sqlite_server: Client, demos: list[tuple[np.ndarray, dict]]
+) -> None:
+    client, keys, settings = sqlite_server
+    viewer = keys["viewer"]
+    rows, meta = demos[0]
+    run_id = _store_run(settings, rows, meta=dict(meta))
+    url = f"/api/v1/runs/{run_id}/envelope"
+    # Against numpy: each sample's turns about the circle's centre from the first contact.
+    from models.geometry import WorkpieceCircle
+
+    circle = WorkpieceCircle.from_meta(meta)
+    first = int(np.flatnonzero(rows[:, COL["in_contact"]] > 0.5)[0])
+    ang = np.unwrap(
+        np.arctan2(
+            rows[first:, COL["pos_y"]] - circle.center_wp_m[1],
+            rows[first:, COL["pos_x"]] - circle.center_wp_m[0],
+        )
+    )
+    along = circle.direction * (ang - ang[0]) / (2 * np.pi)
+    env = client.get(
+        url, params={"x": "cycle", "buckets": 50, "columns": "fenv_n,fint_n"}, headers=viewer
+    ).json()
+    assert env["x"] == "cycle" and env["t_start"] == rows[0, COL["t_s"]]
+    assert env["t0"] == pytest.approx(along.min()) and env["t1"] == pytest.approx(along.max())
+    assert 0.9 < env["t1"] < 1.3, env["t1"]  # one cycle was demonstrated
+    assert env["rows_in_range"] == len(rows) - first and not env["full_rate"]
+    width = (env["t1"] - env["t0"]) / 50
+    idx = np.minimum(((along - env["t0"]) / width).astype(int), 49)
+    fenv_n = -rows[first:, COL["fenv_z"]]
+    for i in (0, 10, 25, 49):
+        assert env["max"]["fenv_n"][i] == pytest.approx(fenv_n[idx == i].max())
+        assert env["min"]["fenv_n"][i] == pytest.approx(fenv_n[idx == i].min())
+    assert env["max"]["fint_n"][10] == pytest.approx(-rows[first:, COL["fint_z"]][idx == 10].min())
+    # Zoomed to a tenth of a cycle: the same rule in the window, down to the samples themselves,
+    # sorted along the axis.
+    r = client.get(
+        url,
+        params={"x": "cycle", "x0": 0.5, "x1": 0.52, "buckets": 5000, "columns": "fenv_n"},
+        headers=viewer,
+    )
+    env = r.json()
+    inside = (along >= 0.5) & (along <= 0.52)
+    assert env["full_rate"] and env["rows_in_range"] == int(inside.sum()) > 0
+    assert env["t"] == sorted(env["t"]) and env["t"] == pytest.approx(np.sort(along[inside]))
+    # Time from the run's start is the time axis offset by t_start; t0, t1 still work.
+    t = rows[:, COL["t_s"]]
+    env = client.get(
+        url, params={"x0": float(t[100]), "x1": float(t[199]), "columns": "fh_n"}, headers=viewer
+    ).json()
+    assert env["x"] == "t" and env["rows_in_range"] == 100 and env["t"] == t[100:200].tolist()
+    # The cycle axis asks for a circle, and its own range.
+    r = client.get(url, params={"x": "cycle", "t0": 1.0}, headers=viewer)
+    assert r.status_code == 422 and "x0 and x1" in r.json()["detail"]
+    bare = _store_run(settings, _rows(100))
+    r = client.get(f"/api/v1/runs/{bare}/envelope", params={"x": "cycle"}, headers=viewer)
+    assert r.status_code == 409 and "no cycle axis" in r.json()["detail"], r.text
+    r = client.get(url, params={"x": "phase"}, headers=viewer)
+    assert r.status_code == 422
+
+
 # --- 9. events -----------------------------------------------------------------------------------
 @BOTH_DATABASES
 def test_events_merge_safety_events_with_run_starts_and_ends(server) -> None:
