@@ -151,6 +151,12 @@ class Samples(BaseModel):
     rows: list[list[float | None]]
 
 
+class RunColumnsPublic(BaseModel):
+    stored: list[str] = Field(description="the columns every run stores (controller/record.py)")
+    derived: list[str] = Field(description="computed from them: fenv_n, fh_n, fh_t, speed, …")
+    units: dict[str, str] = Field(description='each column\'s unit ("" for a pure number)')
+
+
 class EnvelopePublic(BaseModel):
     """A run's samples decimated for a plot: per equal time bucket, each column's least and
     greatest sample (never every n-th sample), or the samples themselves at full rate."""

@@ -29,6 +29,21 @@ DERIVED: dict[str, Callable[[np.ndarray], np.ndarray]] = {
     "fint_n": lambda r: -r[:, COL["fint_z"]],  # the flange's normal force
     "fenv_t": lambda r: np.hypot(r[:, COL["fenv_x"]], r[:, COL["fenv_y"]]),
 }
+
+
+# Each column's unit, by what it holds: forces N, positions m, velocities m/s.
+def unit(name: str) -> str:
+    if name.startswith(("fh_", "fint_", "fenv_", "fref_", "fdelta_", "hand_", "contact_f")):
+        return "N"
+    if name.startswith(("pos_", "rel_")):
+        return "m"
+    if name.startswith(("vel_", "vcmd_")) or name == "speed":
+        return "m/s"
+    if name == "t_s":
+        return "s"
+    return ""
+
+
 VALUES: dict[str, Callable[[np.ndarray], np.ndarray]] = {
     **{name: _col(name) for name in COLUMNS},
     **DERIVED,

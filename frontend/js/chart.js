@@ -38,7 +38,12 @@ export class Chart {
    * @param {HTMLElement} parent
    * @param {{id: string, title: string, unit: string, xLabel?: string, xUnit?: string,
    *   height?: number, digits?: number, kind?: "line"|"points"|"bars", zoom?: (x0, x1) => void,
+   *   zoomY?: (y0, y1) => void, yFixed?: () => [number, number] | null,
+   *   guides?: () => {band?: [number, number] | null, lines?: {y: number, label: string}[]},
    *   note?: string, xTime?: boolean}} spec
+   * `zoom`: a box dragged across the plot zooms x (drawn again by the caller); with `zoomY`
+   * too, a box dragged mostly upright zooms y, one dragged across both zooms both. `yFixed`: the
+   * y range while zoomed in y. `guides`: a normal band and limit lines, drawn behind the data.
    */
   constructor(parent, spec) {
     this.spec = { height: 200, digits: 1, kind: "line", xLabel: "t", xUnit: "s", ...spec };
@@ -150,12 +155,16 @@ export class Chart {
     });
     const width = Math.max(260, this.el.clientWidth - 14);
     const self = this;
+    const yRange = spec.yFixed
+      ? (u, min, max) => spec.yFixed() || (spec.yRange ? spec.yRange(u, min, max) : uPlot.rangeNum(min, max, 0.1, true))
+      : spec.yRange;
+    const drag = spec.zoomY ? { x: true, y: true, uni: 40, setScale: false } : { x: Boolean(spec.zoom), y: false, setScale: false };
     const opts = {
       width,
       height: spec.height,
       legend: { show: false },
-      cursor: { drag: { x: Boolean(spec.zoom), y: false, setScale: false }, points: { show: false } },
-      scales: { x: { time: false }, y: { auto: true, range: spec.yRange } },
+      cursor: { drag, points: { show: false } },
+      scales: { x: { time: false }, y: { auto: true, range: yRange } },
       axes: [
         { stroke: axis, grid: { stroke: grid, width: 1 }, ticks: { stroke: grid }, size: 40,
           label: `${spec.xLabel}${spec.xUnit ? ` (${spec.xUnit})` : ""}`, labelSize: 20,
@@ -168,12 +177,20 @@ export class Chart {
       hooks: {
         setCursor: [(u) => { self.cursorIdx = u.cursor.idx; self._legend(); }],
         setSelect: [(u) => {
-          if (!spec.zoom || u.select.width < 4) return;
-          const x0 = u.posToVal(u.select.left, "x");
-          const x1 = u.posToVal(u.select.left + u.select.width, "x");
+          const sel = { ...u.select }; // setSelect below clears u.select itself
+          if (!spec.zoom || (sel.width < 4 && sel.height < 4)) return;
+          // A drag across the whole height is an x zoom; one across the whole width, a y zoom.
+          const fullH = sel.height >= u.over.clientHeight - 1;
+          const fullW = sel.width >= u.over.clientWidth - 1;
+          const x0 = u.posToVal(sel.left, "x");
+          const x1 = u.posToVal(sel.left + sel.width, "x");
+          const y0 = u.posToVal(sel.top + sel.height, "y");
+          const y1 = u.posToVal(sel.top, "y");
           u.setSelect({ left: 0, top: 0, width: 0, height: 0 }, false);
-          spec.zoom(x0, x1);
+          if (spec.zoomY && !fullH && sel.height >= 4) spec.zoomY(y0, y1);
+          if (!fullW && sel.width >= 4) spec.zoom(x0, x1);
         }],
+        drawClear: [(u) => self._guides(u)],
       },
     };
     const data = [this.x, ...cols.map((c) => c.data)];
@@ -183,6 +200,39 @@ export class Chart {
       if (this.u && Math.abs(w - this.u.width) > 2) this.u.setSize({ width: w, height: spec.height });
     }).observe(this.el);
     this._legend();
+  }
+
+  /** The normal band and the limit lines, behind the data (clipped to the plotting area). */
+  _guides(u) {
+    if (!this.spec.guides) return;
+    const g = this.spec.guides() || {};
+    const { left, top, width, height } = u.bbox;
+    const ctx = u.ctx;
+    ctx.save();
+    ctx.beginPath();
+    ctx.rect(left, top, width, height);
+    ctx.clip();
+    if (g.band) {
+      const y0 = u.valToPos(g.band[0], "y", true);
+      const y1 = u.valToPos(g.band[1], "y", true);
+      ctx.fillStyle = css("--band");
+      ctx.fillRect(left, Math.min(y0, y1), width, Math.abs(y1 - y0));
+    }
+    ctx.strokeStyle = css("--alarm-high");
+    ctx.fillStyle = css("--alarm-high");
+    ctx.setLineDash([8, 6]);
+    ctx.lineWidth = 2;
+    ctx.font = `${Math.round(13 * devicePixelRatio)}px system-ui, sans-serif`;
+    for (const line of g.lines || []) {
+      const y = u.valToPos(line.y, "y", true);
+      if (y < top || y > top + height) continue; // off scale: not drawn, the note says it
+      ctx.beginPath();
+      ctx.moveTo(left, y);
+      ctx.lineTo(left + width, y);
+      ctx.stroke();
+      ctx.fillText(line.label, left + 6, y - 4);
+    }
+    ctx.restore();
   }
 
   _legend() {

@@ -7,7 +7,8 @@ import { gate, loadSurfacesAndModels, renderSurfaces, showInkLeft, wireControls 
 import { Diagnostics } from "./diagnostics.js";
 import { LIMITS, Trends, setLimits } from "./plots.js";
 import { Ring } from "./ring.js";
-import { loadFacets, loadRunsTable, onSelection, wireRunsTable } from "./workspace/runs.js";
+import { loadFacets, loadRunsTable, onSelection, openRun, wireRunsTable } from "./workspace/runs.js";
+import * as plotter from "./workspace/plotter.js";
 import { loadTrainingRuns, onTrainingEvent, renderTrainingForm, wireTraining } from "./workspace/training.js";
 import { loadActivations, renderModels, wireModels } from "./workspace/models.js";
 import { renderAnalysis, wireAnalysis } from "./workspace/analysis.js";
@@ -85,13 +86,16 @@ const timed = (fn) => (...a) => {
 };
 // A debug hook for tests and the browser's console; `telemetry` is the telemetry socket (a
 // Socket from telemetry.js) once signed in.
-window.__console = { ring, stats, trends, liveMap, diag, store, perf, telemetry: null };
+window.__console = { ring, stats, trends, liveMap, diag, store, perf, plotter, telemetry: null };
 
 // --- views -------------------------------------------------------------------------------------
 let current = "operate";
 function showView(name) {
   // The 3D view is unloaded when left: its software-rendered WebGL would take the trends' frames.
   if (current === "viewer3d" && name !== "viewer3d") hideViewer();
+  // The address names the run's plots while the runs view shows them, nothing otherwise.
+  if (name === "runs") plotter.keepInAddress();
+  else if (location.hash) history.replaceState(null, "", `${location.pathname}${location.search}`);
   current = name;
   for (const tab of document.querySelectorAll(".tab")) tab.setAttribute("aria-selected", String(tab.dataset.view === name));
   for (const v of document.querySelectorAll(".view")) v.hidden = v.id !== `view-${name}`;
@@ -384,6 +388,7 @@ function wireOnce() {
 async function start() {
   if (started) return;
   started = true;
+  const linked = plotter.parseHash(location.hash); // a link to a run's plots, opened once signed in
   $("signin-view").hidden = true;
   $("app").hidden = false;
   wireOnce();
@@ -404,6 +409,10 @@ async function start() {
   window.__console.telemetry = tele;
   tele.start();
   events.start();
+  if (linked) {
+    showView("runs");
+    openRun(linked.run, linked);
+  }
 }
 
 async function signedInNow(res, clear) {

@@ -145,6 +145,128 @@ def test_the_runs_table_filters_on_the_server_and_a_run_opens_with_plots_and_col
     page.close()
 
 
+DRAWN = "window.__console.plotter.drawn()"
+VIEW = "JSON.parse(JSON.stringify(window.__console.plotter.view))"
+
+
+def drawn_when(page: Any, condition: str) -> list[dict]:
+    """The plots as drawn once `condition` (on `d`, the list of plots) holds."""
+    page.wait_for_function(
+        f"""(() => {{ const c = window.__console; const d = c && c.plotter ? c.plotter.drawn() : [];
+        return d.length > 0 && d.every((p) => p.x.length > 0) && ({condition}); }})()"""
+    )
+    return page.evaluate(DRAWN)
+
+
+def test_a_link_opens_the_engineer_s_plots_any_column_overlaid_by_cycle_zoomed_and_kept(
+    browser, cell
+) -> None:
+    base, keys = cell["base"], cell["keys"]
+    viewer = {"X-API-Key": keys["viewer"]}
+    expert, naive = cell["runs"]["expert"][0], cell["runs"]["naive"][0]
+    w = open_page(browser, 1920, 1080)
+    page = w.page
+    # A link, opened before signing in: the view comes up once signed in.
+    link = f"{base}/#runs/{expert}?x=cycle&p=fh_n,fenv_n;fh_x&y0=0,30&with={naive}"
+    page.goto(link)
+    page.wait_for_selector("#signin", state="visible")
+    page.fill("#key", keys["engineer"])
+    page.click("#signin button[type=submit]")
+    page.wait_for_selector("#view-runs", state="visible")
+    d = drawn_when(page, "d.length === 2 && d[0].series.length === 4")
+    assert [p["title"] for p in d] == ["F_h,n, F_env,n", "F_h,x"]
+    assert d[0]["xLabel"] == "cycle" and d[0]["y"] == [0, 30]
+    labels = [s["label"] for s in d[0]["series"]]
+    assert labels == [
+        f"run {expert} F_h,n",
+        f"run {expert} F_env,n",
+        f"run {naive} F_h,n",
+        f"run {naive} F_env,n",
+    ], labels
+    # Both runs on one cycle axis, as the server's envelopes give them (900 buckets from 0).
+    for run in (expert, naive):
+        env = httpx.get(
+            f"{base}/api/v1/runs/{run}/envelope",
+            params={"x": "cycle", "buckets": 900, "columns": "fh_n,fenv_n"},
+            headers=viewer,
+        ).json()
+        shown = next(s for s in d[0]["series"] if s["label"] == f"run {run} F_env,n")
+        pairs = zip(d[0]["x"], shown["lo"], shown["hi"], strict=True)
+        got = {x: (lo, hi) for x, lo, hi in pairs if lo is not None}
+        pairs = zip(env["t"], env["min"]["fenv_n"], env["max"]["fenv_n"], strict=True)
+        want = {x: (lo, hi) for x, lo, hi in pairs if lo is not None}
+        assert got.keys() == want.keys() and len(want) > 100, run
+        for x, pair in want.items():
+            assert got[x] == pytest.approx(pair), (run, x)
+    assert page.evaluate("location.hash") == link.split(base + "/")[1]
+    # Time from the run's start: x from 0; the address follows.
+    page.select_option("#rp-x", "start")
+    d = drawn_when(page, "d[0].xLabel === 't from start'")
+    assert d[0]["x"][0] == pytest.approx(0.0, abs=1e-9) and d[0]["y"] is None
+    assert "x=" not in page.evaluate("location.hash")
+    # Any column on any plot: a third plot, its column changed to μ, with its band and the
+    # speed plot's limit as on the live trends.
+    page.click("#rp-add")
+    d = drawn_when(page, "d.length === 3")
+    third = page.locator("#run-plots .chart").nth(2)
+    third.locator("details.col-pick summary").click()
+    third.locator("input[data-col='mu']").check()
+    third.locator("input[data-col='fenv_n']").uncheck()
+    d = drawn_when(page, "d.length === 3 && d[2].title === 'μ'")
+    bands = httpx.get(
+        f"{base}/api/v1/safety/bands", params={"surface": "whiteboard"}, headers=viewer
+    ).json()
+    assert d[2]["guides"]["band"] == bands["mu"], d[2]["guides"]
+    assert d[1]["guides"]["band"] == bands["forces"] and d[1]["guides"]["lines"], d[1]["guides"]
+    assert page.evaluate("location.hash").endswith(f";mu&with={naive}"), page.evaluate(
+        "location.hash"
+    )
+    # Zoom in x by a box across the first plot: the envelope of the narrower window.
+    first = page.locator("#run-plots .chart").first
+    over = first.locator(".u-over")
+    over.scroll_into_view_if_needed()
+    b = over.bounding_box()
+    assert b is not None
+    page.mouse.move(b["x"] + b["width"] * 0.30, b["y"] + 2)
+    page.mouse.down()
+    page.mouse.move(b["x"] + b["width"] * 0.40, b["y"] + b["height"] - 2, steps=6)
+    page.mouse.up()
+    v = page.evaluate(VIEW)
+    assert v["range"] is not None and v["range"][1] - v["range"][0] < 0.2 * d[0]["x"][-1], v
+    zoomed = drawn_when(page, f"d[0].x[0] >= {v['range'][0] - 1e-6}")
+    assert zoomed[0]["x"][-1] <= v["range"][1] + 1e-6
+    # Pan right by half the window; y zoom by a tall, narrow box, then back to auto.
+    width = v["range"][1] - v["range"][0]
+    first.locator("button[title='pan right by half the window']").click()
+    page.wait_for_function(
+        "x => Math.abs(window.__console.plotter.view.range[0] - x) < 1e-6",
+        arg=v["range"][0] + width / 2,
+    )
+    page.mouse.move(b["x"] + b["width"] * 0.50, b["y"] + b["height"] * 0.2)
+    page.mouse.down()
+    page.mouse.move(b["x"] + b["width"] * 0.505, b["y"] + b["height"] * 0.6, steps=6)
+    page.mouse.up()
+    v = page.evaluate(VIEW)
+    assert v["y"]["0"][0] < v["y"]["0"][1], v
+    assert "y0=" in page.evaluate("location.hash")
+    # The address, opened again: the same view.
+    kept = page.evaluate("location.hash")
+    page.reload()  # still signed in (the session's cookie): the page starts on the link's view
+    page.wait_for_selector("#view-runs", state="visible")
+    drawn_when(page, "d.length === 3")
+    again = page.evaluate(VIEW)
+    # (The address keeps 8 significant digits of the x range and 6 of a y range.)
+    assert again["range"] == pytest.approx(v["range"], rel=1e-7)
+    assert again["y"]["0"] == pytest.approx(v["y"]["0"], rel=1e-5)
+    assert [p["cols"] for p in again["plots"]] == [p["cols"] for p in v["plots"]]
+    assert again["with"] == [naive] and page.evaluate("location.hash") == kept
+    page.locator("#rp-tools").scroll_into_view_if_needed()
+    page.evaluate("document.getElementById('rp-tools').scrollIntoView({block: 'start'})")
+    photograph(page, ARTIFACTS / "workspace-plots-1920x1080.png")
+    w.check()
+    page.close()
+
+
 def test_a_run_exports_as_csv_and_parquet_and_both_read_back(browser, cell, tmp_path) -> None:
     pa = pytest.importorskip("pyarrow.parquet")
     w = engineer_page(browser, cell)

@@ -28,6 +28,7 @@ from app.api.schemas import (
     DemonstrationCreate,
     EnvelopePublic,
     InkMapPublic,
+    RunColumnsPublic,
     RunFacets,
     RunPublic,
     RunUpdate,
@@ -139,6 +140,17 @@ def list_runs(
 def run_facets(db: Db, _: Viewer) -> RunFacets:
     """The distinct surfaces, operators, kinds and statuses the runs hold."""
     return RunFacets(**records.run_facets(db))
+
+
+@router.get("/runs/columns", response_model=RunColumnsPublic, responses=ERRORS)
+def run_columns(_: Viewer) -> RunColumnsPublic:
+    """Every column a plot or an export may ask for, stored and derived, with its unit."""
+    names = [*COLUMNS, *samples.DERIVED]
+    return RunColumnsPublic(
+        stored=list(COLUMNS),
+        derived=list(samples.DERIVED),
+        units={n: samples.unit(n) for n in names},
+    )
 
 
 def _get_run(db: Session, run_id: int) -> Run:

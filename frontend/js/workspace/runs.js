@@ -3,21 +3,19 @@
 // zoom down to the full rate), its force colormap and the ink map before and after it.
 
 import { act, call, clock, esc, get, latest, num, parseTime, say } from "../api.js";
-import { Chart } from "../chart.js";
 import { ForceMap } from "../colormap.js";
+import { openPlots, wirePlotter } from "./plotter.js";
 import { roleRank, store, update } from "../state.js";
 
 const $ = (id) => document.getElementById(id);
 const PAGE = 25;
-const BUCKETS = 900;
 
 export const selection = new Set(); // run ids ticked in the table (training and analysis use them)
 const listeners = new Set();
 export const onSelection = (fn) => listeners.add(fn);
 const changed = () => { for (const fn of listeners) fn(selection); };
 
-const state = { offset: 0, total: 0, rows: [], open: null, range: [null, null] };
-let charts = null;
+const state = { offset: 0, total: 0, rows: [], open: null };
 let pathMap = null;
 let inkBefore = null;
 let inkAfter = null;
@@ -110,19 +108,19 @@ function started(run) {
 
 // --- one run ---------------------------------------------------------------------------------------
 
-export async function openRun(id) {
+/** Open run `id`; `wanted`: the plots' view from a link (plotter.js parseHash). */
+export async function openRun(id, wanted = null) {
   const r = await get(`/api/v1/runs/${id}`);
   if (!r.ok) {
     say($("run-msg"), r);
     return;
   }
   state.open = r.data;
-  state.range = [null, null];
   $("run-detail").hidden = false;
   $("run-msg").textContent = "";
   renderSummary();
   renderTable();
-  await Promise.all([drawPlots(), drawPath(), drawInk()]);
+  await Promise.all([openPlots(r.data, wanted), drawPath(), drawInk()]);
 }
 
 function renderSummary() {
@@ -158,47 +156,6 @@ function renderSummary() {
       <td class="num">${num((st.mean_speed || [])[i] * 1000, 0)}</td><td class="num">${num((st.max_speed || [])[i] * 1000, 0)}</td>
       <td class="num">${Number.isFinite((st.ink_removed || [])[i]) ? (100 * st.ink_removed[i]).toFixed(2) : "—"}</td></tr>`).join("")
     : `<tr><td colspan="7">no complete cycle recorded</td></tr>`;
-}
-
-const PLOTS = [
-  { id: "run-fn", title: "Normal forces", unit: "N", cols: [["fh_n", "F_h,n"], ["fenv_n", "F_env,n"], ["fint_n", "F_int,n"]] },
-  { id: "run-ft", title: "Tangential human force", unit: "N", cols: [["fh_t", "F_h,t"]] },
-  { id: "run-speed", title: "Speed |v|", unit: "m/s", digits: 3, cols: [["speed", "|v|"]] },
-  { id: "run-mu", title: "Friction μ", unit: "", digits: 2, cols: [["mu", "μ"]] },
-];
-
-async function drawPlots() {
-  const run = state.open;
-  const root = $("run-plots");
-  if (!charts) {
-    charts = PLOTS.map((p) => new Chart(root, { id: p.id, title: p.title, unit: p.unit, digits: p.digits || 1,
-      height: 170, zoom: (a, b) => zoom(a, b) }));
-  }
-  const [t0, t1] = state.range;
-  const q = new URLSearchParams({ buckets: String(BUCKETS), columns: "fh_n,fenv_n,fint_z,fh_t,speed,mu" });
-  if (t0 !== null) q.set("t0", String(Math.max(0, t0)));
-  if (t1 !== null) q.set("t1", String(Math.max(0, t1)));
-  for (const c of charts) c.setStatus("loading…");
-  const r = await get(`/api/v1/runs/${run.id}/envelope?${q}`);
-  if (!r.ok) {
-    for (const c of charts) c.setStatus("");
-    say($("run-msg"), r);
-    return;
-  }
-  const e = r.data;
-  // F_int,n = −F_int,z: the minimum of one is minus the maximum of the other.
-  e.min.fint_n = e.max.fint_z.map((v) => (v === null ? null : -v));
-  e.max.fint_n = e.min.fint_z.map((v) => (v === null ? null : -v));
-  const how = e.full_rate ? `every sample (${e.rows_in_range}), full rate` : `${e.rows_in_range} samples as min/max of ${e.buckets} buckets`;
-  PLOTS.forEach((p, i) => {
-    charts[i].set(e.t, p.cols.map(([c, label]) => ({ label, lo: e.min[c], hi: e.max[c] })));
-    charts[i].setStatus(`t ${num(e.t0, 2)}–${num(e.t1, 2)} s · ${how} · drag across to zoom`);
-  });
-}
-
-function zoom(a, b) {
-  state.range = a === null ? [null, null] : [Math.min(a, b), Math.max(a, b)];
-  drawPlots();
 }
 
 async function drawPath() {
@@ -253,6 +210,7 @@ function inkLeft(run) {
 }
 
 export function wireRunsTable() {
+  wirePlotter();
   for (const id of ["rf-surface", "rf-operator", "rf-kind", "rf-status", "rf-since", "rf-until"]) {
     $(id).addEventListener("change", () => { state.offset = 0; loadRunsTable(); });
   }

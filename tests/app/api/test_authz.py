@@ -41,6 +41,7 @@ REQUIRED: dict[tuple[str, str], Role] = {
     ("GET", "/api/v1/runs/{run_id}/samples"): V,
     ("GET", "/api/v1/runs/facets"): V,
     ("GET", "/api/v1/runs/{run_id}/envelope"): V,
+    ("GET", "/api/v1/runs/columns"): V,
     ("GET", "/api/v1/runs/{run_id}/path"): V,
     ("GET", "/api/v1/runs/{run_id}/ink"): V,
     ("GET", "/api/v1/events"): V,
