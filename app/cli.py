@@ -253,7 +253,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "dashboard":
         from bench.dashboard import run as bench_dashboard
 
-        report = bench_dashboard(seconds=args.seconds)
+        report = bench_dashboard(seconds=args.seconds, visit_3d=args.visit_3d)
         print(json.dumps(report, indent=2) if args.json else report["text"])
         return 0
     if args.what == "soak":
@@ -716,6 +716,11 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="loop: another checkout whose server to measure (e.g. a git worktree of the "
         "commit before a change)",
+    )
+    bench.add_argument(
+        "--visit-3d",
+        action="store_true",
+        help="dashboard: open the 3D tab and leave it before measuring (from 10 s after)",
     )
     bench.add_argument("--json", action="store_true")
     bench.set_defaults(fn=_cmd_bench)

@@ -33,7 +33,8 @@ from bench.serving import free_port, served
 
 # No `--use-angle=swiftshader` here: it puts 2D canvases on SwiftShader's software GL, which
 # measured ~600 ms per animation frame on this 2-core machine against ~17 ms with Skia's own
-# software raster. The console draws only 2D canvases; the 3D view (WebGL) is not opened.
+# software raster. The console draws only 2D canvases; the 3D view (WebGL) is opened only with
+# `visit_3d`, and nothing is measured while it is.
 CHROMIUM_ARGS = ["--no-sandbox"]
 SAMPLE_S = 5.0
 WARMUP_S = 10.0
@@ -128,17 +129,49 @@ def _pct(a: list[float], q: float) -> float:
     return float(np.percentile(a, q)) if a else float("nan")
 
 
+# With `visit_3d`: how long the 3D tab stays open once its scene has drawn (viser's WebGL, in
+# software here: about 600 ms a frame, so nothing is measured while it is open), and how long
+# after leaving it the measurement starts.
+VISIT_3D_S = 5.0
+AFTER_3D_S = 10.0
+VIEWER_WAIT_S = 120.0
+
+
+def _visit_3d(page: Any) -> dict[str, Any]:
+    """Open the 3D tab, wait for viser's scene, stay a while, and go back to Operate."""
+    t0 = time.monotonic()
+    page.click(".tab[data-view=viewer3d]")
+    page.frame_locator("#viewer-frame").locator("canvas").first.wait_for(
+        timeout=VIEWER_WAIT_S * 1000
+    )
+    loaded = time.monotonic() - t0
+    time.sleep(VISIT_3D_S)
+    # A tap on the tab, without Playwright's wait for a "stable" element: with the scene drawn
+    # in software the page paints about once a second, and that wait outlasts its timeout.
+    page.evaluate("document.querySelector('.tab[data-view=operate]').click()")
+    unloaded = page.evaluate(
+        "document.getElementById('viewer-frame').getAttribute('src') === 'about:blank'"
+    )
+    time.sleep(AFTER_3D_S)
+    return {"loaded_s": loaded, "open_s": VISIT_3D_S, "after_s": AFTER_3D_S, "unloaded": unloaded}
+
+
 def run(
-    seconds: float = 60.0, chromium: str | None = None, trace_s: float | None = None
+    seconds: float = 60.0,
+    chromium: str | None = None,
+    trace_s: float | None = None,
+    visit_3d: bool = False,
 ) -> dict[str, Any]:
     """`trace_s`: how long the Chromium trace runs after the measurement (default a third of it,
-    at most 20 s; 0 for none). The trace's own overhead is in what it measures."""
+    at most 20 s; 0 for none). The trace's own overhead is in what it measures. `visit_3d`: after
+    the warm-up, the 3D tab is opened until its scene draws and left again, and the measurement
+    starts `AFTER_3D_S` after leaving it (the page must be as fast as before)."""
     from playwright.sync_api import sync_playwright
 
     exe = chromium or shutil.which("chromium") or "/usr/bin/chromium"
     if not os.path.exists(exe):
         raise RuntimeError(f"no chromium at {exe}: apt-get install chromium")
-    with served(viewer_port=str(free_port())) as srv:
+    with served(viewer_port=str(free_port())) as srv:  # the 3D view on, as `make run` has it
         base, key = srv.base, srv.key
         stop = threading.Event()
         starts: list[int] = []
@@ -165,6 +198,7 @@ def run(
                     return float(cdp.send("Runtime.getHeapUsage")["usedSize"]) / 2**20
 
                 time.sleep(WARMUP_S)
+                visited = _visit_3d(page) if visit_3d else None
                 page.evaluate("window.__console.perf.take()")
                 s0 = page.evaluate(
                     "(() => { const s = window.__console.stats;"
@@ -229,6 +263,7 @@ def run(
         "lag_p99_ms": cell.get("lag_p99_ms"),
         "trace": traced,
         "latency": s1.get("transit"),
+        "visit_3d": visited,
     }
     lf = "n/a" if res["long_frames"] is None else str(res["long_frames"])
     res["text"] = "\n".join(
@@ -238,8 +273,10 @@ def run(
             f"main-thread script per animation frame: p50 {res['work_p50_ms']:.2f} ms, "
             f"p95 {res['work_p95_ms']:.2f} ms (target p95 <= 16 ms), max "
             f"{res['work_max_ms']:.1f} ms over {res['frames_drawn']} frames",
+            _visit_line(visited),
             f"animation frame interval: p50 {res['interval_p50_ms']:.1f} ms, "
-            f"p95 {res['interval_p95_ms']:.1f} ms; long animation frames (> 50 ms): {lf}, "
+            f"p95 {res['interval_p95_ms']:.1f} ms (target p95 <= 20 ms); "
+            f"long animation frames (> 50 ms): {lf}, "
             f"longest {res['long_frame_max_ms']:.0f} ms",
             f"telemetry: {res['telemetry_frames']} frames, "
             f"{res['telemetry_ticks_per_s']:.0f} ticks/s received; frames lost (seq gaps): "
@@ -255,6 +292,17 @@ def run(
         ]
     )
     return res
+
+
+def _visit_line(v: dict[str, Any] | None) -> str:
+    if v is None:
+        return "3D tab: not visited (--visit-3d visits it before the measurement)"
+    left = "unloaded" if v["unloaded"] else "NOT unloaded"
+    return (
+        f"3D tab visited before the measurement: its scene drew {v['loaded_s']:.1f} s after the "
+        f"click, open {v['open_s']:g} s, then left ({left}); measured from {v['after_s']:g} s "
+        "after leaving it"
+    )
 
 
 def _trace_line(t: dict[str, Any]) -> str:
