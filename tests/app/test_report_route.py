@@ -8,12 +8,15 @@ import pytest
 
 from app.usecases.results import UsecaseReport
 
-pytestmark = pytest.mark.timeout(900)
+# A quick report runs at nice 10 (the control loop first): beside a process that keeps both
+# cores busy at nice 0 it gets about a tenth of a core, and took 13 min and more. The deadline
+# is the browser's report test's (tests/app/test_frontend.py REPORT_S): a wait, not a timing.
+REPORT_S = 2400.0
+pytestmark = pytest.mark.timeout(REPORT_S + 300)
 
 
-def _wait(client, headers, job_id: int, timeout_s: float = 800.0) -> dict:
-    """The job once it has ended. A quick report takes about three minutes on a busy 2-core
-    machine; the deadline leaves room for one several times slower."""
+def _wait(client, headers, job_id: int, timeout_s: float = REPORT_S) -> dict:
+    """The job once it has ended."""
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout_s:
         st = client.get(f"/api/v1/usecase-reports/{job_id}", headers=headers).json()

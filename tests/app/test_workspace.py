@@ -1,9 +1,9 @@
 """The engineer's workspace in a real browser (Debian's chromium through Playwright) against a real
 server with the simulated cell, runs recorded through the API in the fixture: the runs table
 filtered and a run opened, exports read back, training started from the page and followed to its
-end, its per-fold table and Fig. 4.2, a model activated (and a refusal in words), an expert run
-compared with a naive one, and a quick use-case report started from the page and opened. No
-console errors; screenshots of each view go to artifacts/."""
+end, its per-fold table and Fig. 4.2, a model activated (and a refusal in words, and an override
+with its reason), an expert run compared with a naive one, and the engineer's plots opened from a
+link. No console errors; screenshots of each view go to artifacts/."""
 
 from __future__ import annotations
 

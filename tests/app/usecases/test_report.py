@@ -15,7 +15,8 @@ from app.usecases.results import UsecaseReport
 from app.usecases.runner import UsecaseConfig
 from models.features import FeatureSet
 
-pytestmark = pytest.mark.timeout(900)  # the quick report, several times slower on a busy machine
+# The quick report, many times slower on a machine kept busy by other work (a hang guard only).
+pytestmark = pytest.mark.timeout(2700)
 
 
 @pytest.fixture(scope="module")
