@@ -92,14 +92,21 @@ def envelope(rows: np.ndarray, columns: list[str], t0: float, t1: float, buckets
     t = rows[:, COL["t_s"]]
     # Rows are in tick order: the range is one slice (a view, not a copy).
     inr = rows[int(np.searchsorted(t, t0, "left")) : int(np.searchsorted(t, t1, "right"))]
+    return _bucketed(inr, inr[:, COL["t_s"]], columns, t0, t1, buckets)
+
+
+def _bucketed(
+    inr: np.ndarray, xs: np.ndarray, columns: list[str], x0: float, x1: float, buckets: int
+) -> Envelope:
+    """The envelope of the rows `inr`, at `xs` (ascending) on the axis, over [x0, x1]."""
     n = len(inr)
     if n <= buckets:
         values = {c: VALUES[c](inr) for c in columns}
-        return Envelope(t0, t1, buckets, n, True, inr[:, COL["t_s"]], values, values)
-    width = (t1 - t0) / buckets
-    if not width > 0.0:  # every sample at one instant
+        return Envelope(x0, x1, buckets, n, True, xs, values, values)
+    width = (x1 - x0) / buckets
+    if not width > 0.0:  # every sample at one place
         width = 1.0
-    b = np.minimum(((inr[:, COL["t_s"]] - t0) / width).astype(np.int64), buckets - 1)
+    b = np.minimum(((xs - x0) / width).astype(np.int64), buckets - 1)
     starts = np.flatnonzero(np.r_[True, b[1:] != b[:-1]])
     present = b[starts]
     lo: dict[str, np.ndarray] = {}
@@ -111,8 +118,7 @@ def envelope(rows: np.ndarray, columns: list[str], t0: float, t1: float, buckets
         with np.errstate(invalid="ignore"):
             lo[c][present] = np.fmin.reduceat(v, starts)
             hi[c][present] = np.fmax.reduceat(v, starts)
-    edges = t0 + width * np.arange(buckets)
-    return Envelope(t0, t1, buckets, n, False, edges, lo, hi)
+    return Envelope(x0, x1, buckets, n, False, x0 + width * np.arange(buckets), lo, hi)
 
 
 def cycle_axis(rows: np.ndarray, center_xy: tuple[float, float], direction: int) -> np.ndarray:
@@ -138,29 +144,8 @@ def envelope_over(
     grow monotonically (a tool that jitters back along the circle). Buckets are equal in x; at
     full rate the samples come sorted by x."""
     keep = np.flatnonzero(np.isfinite(x) & (x >= x0) & (x <= x1))
-    n = len(keep)
     order = keep[np.argsort(x[keep], kind="stable")]
-    inr = rows[order]
-    xs = x[order]
-    if n <= buckets:
-        values = {c: VALUES[c](inr) for c in columns}
-        return Envelope(x0, x1, buckets, n, True, xs, values, values)
-    width = (x1 - x0) / buckets
-    if not width > 0.0:
-        width = 1.0
-    b = np.minimum(((xs - x0) / width).astype(np.int64), buckets - 1)
-    starts = np.flatnonzero(np.r_[True, b[1:] != b[:-1]])
-    present = b[starts]
-    lo: dict[str, np.ndarray] = {}
-    hi: dict[str, np.ndarray] = {}
-    for c in columns:
-        v = VALUES[c](inr)
-        lo[c] = np.full(buckets, math.nan)
-        hi[c] = np.full(buckets, math.nan)
-        with np.errstate(invalid="ignore"):
-            lo[c][present] = np.fmin.reduceat(v, starts)
-            hi[c][present] = np.fmax.reduceat(v, starts)
-    return Envelope(x0, x1, buckets, n, False, x0 + width * np.arange(buckets), lo, hi)
+    return _bucketed(rows[order], x[order], columns, x0, x1, buckets)
 
 
 class ContactPath(NamedTuple):

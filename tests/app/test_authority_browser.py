@@ -29,9 +29,12 @@ from tests.app.server_proc import ServerProcess, server_process
 from tests.app.test_frontend import (  # the browser as the console's own tests launch it
     ARTIFACTS,
     SHOT_MS,
+    STOP_ON_TOP,
     Watched,
+    box,
     browser,
     open_page,  # a page in a context of its own: its own cookies, as another screen has
+    overlaps,
 )
 from tests.app.waits import wait_mode
 
@@ -194,29 +197,6 @@ def key_sign_in(page: Any, base: str, key: str) -> None:
     page.fill("#key", key)
     page.click("#signin button[type=submit]")
     in_app(page)
-
-
-def box(page: Any, selector: str) -> dict[str, float]:
-    b = page.locator(selector).bounding_box()
-    assert b is not None, f"{selector} is not shown"
-    return b
-
-
-def overlaps(a: dict[str, float], b: dict[str, float]) -> bool:
-    return not (
-        a["x"] + a["width"] <= b["x"]
-        or b["x"] + b["width"] <= a["x"]
-        or a["y"] + a["height"] <= b["y"]
-        or b["y"] + b["height"] <= a["y"]
-    )
-
-
-# The STOP is what a finger meets at its centre: nothing covers it.
-STOP_ON_TOP = """(id => {
-  const r = document.getElementById(id).getBoundingClientRect();
-  const at = document.elementFromPoint(r.x + r.width / 2, r.y + r.height / 2);
-  return Boolean(at && at.closest('#' + id));
-})"""
 
 
 def take_control_here(page: Any) -> None:

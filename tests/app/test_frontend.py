@@ -210,6 +210,15 @@ def test_the_page_asks_for_a_key_then_shows_the_cell(browser, server) -> None:
     page.close()
 
 
+def operator_at_the_cell(browser: Any, base: str, key: str) -> Watched:
+    """A page signed in at the cell's screen that holds control, with no stop latched."""
+    w = open_page(browser)
+    sign_in(w.page, base, key)
+    take_control(w.page)
+    reset_from_page(w.page)
+    return w
+
+
 def take_control(page: Any) -> None:
     """This screen takes control (Local), as an operator does before starting anything."""
     page.wait_for_function("document.getElementById('control').textContent !== '—'")
@@ -540,11 +549,8 @@ def test_after_a_stop_the_pad_is_retracted_and_jogged_held_to_run_from_the_page(
     browser, live_cell
 ) -> None:
     base, keys = live_cell
-    w = open_page(browser)
+    w = operator_at_the_cell(browser, base, keys["operator"])
     page = w.page
-    sign_in(page, base, keys["operator"])
-    take_control(page)
-    reset_from_page(page)
     with api(base, keys["viewer"]) as viewer:
         # A demonstration presses the pad on the part; the STOP latches with it still pressed.
         page.fill("#demo-cycles", "100")
@@ -648,11 +654,8 @@ def test_a_nearly_clean_board_is_said_before_a_start_and_its_runs_are_flagged(
     browser, server
 ) -> None:
     base, keys = server
-    w = open_page(browser)
+    w = operator_at_the_cell(browser, base, keys["operator"])
     page = w.page
-    sign_in(page, base, keys["operator"])
-    take_control(page)
-    reset_from_page(page)
     warn = "#demo-ink-warn"
     with api(base, keys["viewer"]) as viewer:
         # A fresh workpiece: nothing to say.
