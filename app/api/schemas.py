@@ -583,7 +583,10 @@ class BaselinesPublic(BaseModel):
     """A model's cross-validated force RMSE against both baselines' on one surface."""
 
     surface: str
-    folds: int = Field(description="folds held out on this surface; 0: not cross-validated")
+    folds: int = Field(
+        description="folds held out on this surface; 0: not cross-validated on it; -1: "
+        "cross-validated, but only per-axis means were kept (a model trained before)"
+    )
     rmse: dict[str, list[float | None]] = Field(
         description="model, constant, replay: [mean, std] of the force vector's RMSE over the "
         "folds (N); std null where not kept"

@@ -222,14 +222,14 @@ class BaselineVerdict(NamedTuple):
     """How a model's cross-validated force RMSE compares with both baselines' on one surface."""
 
     surface: str
-    folds: int  # the folds tested on this surface; 0: not cross-validated on it
+    folds: int  # the folds tested on this surface; 0: not cross-validated on it; -1: not kept
     rmse: dict[str, list[float]]  # model, constant, replay: [mean, std] (N); std NaN if unknown
     beats: list[str]  # the baselines whose mean it is below
     text: str
 
     @property
     def beats_neither(self) -> bool:
-        return self.folds > 0 and not self.beats
+        return self.folds != 0 and not self.beats
 
 
 def _ms(v: list[float]) -> str:
@@ -275,7 +275,7 @@ def baseline_verdict(metrics: dict[str, Any], surface: str) -> BaselineVerdict:
         + ", ".join(f"{BASELINES[b]} {_ms(rmse[b])}" for b in BASELINES)
         + f": {verdict}"
     )
-    return BaselineVerdict(surface, max(folds, 1), rmse, beats, text)
+    return BaselineVerdict(surface, folds, rmse, beats, text)
 
 
 def baselines_by_surface(m: ModelRow) -> list[BaselineVerdict]:
@@ -387,9 +387,14 @@ def _activate(
     warnings = list(verdict.warnings)
     if quality.beats_neither:
         if override_reason is None:
+            how = (
+                f"POST /api/v1/models/{m.id}/activate with a written override_reason"
+                if action is ActivationAction.ROLLBACK
+                else "a written reason (override_reason)"
+            )
             raise Conflict(
                 f"activation refused: model {m.id} {quality.text}; an engineer may activate it "
-                "anyway with a written reason (override_reason)"
+                f"anyway with {how}"
             )
         warnings.append(f"{quality.text}; activated anyway by {by}: {override_reason}")
     elif override_reason is not None:
@@ -412,9 +417,11 @@ def activate(
     by: str,
     override_reason: str | None = None,
 ) -> ActivationResult:
-    """Make the model the surface's active one, if it may drive the robot there and beats at
-    least one baseline there (or an engineer overrides that with a written reason, kept in the
-    activation history)."""
+    """Make the model the surface's active one, if it may drive the robot there and, where it
+    was cross-validated on the surface, beats at least one baseline there (or an engineer
+    overrides that with a written reason, kept in the activation history). A model that was not
+    cross-validated on the surface (fewer than 3 runs, none of them there) is not judged: its
+    verdict says so."""
     m = model_row(db, model_id)
     surface = surface_named(db, surface_name)
     return _activate(db, svc, m, surface, by, ActivationAction.ACTIVATE, override_reason)

@@ -130,10 +130,13 @@ def cycle_axis(rows: np.ndarray, center_xy: tuple[float, float], direction: int)
     if not touching.size:
         return x
     k = int(touching[0])
-    ang = np.unwrap(
-        np.arctan2(rows[k:, COL["pos_y"]] - center_xy[1], rows[k:, COL["pos_x"]] - center_xy[0])
-    )
-    x[k:] = direction * (ang - ang[0]) / (2 * math.pi)
+    raw = np.arctan2(rows[k:, COL["pos_y"]] - center_xy[1], rows[k:, COL["pos_x"]] - center_xy[0])
+    # Unwrapped over the finite samples only: one NaN position would carry into all after it.
+    ok = np.flatnonzero(np.isfinite(raw))
+    if not ok.size:
+        return x
+    ang = np.unwrap(raw[ok])
+    x[k + ok] = direction * (ang - ang[0]) / (2 * math.pi)
     return x
 
 

@@ -111,6 +111,7 @@ export class Chart {
   }
 
   destroy() {
+    if (this.resized) this.resized.disconnect();
     if (this.u) this.u.destroy();
     this.el.remove();
   }
@@ -195,10 +196,13 @@ export class Chart {
     };
     const data = [this.x, ...cols.map((c) => c.data)];
     this.u = new uPlot(opts, data, this.box);
-    new ResizeObserver(() => {
-      const w = Math.max(260, this.el.clientWidth - 14);
-      if (this.u && Math.abs(w - this.u.width) > 2) this.u.setSize({ width: w, height: spec.height });
-    }).observe(this.el);
+    if (!this.resized) { // one observer per chart, however often it is drawn anew
+      this.resized = new ResizeObserver(() => {
+        const w = Math.max(260, this.el.clientWidth - 14);
+        if (this.u && Math.abs(w - this.u.width) > 2) this.u.setSize({ width: w, height: this.spec.height });
+      });
+      this.resized.observe(this.el);
+    }
     this._legend();
   }
 

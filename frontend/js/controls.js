@@ -166,6 +166,8 @@ async function startJog(button) {
   if (!r.ok) { if (jogging === mine) endJog(false); return; }
   if (jogging !== mine) { post("/api/v1/motion/jog/stop"); return; } // let go meanwhile
   mine.timer = setInterval(async () => {
+    // A button gone or disabled (the view redrawn, the cell's state lost) is let go.
+    if (!button.isConnected || button.disabled) { if (jogging === mine) endJog(true); return; }
     const h = await post("/api/v1/motion/jog/hold");
     if (!h.ok && jogging === mine) { // it stopped: contact, a stop, or the hold lapsed
       endJog(false);
@@ -201,6 +203,8 @@ function wireMotion(refresh) {
     b.addEventListener("keyup", (ev) => {
       if ((ev.key === "Enter" || ev.key === " ") && jogging && jogging.button === b) endJog(true);
     });
+    // Focus moved away while a key held it (Tab, a click elsewhere): its keyup never comes here.
+    b.addEventListener("blur", () => { if (jogging && jogging.button === b) endJog(true); });
   }
   window.addEventListener("blur", () => endJog(true));
   document.addEventListener("visibilitychange", () => { if (document.hidden) endJog(true); });

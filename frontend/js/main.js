@@ -39,12 +39,17 @@ const stats = new FrameStats();
 
 // --- the trends' normal bands: the server's (GET /api/v1/safety/bands), from the runs that
 // trained the surface's active model, or its completed demonstrations before one is active ------
-const bandOf = (k) => () => {
+// The cell's surface's bands only: another surface's, still held while the new ones load, are none.
+const cellBands = () => {
   const b = store.bands;
+  return b && store.cell && b.surface === store.cell.surface ? b : null;
+};
+const bandOf = (k) => () => {
+  const b = cellBands();
   return b && Array.isArray(b[k]) ? b[k] : null;
 };
 const bandNote = (k, none) => {
-  const b = store.bands;
+  const b = cellBands();
   if (!b) return `band: ${none}`;
   return b[k] ? `band: ${b.rules[k]}, from ${b.source}` : `band: none yet (${b.source})`;
 };

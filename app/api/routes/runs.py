@@ -273,6 +273,8 @@ def run_envelope(
         hi = (max(float(finite.max()), lo) if finite.size else lo) if x1 is None else x1
         env = samples.envelope_over(along, rows, names, lo, hi, buckets)
     else:
+        if (t0 is not None and x0 is not None) or (t1 is not None and x1 is not None):
+            raise HTTPException(422, "give the time range as t0, t1 or as x0, x1, not both")
         start, end = (t0 if x0 is None else x0), (t1 if x1 is None else x1)
         lo = span[0] if start is None else start
         hi = max(span[1], lo) if end is None else end

@@ -37,7 +37,7 @@ function rmse(m) {
     if (!b.folds) return `${esc(b.surface)}: <small>${esc(b.text)}</small>`;
     const verdict = b.beats_neither ? '<span class="abn-med">beats neither baseline</span>'
       : b.beats.length === 2 ? "beats both baselines" : `beats ${b.beats[0] === "constant" ? "the constant" : "record-and-play"} only`;
-    return `${esc(b.surface)}: model <b>${ms(b.rmse.model)}</b> N<br><small>constant ${ms(b.rmse.constant)} · replay ${ms(b.rmse.replay)} N, ${b.folds} fold(s)</small><br>${verdict}${axes}`;
+    return `${esc(b.surface)}: model <b>${ms(b.rmse.model)}</b> N<br><small>constant ${ms(b.rmse.constant)} · replay ${ms(b.rmse.replay)} N, ${b.folds > 0 ? `${b.folds} fold(s)` : "per-axis means"}</small><br>${verdict}${axes}`;
   });
   return parts.length ? parts.join("<br>") : "—";
 }

@@ -356,6 +356,7 @@ export async function openPlots(run, wanted) {
   bands = null;
   if (hasRoute("GET", "/api/v1/safety/bands") && run.surface) {
     const b = await get(`/api/v1/safety/bands?${new URLSearchParams({ surface: run.surface })}`);
+    if (view.run !== run.id) return; // another run opened meanwhile: its own bands are asked
     if (b.ok) bands = b.data;
   }
   await redrawAll(true);
@@ -364,6 +365,15 @@ export async function openPlots(run, wanted) {
 function idFor(cols, i) {
   const d = DEFAULT_PLOTS[i];
   return d && d.cols.join(",") === cols.join(",") ? d.id : `run-p${i + 1}`;
+}
+
+/** The run shown was deleted: no plots, and the address names none. */
+export function closePlots(runId) {
+  if (view.run !== runId) return;
+  view.run = null;
+  for (const c of charts) c.destroy();
+  charts = [];
+  if (location.hash.startsWith("#runs/")) history.replaceState(null, "", `${location.pathname}${location.search}`);
 }
 
 export function wirePlotter() {

@@ -4,7 +4,7 @@
 
 import { act, call, clock, esc, get, latest, num, parseTime, say } from "../api.js";
 import { ForceMap } from "../colormap.js";
-import { openPlots, wirePlotter } from "./plotter.js";
+import { closePlots, openPlots, wirePlotter } from "./plotter.js";
 import { roleRank, store, update } from "../state.js";
 
 const $ = (id) => document.getElementById(id);
@@ -258,6 +258,7 @@ export function wireRunsTable() {
     if (!run || String(run.id) !== confirmBox.dataset.run) return; // another run opened meanwhile
     const res = await act(ev.currentTarget, $("run-msg"), () => call("DELETE", `/api/v1/runs/${run.id}`), `run ${run.id} deleted`);
     if (res.ok) {
+      closePlots(run.id);
       selection.delete(run.id);
       changed();
       state.open = null;

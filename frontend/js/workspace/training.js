@@ -24,11 +24,16 @@ function secs(s) {
 // The feature sets as the server has them (GET /api/v1/feature-sets): its default chosen, and
 // what each set's model meets at activation said before anyone trains one.
 let featureSets = null;
+let asking = null; // the request under way (one at a time; a failure is asked again later)
 
-async function loadFeatureSets() {
-  if (featureSets) return;
+function loadFeatureSets() {
+  if (featureSets || asking) return;
+  asking = askFeatureSets().finally(() => { asking = null; });
+}
+
+async function askFeatureSets() {
   const r = await get("/api/v1/feature-sets");
-  if (!r.ok) { $("tr-features-note").textContent = `feature sets: ${r.error}`; return; }
+  if (!r.ok) { $("tr-features-note").textContent = `feature sets: ${r.error}`; await new Promise((ok) => setTimeout(ok, 5000)); return; }
   featureSets = r.data;
   const sel = $("tr-features");
   sel.innerHTML = featureSets.map((f) => `<option value="${esc(f.name)}">${esc(f.name)}${f.default ? " (default)" : ""}${f.fed_back ? ", fed-back inputs" : ", no fed-back inputs"}</option>`).join("");

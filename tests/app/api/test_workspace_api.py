@@ -803,6 +803,23 @@ def test_a_model_that_beats_neither_baseline_is_refused_unless_an_engineer_write
     assert wb["beats"] == [] and wb["beats_neither"], wb
     assert wb["text"].endswith("beats neither baseline"), wb
     assert f"model {worst + 1.0:.2f} ± 0.25 N" in wb["text"], wb
+    # A model stored before the force figures were kept: judged on its per-axis means.
+    old = json.loads(json.dumps(meta))
+    del old["metrics"]["cv_force"]
+    axes = old["metrics"]["cv"]["whiteboard"]
+    engine = make_engine(settings.db_url())
+    with Session(engine) as s:
+        twin = ModelRow(features="nocopy", meta=old, artifact=s.get(ModelRow, m).artifact)
+        s.add(twin)
+        s.commit()
+        s.refresh(twin)
+        twin_id = int(twin.id or 0)
+    engine.dispose()
+    (tw,) = client.get(f"/api/v1/models/{twin_id}", headers=viewer).json()["baselines"]
+    vec = {k: float(np.sqrt(sum(v[0] ** 2 for v in axes[k].values()))) for k in axes}
+    assert tw["folds"] == -1 and tw["rmse"]["model"] == [pytest.approx(vec["mlp"]), None], tw
+    assert tw["beats"] == [b for b in ("constant", "replay") if vec["mlp"] < vec[b]], tw
+    assert "per-axis means" in tw["text"], tw
     url = f"/api/v1/models/{m}/activate"
     r = client.post(url, json={"surface": "whiteboard"}, headers=eng)
     assert r.status_code == 409, r.text
@@ -975,6 +992,19 @@ def test_runs_on_the_cycle_axis_are_aligned_by_cycle_with_their_envelope_at_ever
     assert r.status_code == 409 and "no cycle axis" in r.json()["detail"], r.text
     r = client.get(url, params={"x": "phase"}, headers=viewer)
     assert r.status_code == 422
+    r = client.get(url, params={"t0": 1.0, "x0": 2.0}, headers=viewer)
+    assert r.status_code == 422 and "not both" in r.json()["detail"]
+    # A position the cell could not read (NaN) leaves that sample off the axis, not the rest.
+    holed = rows.copy()
+    holed[first + 100, COL["pos_x"]] = np.nan
+    holed_id = _store_run(settings, holed, meta=dict(meta))
+    env = client.get(
+        f"/api/v1/runs/{holed_id}/envelope",
+        params={"x": "cycle", "buckets": 5000, "columns": "fenv_n"},
+        headers=viewer,
+    ).json()
+    assert env["rows_in_range"] == len(rows) - first - 1, env["rows_in_range"]
+    assert env["t1"] == pytest.approx(along.max())
 
 
 # --- 9. events -----------------------------------------------------------------------------------
