@@ -162,7 +162,9 @@ class EnvelopePublic(BaseModel):
     greatest sample (never every n-th sample), or the samples themselves at full rate."""
 
     run_id: int
-    x: Literal["t", "cycle"] = Field(description="the axis: cell time (s) or cycles")
+    x: Literal["t", "start", "cycle"] = Field(
+        description="the axis: cell time (s), time from the run's start (s), or cycles"
+    )
     t_start: float = Field(description="the run's first sample's cell time (s)")
     columns: list[str]
     t0: float = Field(description="where the buckets start on the axis (s, or cycles)")

@@ -19,13 +19,23 @@ from typing import Any, NamedTuple
 
 from sqlmodel import Session, col, select
 
+from app.services.learning import model_row, trained_on
 from app.services.runs import surface_named
-from app.tables import Run, RunKind, RunStatus, TrainingRun
+from app.tables import Run, RunKind, RunStatus
 
 FORCE_MARGIN = 1.25
 FENV_LOW, FENV_HIGH = 0.75, 1.25
 SPEED_LOW, SPEED_HIGH = 0.7, 1.3
 MU_SIGMAS, MU_SHARE = 3.0, 0.1
+
+# Each rule in words, for the trends' notes.
+RULES = {
+    "forces": f"±{FORCE_MARGIN:.0%} of the largest human force of a cycle (normal or tangential)",
+    "fenv_n": f"{FENV_LOW:.0%} of the lowest to {FENV_HIGH:.0%} of the highest run's mean F_env,n",
+    "speed": f"{SPEED_LOW:.0%} of the slowest to {SPEED_HIGH:.0%} of the fastest run's mean "
+    "speed along the circle",
+    "mu": f"the surface's friction, mean ± max({MU_SIGMAS:g}σ, {MU_SHARE:.0%})",
+}
 
 Band = tuple[float, float] | None
 
@@ -83,16 +93,13 @@ def bands(db: Session, surface_name: str) -> Bands:
     model_id = surface.active_model_id
     runs: list[Run] = []
     if model_id is not None:
-        trained = db.exec(
-            select(TrainingRun.run_ids).where(TrainingRun.model_id == model_id)
-        ).first()
-        ids = [int(i) for i in (trained or [])]
+        ids = trained_on(db, model_row(db, model_id))
         if ids:
             runs = list(db.exec(select(Run).where(col(Run.id).in_(ids)).order_by(col(Run.id))))
         source = (
             f"the {len(runs)} run(s) that trained model {model_id}, active here"
             if runs
-            else f"model {model_id} is active here, but its training runs are not stored"
+            else f"model {model_id} is active here, but the runs that trained it are not stored"
         )
     else:
         runs = list(

@@ -304,6 +304,17 @@ def model_sources(db: Session) -> dict[int, tuple[int, list[int]]]:
     return {int(m or 0): (int(t or 0), [int(i) for i in (r or [])]) for t, m, r in rows}
 
 
+def lineage_runs(meta: dict[str, Any]) -> list[int]:
+    """The runs a model's stored lineage names ("run12", …)."""
+    return [int(n[3:]) for n in meta.get("lineage", []) if re.fullmatch(r"run\d+", n)]
+
+
+def trained_on(db: Session, m: ModelRow) -> list[int]:
+    """The runs that trained the model: its training run's, else those its lineage names."""
+    ids = db.exec(select(TrainingRun.run_ids).where(TrainingRun.model_id == m.id)).first()
+    return [int(i) for i in ids] if ids else lineage_runs(m.meta or {})
+
+
 def model_facts(svc: CellService, m: ModelRow, source: tuple[int, list[int]] | None) -> ModelFacts:
     """What the models page shows beside the stored metadata: where the model came from, the
     admittance its demonstrations were recorded under, and whether it may drive the robot now
@@ -314,7 +325,7 @@ def model_facts(svc: CellService, m: ModelRow, source: tuple[int, list[int]] | N
         tr_id, run_ids = source
     else:  # a model stored without its training run: its lineage names the runs
         tr_id = None
-        run_ids = [int(n[3:]) for n in meta.get("lineage", []) if re.fullmatch(r"run\d+", n)]
+        run_ids = lineage_runs(meta)
     ctrl = dict(meta.get("controller") or {})
     admittance = (
         {k: [float(v) for v in ctrl[k]] for k in ("mass_kg", "damping_n_s_per_m")}

@@ -31,8 +31,8 @@ DERIVED: dict[str, Callable[[np.ndarray], np.ndarray]] = {
 }
 
 
-# Each column's unit, by what it holds: forces N, positions m, velocities m/s.
 def unit(name: str) -> str:
+    """A column's unit, by what it holds: forces N, positions m, velocities m/s."""
     if name.startswith(("fh_", "fint_", "fenv_", "fref_", "fdelta_", "hand_", "contact_f")):
         return "N"
     if name.startswith(("pos_", "rel_")):

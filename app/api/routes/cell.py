@@ -302,17 +302,6 @@ async def safety_limits(svc: Service, _: Viewer) -> SafetyLimitsPublic:
     return SafetyLimitsPublic.model_validate(svc.link.limits.model_dump())
 
 
-BAND_RULES = {
-    "forces": f"±{bands.FORCE_MARGIN:.0%} of the largest human force of a cycle (normal or "
-    "tangential)",
-    "fenv_n": f"{bands.FENV_LOW:.0%} of the lowest to {bands.FENV_HIGH:.0%} of the highest run's "
-    "mean F_env,n",
-    "speed": f"{bands.SPEED_LOW:.0%} of the slowest to {bands.SPEED_HIGH:.0%} of the fastest run's "
-    "mean speed along the circle",
-    "mu": f"the surface's friction, mean ± max({bands.MU_SIGMAS:g}σ, {bands.MU_SHARE:.0%})",
-}
-
-
 @router.get("/safety/bands", response_model=BandsPublic, responses=ERRORS)
 def normal_bands(
     db: Db, _: Viewer, surface: Annotated[str, Query(min_length=1, max_length=64)]
@@ -320,18 +309,7 @@ def normal_bands(
     """The trends' normal bands on a surface: from the runs that trained its active model (not
     every demonstration: a naive operator's runs are not the skill), or before a model is active
     there, from its completed demonstrations. Beside the limits; they are not limits."""
-    b = bands.bands(db, surface)
-    return BandsPublic(
-        surface=b.surface,
-        model_id=b.model_id,
-        run_ids=b.run_ids,
-        source=b.source,
-        forces=None if b.forces is None else list(b.forces),
-        fenv_n=None if b.fenv_n is None else list(b.fenv_n),
-        speed=None if b.speed is None else list(b.speed),
-        mu=None if b.mu is None else list(b.mu),
-        rules=BAND_RULES,
-    )
+    return BandsPublic.model_validate({**bands.bands(db, surface)._asdict(), "rules": bands.RULES})
 
 
 @router.get("/safety/events", response_model=list[SafetyEventPublic], responses=ERRORS)

@@ -244,8 +244,11 @@ def run_envelope(
     buckets: Annotated[int, Query(ge=1, le=5000)] = 600,
     columns: AnyColumns = None,
     x: Annotated[
-        Literal["t", "cycle"],
-        Query(description="the axis: cell time (s), or cycles along the circle from first contact"),
+        Literal["t", "start", "cycle"],
+        Query(
+            description="the axis: cell time (s), time from the run's first sample (s), or "
+            "cycles along the circle from first contact"
+        ),
     ] = "t",
     x0: Annotated[float | None, Query(ge=-1e7, le=1e7, description="the x range's start")] = None,
     x1: Annotated[float | None, Query(ge=-1e7, le=1e7, description="the x range's end")] = None,
@@ -275,11 +278,18 @@ def run_envelope(
     else:
         if (t0 is not None and x0 is not None) or (t1 is not None and x1 is not None):
             raise HTTPException(422, "give the time range as t0, t1 or as x0, x1, not both")
-        start, end = (t0 if x0 is None else x0), (t1 if x1 is None else x1)
+        if x == "start" and (t0 is not None or t1 is not None):
+            raise HTTPException(422, "from the run's start give its range as x0 and x1")
+        # From the run's start: the same buckets on cell time, the axis shifted by its start.
+        off = span[0] if x == "start" else 0.0
+        start = t0 if x0 is None else x0 + off
+        end = t1 if x1 is None else x1 + off
         lo = span[0] if start is None else start
         hi = max(span[1], lo) if end is None else end
         rows = records.load_rows_between(db, run_id, lo, hi)
         env = samples.envelope(rows, names, lo, hi, buckets)
+        if off:
+            env = env._replace(t0=env.t0 - off, t1=env.t1 - off, t_s=env.t_s - off)
     return EnvelopePublic(
         run_id=run_id,
         x=x,

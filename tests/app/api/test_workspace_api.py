@@ -978,12 +978,30 @@ def test_runs_on_the_cycle_axis_are_aligned_by_cycle_with_their_envelope_at_ever
     inside = (along >= 0.5) & (along <= 0.52)
     assert env["full_rate"] and env["rows_in_range"] == int(inside.sum()) > 0
     assert env["t"] == sorted(env["t"]) and env["t"] == pytest.approx(np.sort(along[inside]))
-    # Time from the run's start is the time axis offset by t_start; t0, t1 still work.
+    # Cell time takes its range as x0, x1 too; time from the run's start is cell time shifted
+    # by the run's first sample, range and answer alike.
     t = rows[:, COL["t_s"]]
     env = client.get(
         url, params={"x0": float(t[100]), "x1": float(t[199]), "columns": "fh_n"}, headers=viewer
     ).json()
     assert env["x"] == "t" and env["rows_in_range"] == 100 and env["t"] == t[100:200].tolist()
+    rel = client.get(
+        url,
+        params={
+            "x": "start",
+            "x0": float(t[100] - t[0]),
+            "x1": float(t[199] - t[0]),
+            "columns": "fh_n",
+        },
+        headers=viewer,
+    ).json()
+    assert rel["x"] == "start" and rel["rows_in_range"] == 100, rel["rows_in_range"]
+    assert rel["t"] == pytest.approx((t[100:200] - t[0]).tolist())
+    assert rel["min"] == env["min"] and rel["t0"] == pytest.approx(t[100] - t[0])
+    whole = client.get(url, params={"x": "start", "columns": "fh_n"}, headers=viewer).json()
+    assert whole["t0"] == 0.0 and whole["t1"] == pytest.approx(t[-1] - t[0])
+    r = client.get(url, params={"x": "start", "t0": 1.0}, headers=viewer)
+    assert r.status_code == 422 and "x0 and x1" in r.json()["detail"]
     # The cycle axis asks for a circle, and its own range.
     r = client.get(url, params={"x": "cycle", "t0": 1.0}, headers=viewer)
     assert r.status_code == 422 and "x0 and x1" in r.json()["detail"]
