@@ -4,6 +4,7 @@
 
 import uPlot from "../vendor/uplot-1.6.32/uPlot.esm.js";
 import { num } from "./api.js";
+import { drawBand, drawLimits } from "./guides.js";
 
 // Categorical colours for data (Okabe–Ito, distinguishable with the common colour-vision
 // deficiencies), paired with dashes so that colour is never the only cue.
@@ -206,37 +207,12 @@ export class Chart {
     this._legend();
   }
 
-  /** The normal band and the limit lines, behind the data (clipped to the plotting area). */
+  /** The normal band and the limit lines, behind the data, as the live trends draw them. */
   _guides(u) {
     if (!this.spec.guides) return;
     const g = this.spec.guides() || {};
-    const { left, top, width, height } = u.bbox;
-    const ctx = u.ctx;
-    ctx.save();
-    ctx.beginPath();
-    ctx.rect(left, top, width, height);
-    ctx.clip();
-    if (g.band) {
-      const y0 = u.valToPos(g.band[0], "y", true);
-      const y1 = u.valToPos(g.band[1], "y", true);
-      ctx.fillStyle = css("--band");
-      ctx.fillRect(left, Math.min(y0, y1), width, Math.abs(y1 - y0));
-    }
-    ctx.strokeStyle = css("--alarm-high");
-    ctx.fillStyle = css("--alarm-high");
-    ctx.setLineDash([8, 6]);
-    ctx.lineWidth = 2;
-    ctx.font = `${Math.round(13 * devicePixelRatio)}px system-ui, sans-serif`;
-    for (const line of g.lines || []) {
-      const y = u.valToPos(line.y, "y", true);
-      if (y < top || y > top + height) continue; // off scale: not drawn, the note says it
-      ctx.beginPath();
-      ctx.moveTo(left, y);
-      ctx.lineTo(left + width, y);
-      ctx.stroke();
-      ctx.fillText(line.label, left + 6, y - 4);
-    }
-    ctx.restore();
+    drawBand(u, g.band);
+    drawLimits(u, g.lines);
   }
 
   _legend() {

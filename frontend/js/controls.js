@@ -182,7 +182,7 @@ function wireMotion(refresh) {
     refresh();
   });
   $("jog-stop").addEventListener("click", async (ev) => {
-    if (jogging) { clearInterval(jogging.timer); jogging.button.removeAttribute("aria-pressed"); jogging = null; }
+    endJog(false); // the stop below is sent with its answer shown
     await act(ev.currentTarget, $("motion-msg"), () => post("/api/v1/motion/jog/stop"));
   });
   for (const b of document.querySelectorAll("[data-jog]")) {
@@ -220,23 +220,22 @@ export function showInkLeft(m) {
   box.hidden = !warn;
 }
 
+/** A fresh workpiece of the chosen surface (with its dense arc if ticked) on the cell. */
+async function freshWorkpiece(refresh, button, out, okText) {
+  const body = { surface: store.chosenSurface };
+  if ($("dense-arc").checked) body.dense_arc_deg = [num("arc-from"), num("arc-to")];
+  await act(button, out, () => post("/api/v1/sim/workpiece", body), okText);
+  refresh();
+}
+
 export function wireControls(refresh) {
   wireMotion(refresh);
-  $("demo-fresh").addEventListener("click", async (ev) => {
-    const body = { surface: store.chosenSurface };
-    if ($("dense-arc").checked) body.dense_arc_deg = [num("arc-from"), num("arc-to")];
-    await act(ev.currentTarget, $("demo-msg"), () => post("/api/v1/sim/workpiece", body), "a fresh workpiece is on the cell");
-    refresh();
-  });
+  // The same fresh workpiece, offered beside a nearly clean board's warning.
+  $("demo-fresh").addEventListener("click", (ev) => freshWorkpiece(refresh, ev.currentTarget, $("demo-msg"), "a fresh workpiece is on the cell"));
   $("surface-select").addEventListener("change", (ev) => {
     update({ chosenSurface: ev.target.value });
   });
-  $("workpiece").addEventListener("click", async (ev) => {
-    const body = { surface: store.chosenSurface };
-    if ($("dense-arc").checked) body.dense_arc_deg = [num("arc-from"), num("arc-to")];
-    await act(ev.currentTarget, $("workpiece-msg"), () => post("/api/v1/sim/workpiece", body));
-    refresh();
-  });
+  $("workpiece").addEventListener("click", (ev) => freshWorkpiece(refresh, ev.currentTarget, $("workpiece-msg")));
   $("surface-label-save").addEventListener("click", async (ev) => {
     const row = chosenSurfaceRow();
     if (!row) return;

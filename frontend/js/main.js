@@ -48,18 +48,18 @@ const bandOf = (k) => () => {
   const b = cellBands();
   return b && Array.isArray(b[k]) ? b[k] : null;
 };
-const bandNote = (k, none) => {
+const bandNote = (k) => {
   const b = cellBands();
-  if (!b) return `band: ${none}`;
+  if (!b) return "band: loading";
   return b[k] ? `band: ${b.rules[k]}, from ${b.source}` : `band: none yet (${b.source})`;
 };
 const bandCtx = {
   band: { forces: bandOf("forces"), fenvN: bandOf("fenv_n"), speed: bandOf("speed"), mu: bandOf("mu") },
   notes: {
-    forces: () => `limits ±${LIMITS.force_n} N (drawn when on scale) · ${bandNote("forces", "loading")}`,
-    fenvN: () => `limit ${LIMITS.force_n} N (safety limit, ${LIMITS.source}) · ${bandNote("fenv_n", "loading")}`,
-    speed: () => `limit ${LIMITS.speed_m_s} m/s (commanded, ${LIMITS.source}) · ${bandNote("speed", "loading")}`,
-    mu: () => bandNote("mu", "loading"),
+    forces: () => `limits ±${LIMITS.force_n} N (drawn when on scale) · ${bandNote("forces")}`,
+    fenvN: () => `limit ${LIMITS.force_n} N (safety limit, ${LIMITS.source}) · ${bandNote("fenv_n")}`,
+    speed: () => `limit ${LIMITS.speed_m_s} m/s (commanded, ${LIMITS.source}) · ${bandNote("speed")}`,
+    mu: () => bandNote("mu"),
   },
 };
 
@@ -158,7 +158,7 @@ function onEvent(msg) {
       break;
     case "run":
       pollCell();
-      loadRuns();
+      loadBands();
       loadSurfacesAndModels();
       if (current === "runs") loadRunsTable();
       if (current === "orders") loadOrders();
@@ -183,7 +183,7 @@ function onEvent(msg) {
 
 // --- the trends' bands for the cell's surface, again when its runs or its active model change ---
 const bandsTurn = latest();
-async function loadRuns() {
+async function loadBands() {
   const surface = store.cell && store.cell.surface;
   if (!surface || !hasRoute("GET", "/api/v1/safety/bands")) return;
   const current = bandsTurn();
@@ -258,7 +258,7 @@ subscribe(() => {
   const activeId = active ? active.id : null;
   if (activeId !== lastActive) {
     lastActive = activeId;
-    loadRuns();
+    loadBands();
   }
   const c = store.cell;
   if (c) {
@@ -272,7 +272,7 @@ subscribe(() => {
     }
     if (c.surface !== lastSurface) {
       lastSurface = c.surface;
-      loadRuns();
+      loadBands();
       trends.refreshNotes();
       loadInk();
     }
@@ -407,7 +407,7 @@ async function start() {
   }
   update({ role: me.state === "ok" ? me.role : null, me: me.state === "ok" ? me.me : null });
   trends.resize();
-  await Promise.all([pollControl(), loadSurfacesAndModels(), loadRuns(), loadAlarms(), loadLimits()]);
+  await Promise.all([pollControl(), loadSurfacesAndModels(), loadBands(), loadAlarms(), loadLimits()]);
   const tele = new Socket("/ws/telemetry", timed(onTelemetry), onTelemetryState);
   const events = new Socket("/ws/events", onEvent, (s) => { if (s.state === "signed-out") socketRefused(events); });
   sockets.push(tele, events);

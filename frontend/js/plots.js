@@ -5,6 +5,7 @@
 
 import uPlot from "../vendor/uplot-1.6.32/uPlot.esm.js";
 import { num } from "./api.js";
+import { drawBand, drawLimits } from "./guides.js";
 
 // The safety limits the controller runs with, from GET /api/v1/safety/limits once signed in
 // (main.js calls setLimits with its answer). Until it answers, or on a server without the route,
@@ -213,19 +214,7 @@ class Trend {
   }
 
   _drawBand(u) {
-    const band = this.spec.band && this.spec.band();
-    if (!band) return;
-    const ctx = u.ctx;
-    const y0 = u.valToPos(band[0], "y", true);
-    const y1 = u.valToPos(band[1], "y", true);
-    // Clipped to the plotting area: a band wider than the scale must not paint over the axes.
-    const top = Math.max(u.bbox.top, Math.min(y0, y1));
-    const bottom = Math.min(u.bbox.top + u.bbox.height, Math.max(y0, y1));
-    if (bottom <= top) return;
-    ctx.save();
-    ctx.fillStyle = css("--band");
-    ctx.fillRect(u.bbox.left, top, u.bbox.width, bottom - top);
-    ctx.restore();
+    drawBand(u, this.spec.band && this.spec.band());
   }
 
   _drawFill(u) {
@@ -260,27 +249,7 @@ class Trend {
   _drawLimits(u) {
     const lim = this.spec.limit;
     if (lim === undefined) return;
-    const ctx = u.ctx;
-    const dpr = window.devicePixelRatio || 1;
-    const [ymin, ymax] = [u.scales.y.min, u.scales.y.max];
-    ctx.save();
-    ctx.strokeStyle = css("--limit");
-    ctx.fillStyle = css("--limit");
-    ctx.lineWidth = 2 * dpr;
-    ctx.setLineDash([10 * dpr, 5 * dpr]);
-    ctx.font = `${14 * dpr}px system-ui, sans-serif`;
-    ctx.textAlign = "left";
-    ctx.textBaseline = "alphabetic";
-    for (const v of this.spec.symmetric ? [lim, -lim] : [lim]) {
-      if (v < ymin || v > ymax) continue;
-      const y = u.valToPos(v, "y", true);
-      ctx.beginPath();
-      ctx.moveTo(u.bbox.left, y);
-      ctx.lineTo(u.bbox.left + u.bbox.width, y);
-      ctx.stroke();
-      ctx.fillText(`limit ${v} ${this.spec.unit}`, u.bbox.left + 6 * dpr, y + (v > 0 ? 16 : -6) * dpr);
-    }
-    ctx.restore();
+    drawLimits(u, (this.spec.symmetric ? [lim, -lim] : [lim]).map((v) => ({ y: v, label: `limit ${v} ${this.spec.unit}` })));
   }
 }
 

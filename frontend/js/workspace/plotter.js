@@ -26,16 +26,15 @@ const LABELS = {
   local_mu: "μ local", ink_removed: "ink removed",
 };
 const label = (c) => LABELS[c] || c.replace(/^(f[a-z]+)_([xyz])$/, (_, f, a) => `${f.replace(/^f/, "F_")},${a}`);
-const X_MODES = {
-  start: { label: "t from start", unit: "s" },
-  cell: { label: "t", unit: "s" },
-  cycle: { label: "cycle", unit: "" },
+const X_MODES = { // the view's axis → its label, unit and the envelope's `x`
+  start: { label: "t from start", unit: "s", axis: "start" },
+  cell: { label: "t", unit: "s", axis: "t" },
+  cycle: { label: "cycle", unit: "", axis: "cycle" },
 };
 
 // The view: what the address keeps.
 export const view = { run: null, x: "start", range: null, plots: null, y: {}, with: [] };
 let columns = null; // GET /api/v1/runs/columns
-let runs = new Map(); // id → run (the opened one and the overlaid ones)
 let charts = [];
 let bands = null; // GET /api/v1/safety/bands for the opened run's surface
 let turn = 0;
@@ -133,35 +132,22 @@ function guideNote(cols) {
 
 // --- drawing --------------------------------------------------------------------------------------
 
-/** The x range as the server's envelope takes it, for one run. */
-function query(run, cols) {
-  const q = new URLSearchParams({ buckets: String(BUCKETS), columns: cols.join(",") });
-  if (view.x === "cycle") q.set("x", "cycle");
+/** The envelope's query: the plot's columns on the view's axis and range (the server's own axes:
+ * time from a run's start, cell time, cycles). */
+function query(cols) {
+  const q = new URLSearchParams({ buckets: String(BUCKETS), columns: cols.join(","), x: X_MODES[view.x].axis });
   if (view.range) {
-    const off = view.x === "start" ? run.t_start : 0;
-    q.set("x0", String(view.range[0] + off));
-    q.set("x1", String(view.range[1] + off));
+    q.set("x0", String(view.range[0]));
+    q.set("x1", String(view.range[1]));
   }
   return q;
 }
 
-/** Each run's envelope for the plot's columns; the runs' x axes joined into one (uPlot). */
+/** Each run's envelope for the plot's columns. */
 async function envelopes(cols) {
   const ids = [view.run, ...view.with.filter((i) => i !== view.run)];
-  const got = await Promise.all(ids.map(async (id) => {
-    const run = runs.get(id) || { t_start: 0 };
-    let r = await get(`/api/v1/runs/${id}/envelope?${query(run, cols)}`);
-    if (r.ok && view.x === "start" && !runs.get(id)) { // its start was not known: again, offset
-      runs.set(id, { id, t_start: r.data.t_start });
-      if (view.range) r = await get(`/api/v1/runs/${id}/envelope?${query(runs.get(id), cols)}`);
-    }
-    return { id, r };
-  }));
-  return got;
-}
-
-function xOf(e) {
-  return view.x === "start" ? e.t.map((t) => t - e.t_start) : e.t;
+  const q = query(cols);
+  return Promise.all(ids.map(async (id) => ({ id, r: await get(`/api/v1/runs/${id}/envelope?${q}`) })));
 }
 
 async function drawOne(i, mine) {
@@ -178,7 +164,7 @@ async function drawOne(i, mine) {
     if (bad.id === view.run) return;
   }
   const ok = got.filter((g) => g.r.ok);
-  const tables = ok.map(({ r }) => [xOf(r.data), ...cols.flatMap((k) => [r.data.min[k], r.data.max[k]])]);
+  const tables = ok.map(({ r }) => [r.data.t, ...cols.flatMap((k) => [r.data.min[k], r.data.max[k]])]);
   const joined = tables.length > 1 ? uPlot.join(tables) : tables[0];
   const x = joined[0];
   const series = [];
@@ -195,8 +181,7 @@ async function drawOne(i, mine) {
   c.set(x, series);
   const e = ok[0].r.data;
   const how = e.full_rate ? `every sample (${e.rows_in_range}), full rate` : `${e.rows_in_range} samples as min/max of ${e.buckets} buckets`;
-  const [a, b] = view.x === "start" ? [e.t0 - e.t_start, e.t1 - e.t_start] : [e.t0, e.t1];
-  const where = `${X_MODES[view.x].label} ${num(a, 2)}–${num(b, 2)}${X_MODES[view.x].unit ? ` ${X_MODES[view.x].unit}` : ""}`;
+  const where = `${X_MODES[view.x].label} ${num(e.t0, 2)}–${num(e.t1, 2)}${X_MODES[view.x].unit ? ` ${X_MODES[view.x].unit}` : ""}`;
   const y = view.y[i] ? ` · y ${num(view.y[i][0], 2)}–${num(view.y[i][1], 2)}` : "";
   c.setStatus(`${where}${y} · ${how} · drag across to zoom (a tall box: y too)`);
 }
@@ -337,7 +322,6 @@ export async function openPlots(run, wanted) {
   await loadColumns();
   const same = view.run === run.id;
   view.run = run.id;
-  runs = new Map(); // each run's start, from its first envelope
   if (wanted && wanted.run === run.id) {
     view.x = wanted.x;
     view.range = wanted.range;
