@@ -44,7 +44,9 @@ def _events(client: Any, headers: dict[str, str], reason: str) -> list[dict[str,
 
 def test_engineers_inject_operators_clear_anyone_who_sees_the_cell_reads(server) -> None:
     client, keys, _ = server
-    body = {"fault": "spikes", "sensor": "handle", "magnitude_n": 60, "duration_s": 2}
+    # Long enough to be still on when it is cleared: a headless cell's clock runs several times
+    # faster than the wall clock, and a loaded machine's requests take seconds.
+    body = {"fault": "spikes", "sensor": "handle", "magnitude_n": 60, "duration_s": 3600}
     assert client.post(URL, json=body).status_code == 401
     for role in ("viewer", "operator"):
         r = client.post(URL, json=body, headers=keys[role])
@@ -60,7 +62,7 @@ def test_engineers_inject_operators_clear_anyone_who_sees_the_cell_reads(server)
     assert answer["detail"].startswith("injected: spikes of 60 N every 0.25 s on the handle sensor")
     (f,) = answer["faults"]
     assert f["fault"] == "spikes" and f["on"] and f["spec"]["magnitude_n"] == 60.0
-    assert f["until_t_s"] == pytest.approx(f["start_t_s"] + 2.0)
+    assert f["until_t_s"] == pytest.approx(f["start_t_s"] + 3600.0)
     assert _faults(client, keys["viewer"])[0]["id"] == f["id"]
     # Cleared with {"fault": "none"} or DELETE.
     r = client.post(URL, json={"fault": "none"}, headers=keys["admin"])
