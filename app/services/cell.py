@@ -90,6 +90,10 @@ class CellService:
         for fn in list(self.listeners):
             fn(msg)
 
+    def announce(self, msg: dict[str, Any]) -> None:
+        """An event for the listeners (the events socket), from any thread."""
+        self._emit(msg)
+
     # --- lifecycle -------------------------------------------------------------------------------
     async def start(self) -> None:
         """Start the cell (or attach to the one that runs alone on its socket), then the
@@ -354,13 +358,15 @@ class CellService:
         else:
             await await_ticket(self.submit(Reset()))
         done = self.recorder.clear_alarms(by)
-        try:
-            return await asyncio.wait_for(asyncio.wrap_future(done), STOP_WAIT_S)
+        try:  # (shielded: a wait that times out must not cancel the recorder's future)
+            return await asyncio.wait_for(asyncio.shield(asyncio.wrap_future(done)), STOP_WAIT_S)
         except TimeoutError:
             return None
 
-    async def stop_run(self, run_id: int) -> RunStatus:
-        """Stop run `run_id` and wait until its end is written. Never waits for the owner."""
+    async def stop_run(self, run_id: int) -> RunStatus | None:
+        """Stop run `run_id` and wait until its end is written; None when the robot stopped but
+        the end was not written within `STOP_WAIT_S` (a busy machine: it follows, announced as a
+        run event). Never waits for the owner."""
         done = self.recorder.request_end(run_id, RunStatus.STOPPED)
         if done is None:
             raise Conflict(f"run {run_id} is not running")
@@ -372,4 +378,7 @@ class CellService:
         if self.link.info.simulated:
             await await_ticket(self.submit(SimDetachOperator()))
         self.recorder.wake()
-        return await asyncio.wait_for(asyncio.wrap_future(done), STOP_WAIT_S)
+        try:
+            return await asyncio.wait_for(asyncio.shield(asyncio.wrap_future(done)), STOP_WAIT_S)
+        except TimeoutError:
+            return None

@@ -22,7 +22,7 @@ from app.settings import PacingSetting, Settings
 from app.tables import Role
 from tests.app.conftest import LOCAL_CLIENT, NAMES
 from tests.app.databases import BOTH_DATABASES
-from tests.app.waits import poll, wait_mode
+from tests.app.waits import STOPPED, poll, wait_mode
 
 DEADLINE_S = 120.0
 DEMO = {"surface": "whiteboard", "virtual_operator": "expert", "cycles": 20}
@@ -65,7 +65,7 @@ def test_commands_appear_with_who_where_and_the_outcome(server) -> None:
     run_id = run.json()["id"]
     busy = client.post("/api/v1/demonstrations", json=DEMO, headers=op)
     assert busy.status_code == 409
-    assert client.post(f"/api/v1/runs/{run_id}/stop", headers=op).status_code == 200
+    assert client.post(f"/api/v1/runs/{run_id}/stop", headers=op).status_code in STOPPED
     params = {"mass_kg": [3, 3, 10], "damping_n_s_per_m": [60, 60, 400]}
     assert client.patch("/api/v1/controller/params", json=params, headers=eng).status_code == 200
     bad = {"mass_kg": [0.5, 3, 10], "damping_n_s_per_m": [30, 30, 400]}

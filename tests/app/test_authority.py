@@ -25,7 +25,7 @@ from app.db import make_engine
 from app.services.auth import create_key
 from app.tables import Role
 from tests.app.server_proc import ServerProcess, server_process
-from tests.app.waits import poll
+from tests.app.waits import STOPPED, poll
 
 HERE = "127.0.0.1"  # the cell PC's own kiosk browser
 ELSEWHERE = "127.0.0.2"  # a browser on the plant network, or the MES
@@ -175,7 +175,7 @@ def test_faults_and_resets_need_control(cell: ServerProcess) -> None:
         # The side in control clears an injected fault (an operator may).
         r = screen.delete("/api/v1/sim/faults")
         assert r.status_code == 200, r.text
-        assert screen.post(f"/api/v1/runs/{run.json()['id']}/stop").status_code == 200
+        assert screen.post(f"/api/v1/runs/{run.json()['id']}/stop").status_code in STOPPED
 
 
 def test_stop_at_a_station_needs_no_sign_in_elsewhere_it_does(cell: ServerProcess) -> None:

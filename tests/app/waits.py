@@ -6,6 +6,10 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+# A run's stop answered: 200 with the run ended, or 202 when the robot stopped but the run's end
+# was still being written (a busy machine); the tests then wait for its status.
+STOPPED = (200, 202)
+
 
 def wait_status(client: Any, run_id: int, headers: dict[str, str], timeout_s: float = 60) -> dict:
     """The run once it is no longer recording."""

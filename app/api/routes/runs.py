@@ -7,6 +7,8 @@ from typing import Annotated, Any, Literal
 
 import numpy as np
 from fastapi import APIRouter, HTTPException, Query, Response
+from fastapi.encoders import jsonable_encoder
+from fastapi.responses import JSONResponse
 from sqlmodel import Session
 
 from app.api.deps import (
@@ -166,13 +168,27 @@ def get_run(run_id: Id, db: Db, _: Viewer) -> RunPublic:
     return _run_by_id(db, run_id)
 
 
-@router.post("/runs/{run_id:int}/stop", response_model=RunPublic, responses=ERRORS)
-async def stop_run(run_id: Id, engine: DbEngine, svc: Service, _: Operator) -> RunPublic:
+@router.post(
+    "/runs/{run_id:int}/stop",
+    response_model=RunPublic,
+    responses={
+        **ERRORS,
+        202: {
+            "model": RunPublic,
+            "description": "the robot stopped; the run's end is still being written (a busy "
+            "machine): the run as it stands, and a run event on /ws/events when it has ended",
+        },
+    },
+)
+async def stop_run(run_id: Id, engine: DbEngine, svc: Service, _: Operator) -> Any:
     """Never waits for a run being started: it goes onto the loop's queue at once."""
     if svc.active_run != run_id:
         await run_blocking(in_session, engine, _get_run, run_id)  # 404 for a run that never was
-    await svc.stop_run(run_id)
-    return await run_blocking(in_session, engine, _run_by_id, run_id)
+    ended = await svc.stop_run(run_id)
+    run = await run_blocking(in_session, engine, _run_by_id, run_id)
+    if ended is None:
+        return JSONResponse(status_code=202, content=jsonable_encoder(run))
+    return run
 
 
 @router.patch("/runs/{run_id:int}", response_model=RunPublic, responses=ERRORS)

@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 from pydantic import TypeAdapter, ValidationError
 
 from app.api.schemas import NAME_PATTERN, Name, OperatorLabel, SurfaceName
+from tests.app.waits import STOPPED
 
 SURFACE = {"friction_mean": 0.3, "ink_removal_per_pa": 1e-10}
 BLANK_OR_DOTS = "a name needs a character other than spaces and dots"
@@ -67,7 +68,7 @@ def test_good_names_still_work(server) -> None:
     run = client.post("/api/v1/demonstrations", json=body, headers=op)
     assert run.status_code == 201 and run.json()["operator_label"] == body["operator_label"]
     run_id = run.json()["id"]
-    assert client.post(f"/api/v1/runs/{run_id}/stop", headers=op).status_code == 200
+    assert client.post(f"/api/v1/runs/{run_id}/stop", headers=op).status_code in STOPPED
     r = client.patch(f"/api/v1/runs/{run_id}", json={"operator_label": ""}, headers=op)
     assert r.status_code == 200 and r.json()["operator_label"] == ""
 
@@ -83,7 +84,7 @@ def test_a_bad_operator_label_starts_nothing_and_changes_nothing(
     assert client.get("/api/v1/cell", headers=op).json()["active_run"] is None
     body = {"surface": "whiteboard", "operator_label": "A. Operator"}
     run = client.post("/api/v1/demonstrations", json=body, headers=op).json()
-    assert client.post(f"/api/v1/runs/{run['id']}/stop", headers=op).status_code == 200
+    assert client.post(f"/api/v1/runs/{run['id']}/stop", headers=op).status_code in STOPPED
     r = client.patch(f"/api/v1/runs/{run['id']}", json={"operator_label": name}, headers=op)
     _refused(r, "operator_label", says)
     got = client.get(f"/api/v1/runs/{run['id']}", headers=op).json()
