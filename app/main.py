@@ -20,6 +20,7 @@ from fastapi.staticfiles import StaticFiles
 from sqlalchemy import Engine
 
 from app.api import viewer_proxy
+from app.api.changes import ChangeNotes
 from app.api.fallback import ApiFallback
 from app.api.limits import RequestGate, guarded_routes
 from app.api.routes import alarms, cell, control, learning, orders, reports, runs, session, surfaces
@@ -87,7 +88,8 @@ def _open(settings: Settings) -> _Parts:
     )
 
 
-async def _watch_jobs(training: TrainingManager) -> None:
+async def _watch_jobs(training: TrainingManager, reports: ReportManager, hub: TelemetryHub) -> None:
+    seen: tuple[object, ...] | None = None
     while True:
         await asyncio.sleep(JOBS_WATCH_S)
         try:
@@ -95,6 +97,14 @@ async def _watch_jobs(training: TrainingManager) -> None:
             await run_blocking(training.report)
         except Exception as exc:  # a database hiccup: say so, look again next time
             print(f"training watcher: {exc!r}")
+        try:
+            key = await run_blocking(reports.progress_key)
+            if key != seen:
+                if seen is not None:
+                    hub.publish_event({"type": "changed", "what": "reports"})
+                seen = key
+        except Exception as exc:  # the disk's trouble: say so, look again next time
+            print(f"report watcher: {exc!r}")
 
 
 async def _log_audit_head(engine: Engine, cell_id: str, every_s: float) -> None:
@@ -137,12 +147,13 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     )
     hub = TelemetryHub(service.link)
     app.state.hub = hub
+    hub.cell_state = lambda: cell.cell_state(service, app.state)
     hub.start()
     service.listeners.append(hub.publish_threadsafe)
     training.listeners.append(hub.publish_threadsafe)
     dispatcher = Dispatcher(service, activation)
     app.state.dispatcher = dispatcher
-    watcher = asyncio.create_task(_watch_jobs(training))
+    watcher = asyncio.create_task(_watch_jobs(training, parts.reports, hub))
     head_log = asyncio.create_task(
         _log_audit_head(engine, settings.cell_id, settings.audit_head_log_s)
     )
@@ -187,6 +198,12 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
             engine.dispose()
 
 
+def _publish(app: FastAPI, msg: dict[str, object]) -> None:
+    hub: TelemetryHub | None = getattr(app.state, "hub", None)
+    if hub is not None:  # none before the lifespan has made it
+        hub.publish_event(msg)
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     app = FastAPI(title="polishcell", version="0.1.0", lifespan=lifespan)
     settings = app.state.settings = settings or Settings()
@@ -200,6 +217,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     # Every command is recorded once answered (app/api/routes/audit.py); inside the gate, so that
     # what it refuses unread never reaches the log.
     app.add_middleware(audit_log.AuditTrail, max_body_bytes=settings.max_body_bytes)
+    # A write that changed a collection is announced on the events socket (app/api/changes.py).
+    app.add_middleware(ChangeNotes, publish=lambda msg: _publish(app, msg))
     # Bodies over the limit, and keyless requests to routes that need a role, are refused before
     # their bodies are read.
     app.add_middleware(

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+from collections.abc import Callable
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
@@ -46,7 +47,12 @@ async def _ws_principal(
     return (await identify(ws)).principal
 
 
-async def _serve(ws: WebSocket, clients: set[Client], queue_size: int) -> None:
+async def _serve(
+    ws: WebSocket,
+    clients: set[Client],
+    queue_size: int,
+    greet: Callable[[Client], None] | None = None,
+) -> None:
     # A ticket is spent as it arrives, whatever comes of the socket: the server's log names the
     # path with its query string.
     ticket = ws.query_params.get("ticket")
@@ -68,7 +74,7 @@ async def _serve(ws: WebSocket, clients: set[Client], queue_size: int) -> None:
         await ws.close(code=TRY_AGAIN_LATER, reason=refused)
         return
     try:
-        await _stream(ws, clients, queue_size)
+        await _stream(ws, clients, queue_size, greet)
     finally:
         slots.give_back(owner)
 
@@ -94,10 +100,17 @@ def _owner(ws: WebSocket, who: Principal, ticket: str | None) -> str:
     return f"address {who.address}"
 
 
-async def _stream(ws: WebSocket, clients: set[Client], queue_size: int) -> None:
+async def _stream(
+    ws: WebSocket,
+    clients: set[Client],
+    queue_size: int,
+    greet: Callable[[Client], None] | None,
+) -> None:
     await ws.accept()
     client = Client(queue_size)
     clients.add(client)
+    if greet is not None:
+        greet(client)
 
     async def drain_incoming() -> None:
         # Notice a client that goes away even while nothing is being sent to it.
@@ -132,4 +145,4 @@ async def telemetry(ws: WebSocket) -> None:
 @router.websocket("/ws/events")
 async def events(ws: WebSocket) -> None:
     hub: TelemetryHub = ws.app.state.hub
-    await _serve(ws, hub.events, QUEUE_EVENTS)
+    await _serve(ws, hub.events, QUEUE_EVENTS, hub.greet)

@@ -217,6 +217,19 @@ class ReportManager:
         self._next_after(job_id)
         return marked is not None
 
+    def progress_key(self) -> tuple[Any, ...]:
+        """What changes whenever a job moves on: the jobs that run and wait, and when the one
+        that runs last wrote its status (its progress). The server's watcher pushes a change of
+        it to the events socket, so that no console polls the reports."""
+        occ = self.queue.occupancy()
+        written = None
+        if occ.running is not None:
+            try:
+                written = (self.dir(occ.running) / STATUS).stat().st_mtime_ns
+            except OSError:  # not written yet, or being replaced
+                written = None
+        return occ.running, occ.waiting, written
+
     def reap(self) -> None:
         """A child that exited without finishing its status has failed; either way the next
         queued job starts."""

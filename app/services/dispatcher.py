@@ -45,6 +45,7 @@ class Dispatcher:
         self._task: asyncio.Task[None] | None = None
         self._lock: asyncio.Lock | None = None
         self._held: tuple[datetime, str] | None = None  # the last look's start and why it waited
+        self._moved = False  # the look under way changed an order's state
 
     def start(self) -> None:
         self._lock = asyncio.Lock()
@@ -76,7 +77,9 @@ class Dispatcher:
         """Copy the outcome of ended runs into their orders now."""
         assert self._lock is not None
         async with self._lock:
-            await run_blocking(self._settle, self.svc.engine)
+            _, ended = await run_blocking(self._settle, self.svc.engine)
+            if ended:
+                self.svc.announce({"type": "changed", "what": "orders"})
 
     def waiting_for(self, queued_at: datetime) -> str | None:
         """Why an order queued at `queued_at` has not started, as the dispatcher's last look found
@@ -92,12 +95,17 @@ class Dispatcher:
         assert self._lock is not None
         async with self._lock:
             began = datetime.now(UTC)
+            self._moved = False
             reason = await self._look()
+            before = None if self._held is None else self._held[1]
             self._held = None if reason is None else (began, reason)
+            if self._moved or reason != before:  # an order's state, or why they wait
+                self.svc.announce({"type": "changed", "what": "orders"})
 
     async def _look(self) -> str | None:
         """Start the oldest waiting order if the cell may take it; otherwise why not."""
-        busy = await run_blocking(self._settle, self.svc.engine)
+        busy, settled = await run_blocking(self._settle, self.svc.engine)
+        self._moved |= settled
         snap = self.svc.link.snapshot
         if busy:
             return "an order is running"
@@ -125,6 +133,7 @@ class Dispatcher:
         except Conflict:
             return "the cell got busy"  # try again on the next look
         order_id = int(order_pk.id or 0)
+        self._moved = True  # running, or aborted while its run started
         if not await run_blocking(self._started, self.svc.engine, order_id, run, model_id):
             # Cancelled while its run was starting: the order stays aborted, the run stops.
             with contextlib.suppress(Conflict):
@@ -132,13 +141,14 @@ class Dispatcher:
         return None
 
     @staticmethod
-    def _settle(engine: Any) -> bool:
-        """Orders whose run ended take its outcome; True while an order is still running."""
+    def _settle(engine: Any) -> tuple[bool, bool]:
+        """Orders whose run ended take its outcome: (an order is still running, one ended)."""
         with Session(engine) as s:
             running = s.exec(
                 select(WorkOrder).where(WorkOrder.state == OrderState.RUNNING.value)
             ).all()
             still = False
+            ended = False
             for order in running:
                 run = s.get(Run, order.run_id) if order.run_id else None
                 if run is None or run.status == RunStatus.RECORDING.value:
@@ -157,8 +167,9 @@ class Dispatcher:
                     "run_status": run.status,
                 }
                 s.add(order)
+                ended = True
             s.commit()
-            return still
+            return still, ended
 
     def _next(self, engine: Any) -> tuple[WorkOrder, Surface, int, Any] | None:
         """The oldest waiting order that may run, with its surface and model; orders that cannot
@@ -179,11 +190,13 @@ class Dispatcher:
             )
             if surface is None or model is None:
                 self._fail(s, order, "the surface has no active model")
+                self._moved = True
                 return None
             artifact = artifact_from_blob(model.artifact)
             verdict = self.activation(self.svc, artifact)
             if not verdict.allowed:
                 self._fail(s, order, f"the model may not drive the robot: {verdict.reason}")
+                self._moved = True
                 return None
             s.expunge(order)
             s.expunge(surface)

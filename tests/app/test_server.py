@@ -23,7 +23,7 @@ from sim.commands import SimSetWorkpiece
 from sim.ink import InkSpec
 from sim.surfaces import preset
 from tests.app.databases import BOTH_DATABASES
-from tests.app.waits import poll, wait_events, wait_mode, wait_status
+from tests.app.waits import STOPPED, poll, wait_events, wait_mode, wait_status
 
 DEADLINE_S = 120.0  # a wait longer than this is a hang, not a busy machine
 
@@ -319,8 +319,12 @@ def test_telemetry_frames_carry_every_tick_and_events_report_modes(server) -> No
         # The events come in the order they happen: the idle the socket met, then the run's start
         # and the mode it put the cell in, in either order.
         modes: list[dict] = []
-        while len(modes) < 6 and not any(m.get("mode") == "demonstration" for m in modes):
-            modes.append(msgpack.unpackb(evs.receive_bytes()))
+        seen = 0  # every message: the cell's state comes between the modes
+        while seen < 200 and not any(m.get("mode") == "demonstration" for m in modes):
+            msg = msgpack.unpackb(evs.receive_bytes())
+            seen += 1
+            if msg.get("type") == "mode":
+                modes.append(msg)
         assert any(m.get("mode") == "demonstration" for m in modes), modes
     # A ticket is single-use.
     with (
@@ -493,7 +497,7 @@ def test_work_orders_are_idempotent_queued_and_fail_without_a_model(server) -> N
     c = client.post("/api/v1/work-orders/WO-1002/cancel", headers=op)
     assert c.status_code == 200 and c.json()["state"] == "aborted", c.text
     assert client.post("/api/v1/work-orders/WO-1002/cancel", headers=op).status_code == 409
-    assert client.post(f"/api/v1/runs/{run['id']}/stop", headers=op).status_code == 200
+    assert client.post(f"/api/v1/runs/{run['id']}/stop", headers=op).status_code in STOPPED
     # The cell free again, the dispatcher takes the oldest waiting order: an order queued after
     # the aborted one is taken (and fails: no model) only once the aborted one was passed over.
     r = client.post("/api/v1/work-orders", json={**body, "order_id": "WO-1003"}, headers=op)

@@ -43,6 +43,7 @@ from app.api.schemas import (
 )
 from app.cellproc.link import CellLost
 from app.services import await_ticket, bands, faults
+from app.services.cell import CellService
 from app.services.runs import clean_board_warning
 from app.tables import SafetyEventRow
 from controller.admittance import AdmittanceParams
@@ -83,9 +84,18 @@ async def health(svc: Service) -> Any:
 
 @router.get("/cell", response_model=CellState, responses=ERRORS)
 async def cell(svc: Service, request: Request, _: Viewer) -> CellState:
+    state = cell_state(svc, request.app.state)
+    if state is None:
+        raise HTTPException(409, "the control loop has not started")
+    return state
+
+
+def cell_state(svc: CellService, app_state: Any) -> CellState | None:
+    """The cell's state as `GET /cell` answers it (None before the loop's first snapshot); the
+    events socket pushes the same body (`{"type": "cell", …}`) when it changes."""
     snap = svc.link.snapshot
     if snap is None:
-        raise HTTPException(409, "the control loop has not started")
+        return None
     info = svc.link.info
     ink = snap.ink_removed
     return CellState(
@@ -111,7 +121,7 @@ async def cell(svc: Service, request: Request, _: Viewer) -> CellState:
         lag_ms=snap.timing.lag_ms,
         lag_p99_ms=snap.timing.lag_p99_ms,
         late_ticks=snap.timing.late_ticks,
-        viewer_url=_viewer_url(request),
+        viewer_url=_viewer_url(app_state),
         control=svc.control.location.value,
     )
 
@@ -154,10 +164,10 @@ async def ink_map(svc: Service, _: Viewer) -> InkMapPublic:
     )
 
 
-def _viewer_url(request: Request) -> str | None:
+def _viewer_url(app_state: Any) -> str | None:
     # The view is proxied on the app's own origin (app/api/viewer_proxy.py); viser's own port
     # is loopback only.
-    return "/viewer/" if getattr(request.app.state, "viewer", None) is not None else None
+    return "/viewer/" if getattr(app_state, "viewer", None) is not None else None
 
 
 def _finite(values: Any) -> list[float]:
