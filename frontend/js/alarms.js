@@ -2,8 +2,9 @@
 // all), shelve for a limited time with a reason, unshelve; and the banner under the status bar,
 // on every view, with the alarm that most needs an operator.
 
-import { act, clock, esc, fitText, get, hasRoute, hhmm, parseTime, post, say } from "./api.js";
-import { roleRank, store, update } from "./state.js";
+import { act, clock, esc, fitText, get, hasRoute, hhmm, latest, parseTime, post, say } from "./api.js";
+import { store, update } from "./state.js";
+import { may } from "./widgets.js";
 
 const $ = (id) => document.getElementById(id);
 const PRIORITY = {
@@ -13,20 +14,36 @@ const PRIORITY = {
 };
 const SHELVE_MAX_MIN = 480; // the server's limit: a shift
 
+// Reloaded on every change the events socket announces: only the latest request's answer shows
+// (an earlier one answered later would bring back a list from before the change).
+const alarmsTurn = latest();
 export async function loadAlarms() {
   if (!hasRoute("GET", "/api/v1/alarms")) {
     update({ alarms: { missing: "this server has no alarms route yet (GET /api/v1/alarms is not in its API)" } });
     return;
   }
   const q = $("alarms-active").checked ? "?active=true" : "";
+  const fresh = alarmsTurn();
   const r = await get(`/api/v1/alarms${q}`);
+  if (!fresh()) return;
   if (r.status === 404) {
     update({ alarms: { missing: "this server has no alarms route yet (GET /api/v1/alarms answered 404)" } });
   } else if (r.ok) {
     update({ alarms: r.data });
+    unshelveWhenDue(r.data);
   } else if (r.status !== 401) {
     update({ alarms: { missing: r.error } });
   }
+}
+
+// A shelf runs out on its own, with no event: the list is read again when the first one does.
+let shelfTimer = null;
+function unshelveWhenDue(list) {
+  clearTimeout(shelfTimer);
+  const ends = list.filter((x) => x.shelved).map((x) => parseTime(x.shelved_until)).filter(Boolean).map((d) => d.getTime());
+  if (!ends.length) return;
+  const wait = Math.max(0, Math.min(...ends) - Date.now()) + 500;
+  shelfTimer = setTimeout(loadAlarms, Math.min(wait, 2 ** 31 - 1));
 }
 
 /** Announced: not acknowledged and not shelved (a shelved alarm is listed, not announced). */
@@ -139,7 +156,7 @@ export function renderAlarms() {
   count.textContent = unack.length ? String(unack.length) : "";
   count.className = unack.length ? (activeHigh ? "abn-high" : "abn-med") : "";
   count.title = unack.length ? `${unack.length} unacknowledged` : "";
-  const mayAct = store.role && roleRank(store.role) >= roleRank("operator");
+  const mayAct = may("operator");
   if (!a.length) {
     body.innerHTML = `<tr><td colspan="6">no alarms</td></tr>`;
     return;

@@ -2,8 +2,9 @@
 // the mode that forbids it, who has control. The server checks everything again; a 409 or 422 it
 // gives appears next to the control that caused it, in its own words.
 
-import { act, get, hasRoute, patch, post, say } from "./api.js";
-import { activeModel, roleRank, store, update } from "./state.js";
+import { act, get, hasRoute, latest, patch, post, say } from "./api.js";
+import { activeModel, store, update } from "./state.js";
+import { addGateRules, fillSelect, gate } from "./widgets.js";
 
 const $ = (id) => document.getElementById(id);
 const num = (id) => Number($(id).value);
@@ -14,21 +15,23 @@ const MODE_FIRST = {
   fault: "reset the stop first",
 };
 
-/** Each rule gives null when the control may be used, else the reason in words. */
-const RULES = {
-  sim: (c) => (c.simulated ? null : "simulation only: this cell is real hardware"),
-  idle: (c) => (c.mode === "idle" ? null : MODE_FIRST[c.mode] || `the cell is ${c.mode}`),
-  fault: (c) => (c.mode === "fault" ? null : "nothing to reset: no stop is latched"),
-  moving: (c) => (c.mode === "demonstration" || c.mode === "autonomous" ? null
-    : c.mode === "fault" ? "reset the stop first" : "start a demonstration or an autonomous run first"),
-  run: (c) => (c.active_run ? null : "no run is recording"),
-  model: () => {
+/** The cell's rules for the gated controls (widgets.js gate(); the roles are its own rules):
+ * each gives null when the control may be used, else the reason in words. */
+const needsCell = (rule) => (c) => (c ? rule(c) : "waiting for the cell's state");
+addGateRules({
+  sim: needsCell((c) => (c.simulated ? null : "simulation only: this cell is real hardware")),
+  idle: needsCell((c) => (c.mode === "idle" ? null : MODE_FIRST[c.mode] || `the cell is ${c.mode}`)),
+  fault: needsCell((c) => (c.mode === "fault" ? null : "nothing to reset: no stop is latched")),
+  moving: needsCell((c) => (c.mode === "demonstration" || c.mode === "autonomous" ? null
+    : c.mode === "fault" ? "reset the stop first" : "start a demonstration or an autonomous run first")),
+  run: needsCell((c) => (c.active_run ? null : "no run is recording")),
+  model: needsCell(() => {
     const s = store.chosenSurface;
     return activeModel(s) ? null : `no active model for ${s || "this surface"}: an engineer activates one`;
-  },
+  }),
   "route:control": () => (hasRoute("POST", "/api/v1/control") ? null
     : "no control-location route on this server"),
-  control: () => {
+  control: needsCell(() => {
     const ctl = store.control;
     if (!ctl || ctl.missing) return null; // a server without control locations enforces none
     // This console's own side (GET /api/v1/session): a browser elsewhere is Remote.
@@ -38,37 +41,11 @@ const RULES = {
     return ctl.location === "local"
       ? "Local (the cell's screen) has control: ask for control"
       : "Remote (the MES) has control: take control first";
-  },
-};
+  }),
+});
 
-function reason(rules) {
-  const c = store.cell;
-  for (const r of rules) {
-    if (!r) continue;
-    if (r.startsWith("role:")) {
-      const need = r.slice(5);
-      if (!store.role) return `needs the ${need} role; sign in again to show yours`;
-      if (roleRank(store.role) < roleRank(need)) return `needs the ${need} role; you are ${store.role}`;
-      continue;
-    }
-    if (!c && r !== "route:control") return "waiting for the cell's state";
-    const why = RULES[r] ? RULES[r](c) : null;
-    if (why) return why;
-  }
-  return null;
-}
-
-/** Enable or disable every gated control, with its reason beside it. */
-export function gate() {
-  for (const el of document.querySelectorAll("[data-gate]")) {
-    const rules = el.dataset.gate.split(/\s+/).filter(Boolean);
-    const why = reason(rules);
-    el.disabled = Boolean(why);
-    el.title = why || "";
-    const note = $(`why-${el.id}`);
-    if (note) note.textContent = why || "";
-  }
-}
+/** Enable or disable every gated control, with its reason beside it (main.js imports it here). */
+export { gate };
 
 function chosenSurfaceRow() {
   return store.surfaces.find((s) => s.name === store.chosenSurface) || null;
@@ -81,17 +58,7 @@ export function renderSurfaces() {
     const cur = store.cell && store.cell.surface;
     store.chosenSurface = names.includes(cur) ? cur : names[0] || null;
   }
-  const want = names.join("|");
-  if (sel.dataset.names !== want) {
-    sel.dataset.names = want;
-    sel.innerHTML = "";
-    for (const s of store.surfaces) {
-      const o = document.createElement("option");
-      o.value = s.name;
-      o.textContent = s.label ? `${s.name} — ${s.label}` : s.name;
-      sel.append(o);
-    }
-  }
+  fillSelect(sel, store.surfaces, { value: (s) => s.name, label: (s) => (s.label ? `${s.name} — ${s.label}` : s.name) });
   sel.value = store.chosenSurface || "";
   const m = activeModel(store.chosenSurface);
   const onCell = store.cell && store.cell.surface === store.chosenSurface;
@@ -105,8 +72,11 @@ export function renderSurfaces() {
   }
 }
 
+const surfacesTurn = latest(); // reloaded on every change announced: the latest answer only
 export async function loadSurfacesAndModels() {
+  const fresh = surfacesTurn();
   const [s, m] = await Promise.all([get("/api/v1/surfaces"), get("/api/v1/models")]);
+  if (!fresh()) return;
   const patchState = {};
   if (s.ok) patchState.surfaces = s.data;
   if (m.ok) patchState.models = m.data;

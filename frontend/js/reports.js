@@ -2,17 +2,20 @@
 // its figures (in a new tab: the console and its STOP stay); the checks of the report shown are
 // tabled here.
 
-import { act, esc, get, post, say } from "./api.js";
-import { roleRank, store } from "./state.js";
+import { act, esc, get, latest, post, say } from "./api.js";
+import { may } from "./widgets.js";
 
 const $ = (id) => document.getElementById(id);
 let shown = null;
 
+const turn = latest(); // reloaded on every change announced: the latest answer only
 export async function loadReports() {
-  const may = store.role && roleRank(store.role) >= roleRank("engineer");
-  $("rp-start").disabled = !may;
-  $("why-rp-start").textContent = may ? "" : "needs the engineer role";
+  const engineer = may("engineer");
+  $("rp-start").disabled = !engineer;
+  $("why-rp-start").textContent = engineer ? "" : "needs the engineer role";
+  const fresh = turn();
   const r = await get("/api/v1/usecase-reports");
+  if (!fresh()) return;
   if (!r.ok) {
     say($("rp-msg"), r);
     return;

@@ -11,6 +11,7 @@ export const store = {
   chosenSurface: null, // the surface the controls act on
   alarms: null, // list, or {missing: "…"}
   telemetry: { state: "connecting", attempt: 0, frames: 0, lost: 0, droppedTicks: 0 },
+  events: { state: "connecting", attempt: 0 }, // the events socket (sync.js), the store's feed
 };
 
 const listeners = new Set();

@@ -21,19 +21,29 @@ export const feed = { frameAt: 0, transitMs: null, lastTickT: NaN, openAt: 0 };
 // The newest frame older than this while the cell's clock runs: the connection is stale, even
 // with its socket open.
 export const STALE_S = 0.5;
-// When the cell's clock (GET /api/v1/cell t_s) was last seen to move: a headless cell that is
-// idle does not tick, and then no frame is due.
+// When the cell's clock was last seen to move (its state's t_s, pushed at least once a second,
+// or a telemetry frame's newest tick): a headless cell that is idle does not tick, and then no
+// frame is due.
 let cellMovedAt = -Infinity;
+const TICKING_MS = 2500; // the state comes once a second: two may be late under load
 
-/** The cell's clock moved within the last 1.5 s (as the 250 ms polls saw it). */
+/** The cell's clock moved within the last 2.5 s. */
 export function cellTicking(now = performance.now()) {
-  return now - cellMovedAt < 1500;
+  return now - cellMovedAt < TICKING_MS;
+}
+
+/** A telemetry frame brought ticks newer than any before: the cell's clock moves. */
+export function noteClockMoved(now = performance.now()) {
+  cellMovedAt = now;
 }
 
 export function setDiagnostics(d) {
   diag = d;
 }
 
+/** The cell's state, asked for (GET /api/v1/cell): "ok", "signed-out" or "error". The events
+ * socket pushes the same state (applyCell); this is its first read, and the fallback while the
+ * socket is not live. */
 export async function pollCell() {
   const r = await get("/api/v1/cell");
   if (r.status === 401) return "signed-out";
@@ -41,20 +51,29 @@ export async function pollCell() {
     update({ cellError: r.error });
     return "error";
   }
-  if (r.data.active_run && (!runStarted || runStarted.id !== r.data.active_run)) {
-    runStarted = { id: r.data.active_run, at: null, kind: "" };
-    get(`/api/v1/runs/${r.data.active_run}`).then((run) => {
+  applyCell(r.data);
+  return "ok";
+}
+
+// The cell's state arrives by two ways (a poll's answer, the socket's push): only the newest, by
+// the cell's clock, is kept, unless the clock started again (a new cell process).
+/** The cell's state (GET /api/v1/cell's body) into the store. */
+export function applyCell(c) {
+  const prev = store.cell;
+  if (prev && c.t_s < prev.t_s && c.t_s > prev.t_s - 1) return; // an older state, overtaken
+  if (c.active_run && (!runStarted || runStarted.id !== c.active_run)) {
+    runStarted = { id: c.active_run, at: null, kind: "" };
+    get(`/api/v1/runs/${c.active_run}`).then((run) => {
       if (run.ok && runStarted && runStarted.id === run.data.id) {
         runStarted.at = parseTime(run.data.started_at);
         runStarted.kind = run.data.kind;
       }
     });
   }
-  if (!r.data.active_run) runStarted = null;
-  // (Moved between two answers: the first answer alone says nothing of a clock that runs.)
-  if (store.cell && store.cell.t_s !== r.data.t_s) cellMovedAt = performance.now();
-  update({ cell: r.data, cellError: "" });
-  return "ok";
+  if (!c.active_run) runStarted = null;
+  // (Moved between two states: the first alone says nothing of a clock that runs.)
+  if (prev && prev.t_s !== c.t_s) cellMovedAt = performance.now();
+  update({ cell: c, cellError: "" });
 }
 
 // Bumped by every control state that is surely the newest (a hand-over's own answer, the event
@@ -394,5 +413,4 @@ export function wireStatus(showView, session) {
     session.signedOut(`this console locked after ${minutes(store.me && store.me.lock_after_s)} without use: sign in again`);
   });
   $("diag-flag").addEventListener("click", () => showView("diagnostics"));
-  setInterval(() => { if (store.cell && store.cell.active_run) renderStatus(); }, 1000);
 }

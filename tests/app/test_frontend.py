@@ -17,7 +17,7 @@ import pytest
 
 from tests.app import waits
 from tests.app.live import free_port, hand_to_remote, live_server
-from tests.app.waits import wait_mode, wait_status
+from tests.app.waits import STOPPED, wait_mode, wait_status
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 ARTIFACTS = Path(__file__).resolve().parents[2] / "artifacts"
@@ -324,9 +324,73 @@ def test_a_lost_telemetry_socket_shows_and_reconnects_with_a_fresh_ticket(browse
     ).json_value()
     seen = [t for t, _ in seen]
     assert any(t.startswith("LOST · retry") for t in seen) and seen[-1] == "live", seen
-    assert op.post(f"/api/v1/runs/{run_id}/stop").status_code == 200
+    assert op.post(f"/api/v1/runs/{run_id}/stop").status_code in STOPPED
     assert wait_status(op, run_id, {})["status"] == "stopped"
     op.close()
+    w.check()
+    page.close()
+
+
+def test_the_console_polls_nothing_while_its_events_socket_is_live_and_falls_back_without(
+    browser, server
+) -> None:
+    """The store's one feed is the events socket: while it is live no GET /cell or /control
+    leaves the page, and the state it shows is pushed (a stop from the MES shows at once); while
+    it is down the page polls instead, and once it is back it stops polling again."""
+    base, keys = server
+    w = open_page(browser)
+    page = w.page
+    asked: list[str] = []
+
+    def request(r: Any) -> None:
+        path = r.url.split("//", 1)[1].split("/", 1)[1].split("?")[0]
+        if r.method == "GET" and path in ("api/v1/cell", "api/v1/control"):
+            asked.append(path)
+
+    page.on("request", request)
+    sign_in(page, base, keys["viewer"])
+    page.wait_for_function("window.__console.store.events.state === 'live'")
+    op = api(base, keys["operator"])
+    hand_to_remote(base, keys["operator"])
+    wait_mode(op, {}, "idle", timeout_s=60)
+
+    def pushes_after(n: int) -> None:
+        # The cell's state comes at least once a second: n of them span several seconds, in
+        # which the old console polled /cell 4 times a second.
+        cells = console(page, "c.feed.cells")
+        page.wait_for_function(f"window.__console.feed.cells >= {cells + n}")
+
+    pushes_after(1)
+    before = len(asked)
+    pushes_after(5)
+    assert asked[before:] == [], asked[before:]
+    # A stop from elsewhere shows without a poll: the state is pushed.
+    assert op.post("/api/v1/safety/protective-stop").status_code == 200
+    page.wait_for_function("document.getElementById('mode').textContent === 'STOPPED'")
+    assert asked[before:] == [], asked[before:]
+    assert op.post("/api/v1/safety/reset").status_code == 200
+    page.wait_for_function("document.getElementById('mode').textContent !== 'STOPPED'")
+    # The events socket lost, and no ticket to open another: the page polls, and still shows a
+    # stop.
+    page.route("**/api/v1/ws-ticket", lambda route: route.abort())
+    page.evaluate("window.__console.events.ws.close()")
+    page.wait_for_function("window.__console.store.events.state === 'lost'")
+    down = len(asked)
+    page.wait_for_function(f"window.__console.feed.polls >= {console(page, 'c.feed.polls') + 8}")
+    assert asked[down:].count("api/v1/cell") >= 2, asked[down:]
+    assert op.post("/api/v1/safety/protective-stop").status_code == 200
+    page.wait_for_function("document.getElementById('mode').textContent === 'STOPPED'")
+    assert op.post("/api/v1/safety/reset").status_code == 200
+    # Tickets again: the socket comes back by itself, and the polls stop.
+    page.unroute("**/api/v1/ws-ticket")
+    page.wait_for_function("window.__console.store.events.state === 'live'", timeout=WAIT_MS)
+    pushes_after(1)
+    back = len(asked)
+    pushes_after(5)
+    assert asked[back:] == [], asked[back:]
+    op.close()
+    # The aborted tickets are the test's own doing.
+    w.errors[:] = [e for e in w.errors if "ws-ticket" not in e and "ERR_FAILED" not in e]
     w.check()
     page.close()
 
@@ -782,7 +846,9 @@ def test_the_alarm_banner_on_every_view_acknowledge_shelve_and_acknowledge_all(
     with api(base, keys["operator"]) as op:
         assert op.post("/api/v1/alarms/ack-all").status_code == 200  # earlier tests' alarms
         page.wait_for_function(BANNER_EMPTY)
-        assert page.inner_text("#alarm-count") == ""
+        # (Earlier tests' stops, reset, are no longer in the banner but are counted until the
+        # acknowledgement's announcement has been read.)
+        page.wait_for_function("document.getElementById('alarm-count').textContent === ''")
         before = box(page, ".tab[data-view=diagnostics]")  # the last tab: after the count too
         # A STOP: its alarm in the banner, under the status bar, with its priority in a word and
         # a shape, its text and time, on this view and on another.
@@ -856,8 +922,11 @@ def test_the_alarm_banner_on_every_view_acknowledge_shelve_and_acknowledge_all(
         page.wait_for_function("document.getElementById('alarm-count').textContent === '1'")
         # Acknowledge all: nothing left to announce.
         page.click("#ack-all")
-        page.wait_for_selector("#alarms-msg.ok")
-        assert "acknowledged" in page.inner_text("#alarms-msg")
+        # (The unshelve's own confirmation may still be there: wait for this one's words.)
+        page.wait_for_function(
+            "document.getElementById('alarms-msg').textContent.includes('acknowledged')"
+        )
+        assert page.get_attribute("#alarms-msg", "class") == "msg ok"
         page.wait_for_function(BANNER_EMPTY)
         page.wait_for_function("document.getElementById('alarm-count').textContent === ''")
         assert all(a["acknowledged"] for a in op.get("/api/v1/alarms").json())
@@ -903,7 +972,7 @@ def test_a_connection_whose_frames_stop_turns_stale_with_its_socket_open(browser
         # Frames taken in again: live.
         page.evaluate("window.__console.telemetry.onMessage = window.__take")
         page.wait_for_function(live)
-        assert op.post(f"/api/v1/runs/{run_id}/stop").status_code == 200
+        assert op.post(f"/api/v1/runs/{run_id}/stop").status_code in STOPPED
         assert wait_status(op, run_id, {})["status"] == "stopped"
     w.check()
     page.close()
@@ -989,7 +1058,7 @@ def stop_run(base: str, key: str, run_id: int) -> None:
     (409: it had ended by itself)."""
     with api(base, key) as op:
         r = op.post(f"/api/v1/runs/{run_id}/stop")
-        assert r.status_code in (200, 409), r.text
+        assert r.status_code in (*STOPPED, 409), r.text
         assert wait_status(op, run_id, {})["status"] != "recording"
 
 

@@ -263,6 +263,18 @@ def test_a_link_opens_the_engineer_s_plots_any_column_overlaid_by_cycle_zoomed_a
     page.locator("#rp-tools").scroll_into_view_if_needed()
     page.evaluate("document.getElementById('rp-tools').scrollIntoView({block: 'start'})")
     photograph(page, ARTIFACTS / "workspace-plots-1920x1080.png")
+    # Another link followed in the same page, from another view: its run and view open.
+    page.click(".tab[data-view=operate]")
+    page.wait_for_selector("#view-runs", state="hidden")
+    page.evaluate(f"location.hash = '#runs/{naive}?x=cycle&p=fenv_n'")
+    page.wait_for_selector("#view-runs", state="visible")
+    d = drawn_when(
+        page, f"window.__console.plotter.view.run === {naive} && d.length === 1 && !d[0].y"
+    )
+    assert d[0]["xLabel"] == "cycle" and d[0]["title"] == "F_env,n", d[0]
+    v = page.evaluate(VIEW)
+    assert v["with"] == [] and v["range"] is None, v
+    assert page.evaluate("location.hash") == f"#runs/{naive}?x=cycle&p=fenv_n"
     w.check()
     page.close()
 

@@ -3,10 +3,11 @@
 // speed, μ; Fig. 4.1), the interaction force with and without a person's intervention (Fig. 4.3),
 // and two runs' force colormaps next to each other. Every chart exports as PNG and CSV.
 
-import { esc, get } from "../api.js";
+import { get } from "../api.js";
 import { Chart, download, toCsv } from "../chart.js";
 import { ForceMap } from "../colormap.js";
 import { selectedRuns } from "./runs.js";
+import { fillSelect } from "../widgets.js";
 
 const $ = (id) => document.getElementById(id);
 const mean = (a) => {
@@ -30,12 +31,11 @@ export async function renderAnalysis() {
   clear();
   const pickA = $("an-a");
   const pickB = $("an-b");
-  const opts = runs.map((r) => `<option value="${r.id}">${esc(who(r))} (${esc(r.surface)})</option>`).join("");
   for (const [sel, i] of [[pickA, 0], [pickB, 1]]) {
     const cur = sel.value;
-    sel.innerHTML = opts;
-    if (runs.some((r) => String(r.id) === cur)) sel.value = cur;
-    else if (runs[i]) sel.value = String(runs[i].id);
+    fillSelect(sel, runs, { value: (r) => r.id, label: (r) => `${who(r)} (${r.surface})` });
+    // A choice no longer offered: run A the first ticked, run B the second.
+    if (!runs.some((r) => String(r.id) === cur) && runs[i]) sel.value = String(runs[i].id);
   }
   if (runs.length < 1) {
     note.textContent = "Tick the runs to compare in the Runs view (for example an expert's and a naive operator's demonstration).";

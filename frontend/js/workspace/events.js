@@ -2,15 +2,17 @@
 // server, each with the run it belongs to.
 
 import { call, clock, esc, latest, parseTime, say } from "../api.js";
+import { Pager } from "../widgets.js";
 
 const $ = (id) => document.getElementById(id);
 const PAGE = 50;
-const state = { offset: 0, total: 0 };
+const pager = new Pager({ prev: "ev-prev", next: "ev-next", label: "ev-page", size: PAGE, noun: "events", onChange: () => loadEvents() });
 
 const turn = latest(); // only the latest request for the list is shown
 
 export async function loadEvents() {
-  const q = new URLSearchParams({ limit: String(PAGE), offset: String(state.offset) });
+  const { limit, offset } = pager.params();
+  const q = new URLSearchParams({ limit: String(limit), offset: String(offset) });
   const kind = $("ev-kind").value;
   const reason = $("ev-reason").value.trim();
   const run = $("ev-run").value.trim();
@@ -27,21 +29,15 @@ export async function loadEvents() {
   $("ev-msg").textContent = "";
   $("ev-msg").className = "msg";
   const total = Number(r.headers && r.headers.get("x-total-count"));
-  state.total = Number.isFinite(total) ? total : r.data.length;
   document.querySelector("#events-table tbody").innerHTML = r.data.length ? r.data.map((e) => {
     const d = parseTime(e.at);
     const what = e.kind === "safety" ? `<span class="abn-med">${esc(e.what)}</span>` : esc(e.what);
     return `<tr><td class="num">${d ? `${d.toLocaleDateString()} ${clock(d)}` : "—"}</td><td>${esc(e.kind)}</td>
       <td>${what}</td><td>${esc(e.detail || "")}</td><td class="num">${e.run_id ?? "—"}</td></tr>`;
   }).join("") : `<tr><td colspan="5">no events match</td></tr>`;
-  const last = Math.min(state.total, state.offset + r.data.length);
-  $("ev-page").textContent = state.total ? `${state.offset + 1}–${last} of ${state.total}` : "0 events";
-  $("ev-prev").disabled = state.offset === 0;
-  $("ev-next").disabled = state.offset + PAGE >= state.total;
+  pager.set(Number.isFinite(total) ? total : r.data.length, r.data.length);
 }
 
 export function wireEvents() {
-  for (const id of ["ev-kind", "ev-reason", "ev-run"]) $(id).addEventListener("change", () => { state.offset = 0; loadEvents(); });
-  $("ev-prev").addEventListener("click", () => { state.offset = Math.max(0, state.offset - PAGE); loadEvents(); });
-  $("ev-next").addEventListener("click", () => { state.offset += PAGE; loadEvents(); });
+  for (const id of ["ev-kind", "ev-reason", "ev-run"]) $(id).addEventListener("change", () => { pager.reset(); loadEvents(); });
 }

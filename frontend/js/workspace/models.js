@@ -4,7 +4,8 @@
 // when; download.
 
 import { act, clock, esc, get, latest, num, parseTime, post, say } from "../api.js";
-import { roleRank, store } from "../state.js";
+import { store } from "../state.js";
+import { fillSelect, may } from "../widgets.js";
 
 const $ = (id) => document.getElementById(id);
 
@@ -54,10 +55,8 @@ function admittance(m) {
 }
 
 export function renderModels() {
-  const may = store.role && roleRank(store.role) >= roleRank("engineer");
-  const why = may ? "" : "needs the engineer role";
+  const why = may("engineer") ? "" : "needs the engineer role";
   const surfaces = store.surfaces.map((s) => s.name);
-  const opts = surfaces.map((n) => `<option>${esc(n)}</option>`).join("");
   const rows = [...store.models].reverse();
   const key = JSON.stringify([rows, store.role, surfaces, overriding, overrideSurface]);
   const body = document.querySelector("#models-table tbody");
@@ -74,14 +73,16 @@ export function renderModels() {
       <td class="num">${admittance(m)}</td>
       <td>${(m.active_for || []).map((s) => `<span class="badge">active: ${esc(s)}</span>`).join(" ") || "—"}</td>
       <td><div class="row">
-        <select data-surface-for="${m.id}" aria-label="surface for model ${m.id}">${opts}</select>
+        <select data-surface-for="${m.id}" aria-label="surface for model ${m.id}"></select>
         <button type="button" data-activate="${m.id}" ${why ? `disabled title="${why}"` : ""}>Activate</button>
         <a class="button" href="/api/v1/models/${m.id}/download" download target="_blank" rel="noopener">Download</a></div>
         ${why ? `<small>${why}</small>` : ""}</td></tr>${overriding === m.id ? overrideRow(m) : ""}`).join("")
     : `<tr><td colspan="9">no models yet: train one in the Training view</td></tr>`;
-  for (const [id, v] of Object.entries(chosen)) {
-    const sel = body.querySelector(`select[data-surface-for="${id}"]`);
-    if (sel && surfaces.includes(v)) sel.value = v;
+  // Each model's surface chosen before the redraw stays chosen.
+  for (const sel of body.querySelectorAll("select[data-surface-for]")) {
+    fillSelect(sel, surfaces);
+    const v = chosen[sel.dataset.surfaceFor];
+    if (surfaces.includes(v)) sel.value = v;
   }
   if (overriding !== null) {
     const sel = body.querySelector(`select[data-surface-for="${overriding}"]`);
@@ -109,17 +110,10 @@ function overrideRow(m) {
 }
 
 function renderSurfaceActions() {
-  const sel = $("md-surface");
-  const names = store.surfaces.map((s) => s.name);
-  if (sel.dataset.names !== names.join("|")) {
-    const cur = sel.value;
-    sel.dataset.names = names.join("|");
-    sel.innerHTML = names.map((n) => `<option>${esc(n)}</option>`).join("");
-    if (names.includes(cur)) sel.value = cur;
-  }
-  const may = store.role && roleRank(store.role) >= roleRank("engineer");
-  for (const id of ["md-deactivate", "md-rollback"]) $(id).disabled = !may;
-  $("why-md-actions").textContent = may ? "" : "needs the engineer role";
+  fillSelect($("md-surface"), store.surfaces.map((s) => s.name));
+  const engineer = may("engineer");
+  for (const id of ["md-deactivate", "md-rollback"]) $(id).disabled = !engineer;
+  $("why-md-actions").textContent = engineer ? "" : "needs the engineer role";
 }
 
 const turn = latest(); // only the latest request for the table is shown

@@ -1,8 +1,8 @@
-// Work orders from the MES: their ISA-95 states live (refreshed while the view is open and on every
-// run event), their results (ink removed, pressing force, duration), and cancel.
+// Work orders from the MES: their ISA-95 states live (read again while the view is open, whenever
+// the events socket says the orders changed or a run started or ended), their results (ink removed, pressing force, duration), and cancel.
 
-import { act, clock, esc, get, num, parseTime, post, say } from "../api.js";
-import { roleRank, store } from "../state.js";
+import { act, clock, esc, get, latest, num, parseTime, post, say } from "../api.js";
+import { may } from "../widgets.js";
 
 const $ = (id) => document.getElementById(id);
 const OPEN = ["waiting", "running"];
@@ -15,18 +15,21 @@ const STATE = {
   failed: '<span class="abn-med">failed</span>',
 };
 
+const turn = latest(); // reloaded on every change announced: the latest answer only
 export async function loadOrders() {
+  const fresh = turn();
   const r = await get("/api/v1/work-orders");
+  if (!fresh()) return;
   if (!r.ok) {
     say($("orders-msg"), r);
     return;
   }
-  const may = store.role && roleRank(store.role) >= roleRank("operator");
+  const operator = may("operator");
   const rows = [...r.data].reverse();
   const body = document.querySelector("#orders-table tbody");
   body.innerHTML = rows.length ? rows.map((o) => {
     const res = o.result || {};
-    const why = !may ? "needs the operator role" : OPEN.includes(o.state) ? "" : `already ${o.state}`;
+    const why = !operator ? "needs the operator role" : OPEN.includes(o.state) ? "" : `already ${o.state}`;
     return `<tr data-order="${esc(o.order_id)}">
       <td>${esc(o.order_id)}</td><td>${esc(o.surface)}</td><td class="num">${num(o.cycles)}</td>
       <td>${STATE[o.state] || esc(o.state)}${o.error ? `<br><small>${esc(o.error)}</small>` : ""}</td>

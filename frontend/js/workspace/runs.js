@@ -5,7 +5,8 @@
 import { act, call, clock, esc, get, latest, num, parseTime, say } from "../api.js";
 import { ForceMap } from "../colormap.js";
 import { closePlots, openPlots, wirePlotter } from "./plotter.js";
-import { roleRank, store, update } from "../state.js";
+import { store, update } from "../state.js";
+import { Pager, fillSelect, may } from "../widgets.js";
 
 const $ = (id) => document.getElementById(id);
 const PAGE = 25;
@@ -15,7 +16,8 @@ const listeners = new Set();
 export const onSelection = (fn) => listeners.add(fn);
 const changed = () => { for (const fn of listeners) fn(selection); };
 
-const state = { offset: 0, total: 0, rows: [], open: null };
+const state = { rows: [], open: null };
+const pager = new Pager({ prev: "runs-prev", next: "runs-next", label: "runs-page", size: PAGE, noun: "runs", onChange: () => loadRunsTable() });
 let pathMap = null;
 let inkBefore = null;
 let inkAfter = null;
@@ -35,22 +37,14 @@ function filters() {
   return q;
 }
 
-function fillSelect(el, values, all) {
-  const want = values.join("|");
-  if (el.dataset.values === want) return;
-  const cur = el.value;
-  el.dataset.values = want;
-  el.innerHTML = `<option value="">${all}</option>` + values.map((v) => `<option value="${esc(v)}">${esc(v || "(no label)")}</option>`).join("");
-  if (values.includes(cur)) el.value = cur;
-}
-
 export async function loadFacets() {
   const r = await get("/api/v1/runs/facets");
   if (!r.ok) return;
-  fillSelect($("rf-surface"), r.data.surfaces, "every surface");
-  fillSelect($("rf-operator"), r.data.operators, "every operator");
-  fillSelect($("rf-kind"), r.data.kinds, "every kind");
-  fillSelect($("rf-status"), r.data.statuses, "every status");
+  const facet = (v) => v || "(no label)";
+  fillSelect($("rf-surface"), r.data.surfaces, { all: "every surface", label: facet });
+  fillSelect($("rf-operator"), r.data.operators, { all: "every operator", label: facet });
+  fillSelect($("rf-kind"), r.data.kinds, { all: "every kind", label: facet });
+  fillSelect($("rf-status"), r.data.statuses, { all: "every status", label: facet });
 }
 
 const turn = latest(); // only the latest request for the table is shown
@@ -60,8 +54,7 @@ const turn = latest(); // only the latest request for the table is shown
 export async function loadRunsTable() {
   const q = filters();
   q.set("order", "desc");
-  q.set("limit", String(PAGE));
-  q.set("offset", String(state.offset));
+  for (const [k, v] of Object.entries(pager.params())) q.set(k, String(v));
   const current = turn();
   const r = await call("GET", `/api/v1/runs?${q}`);
   if (!current()) return; // a later request's answer is, or will be, shown
@@ -71,7 +64,7 @@ export async function loadRunsTable() {
   }
   state.rows = r.data;
   const total = Number(r.headers && r.headers.get("x-total-count"));
-  state.total = Number.isFinite(total) ? total : r.data.length;
+  pager.set(Number.isFinite(total) ? total : r.data.length, r.data.length);
   renderTable();
 }
 
@@ -94,10 +87,6 @@ function renderTable() {
       <td class="num">${num(maxOf(st.max_fh_n))} N</td>
       <td><button type="button" data-open="${run.id}">Open</button></td></tr>`;
   }).join("") : `<tr><td colspan="12">no runs match</td></tr>`;
-  const last = Math.min(state.total, state.offset + rows.length);
-  $("runs-page").textContent = state.total ? `${state.offset + 1}–${last} of ${state.total}` : "0 runs";
-  $("runs-prev").disabled = state.offset === 0;
-  $("runs-next").disabled = state.offset + PAGE >= state.total;
   $("runs-picked").textContent = selection.size ? `${selection.size} selected: ${[...selection].sort((a, b) => a - b).join(", ")}` : "none selected";
 }
 
@@ -140,8 +129,8 @@ function renderSummary() {
   if (String(run.id) !== $("run-delete-confirm").dataset.run) $("run-delete-confirm").hidden = true;
   $("run-csv").href = `/api/v1/runs/${run.id}/samples?format=csv`;
   $("run-parquet").href = `/api/v1/runs/${run.id}/samples?format=parquet`;
-  const mayLabel = store.role && roleRank(store.role) >= roleRank("operator");
-  const mayDelete = store.role && roleRank(store.role) >= roleRank("engineer");
+  const mayLabel = may("operator");
+  const mayDelete = may("engineer");
   const recording = run.status === "recording";
   $("run-relabel").disabled = !mayLabel;
   $("why-run-relabel").textContent = mayLabel ? "" : "needs the operator role";
@@ -212,10 +201,8 @@ function inkLeft(run) {
 export function wireRunsTable() {
   wirePlotter();
   for (const id of ["rf-surface", "rf-operator", "rf-kind", "rf-status", "rf-since", "rf-until"]) {
-    $(id).addEventListener("change", () => { state.offset = 0; loadRunsTable(); });
+    $(id).addEventListener("change", () => { pager.reset(); loadRunsTable(); });
   }
-  $("runs-prev").addEventListener("click", () => { state.offset = Math.max(0, state.offset - PAGE); loadRunsTable(); });
-  $("runs-next").addEventListener("click", () => { state.offset += PAGE; loadRunsTable(); });
   $("runs-clear").addEventListener("click", () => { selection.clear(); changed(); renderTable(); });
   document.querySelector("#runs-table").addEventListener("click", (ev) => {
     const b = ev.target.closest("button[data-open]");

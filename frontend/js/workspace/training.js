@@ -3,9 +3,11 @@
 // cancel; afterwards the per-fold RMSE beside the constant and record-and-play baselines, and the
 // predicted against the measured F_h,n of every held-out trial (the thesis's Fig. 4.2).
 
-import { act, clock, esc, get, num, parseTime, post, say } from "../api.js";
+import { act, clock, esc, get, latest, num, parseTime, post, say } from "../api.js";
 import { Chart } from "../chart.js";
-import { roleRank, store } from "../state.js";
+import { store } from "../state.js";
+import { eventsLive } from "../sync.js";
+import { fillSelect, may } from "../widgets.js";
 import { selection } from "./runs.js";
 
 const $ = (id) => document.getElementById(id);
@@ -25,6 +27,7 @@ function secs(s) {
 // what each set's model meets at activation said before anyone trains one.
 let featureSets = null;
 let asking = null; // the request under way (one at a time; a failure is asked again later)
+let defaulted = false; // the server's default chosen once; the user's choice kept after
 
 function loadFeatureSets() {
   if (featureSets || asking) return;
@@ -36,9 +39,11 @@ async function askFeatureSets() {
   if (!r.ok) { $("tr-features-note").textContent = `feature sets: ${r.error}`; await new Promise((ok) => setTimeout(ok, 5000)); return; }
   featureSets = r.data;
   const sel = $("tr-features");
-  sel.innerHTML = featureSets.map((f) => `<option value="${esc(f.name)}">${esc(f.name)}${f.default ? " (default)" : ""}${f.fed_back ? ", fed-back inputs" : ", no fed-back inputs"}</option>`).join("");
+  fillSelect(sel, featureSets, { value: (f) => f.name,
+    label: (f) => `${f.name}${f.default ? " (default)" : ""}${f.fed_back ? ", fed-back inputs" : ", no fed-back inputs"}` });
   const d = featureSets.find((f) => f.default);
-  if (d) sel.value = d.name;
+  if (d && !defaulted) sel.value = d.name;
+  defaulted = true;
   renderFeatureNote();
 }
 
@@ -51,28 +56,24 @@ function renderFeatureNote() {
 
 export function renderTrainingForm() {
   loadFeatureSets();
-  const sel = $("tr-surface");
-  const names = store.surfaces.map((s) => s.name);
-  if (sel.dataset.names !== names.join("|")) {
-    const cur = sel.value;
-    sel.dataset.names = names.join("|");
-    sel.innerHTML = names.map((n) => `<option>${esc(n)}</option>`).join("");
-    if (names.includes(cur)) sel.value = cur;
-  }
+  fillSelect($("tr-surface"), store.surfaces.map((s) => s.name));
   const picked = [...selection].sort((a, b) => a - b);
   $("tr-picked").textContent = picked.length ? `the ${picked.length} runs ticked in Runs: ${picked.join(", ")}` : "the runs ticked in Runs (none ticked yet)";
   const fromPicked = $("tr-src-picked").checked;
-  const may = store.role && roleRank(store.role) >= roleRank("engineer");
+  const engineer = may("engineer");
   const running = current && ACTIVE.includes(current.status);
-  const why = !may ? "needs the engineer role" : fromPicked && !picked.length ? "tick runs in the Runs view first, or train on a surface's demonstrations"
+  const why = !engineer ? "needs the engineer role" : fromPicked && !picked.length ? "tick runs in the Runs view first, or train on a surface's demonstrations"
     : running ? `training run ${current.id} is still ${current.status}` : "";
   $("tr-start").disabled = Boolean(why);
   $("why-tr-start").textContent = why;
-  $("tr-cancel").disabled = !(running && may);
+  $("tr-cancel").disabled = !(running && engineer);
 }
 
+const runsTurn = latest(); // reloaded on every change announced: the latest answer only
 export async function loadTrainingRuns() {
+  const fresh = runsTurn();
   const r = await get("/api/v1/training-runs");
+  if (!fresh()) return;
   if (!r.ok) {
     say($("tr-msg"), r);
     return;
@@ -102,7 +103,8 @@ function setCurrent(t) {
   renderProgress(t.progress || {}, t.status);
   renderTrainingForm();
   if (ACTIVE.includes(t.status)) {
-    if (!poll) poll = setInterval(() => { if (current) refresh(current.id); }, 2000);
+    // Its progress comes on the events socket (onTrainingEvent); asked for only while that is down.
+    if (!poll) poll = setInterval(() => { if (current && !eventsLive()) refresh(current.id); }, 2000);
   } else if (poll) {
     clearInterval(poll);
     poll = null;
