@@ -33,7 +33,6 @@ from controller.record import COLUMNS
 from controller.safety import SafetyEvent
 
 FRAME_PERIOD_S = 1 / 30
-FRAME_GAP_S = FRAME_PERIOD_S / 4  # the least time between two frames' hand-outs
 # The cell's state goes to the events socket when a field a console shows changes, and at least
 # this often (its timing figures and clock, which change every tick).
 CELL_STATE_EVERY_S = 1.0
@@ -155,18 +154,16 @@ class TelemetryHub:
     async def _run(self) -> None:
         # Frames on a fixed schedule, not a fixed sleep after each: the time a frame takes to
         # make and hand out, and the event loop's small delays, do not add up into a lower rate.
-        # A frame that is due already, or nearly (the server is overloaded), waits a quarter of
-        # a period from now and the schedule starts again from there: frames never come back to
-        # back, so the requests still get their turn, and no burst follows a stall; but a busy
-        # server does not lose a whole period each time (it fell to 24 frames/s beside 50
-        # REST requests/s when it did).
+        # A frame that is due already (the server is overloaded) waits a whole period from now,
+        # as it did before: frames never come back to back, so the requests still get their
+        # turn, and no burst follows a stall.
         next_t = time.monotonic()
         while True:
             next_t += FRAME_PERIOD_S
-            now = time.monotonic()
-            if next_t - now < FRAME_GAP_S:
-                next_t = now + FRAME_GAP_S
-            await asyncio.sleep(next_t - now)
+            delay = next_t - time.monotonic()
+            if delay <= 0.0:
+                next_t, delay = time.monotonic() + FRAME_PERIOD_S, FRAME_PERIOD_S
+            await asyncio.sleep(delay)
             try:
                 self.tick()
             except Exception as exc:  # one bad frame must not end telemetry for good
