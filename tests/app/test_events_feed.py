@@ -34,9 +34,10 @@ def test_the_cell_state_is_pushed_on_opening_on_a_change_and_every_second(server
     ticket = client.post("/api/v1/ws-ticket", headers=viewer).json()["ticket"]
     seen: list[dict[str, Any]] = []
     with client.websocket_connect(f"/ws/events?ticket={ticket}") as evs:
-        first = _until(evs, lambda m: True, seen)
-        # The first message is the state, as GET /cell answers it (and in the same fields).
-        assert first["type"] == "cell", first
+        # The state as GET /cell answers it (and in the same fields): the first message, or, on a
+        # socket opened before the loop's first snapshot, the first once there is one.
+        first = _until(evs, lambda m: m["type"] == "cell", seen)
+        assert all(m["type"] == "mode" for m in seen[:-1]), seen
         asked = client.get("/api/v1/cell", headers=viewer).json()
         assert set(first) - {"type"} == set(asked), set(first) ^ set(asked)
         assert first["mode"] == "idle" and first["tripped"] is None
@@ -46,11 +47,15 @@ def test_the_cell_state_is_pushed_on_opening_on_a_change_and_every_second(server
         assert again["mode"] == "idle" and again["t_s"] >= first["t_s"]
         # A stop: the state that says it comes without waiting for a poll.
         assert client.post("/api/v1/safety/protective-stop", headers=op).status_code == 200
-        stopped = _until(evs, lambda m: m["type"] == "cell" and m["mode"] == "fault", seen)
-        assert stopped["tripped"], stopped
+        # (The mode comes from the cell's shared memory, the stop's reason a moment later on its
+        # socket: a state may say "fault" before it names the reason; the next one names it.)
+        stopped = _until(evs, lambda m: m["type"] == "cell" and m["tripped"] is not None, seen)
+        assert stopped["mode"] == "fault" and "protective stop" in stopped["tripped"], stopped
         assert client.post("/api/v1/safety/reset", headers=op).status_code == 200
-        idle = _until(evs, lambda m: m["type"] == "cell" and m["mode"] == "idle", seen)
-        assert idle["tripped"] is None and idle["t_s"] > stopped["t_s"]
+        idle = _until(
+            evs, lambda m: m["type"] == "cell" and m["mode"] == "idle" and not m["tripped"], seen
+        )
+        assert idle["t_s"] >= stopped["t_s"]
 
 
 def test_a_write_that_changed_a_collection_is_announced_and_a_refused_one_is_not(server) -> None:
